@@ -1,0 +1,203 @@
+"""The joint sketch/action transformer denoiser (Section 3.3, Appendix B.1).
+
+Tokens: [M-1 sketch coefficients | H action steps], each stream with its own input
+projection, learned positional embedding and output head; sketch tokens also get a learned
+type embedding. Blocks are adaLN-zero (DiT): the stream's noise-level embedding modulates the
+normalized self-attention and feed-forward inputs and gates the self-attention,
+observation cross-attention and feed-forward residuals; modulations and heads start at zero,
+and the final norm is level-conditioned too.
+
+Masks (True = may attend), built once:
+  block_causal   sketch m reads sketch <= m; action j reads every sketch token and action <= j
+  auxiliary_only as block_causal, but actions read no sketch token
+  bidirectional  every target token reads every target token
+Memory: sketch queries read all observation steps; action j reads observation steps <= j
+(action 0 is aligned with the first observation step), except `bidirectional` (all).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from torch import Tensor, nn
+
+
+def target_masks(num_sketch: int, horizon: int, num_obs: int, attention: str) -> tuple[Tensor, Tensor]:
+    """Self-attention mask (T, T) and memory mask (T, num_obs) for T = num_sketch + horizon tokens."""
+    total = num_sketch + horizon
+    position = torch.arange(total)
+    is_sketch = position < num_sketch
+    causal = position[:, None] >= position[None, :]  # within-stream order follows token order
+    same_stream = is_sketch[:, None] == is_sketch[None, :]
+    action_reads_sketch = ~is_sketch[:, None] & is_sketch[None, :]
+    if attention == "bidirectional":
+        self_mask = torch.ones(total, total, dtype=torch.bool)
+        memory_mask = torch.ones(total, num_obs, dtype=torch.bool)
+        return self_mask, memory_mask
+    self_mask = causal & same_stream
+    if attention == "block_causal":
+        self_mask = self_mask | action_reads_sketch
+    elif attention != "auxiliary_only":
+        raise ValueError(f"Unknown attention pattern {attention!r}.")
+    action_step = (position - num_sketch).clamp(min=0)  # (T,)
+    memory_mask = is_sketch[:, None] | (torch.arange(num_obs)[None, :] <= action_step[:, None])
+    return self_mask, memory_mask
+
+
+def level_embedding(levels: Tensor, dim: int, max_period: float = 10_000.0) -> Tensor:
+    """Sinusoidal embedding of scalar noise levels (B,) -> (B, dim)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=levels.device) / half)
+    angles = levels.float()[:, None] * freqs[None]
+    return torch.cat([angles.cos(), angles.sin()], dim=-1)
+
+
+class LevelEmbedder(nn.Module):
+    def __init__(self, dim: int, frequency_dim: int = 256):
+        super().__init__()
+        self.frequency_dim = frequency_dim
+        self.mlp = nn.Sequential(nn.Linear(frequency_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+
+    def forward(self, levels: Tensor) -> Tensor:  # (B,) -> (B, D)
+        return self.mlp(level_embedding(levels, self.frequency_dim))
+
+
+class Attention(nn.Module):
+    def __init__(self, dim: int, n_heads: int, dropout: float):
+        super().__init__()
+        self.n_heads, self.dropout = n_heads, dropout
+        self.query = nn.Linear(dim, dim)
+        self.key_value = nn.Linear(dim, 2 * dim)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, x: Tensor, context: Tensor, mask: Tensor) -> Tensor:
+        """x (B, T, D) attends context (B, S, D) where mask (T, S) is True."""
+        split = lambda t: t.unflatten(-1, (self.n_heads, -1)).transpose(1, 2)  # noqa: E731  (B, h, n, D/h)
+        query = split(self.query(x))
+        key, value = map(split, self.key_value(context).chunk(2, dim=-1))
+        dropout = self.dropout if self.training else 0.0
+        attended = F.scaled_dot_product_attention(query, key, value, attn_mask=mask, dropout_p=dropout)
+        return self.out(attended.transpose(1, 2).flatten(2))
+
+
+class AdaLNZeroBlock(nn.Module):
+    def __init__(self, dim: int, n_heads: int, ff_multiplier: int, dropout: float):
+        super().__init__()
+        self.norm_self = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.self_attention = Attention(dim, n_heads, dropout)
+        self.norm_cross = nn.LayerNorm(dim)
+        self.cross_attention = Attention(dim, n_heads, dropout)
+        self.norm_ff = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.feed_forward = nn.Sequential(
+            nn.Linear(dim, ff_multiplier * dim), nn.GELU(approximate="tanh"), nn.Linear(ff_multiplier * dim, dim)
+        )
+        self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 7 * dim))
+        nn.init.zeros_(self.modulation[-1].weight)
+        nn.init.zeros_(self.modulation[-1].bias)
+
+    def forward(self, x: Tensor, cond: Tensor, memory: Tensor, self_mask: Tensor, memory_mask: Tensor) -> Tensor:
+        """x, cond (B, T, D); memory (B, S, D)."""
+        shift_sa, scale_sa, gate_sa, gate_ca, shift_ff, scale_ff, gate_ff = self.modulation(cond).chunk(7, dim=-1)
+        h = self.norm_self(x) * (1 + scale_sa) + shift_sa
+        x = x + gate_sa * self.self_attention(h, h, self_mask)
+        x = x + gate_ca * self.cross_attention(self.norm_cross(x), memory, memory_mask)
+        h = self.norm_ff(x) * (1 + scale_ff) + shift_ff
+        return x + gate_ff * self.feed_forward(h)
+
+
+class FinalLayer(nn.Module):
+    """Level-conditioned final norm."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
+        self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 2 * dim))
+        nn.init.zeros_(self.modulation[-1].weight)
+        nn.init.zeros_(self.modulation[-1].bias)
+
+    def forward(self, x: Tensor, cond: Tensor) -> Tensor:
+        shift, scale = self.modulation(cond).chunk(2, dim=-1)
+        return self.norm(x) * (1 + scale) + shift
+
+
+class ObservationMemory(nn.Module):
+    """Per-step observation features -> cross-attention memory: project, + position, position-wise MLP."""
+
+    def __init__(self, feature_dim: int, dim: int, num_obs: int):
+        super().__init__()
+        self.project = nn.Linear(feature_dim, dim)
+        self.position = nn.Parameter(torch.zeros(num_obs, dim))
+        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim))
+        nn.init.normal_(self.position, std=0.02)
+
+    def forward(self, features: Tensor) -> Tensor:  # (B, S, F) -> (B, S, D)
+        return self.mlp(self.project(features) + self.position)
+
+
+class JointDenoiser(nn.Module):
+    """f_theta(Z^gamma_Z, A^gamma_A, gamma_Z, gamma_A, memory) -> (u_Z, u_A)."""
+
+    def __init__(
+        self,
+        action_dim: int,
+        horizon: int,
+        obs_feature_dim: int,
+        num_obs: int,
+        sketch_dim: int | None,
+        num_sketch_tokens: int,
+        dim: int = 256,
+        n_layers: int = 8,
+        n_heads: int = 4,
+        ff_multiplier: int = 4,
+        dropout: float = 0.01,
+        attention: str = "block_causal",
+    ):
+        super().__init__()
+        self.use_sketch = sketch_dim is not None and num_sketch_tokens > 0
+        self.num_sketch = num_sketch_tokens if self.use_sketch else 0
+        self.memory = ObservationMemory(obs_feature_dim, dim, num_obs)
+        self.action_in = nn.Linear(action_dim, dim)
+        self.action_position = nn.Parameter(torch.empty(horizon, dim).normal_(std=0.02))
+        self.action_level = LevelEmbedder(dim)
+        self.action_out = nn.Linear(dim, action_dim)
+        if self.use_sketch:
+            self.sketch_in = nn.Linear(sketch_dim, dim)
+            self.sketch_position = nn.Parameter(torch.empty(num_sketch_tokens, dim).normal_(std=0.02))
+            self.sketch_type = nn.Parameter(torch.empty(dim).normal_(std=0.02))
+            self.sketch_level = LevelEmbedder(dim)
+            self.sketch_out = nn.Linear(dim, sketch_dim)
+        self.blocks = nn.ModuleList(AdaLNZeroBlock(dim, n_heads, ff_multiplier, dropout) for _ in range(n_layers))
+        self.final = FinalLayer(dim)
+        for head in [self.action_out] + ([self.sketch_out] if self.use_sketch else []):
+            nn.init.zeros_(head.weight)
+            nn.init.zeros_(head.bias)
+        self_mask, memory_mask = target_masks(self.num_sketch, horizon, num_obs, attention)
+        self.register_buffer("self_mask", self_mask, persistent=False)
+        self.register_buffer("memory_mask", memory_mask, persistent=False)
+
+    def encode_memory(self, obs_features: Tensor) -> Tensor:
+        return self.memory(obs_features)
+
+    def forward(
+        self,
+        sketch: Tensor | None,  # (B, M-1, d_q) noisy normalized coefficients, or None
+        action: Tensor,  # (B, H, d_a) noisy normalized actions
+        sketch_level: Tensor | None,  # (B,) network levels of the sketch stream
+        action_level: Tensor,  # (B,)
+        memory: Tensor,  # (B, S, D) from encode_memory
+    ) -> tuple[Tensor | None, Tensor]:
+        tokens = self.action_in(action) + self.action_position  # (B, H, D)
+        cond = self.action_level(action_level)[:, None].expand_as(tokens)  # (B, H, D)
+        if self.use_sketch:
+            sketch_tokens = self.sketch_in(sketch) + self.sketch_position + self.sketch_type  # (B, M-1, D)
+            sketch_cond = self.sketch_level(sketch_level)[:, None].expand_as(sketch_tokens)
+            tokens = torch.cat([sketch_tokens, tokens], dim=1)  # (B, T, D)
+            cond = torch.cat([sketch_cond, cond], dim=1)
+        for block in self.blocks:
+            tokens = block(tokens, cond, memory, self.self_mask, self.memory_mask)
+        tokens = self.final(tokens, cond)
+        u_action = self.action_out(tokens[:, self.num_sketch :])
+        u_sketch = self.sketch_out(tokens[:, : self.num_sketch]) if self.use_sketch else None
+        return u_sketch, u_action

@@ -1,0 +1,270 @@
+"""`PamPolicy`: orchestrates encoder, joint denoiser, objective and staggered sampler.
+
+forward                 -> training loss (Eq. 5, Diffusion Forcing: one level per stream per example)
+predict_action_chunk    -> sample (Algorithm 1), optionally with the decoded sketch path
+select_action / reset   -> observation and action queues, like LeRobot's diffusion policy
+update                  -> EMA of the weights (LeRobot's trainer calls it after each step)
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import torch
+import torch.nn.functional as F  # noqa: N812
+from lerobot.policies.pretrained import PreTrainedPolicy
+from lerobot.policies.utils import populate_queues
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+from torch import Tensor, nn
+
+from lerobot_pam.configuration_pam import PamConfig
+from lerobot_pam.denoiser import JointDenoiser
+from lerobot_pam.ema import ema_decay, make_average, update_average
+from lerobot_pam.noise import make_objective
+from lerobot_pam.observation import ObservationEncoder
+from lerobot_pam.processor_pam import CONFIGURATION, SKETCH_MAX, SKETCH_MIN, SKETCH_TARGET
+from lerobot_pam.sampler import continuous_schedule, discrete_schedule, staggered_sample
+from lerobot_pam.sketch import SketchNormalizer, basis_matrix, phase_grid
+
+SKETCH_DECODE_PHASES = 64  # points of the decoded sketch path handed to callers
+
+
+class PamModel(nn.Module):
+    """Observation encoder + joint denoiser: the weights that are trained and averaged."""
+
+    def __init__(self, config: PamConfig):
+        super().__init__()
+        self.encoder = ObservationEncoder(config)
+        sketch_dim = config.sketch_dim if config.use_sketch else None
+        self.denoiser = JointDenoiser(
+            action_dim=config.action_feature.shape[0],
+            horizon=config.horizon,
+            obs_feature_dim=self.encoder.feature_dim,
+            num_obs=config.n_obs_steps,
+            sketch_dim=sketch_dim,
+            num_sketch_tokens=config.num_control_points - 1,
+            dim=config.dim_model,
+            n_layers=config.n_layers,
+            n_heads=config.n_heads,
+            ff_multiplier=config.dim_feedforward_multiplier,
+            dropout=config.attention_dropout,
+            attention=config.attention,
+        )
+
+    def encode(self, batch: dict[str, Tensor]) -> Tensor:
+        """Observation steps -> cross-attention memory (B, n_obs, D), computed once per chunk."""
+        return self.denoiser.encode_memory(self.encoder(batch))
+
+
+class PamPolicy(PreTrainedPolicy):
+    config_class = PamConfig
+    name = "pam"
+
+    def __init__(self, config: PamConfig, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.model = PamModel(config)
+        self.average = make_average(self.model) if config.use_ema else None
+        self.register_buffer("ema_step", torch.zeros((), dtype=torch.long))
+        self.objective = make_objective(config)
+        self.schedule = self._build_schedule()
+        basis = basis_matrix(config.num_control_points, phase_grid(SKETCH_DECODE_PHASES))
+        self.register_buffer("decode_basis", torch.tensor(basis, dtype=torch.float32), persistent=False)
+        self.last_sketch_path: Tensor | None = None  # (B, P, d_q) of the latest replan, for inspection
+        self.reset()
+
+    # ------------------------------------------------------------------ LeRobot interface
+
+    def get_optim_params(self) -> list[dict]:
+        """Table 7: weight decay 0.1 on denoiser matrices, 1e-6 on the observation encoder;
+        biases, norms and embeddings are not decayed (as in Diffusion Policy's transformer)."""
+        encoder = list(self.model.encoder.parameters())
+        decay, no_decay = [], []
+        for name, param in self.model.denoiser.named_parameters():
+            is_matrix = param.ndim >= 2 and "position" not in name
+            (decay if is_matrix else no_decay).append(param)
+        groups = [
+            {"params": decay, "weight_decay": self.config.optimizer_weight_decay},
+            {"params": no_decay, "weight_decay": 0.0},
+            {"params": encoder, "weight_decay": self.config.optimizer_encoder_weight_decay},
+        ]
+        return [group for group in groups if group["params"]]
+
+    def reset(self) -> None:
+        """Clear the observation and action queues; call on env.reset()."""
+        self._queues = {
+            OBS_STATE: deque(maxlen=self.config.n_obs_steps),
+            ACTION: deque(maxlen=self.config.n_action_steps),
+        }
+        if self.config.image_features:
+            self._queues[OBS_IMAGES] = deque(maxlen=self.config.n_obs_steps)
+        if self.config.env_state_feature:
+            self._queues[OBS_ENV_STATE] = deque(maxlen=self.config.n_obs_steps)
+
+    def update(self) -> None:
+        """EMA step, called by lerobot-train after every optimizer step."""
+        if self.average is None:
+            return
+        self.ema_step += 1
+        decay = ema_decay(int(self.ema_step), self.config.ema_power, self.config.ema_max_decay)
+        update_average(self.average, self.model, decay)
+
+    @property
+    def inference_model(self) -> PamModel:
+        """The EMA weights when EMA is on (evaluation and checkpoints use them)."""
+        return self.average if self.average is not None else self.model
+
+    # ------------------------------------------------------------------ training
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        """Eq. 5: lambda_Z * MSE_sketch + lambda_A * MSE_action, one level per stream per example."""
+        batch = self._with_stacked_images(batch, add_time_dim=True)
+        memory = self.model.encode(batch)  # (B, S, D)
+        clean_action = batch[ACTION]  # (B, H, d_a)
+        num = clean_action.shape[0]
+        action_level = self.objective.sample_levels(num, clean_action.device)
+        action_noise = torch.randn_like(clean_action)
+        noisy_action = self.objective.corrupt(clean_action, action_noise, action_level)
+        noisy_sketch = sketch_level = None
+        if self.config.use_sketch:
+            clean_sketch = self._sketch_target(batch)  # (B, M-1, d_q)
+            sketch_level = action_level if self.config.shared_time_training else (
+                self.objective.sample_levels(num, clean_action.device)
+            )
+            sketch_noise = torch.randn_like(clean_sketch)
+            noisy_sketch = self.objective.corrupt(clean_sketch, sketch_noise, sketch_level)
+            sketch_level = self.objective.network_level(sketch_level)
+        u_sketch, u_action = self.model.denoiser(
+            noisy_sketch, noisy_action, sketch_level, self.objective.network_level(action_level), memory
+        )
+        action_error = F.mse_loss(u_action, self.objective.target(clean_action, action_noise), reduction="none")
+        if self.config.do_mask_loss_for_padding and "action_is_pad" in batch:
+            action_error = action_error * (~batch["action_is_pad"])[..., None]
+        per_example = self.config.action_loss_weight * action_error.mean(dim=(1, 2))  # (B,)
+        info = {"action_loss": action_error.mean().item()}
+        if self.config.use_sketch:
+            sketch_error = F.mse_loss(u_sketch, self.objective.target(clean_sketch, sketch_noise), reduction="none")
+            per_example = per_example + self.config.sketch_loss_weight * sketch_error.mean(dim=(1, 2))
+            info["sketch_loss"] = sketch_error.mean().item()
+        if reduction == "none":
+            return per_example, info
+        return per_example.mean(), info
+
+    def _sketch_target(self, batch: dict[str, Tensor]) -> Tensor:
+        if SKETCH_TARGET not in batch:
+            raise KeyError(
+                f"The training batch has no {SKETCH_TARGET!r}. PAM's preprocessor computes it from the "
+                "dataset `index`: build processors with make_pam_pre_post_processors (lerobot-train does), "
+                "or set --policy.use_sketch=false for the action-only backbone."
+            )
+        return batch[SKETCH_TARGET].to(batch[ACTION].dtype)
+
+    # ------------------------------------------------------------------ inference
+
+    def _build_schedule(self):
+        lead = self.config.sketch_lead if self.config.use_sketch else 0.0
+        if self.objective.discrete:
+            return discrete_schedule(self.objective.inference_levels(self.config.num_inference_steps), lead)
+        return continuous_schedule(self.config.num_inference_steps, lead)
+
+    @property
+    def num_function_evaluations(self) -> int:
+        """NFE per action chunk: K + k_lead (discrete) or K + ceil(eta K) (Euler)."""
+        return len(self.schedule)
+
+    @torch.no_grad()
+    def predict_action_chunk(
+        self,
+        batch: dict[str, Tensor],
+        noise: Tensor | None = None,
+        return_sketch: bool = False,
+        sketch_noise: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> Tensor | tuple[Tensor, Tensor]:
+        """Sample the executable chunk (B, n_action_steps, d_a), normalized.
+
+        With `return_sketch=True` also returns the decoded absolute sketch path (B, P, d_q) in the
+        configuration's own units, its first point the current configuration (never executed).
+        `noise` / `sketch_noise` fix the initial action (B, H, d_a) / sketch (B, M-1, d_q) noise.
+        """
+        queues_populated = any(len(q) > 0 for key, q in self._queues.items() if key != ACTION)
+        if queues_populated:
+            observation = {k: torch.stack(list(self._queues[k]), dim=1) for k in self._queues if k != ACTION}
+        else:
+            observation = self._with_stacked_images(dict(batch), add_time_dim=True)
+        normalized_sketch, actions = self._sample(observation, noise, sketch_noise, generator)
+        start = self.config.n_obs_steps - 1
+        actions = actions[:, start : start + self.config.n_action_steps]
+        if not return_sketch:
+            return actions
+        if normalized_sketch is None:
+            raise ValueError("This policy has no sketch (use_sketch=false): call with return_sketch=False.")
+        return actions, self.decode_sketch(normalized_sketch, batch)
+
+    def _sample(self, observation, noise, sketch_noise, generator) -> tuple[Tensor | None, Tensor]:
+        model = self.inference_model
+        memory = model.encode(observation)  # (B, S, D), once per chunk
+        num, device = memory.shape[0], memory.device
+        action_shape = (num, self.config.horizon, self.config.action_feature.shape[0])
+        action = noise if noise is not None else torch.randn(action_shape, device=device, generator=generator)
+        sketch = None
+        if self.config.use_sketch:
+            sketch_shape = (num, self.config.num_control_points - 1, self.config.sketch_dim)
+            sketch = sketch_noise if sketch_noise is not None else (
+                torch.randn(sketch_shape, device=device, generator=generator)
+            )
+        network_level = self.objective.network_level
+
+        def denoise(z, a, z_level, a_level):
+            z_level = network_level(torch.full((num,), z_level, device=device)) if z is not None else None
+            a_level = network_level(torch.full((num,), a_level, device=device))
+            return model.denoiser(z, a, z_level, a_level, memory)
+
+        def update(x, u, level, next_level):
+            return self.objective.update(x, u, level, next_level, generator=generator)
+
+        sketch, action = staggered_sample(denoise, update, sketch, action, self.schedule)
+        limit = self.config.clip_sample_range
+        return (sketch.clamp(-limit, limit) if sketch is not None else None), action.clamp(-limit, limit)
+
+    def decode_sketch(self, normalized_sketch: Tensor, batch: dict[str, Tensor]) -> Tensor:
+        """Normalized coefficients (B, M-1, d_q) -> absolute path q_t + sum_m B_m(phi) z_m (B, P, d_q)."""
+        missing = [key for key in (SKETCH_MIN, SKETCH_MAX, CONFIGURATION) if key not in batch]
+        if missing:
+            raise KeyError(
+                f"Decoding the sketch needs {missing} from PAM's preprocessor (its sketch step adds the "
+                "current configuration and the sketch statistics); pass the batch through the preprocessor."
+            )
+        normalizer = SketchNormalizer(batch[SKETCH_MIN], batch[SKETCH_MAX])
+        coeffs = normalizer.unnormalize(normalized_sketch.float())  # (B, M-1, d_q)
+        coeffs = torch.cat([torch.zeros_like(coeffs[:, :1]), coeffs], dim=1)  # restore z_0 = 0
+        relative = torch.einsum("pm,bmd->bpd", self.decode_basis.to(coeffs.device), coeffs)
+        return batch[CONFIGURATION].float()[:, None] + relative
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """One action per call; replans every n_action_steps from the last n_obs_steps observations."""
+        batch = dict(batch)
+        batch.pop(ACTION, None)
+        batch = self._with_stacked_images(batch)
+        self._queues = populate_queues(self._queues, batch)
+        if len(self._queues[ACTION]) == 0:
+            can_decode = self.config.use_sketch and all(k in batch for k in (SKETCH_MIN, SKETCH_MAX, CONFIGURATION))
+            if can_decode:
+                actions, self.last_sketch_path = self.predict_action_chunk(batch, noise=noise, return_sketch=True)
+            else:
+                actions = self.predict_action_chunk(batch, noise=noise)
+            self._queues[ACTION].extend(actions.transpose(0, 1))
+        return self._queues[ACTION].popleft()
+
+    def _with_stacked_images(self, batch: dict[str, Tensor], add_time_dim: bool = False) -> dict[str, Tensor]:
+        """Stack cameras into OBS_IMAGES (B, [S,] n_cams, C, H, W); optionally add a time axis."""
+        batch = dict(batch)
+        if add_time_dim:
+            for key in [OBS_STATE, OBS_ENV_STATE, *self.config.image_features]:
+                if key in batch and batch[key].ndim == (4 if key in self.config.image_features else 2):
+                    batch[key] = batch[key].unsqueeze(1)
+        if self.config.image_features:
+            batch[OBS_IMAGES] = torch.stack([batch[key] for key in self.config.image_features], dim=-4)
+        return batch

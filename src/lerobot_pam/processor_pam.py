@@ -1,0 +1,201 @@
+"""PAM's processor pipelines and the sketch-target step.
+
+Preprocessor:  rename -> add batch dim -> **PAM sketch step** -> device -> normalize
+Postprocessor: unnormalize -> cpu
+
+The sketch step runs before normalization (it needs raw configurations) and on the CPU
+before the device step (the configuration table lives in host memory). For every batch it
+puts into the complementary data:
+  - `pam.configuration` (B, d_q): the raw current configuration q_t (sketch dims only),
+  - `pam.sketch_min` / `pam.sketch_max` (M-1, d_q): the sketch normalization statistics,
+and, when the batch carries the dataset's `index` (training), the sketch targets
+  - `pam.sketch_target` (B, M-1, d_q): the normalized fitted coefficients z_1..z_{M-1}
+of each sample's remaining configuration path to the end of its episode, computed on the fly.
+Without `index` (inference) no target is computed. The normalization statistics are fitted
+once over the dataset's training anchors, saved with the pipeline and restored at load.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from lerobot.configs.types import PipelineFeatureType, PolicyFeature
+from lerobot.processor import (
+    PolicyAction,
+    PolicyProcessorPipeline,
+    ProcessorStep,
+    ProcessorStepRegistry,
+)
+from lerobot.lerobot_types import EnvTransition, TransitionKey
+from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
+
+from lerobot_pam.configuration_pam import PamConfig
+from lerobot_pam.configurations import ConfigurationTable, resolve_excluded_dims
+from lerobot_pam.sketch import BatchedSketchFitter, SketchNormalizer
+
+SKETCH_TARGET = "pam.sketch_target"
+CONFIGURATION = "pam.configuration"
+SKETCH_MIN = "pam.sketch_min"
+SKETCH_MAX = "pam.sketch_max"
+STATS_BATCH = 4096  # anchors fitted at once when computing the normalization statistics
+
+
+@ProcessorStepRegistry.register("pam_sketch_targets")
+@dataclass
+class PamSketchTargetStep(ProcessorStep):
+    """Fits normalized sketch targets on the fly from each sample's dataset `index`."""
+
+    num_control_points: int = 12
+    num_phase_samples: int = 64
+    parameterization: str = "arc_length"
+    state_key: str = "observation.state"
+    exclude_dims: list[str] | None = None
+    state_names: list[str] | None = None
+    dataset_root: str | None = None
+    drop_n_last_frames: int = 0
+
+    _table: ConfigurationTable | None = field(default=None, init=False, repr=False)
+    _normalizer: SketchNormalizer | None = field(default=None, init=False, repr=False)
+
+    def __post_init__(self):
+        self._fitter = BatchedSketchFitter(self.num_control_points, self.num_phase_samples, self.parameterization)
+        self._sketch_dims: list[int] | None = None
+
+    # ------------------------------------------------------------------ data
+
+    @property
+    def table(self) -> ConfigurationTable:
+        """The dataset's configuration columns, read on first use."""
+        if self._table is None:
+            if self.dataset_root is None:
+                raise ValueError(
+                    "The PAM sketch step got a training batch (with `index`) but knows no dataset to read "
+                    "configurations from. Train through lerobot-train (which sets the dataset) or set "
+                    "--policy.sketch_dataset_root=<LeRobotDataset root>."
+                )
+            self._table = ConfigurationTable.from_dataset(
+                self.dataset_root, self.state_key, self.exclude_dims, self.state_names
+            )
+        return self._table
+
+    @property
+    def normalizer(self) -> SketchNormalizer:
+        if self._normalizer is None:
+            self._normalizer = SketchNormalizer.from_targets(self.fit_anchors(self.training_anchors()))
+        return self._normalizer
+
+    def sketch_dims(self, state_dim: int) -> list[int]:
+        if self._sketch_dims is None:
+            excluded = resolve_excluded_dims(self.state_names, self.exclude_dims, state_dim)
+            self._sketch_dims = [i for i in range(state_dim) if i not in excluded]
+        return self._sketch_dims
+
+    def training_anchors(self) -> np.ndarray:
+        """Global indices of the frames the training sampler draws (episode tails dropped)."""
+        table = self.table
+        rows = np.arange(len(table))
+        anchors = rows[rows < table.episode_end - self.drop_n_last_frames]
+        return (anchors if anchors.size else rows) + table.first_index
+
+    def fit_anchors(self, frame_index: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """Un-normalized predicted coefficients z_1..z_{M-1} (B, M-1, d_q) float32."""
+        frame_index = np.asarray(torch.as_tensor(frame_index).reshape(-1).cpu())
+        chunks = []
+        for start in range(0, len(frame_index), STATS_BATCH):
+            paths, lengths = self.table.remaining_paths(frame_index[start : start + STATS_BATCH])
+            chunks.append(self._fitter(paths, lengths, eps=self.table.eps)[:, 1:].float())
+        return torch.cat(chunks)
+
+    # ------------------------------------------------------------------ pipeline step
+
+    def __call__(self, transition: EnvTransition) -> EnvTransition:
+        transition = transition.copy()
+        observation = transition.get(TransitionKey.OBSERVATION) or {}
+        complementary = dict(transition.get(TransitionKey.COMPLEMENTARY_DATA) or {})
+        state = observation.get(self.state_key)
+        if state is not None:
+            current = state[:, -1] if state.ndim == 3 else state  # (B, d_s) the current step
+            complementary[CONFIGURATION] = current[..., self.sketch_dims(current.shape[-1])].float()
+        if complementary.get("index") is not None:
+            targets = self.fit_anchors(complementary["index"])
+            complementary[SKETCH_TARGET] = self.normalizer.normalize(targets)
+        if self._normalizer is not None:
+            complementary[SKETCH_MIN] = self._normalizer.minimum
+            complementary[SKETCH_MAX] = self._normalizer.maximum
+        transition[TransitionKey.COMPLEMENTARY_DATA] = complementary
+        return transition
+
+    def get_config(self) -> dict[str, Any]:
+        return {
+            "num_control_points": self.num_control_points,
+            "num_phase_samples": self.num_phase_samples,
+            "parameterization": self.parameterization,
+            "state_key": self.state_key,
+            "exclude_dims": self.exclude_dims,
+            "state_names": self.state_names,
+            "dataset_root": self.dataset_root,
+            "drop_n_last_frames": self.drop_n_last_frames,
+        }
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        if self._normalizer is None and self.dataset_root is not None:
+            self.normalizer  # noqa: B018  (fit the statistics before saving)
+        if self._normalizer is None:
+            return {}
+        return {"sketch_min": self._normalizer.minimum.clone(), "sketch_max": self._normalizer.maximum.clone()}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        if "sketch_min" in state:
+            self._normalizer = SketchNormalizer(state["sketch_min"].float(), state["sketch_max"].float())
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        return features
+
+
+def make_sketch_step(config: PamConfig, dataset_meta: Any | None = None) -> PamSketchTargetStep:
+    """The sketch step for `config`, reading the dataset LeRobot trains on unless told otherwise."""
+    meta = dataset_meta if dataset_meta is not None else getattr(config, "_runtime_dataset_meta", None)
+    root = config.sketch_dataset_root or (str(meta.root) if meta is not None else None)
+    if config.sketch_state_names is None and meta is not None:
+        config.set_dataset_feature_metadata(meta.features)
+    if root is not None and not (Path(root) / "data").is_dir():
+        raise FileNotFoundError(
+            f"--policy.sketch_dataset_root={root} holds no LeRobotDataset (no data/ folder); "
+            "point it at the dataset root that has meta/ and data/."
+        )
+    step = PamSketchTargetStep(
+        num_control_points=config.num_control_points,
+        num_phase_samples=config.num_phase_samples,
+        parameterization=config.sketch_parameterization,
+        state_key=config.sketch_state_key,
+        exclude_dims=config.sketch_exclude_dims,
+        state_names=config.sketch_state_names,
+        dataset_root=root,
+        drop_n_last_frames=config.drop_n_last_frames,
+    )
+    if root is not None:
+        step.normalizer  # noqa: B018  (statistics over the training anchors, once)
+    return step
+
+
+def make_pam_pre_post_processors(
+    config: PamConfig,
+    dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
+    dataset_meta: Any | None = None,
+) -> tuple[
+    PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+    PolicyProcessorPipeline[PolicyAction, PolicyAction],
+]:
+    """LeRobot's default policy steps with the PAM sketch step before the device move."""
+    steps = make_default_policy_processor_steps(config, dataset_stats)
+    input_steps = [steps.rename_observations, steps.add_batch_dim]
+    if config.use_sketch:
+        input_steps.append(make_sketch_step(config, dataset_meta))
+    input_steps += [steps.to_device, steps.normalize]
+    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=[steps.unnormalize, steps.to_cpu])
