@@ -1,0 +1,101 @@
+"""`lerobot-pam-demo`: the whole path on a fresh machine, from the embedded Push-T data.
+
+1. `lerobot-train --policy.type=pam` on the embedded keypoints demonstrations (a small
+   PAM, a few minutes on the CPU),
+2. `lerobot-eval --policy.path=<checkpoint>` in gym_pusht,
+3. a video of one rollout with the predicted sketch (orange) and action chunk (blue) drawn on.
+
+Each stage is LeRobot's own CLI run as a subprocess, exactly as a user would type it; the
+commands are printed so they can be rerun by hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, embedded_dataset_root
+
+BIN = Path(sys.executable).parent
+
+
+def _run(cmd: list[str]) -> None:
+    print("\n$ " + shlex.join(cmd), flush=True)
+    started = time.perf_counter()
+    subprocess.run(cmd, check=True)
+    print(f"  ({time.perf_counter() - started:.0f} s)", flush=True)
+
+
+def train_command(output_dir: Path, steps: int, batch_size: int, seed: int) -> list[str]:
+    return [
+        str(BIN / "lerobot-train"),
+        f"--dataset.repo_id={EMBEDDED_REPO_IDS[KEYPOINTS]}",
+        f"--dataset.root={embedded_dataset_root(KEYPOINTS)}",
+        "--policy.type=pam",
+        "--policy.device=cpu",
+        "--policy.n_layers=4",
+        "--policy.dim_model=128",
+        "--policy.scheduler_warmup_steps=100",
+        f"--steps={steps}",
+        f"--batch_size={batch_size}",
+        f"--save_freq={steps}",
+        "--env_eval_freq=0",
+        "--log_freq=100",
+        "--num_workers=0",
+        f"--seed={seed}",
+        f"--output_dir={output_dir}",
+        "--wandb.enable=false",
+    ]
+
+
+def eval_command(checkpoint: Path, output_dir: Path, episodes: int) -> list[str]:
+    return [
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={checkpoint}",
+        "--policy.device=cpu",
+        "--env.type=pusht",
+        f"--env.obs_type={KEYPOINTS}",
+        f"--eval.n_episodes={episodes}",
+        f"--eval.batch_size={min(episodes, 5)}",
+        "--eval.use_async_envs=false",
+        "--seed=100000",
+        f"--output_dir={output_dir}",
+    ]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="lerobot-pam-demo", description=__doc__.splitlines()[0])
+    parser.add_argument("--output-dir", type=Path, default=Path("outputs/pam_demo"))
+    parser.add_argument("--steps", type=int, default=600, help="training steps (about 4 minutes on 2 CPU cores)")
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--seed", type=int, default=1000)
+    args = parser.parse_args(argv)
+    if args.output_dir.exists() and any(args.output_dir.iterdir()):
+        parser.error(f"{args.output_dir} is not empty; pass --output-dir to a new folder or delete it.")
+
+    train_dir, eval_dir = args.output_dir / "train", args.output_dir / "eval"
+    checkpoint = train_dir / "checkpoints" / f"{args.steps:06d}" / "pretrained_model"
+    _run(train_command(train_dir, args.steps, args.batch_size, args.seed))
+    _run(eval_command(checkpoint, eval_dir, args.eval_episodes))
+    overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
+
+    from lerobot_pam.viz import record_pusht_rollout
+
+    video = record_pusht_rollout(checkpoint, args.output_dir / "pam_sketch_rollout.mp4", KEYPOINTS, seed=100000)
+    print("\n== PAM demo ==")
+    print(f"checkpoint      {checkpoint}")
+    print(f"lerobot-eval    coverage (avg_max_reward) {overall['avg_max_reward']:.3f}, success {overall['pc_success']:.0f}% "
+          f"over {overall['n_episodes']} episodes")
+    print(f"sketch video    {video.video_path} ({video.steps} steps, {video.replans} replans)")
+    print("Trained on 4 embedded demonstrations for a few minutes: expect low coverage; the full recipe is in README.")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

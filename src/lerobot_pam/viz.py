@@ -1,0 +1,146 @@
+"""The sketch made visible: Push-T rollouts with the predicted sketch and action chunk drawn on.
+
+Push-T's configuration is the pusher position in the 512 x 512 world, so the decoded sketch
+path and the action chunk are drawn directly in pixel space (the paper's Figures 1 and 5).
+At every replan the overlay is refreshed; in between, the latest prediction stays drawn.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import gymnasium as gym
+import numpy as np
+import torch
+from lerobot.envs.utils import preprocess_observation
+from lerobot.utils.io_utils import write_video
+from tqdm import trange
+
+PUSHT_WORLD_SIZE = 512.0
+SKETCH_COLOR = (255, 140, 0)  # orange: the sketch (remaining path, never executed)
+CHUNK_COLOR = (0, 170, 255)  # blue: the action chunk that is executed
+
+
+def draw_prediction(
+    frame: np.ndarray, sketch_path: np.ndarray | None, action_chunk: np.ndarray | None, world_size: float = PUSHT_WORLD_SIZE
+) -> np.ndarray:
+    """Draw a sketch path (P, 2) and an action chunk (n, 2), both in world units, on an RGB frame."""
+    frame = np.ascontiguousarray(frame.copy())
+    scale = frame.shape[1] / world_size
+    to_pixels = lambda points: np.round(np.asarray(points, dtype=np.float64) * scale).astype(np.int32)  # noqa: E731
+    thickness = max(1, frame.shape[0] // 192)
+    if sketch_path is not None:
+        cv2.polylines(frame, [to_pixels(sketch_path)], False, SKETCH_COLOR, thickness, cv2.LINE_AA)
+        cv2.circle(frame, tuple(to_pixels(sketch_path[-1])), 3 * thickness, SKETCH_COLOR, -1, cv2.LINE_AA)
+    if action_chunk is not None:
+        for point in to_pixels(action_chunk):
+            cv2.circle(frame, tuple(point), 2 * thickness, CHUNK_COLOR, -1, cv2.LINE_AA)
+    return frame
+
+
+@dataclass
+class RolloutResult:
+    video_path: Path
+    max_reward: float
+    success: bool
+    steps: int
+    replans: int
+
+
+def load_policy(checkpoint: str | Path, device: str = "cpu"):
+    """A PAM checkpoint with its saved pre/post processors."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_pam.modeling_pam import PamPolicy
+
+    policy = PamPolicy.from_pretrained(str(checkpoint))
+    policy.config.device = device
+    policy.to(device).eval()
+    overrides = {"device_processor": {"device": device}}
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint), preprocessor_overrides=overrides)
+    return policy, pre, post
+
+
+def record_pusht_rollout(
+    checkpoint: str | Path,
+    output_path: str | Path,
+    obs_type: str = "environment_state_agent_pos",
+    seed: int = 100000,
+    max_steps: int = 300,
+    size: int = 384,
+    device: str = "cpu",
+) -> RolloutResult:
+    """Roll a PAM checkpoint out in gym_pusht and write a video with sketch and chunk drawn on."""
+    import gym_pusht  # noqa: F401  (registers the env)
+
+    policy, pre, post = load_policy(checkpoint, device)
+    if not policy.config.use_sketch:
+        raise ValueError("This checkpoint has no sketch (use_sketch=false); there is nothing to draw.")
+    env = gym.make(
+        "gym_pusht/PushT-v0", obs_type=obs_type, render_mode="rgb_array",
+        visualization_width=size, visualization_height=size, max_episode_steps=max_steps,
+    )
+    observation, _ = env.reset(seed=seed)
+    policy.reset()
+    frames, sketch, chunk, replans, max_reward, success = [], None, None, 0, 0.0, False
+    for step in trange(max_steps, desc="PAM rollout", leave=False):
+        batch = pre(preprocess_observation({k: np.asarray(v)[None] for k, v in observation.items()}))
+        replanning = len(policy._queues["action"]) == 0
+        with torch.inference_mode():
+            action = policy.select_action(batch)
+        if replanning:
+            replans += 1
+            sketch = policy.last_sketch_path[0].cpu().numpy()
+            queued = [action] + list(policy._queues["action"])
+            chunk = np.stack([post(a)[0].cpu().numpy() for a in queued])
+        frames.append(draw_prediction(env.render(), sketch, chunk))
+        observation, reward, terminated, truncated, info = env.step(post(action)[0].cpu().numpy())
+        max_reward = max(max_reward, float(reward))
+        success = success or bool(info.get("is_success", False))
+        if terminated or truncated:
+            break
+    frames.append(draw_prediction(env.render(), sketch, chunk))
+    env.close()
+    output_path = Path(output_path)
+    output_path.parent.mkdir(parents=True, exist_ok=True)
+    write_video(str(output_path), frames, fps=env.metadata.get("render_fps", 10))
+    return RolloutResult(output_path, max_reward, success, step + 1, replans)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="lerobot-pam-visualize",
+        description="Render a Push-T rollout of a PAM checkpoint with the predicted sketch and action chunk drawn.",
+    )
+    parser.add_argument("--policy.path", dest="policy_path", required=True, help="PAM pretrained_model folder")
+    parser.add_argument("--output", default="outputs/pam_rollout.mp4")
+    parser.add_argument("--env.obs_type", dest="obs_type", default=None, help="default: from the checkpoint")
+    parser.add_argument("--seed", type=int, default=100000)
+    parser.add_argument("--max-steps", type=int, default=300)
+    parser.add_argument("--size", type=int, default=384)
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args(argv)
+    checkpoint = Path(args.policy_path)
+    if not (checkpoint / "config.json").exists():
+        parser.error(f"{checkpoint} is not a checkpoint folder (no config.json); pass .../pretrained_model.")
+    obs_type = args.obs_type or _obs_type_of(checkpoint)
+    result = record_pusht_rollout(checkpoint, args.output, obs_type, args.seed, args.max_steps, args.size, args.device)
+    print(
+        f"wrote {result.video_path}: {result.steps} steps, {result.replans} replans, "
+        f"max coverage reward {result.max_reward:.3f}, success {result.success}"
+    )
+    return 0
+
+
+def _obs_type_of(checkpoint: Path) -> str:
+    import json
+
+    features = json.loads((checkpoint / "config.json").read_text()).get("input_features", {})
+    return "pixels_agent_pos" if any(k.startswith("observation.image") for k in features) else "environment_state_agent_pos"
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
