@@ -97,9 +97,16 @@ class AdaLNZeroBlock(nn.Module):
         nn.init.zeros_(self.modulation[-1].weight)
         nn.init.zeros_(self.modulation[-1].bias)
 
-    def forward(self, x: Tensor, cond: Tensor, memory: Tensor, self_mask: Tensor, memory_mask: Tensor) -> Tensor:
-        """x, cond (B, T, D); memory (B, S, D)."""
-        shift_sa, scale_sa, gate_sa, gate_ca, shift_ff, scale_ff, gate_ff = self.modulation(cond).chunk(7, dim=-1)
+    def forward(
+        self, x: Tensor, stream_cond: Tensor, stream_of_token: Tensor, memory: Tensor, self_mask: Tensor, memory_mask: Tensor
+    ) -> Tensor:
+        """x (B, T, D); stream_cond (B, n_streams, D); stream_of_token (T,); memory (B, S, D).
+
+        The modulation depends only on a stream's level, so it is computed once per stream and
+        broadcast to that stream's tokens (the same numbers as per token, a third of the flops less).
+        """
+        modulation = self.modulation(stream_cond)[:, stream_of_token]  # (B, T, 7D)
+        shift_sa, scale_sa, gate_sa, gate_ca, shift_ff, scale_ff, gate_ff = modulation.chunk(7, dim=-1)
         h = self.norm_self(x) * (1 + scale_sa) + shift_sa
         x = x + gate_sa * self.self_attention(h, h, self_mask)
         x = x + gate_ca * self.cross_attention(self.norm_cross(x), memory, memory_mask)
@@ -117,8 +124,8 @@ class FinalLayer(nn.Module):
         nn.init.zeros_(self.modulation[-1].weight)
         nn.init.zeros_(self.modulation[-1].bias)
 
-    def forward(self, x: Tensor, cond: Tensor) -> Tensor:
-        shift, scale = self.modulation(cond).chunk(2, dim=-1)
+    def forward(self, x: Tensor, stream_cond: Tensor, stream_of_token: Tensor) -> Tensor:
+        shift, scale = self.modulation(stream_cond)[:, stream_of_token].chunk(2, dim=-1)
         return self.norm(x) * (1 + scale) + shift
 
 
@@ -176,6 +183,8 @@ class JointDenoiser(nn.Module):
         self_mask, memory_mask = target_masks(self.num_sketch, horizon, num_obs, attention)
         self.register_buffer("self_mask", self_mask, persistent=False)
         self.register_buffer("memory_mask", memory_mask, persistent=False)
+        stream_of_token = torch.cat([torch.zeros(self.num_sketch), torch.full((horizon,), int(self.use_sketch))])
+        self.register_buffer("stream_of_token", stream_of_token.long(), persistent=False)  # 0 sketch, last action
 
     def encode_memory(self, obs_features: Tensor) -> Tensor:
         return self.memory(obs_features)
@@ -189,15 +198,14 @@ class JointDenoiser(nn.Module):
         memory: Tensor,  # (B, S, D) from encode_memory
     ) -> tuple[Tensor | None, Tensor]:
         tokens = self.action_in(action) + self.action_position  # (B, H, D)
-        cond = self.action_level(action_level)[:, None].expand_as(tokens)  # (B, H, D)
+        stream_cond = self.action_level(action_level)[:, None]  # (B, 1, D)
         if self.use_sketch:
             sketch_tokens = self.sketch_in(sketch) + self.sketch_position + self.sketch_type  # (B, M-1, D)
-            sketch_cond = self.sketch_level(sketch_level)[:, None].expand_as(sketch_tokens)
             tokens = torch.cat([sketch_tokens, tokens], dim=1)  # (B, T, D)
-            cond = torch.cat([sketch_cond, cond], dim=1)
+            stream_cond = torch.cat([self.sketch_level(sketch_level)[:, None], stream_cond], dim=1)  # (B, 2, D)
         for block in self.blocks:
-            tokens = block(tokens, cond, memory, self.self_mask, self.memory_mask)
-        tokens = self.final(tokens, cond)
+            tokens = block(tokens, stream_cond, self.stream_of_token, memory, self.self_mask, self.memory_mask)
+        tokens = self.final(tokens, stream_cond, self.stream_of_token)
         u_action = self.action_out(tokens[:, self.num_sketch :])
         u_sketch = self.sketch_out(tokens[:, : self.num_sketch]) if self.use_sketch else None
         return u_sketch, u_action

@@ -1,0 +1,198 @@
+"""Task benchmark, CPU protocol: PAM vs the action-only switch on full keypoints Push-T.
+
+Same backbone, data, optimizer, steps, batch and seed for every arm; only the arm's switches
+differ. Each run trains with `lerobot-train` and every saved checkpoint is evaluated with
+`lerobot-eval` on 50 episodes with env seeds 100000..100049 (Diffusion Policy's test seeds),
+recording `avg_max_reward` (the paper's coverage) and `pc_success`. Resumable: rerun the same
+command and it continues where it stopped (training resumes from the last checkpoint,
+evaluated checkpoints are skipped). Runs go two at a time, one thread each, so both arms of a
+seed share the machine's noise.
+
+    python benchmarks/cpu_protocol.py                       # the protocol (background: nohup ... &)
+    python benchmarks/cpu_protocol.py --report              # table + learning-curve plot from results
+
+Arms: pam, action_only, and the Table 5 ablations auxiliary_only, time_indexed, bidirectional,
+shared_time, zero_lead (zero_lead reuses the pam checkpoints and evaluates them at lead 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+ZARR = REPO.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
+OBS_TYPE = "environment_state_agent_pos"
+
+ARMS: dict[str, list[str]] = {
+    "pam": [],
+    "action_only": ["--policy.use_sketch=false"],
+    "auxiliary_only": ["--policy.attention=auxiliary_only"],
+    "time_indexed": ["--policy.sketch_parameterization=time"],
+    "bidirectional": ["--policy.attention=bidirectional"],
+    "shared_time": ["--policy.shared_time_training=true"],
+}
+EVAL_ONLY_ARMS = {"zero_lead": ("pam", ["--policy.sketch_lead=0.0"])}
+
+
+def backbone_flags(args) -> list[str]:
+    return [
+        f"--policy.n_layers={args.layers}", f"--policy.dim_model={args.dim}", f"--policy.n_heads={args.heads}",
+        "--policy.num_inference_steps=16", "--policy.sampler=ddim", "--policy.device=cpu",
+        f"--policy.scheduler_warmup_steps={args.warmup}",
+    ]
+
+
+def ensure_dataset(root: Path) -> None:
+    if (root / "meta" / "info.json").exists():
+        return
+    from lerobot_pam.datasets import port_pusht
+
+    if not ZARR.exists():
+        raise SystemExit(f"Need the Push-T zarr at {ZARR} (or an already ported dataset at {root}).")
+    port_pusht(ZARR, "local/pusht_keypoints", root, obs_type=OBS_TYPE)
+
+
+def run_logged(cmd: list[str], log: Path, threads: int) -> None:
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "WANDB_MODE": "disabled"}
+    with log.open("a") as handle:
+        handle.write(f"\n$ {' '.join(cmd)}\n")
+        handle.flush()
+        subprocess.run(cmd, stdout=handle, stderr=subprocess.STDOUT, env=env, check=True)
+
+
+def train(arm: str, seed: int, args, run_dir: Path) -> None:
+    final = run_dir / "checkpoints" / f"{args.steps:06d}"
+    if final.exists():
+        return
+    last = run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    if last.exists():
+        cmd = [str(BIN / "lerobot-train"), f"--config_path={last}", "--resume=true", "--policy.device=cpu"]
+    else:
+        cmd = [
+            str(BIN / "lerobot-train"), "--dataset.repo_id=local/pusht_keypoints", f"--dataset.root={args.data_root}",
+            "--policy.type=pam", *backbone_flags(args), *ARMS[arm], f"--steps={args.steps}",
+            f"--batch_size={args.batch_size}", f"--save_freq={args.save_freq}", "--env_eval_freq=0",
+            "--log_freq=100", "--num_workers=0", f"--seed={seed}", f"--output_dir={run_dir}", "--wandb.enable=false",
+        ]
+    run_logged(cmd, run_dir.parent / f"{run_dir.name}.log", args.threads)
+
+
+def evaluate(checkpoint: Path, out: Path, extra: list[str], args, log: Path) -> dict:
+    info_path = out / "eval_info.json"
+    if not info_path.exists():
+        cmd = [
+            str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu", "--env.type=pusht",
+            f"--env.obs_type={OBS_TYPE}", f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={args.eval_batch}",
+            "--eval.use_async_envs=false", f"--seed={args.eval_seed}", f"--output_dir={out}", *extra,
+        ]
+        run_logged(cmd, log, args.threads)
+    overall = json.loads(info_path.read_text())["overall"]
+    return {"avg_max_reward": overall["avg_max_reward"], "pc_success": overall["pc_success"], "n": overall["n_episodes"]}
+
+
+def run_one(arm: str, seed: int, args) -> dict:
+    source_arm, extra = EVAL_ONLY_ARMS.get(arm, (arm, []))
+    run_dir = args.out / f"{source_arm}_seed{seed}"
+    train(source_arm, seed, args, run_dir)
+    curve = {}
+    for step in range(args.save_freq, args.steps + 1, args.save_freq):
+        checkpoint = run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
+        eval_dir = args.out / "evals" / f"{arm}_seed{seed}" / f"{step:06d}"
+        curve[step] = evaluate(checkpoint, eval_dir, extra, args, args.out / f"{arm}_seed{seed}.eval.log")
+        save_result(args, arm, seed, curve)
+    return curve
+
+
+def save_result(args, arm: str, seed: int, curve: dict) -> None:
+    path = args.results
+    results = json.loads(path.read_text()) if path.exists() else {}
+    results.setdefault("protocol", protocol(args))
+    results.setdefault("runs", {}).setdefault(arm, {})[str(seed)] = {str(k): v for k, v in curve.items()}
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(results, indent=2))
+    tmp.replace(path)
+
+
+def protocol(args) -> dict:
+    return {
+        "data": "Push-T keypoints, all 206 episodes (ported from pusht_cchi_v7_replay.zarr)",
+        "backbone": f"{args.layers} layers x {args.dim}, {args.heads} heads", "batch_size": args.batch_size,
+        "steps": args.steps, "save_freq": args.save_freq, "warmup": args.warmup, "sampler": "DDIM K=16, lead 1/8",
+        "eval": f"{args.eval_episodes} episodes, env seeds {args.eval_seed}..{args.eval_seed + args.eval_episodes - 1}",
+        "threads_per_run": args.threads, "machine": "2-core CPU VM (shared)", "date": time.strftime("%Y-%m-%d"),
+    }
+
+
+def report(args) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    results = json.loads(args.results.read_text())
+    print("| arm | seed | " + " | ".join(f"step {s}" for s in range(args.save_freq, args.steps + 1, args.save_freq)) + " |")
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for arm, seeds in results["runs"].items():
+        for seed, curve in seeds.items():
+            steps = sorted(int(s) for s in curve)
+            cells = [f"{curve[str(s)]['avg_max_reward']:.3f} ({curve[str(s)]['pc_success']:.0f}%)" for s in steps]
+            print(f"| {arm} | {seed} | " + " | ".join(cells) + " |")
+            ax.plot(steps, [curve[str(s)]["avg_max_reward"] for s in steps], marker="o",
+                    color={"pam": "tab:orange", "action_only": "tab:blue"}.get(arm), alpha=0.8, label=f"{arm} seed {seed}")
+    ax.set_xlabel("training step")
+    ax.set_ylabel("coverage (avg max reward, 50 episodes)")
+    ax.set_title("Push-T keypoints, CPU protocol")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    png = args.results.with_name("cpu_protocol_curve.png")
+    fig.savefig(png, dpi=120)
+    print(f"\nplot: {png}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--arms", default="pam,action_only")
+    parser.add_argument("--seeds", default="0,1")
+    parser.add_argument("--layers", type=int, default=4)
+    parser.add_argument("--dim", type=int, default=256)
+    parser.add_argument("--heads", type=int, default=4)
+    parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--save-freq", type=int, default=750)
+    parser.add_argument("--warmup", type=int, default=200)
+    parser.add_argument("--eval-episodes", type=int, default=50)
+    parser.add_argument("--eval-batch", type=int, default=10)
+    parser.add_argument("--eval-seed", type=int, default=100000)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--parallel", type=int, default=2, help="runs at a time")
+    parser.add_argument("--data-root", type=Path, default=REPO / "bench_runs" / "data" / "pusht_keypoints")
+    parser.add_argument("--out", type=Path, default=REPO / "bench_runs" / "cpu_protocol")
+    parser.add_argument("--results", type=Path, default=REPO / "benchmarks" / "results" / "cpu_protocol.json")
+    parser.add_argument("--report", action="store_true")
+    args = parser.parse_args()
+    if args.report:
+        return report(args)
+    args.out.mkdir(parents=True, exist_ok=True)
+    ensure_dataset(args.data_root)
+    jobs = [(arm, int(seed)) for seed in args.seeds.split(",") for arm in args.arms.split(",")]
+    unknown = [arm for arm, _ in jobs if arm not in ARMS and arm not in EVAL_ONLY_ARMS]
+    if unknown:
+        raise SystemExit(f"Unknown arms {unknown}; choose from {list(ARMS) + list(EVAL_ONLY_ARMS)}.")
+    with ThreadPoolExecutor(max_workers=args.parallel) as pool:
+        for (arm, seed), future in zip(jobs, [pool.submit(run_one, arm, seed, args) for arm, seed in jobs]):
+            curve = future.result()
+            print(f"{arm} seed {seed}: " + ", ".join(f"{s}: {v['avg_max_reward']:.3f}" for s, v in curve.items()), flush=True)
+    report(args)
+
+
+if __name__ == "__main__":
+    main()
