@@ -46,6 +46,12 @@ def target_masks(num_sketch: int, horizon: int, num_obs: int, attention: str) ->
     return self_mask, memory_mask
 
 
+def broadcast_streams(per_stream: Tensor, stream_sizes: list[int]) -> Tensor:
+    """(B, n_streams, C) -> (B, T, C): each stream's row repeated over its tokens (expand, no copy per row)."""
+    rows = per_stream.split(1, dim=1)
+    return torch.cat([row.expand(-1, size, -1) for row, size in zip(rows, stream_sizes, strict=True)], dim=1)
+
+
 def level_embedding(levels: Tensor, dim: int, max_period: float = 10_000.0) -> Tensor:
     """Sinusoidal embedding of scalar noise levels (B,) -> (B, dim)."""
     half = dim // 2
@@ -98,14 +104,14 @@ class AdaLNZeroBlock(nn.Module):
         nn.init.zeros_(self.modulation[-1].bias)
 
     def forward(
-        self, x: Tensor, stream_cond: Tensor, stream_of_token: Tensor, memory: Tensor, self_mask: Tensor, memory_mask: Tensor
+        self, x: Tensor, stream_cond: Tensor, stream_sizes: list[int], memory: Tensor, self_mask: Tensor, memory_mask: Tensor
     ) -> Tensor:
-        """x (B, T, D); stream_cond (B, n_streams, D); stream_of_token (T,); memory (B, S, D).
+        """x (B, T, D); stream_cond (B, n_streams, D); stream_sizes tokens per stream; memory (B, S, D).
 
         The modulation depends only on a stream's level, so it is computed once per stream and
         broadcast to that stream's tokens (the same numbers as per token, a third of the flops less).
         """
-        modulation = self.modulation(stream_cond)[:, stream_of_token]  # (B, T, 7D)
+        modulation = broadcast_streams(self.modulation(stream_cond), stream_sizes)  # (B, T, 7D)
         shift_sa, scale_sa, gate_sa, gate_ca, shift_ff, scale_ff, gate_ff = modulation.chunk(7, dim=-1)
         h = self.norm_self(x) * (1 + scale_sa) + shift_sa
         x = x + gate_sa * self.self_attention(h, h, self_mask)
@@ -124,8 +130,8 @@ class FinalLayer(nn.Module):
         nn.init.zeros_(self.modulation[-1].weight)
         nn.init.zeros_(self.modulation[-1].bias)
 
-    def forward(self, x: Tensor, stream_cond: Tensor, stream_of_token: Tensor) -> Tensor:
-        shift, scale = self.modulation(stream_cond)[:, stream_of_token].chunk(2, dim=-1)
+    def forward(self, x: Tensor, stream_cond: Tensor, stream_sizes: list[int]) -> Tensor:
+        shift, scale = broadcast_streams(self.modulation(stream_cond), stream_sizes).chunk(2, dim=-1)
         return self.norm(x) * (1 + scale) + shift
 
 
@@ -183,8 +189,7 @@ class JointDenoiser(nn.Module):
         self_mask, memory_mask = target_masks(self.num_sketch, horizon, num_obs, attention)
         self.register_buffer("self_mask", self_mask, persistent=False)
         self.register_buffer("memory_mask", memory_mask, persistent=False)
-        stream_of_token = torch.cat([torch.zeros(self.num_sketch), torch.full((horizon,), int(self.use_sketch))])
-        self.register_buffer("stream_of_token", stream_of_token.long(), persistent=False)  # 0 sketch, last action
+        self.stream_sizes = [self.num_sketch, horizon] if self.use_sketch else [horizon]
 
     def encode_memory(self, obs_features: Tensor) -> Tensor:
         return self.memory(obs_features)
@@ -204,8 +209,8 @@ class JointDenoiser(nn.Module):
             tokens = torch.cat([sketch_tokens, tokens], dim=1)  # (B, T, D)
             stream_cond = torch.cat([self.sketch_level(sketch_level)[:, None], stream_cond], dim=1)  # (B, 2, D)
         for block in self.blocks:
-            tokens = block(tokens, stream_cond, self.stream_of_token, memory, self.self_mask, self.memory_mask)
-        tokens = self.final(tokens, stream_cond, self.stream_of_token)
+            tokens = block(tokens, stream_cond, self.stream_sizes, memory, self.self_mask, self.memory_mask)
+        tokens = self.final(tokens, stream_cond, self.stream_sizes)
         u_action = self.action_out(tokens[:, self.num_sketch :])
         u_sketch = self.sketch_out(tokens[:, : self.num_sketch]) if self.use_sketch else None
         return u_sketch, u_action

@@ -1,0 +1,109 @@
+"""The sketch-target step: on-the-fly targets from `index`, normalization, save/load, inference no-op."""
+
+import numpy as np
+import pytest
+import torch
+from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+from lerobot.processor import PolicyProcessorPipeline
+from lerobot.utils.feature_utils import dataset_to_policy_features
+from lerobot.configs.types import FeatureType
+
+from lerobot_pam.configuration_pam import PamConfig
+from lerobot_pam.configurations import ConfigurationTable
+from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, embedded_dataset_root
+from lerobot_pam.processor_pam import (
+    CONFIGURATION, SKETCH_MAX, SKETCH_MIN, SKETCH_TARGET, PamSketchTargetStep, make_pam_pre_post_processors,
+)
+from lerobot_pam.sketch import SketchNormalizer, fit_sketch
+
+ROOT = embedded_dataset_root(KEYPOINTS)
+
+
+@pytest.fixture(scope="module")
+def meta():
+    return LeRobotDatasetMetadata(EMBEDDED_REPO_IDS[KEYPOINTS], root=ROOT)
+
+
+def pam_config(meta, **overrides) -> PamConfig:
+    features = dataset_to_policy_features(meta.features)
+    config = PamConfig(
+        input_features={k: f for k, f in features.items() if f.type is not FeatureType.ACTION},
+        output_features={k: f for k, f in features.items() if f.type is FeatureType.ACTION},
+        device="cpu", **overrides,
+    )
+    config._runtime_dataset_meta = meta
+    return config
+
+
+def test_targets_are_the_normalized_fit_of_the_remaining_path(meta):
+    step = PamSketchTargetStep(dataset_root=str(ROOT), drop_n_last_frames=7)
+    table = ConfigurationTable.from_dataset(ROOT)
+    index = torch.tensor([0, 17, 59, 60, 228])  # episode starts/ends included
+    out = step({"observation": {"observation.state": torch.zeros(5, 2, 2)}, "complementary_data": {"index": index}})
+    targets = out["complementary_data"][SKETCH_TARGET]
+    assert targets.shape == (5, 11, 2)
+    for row, frame in enumerate(index.tolist()):
+        end = table.episode_end[frame]
+        expected = fit_sketch(table.configurations[frame:end], 12, eps=table.eps)[1:]
+        physical = step.normalizer.unnormalize(targets[row : row + 1])[0].numpy()
+        np.testing.assert_allclose(physical, expected, atol=1e-3)
+    assert np.allclose(targets[-1].numpy(), step.normalizer.normalize(torch.zeros(1, 11, 2))[0].numpy())  # last frame
+
+
+def test_statistics_cover_the_training_anchors(meta):
+    step = PamSketchTargetStep(dataset_root=str(ROOT), drop_n_last_frames=7)
+    anchors = step.training_anchors()
+    assert len(anchors) == 229 - 4 * 7  # 4 episodes, 7 tail frames each never sampled
+    normalized = step.normalizer.normalize(step.fit_anchors(anchors))
+    assert normalized.min() >= -1 - 1e-5 and normalized.max() <= 1 + 1e-5
+    assert torch.allclose(normalized.amin(0), torch.full((11, 2), -1.0), atol=1e-5)
+
+
+def test_inference_batches_get_configuration_and_statistics_but_no_target(meta):
+    step = PamSketchTargetStep(dataset_root=str(ROOT))
+    step.normalizer  # noqa: B018
+    state = torch.tensor([[100.0, 200.0]])
+    out = step({"observation": {"observation.state": state}, "complementary_data": {}})
+    comp = out["complementary_data"]
+    assert SKETCH_TARGET not in comp
+    assert torch.equal(comp[CONFIGURATION], state)
+    assert comp[SKETCH_MIN].shape == (11, 2) and comp[SKETCH_MAX].shape == (11, 2)
+
+
+def test_statistics_round_trip_through_save_and_load(tmp_path, meta):
+    config = pam_config(meta)
+    pre, _ = make_pam_pre_post_processors(config, dataset_stats=meta.stats)
+    pre.save_pretrained(tmp_path)
+    loaded = PolicyProcessorPipeline.from_pretrained(tmp_path, config_filename="policy_preprocessor.json")
+    [original] = [s for s in pre.steps if isinstance(s, PamSketchTargetStep)]
+    [restored] = [s for s in loaded.steps if isinstance(s, PamSketchTargetStep)]
+    assert torch.equal(original.normalizer.minimum, restored._normalizer.minimum)
+    assert torch.equal(original.normalizer.maximum, restored._normalizer.maximum)
+    assert restored._table is None  # the dataset is only read when a training batch asks for it
+
+
+def test_step_order_puts_sketch_before_device_and_normalizer(meta):
+    pre, post = make_pam_pre_post_processors(pam_config(meta), dataset_stats=meta.stats)
+    names = [type(s).__name__ for s in pre.steps]
+    assert names.index("PamSketchTargetStep") < names.index("DeviceProcessorStep") < names.index("NormalizerProcessorStep")
+    pre_only, _ = make_pam_pre_post_processors(pam_config(meta, use_sketch=False), dataset_stats=meta.stats)
+    assert "PamSketchTargetStep" not in [type(s).__name__ for s in pre_only.steps]
+
+
+def test_training_batch_without_dataset_gives_clear_error():
+    step = PamSketchTargetStep(dataset_root=None)
+    with pytest.raises(ValueError, match="sketch_dataset_root"):
+        step({"observation": {}, "complementary_data": {"index": torch.tensor([0])}})
+
+
+def test_bad_dataset_root_names_the_fix(tmp_path, meta):
+    with pytest.raises(FileNotFoundError, match="sketch_dataset_root"):
+        make_pam_pre_post_processors(pam_config(meta, sketch_dataset_root=str(tmp_path)), dataset_stats=meta.stats)
+
+
+def test_normalizer_constant_dims_keep_unit_scale():
+    targets = torch.stack([torch.tensor([[0.0, 5.0]]), torch.tensor([[2.0, 5.0]])])  # (2, 1, 2): dim 1 constant
+    normalizer = SketchNormalizer.from_targets(targets)
+    out = normalizer.normalize(targets)
+    assert out[:, 0, 0].tolist() == [-1.0, 1.0] and out[:, 0, 1].tolist() == [0.0, 0.0]
+    torch.testing.assert_close(normalizer.unnormalize(out), targets)
