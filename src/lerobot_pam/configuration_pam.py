@@ -6,7 +6,6 @@ Defaults follow the paper's Table 7 (Push-T image, PAM-DP). Every field is a CLI
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
@@ -251,7 +250,9 @@ class PamConfig(PreTrainedConfig):
     @property
     def sketch_lead_offset(self) -> int:
         """Discrete lead k_lead = floor(eta * K + 0.5), half-integers rounded up (Appendix B.2)."""
-        return int(math.floor(self.sketch_lead * self.num_inference_steps + 0.5))
+        from lerobot_pam.sampler import lead_offset
+
+        return lead_offset(self.sketch_lead, self.num_inference_steps)
 
 
 def _require(condition: bool, message: str) -> None:
