@@ -23,6 +23,7 @@ from lerobot_pam.ema import ema_decay, make_average, update_average
 from lerobot_pam.noise import make_objective
 from lerobot_pam.observation import ObservationEncoder
 from lerobot_pam.processor_pam import CONFIGURATION, SKETCH_MAX, SKETCH_MIN, SKETCH_TARGET
+from lerobot_pam.rtc import make_action_guide, push_new_observation
 from lerobot_pam.sampler import continuous_schedule, discrete_schedule, staggered_sample
 from lerobot_pam.sketch import SketchNormalizer, basis_matrix, phase_grid
 
@@ -168,6 +169,10 @@ class PamPolicy(PreTrainedPolicy):
             return discrete_schedule(self.objective.inference_levels(self.config.num_inference_steps), lead)
         return continuous_schedule(self.config.num_inference_steps, lead)
 
+    def supports_rtc(self) -> bool:
+        """Real-time chunking (lerobot-rollout --inference.type=rtc), both objectives: see rtc.py."""
+        return True
+
     @property
     def num_function_evaluations(self) -> int:
         """NFE per action chunk: K + k_lead (discrete) or K + ceil(eta K) (Euler)."""
@@ -181,28 +186,46 @@ class PamPolicy(PreTrainedPolicy):
         return_sketch: bool = False,
         sketch_noise: Tensor | None = None,
         generator: torch.Generator | None = None,
+        inference_delay: int | None = None,
+        prev_chunk_left_over: Tensor | None = None,
+        execution_horizon: int | None = None,
+        sketch_hook=None,
     ) -> Tensor | tuple[Tensor, Tensor]:
         """Sample the executable chunk (B, n_action_steps, d_a), normalized.
 
         With `return_sketch=True` also returns the decoded absolute sketch path (B, P, d_q) in the
         configuration's own units, its first point the current configuration (never executed).
         `noise` / `sketch_noise` fix the initial action (B, H, d_a) / sketch (B, M-1, d_q) noise.
+        `sketch_hook(k, call, sketch) -> sketch` sees (and may replace) the sketch state the network
+        reads at call k: the recording/replay of the sketch intervention (intervention.py).
+
+        Real-time chunking (LeRobot's RTC engine passes `inference_delay` / `prev_chunk_left_over`,
+        optionally `execution_horizon`): the observation joins the history queues, the action
+        stream is guided toward the previous chunk's leftover, and the chunk runs from the current
+        step to the end of the horizon (B, horizon - n_obs_steps + 1, d_a). See rtc.py.
         """
+        rtc_call = inference_delay is not None or prev_chunk_left_over is not None
+        guide = None
+        if rtc_call:
+            self._queues = push_new_observation(self._queues, self._with_stacked_images(batch))
+            guide = make_action_guide(self, prev_chunk_left_over, inference_delay, execution_horizon)
         queues_populated = any(len(q) > 0 for key, q in self._queues.items() if key != ACTION)
         if queues_populated:
             observation = {k: torch.stack(list(self._queues[k]), dim=1) for k in self._queues if k != ACTION}
         else:
             observation = self._with_stacked_images(dict(batch), add_time_dim=True)
-        normalized_sketch, actions = self._sample(observation, noise, sketch_noise, generator)
+        normalized_sketch, actions = self._sample(observation, noise, sketch_noise, generator, guide, sketch_hook)
         start = self.config.n_obs_steps - 1
-        actions = actions[:, start : start + self.config.n_action_steps]
+        actions = actions[:, start:] if rtc_call else actions[:, start : start + self.config.n_action_steps]
         if not return_sketch:
             return actions
         if normalized_sketch is None:
             raise ValueError("This policy has no sketch (use_sketch=false): call with return_sketch=False.")
         return actions, self.decode_sketch(normalized_sketch, batch)
 
-    def _sample(self, observation, noise, sketch_noise, generator) -> tuple[Tensor | None, Tensor]:
+    def _sample(
+        self, observation, noise, sketch_noise, generator, guide=None, sketch_hook=None
+    ) -> tuple[Tensor | None, Tensor]:
         model = self.inference_model
         memory = model.encode(observation)  # (B, S, D), once per chunk
         num, device = memory.shape[0], memory.device
@@ -218,13 +241,15 @@ class PamPolicy(PreTrainedPolicy):
 
         def denoise(z, a, z_level, a_level):
             z_level = network_level(torch.full((num,), z_level, device=device)) if z is not None else None
-            a_level = network_level(torch.full((num,), a_level, device=device))
-            return model.denoiser(z, a, z_level, a_level, memory)
+            u_sketch, u_action = model.denoiser(z, a, z_level, network_level(torch.full((num,), a_level, device=device)), memory)
+            if guide is not None:  # real-time chunking guides the action stream only
+                u_action = guide(a, u_action, a_level)
+            return u_sketch, u_action
 
         def update(x, u, level, next_level):
             return self.objective.update(x, u, level, next_level, generator=generator)
 
-        sketch, action = staggered_sample(denoise, update, sketch, action, self.schedule)
+        sketch, action = staggered_sample(denoise, update, sketch, action, self.schedule, sketch_hook)
         limit = self.config.clip_sample_range
         return (sketch.clamp(-limit, limit) if sketch is not None else None), action.clamp(-limit, limit)
 

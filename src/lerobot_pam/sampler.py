@@ -75,13 +75,19 @@ def staggered_sample(
     sketch: Tensor | None,
     action: Tensor,
     schedule: Sequence[Call],
+    sketch_hook: Callable[[int, Call, Tensor], Tensor] | None = None,
 ) -> tuple[Tensor | None, Tensor]:
     """Run Algorithm 1. `sketch` may be None (action-only backbone): the sketch fields are ignored.
 
     denoise(sketch, action, sketch_level, action_level) -> (u_sketch, u_action)
     update(x, u, level, next_level) -> x at next_level
+    sketch_hook(k, call, sketch) -> sketch: optional, sees the sketch state the network reads at
+        call k (at call.sketch_level) and returns the one it reads instead; used to record a
+        sketch denoising trajectory and to replay a donor's (the intervention of Figure 7).
     """
-    for call in schedule:
+    for k, call in enumerate(schedule):
+        if sketch_hook is not None and sketch is not None:
+            sketch = sketch_hook(k, call, sketch)
         u_sketch, u_action = denoise(sketch, action, call.sketch_level, call.action_level)
         if sketch is not None and call.sketch_next is not None:
             sketch = update(sketch, u_sketch, call.sketch_level, call.sketch_next)

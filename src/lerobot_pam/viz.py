@@ -3,6 +3,7 @@
 Push-T's configuration is the pusher position in the 512 x 512 world, so the decoded sketch
 path and the action chunk are drawn directly in pixel space (the paper's Figures 1 and 5).
 At every replan the overlay is refreshed; in between, the latest prediction stays drawn.
+ALOHA (joint space) goes through forward kinematics into the camera: see viz_aloha.py.
 """
 
 from __future__ import annotations
@@ -113,26 +114,41 @@ def record_pusht_rollout(
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="lerobot-pam-visualize",
-        description="Render a Push-T rollout of a PAM checkpoint with the predicted sketch and action chunk drawn.",
+        description="Render a Push-T or ALOHA rollout of a PAM checkpoint with the predicted sketch and action chunk drawn.",
     )
     parser.add_argument("--policy.path", dest="policy_path", required=True, help="PAM pretrained_model folder")
     parser.add_argument("--output", default="outputs/pam_rollout.mp4")
-    parser.add_argument("--env.obs_type", dest="obs_type", default=None, help="default: from the checkpoint")
+    parser.add_argument("--env.type", dest="env_type", choices=["pusht", "aloha"], default=None,
+                        help="default: aloha for a 14-d observation.state, else pusht")
+    parser.add_argument("--env.task", dest="task", default="insertion", help="ALOHA: insertion or transfer_cube")
+    parser.add_argument("--env.obs_type", dest="obs_type", default=None, help="Push-T; default: from the checkpoint")
     parser.add_argument("--seed", type=int, default=100000)
-    parser.add_argument("--max-steps", type=int, default=300)
+    parser.add_argument("--max-steps", type=int, default=None, help="default: 300 (Push-T), 400 (ALOHA)")
     parser.add_argument("--size", type=int, default=384)
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args(argv)
     checkpoint = Path(args.policy_path)
     if not (checkpoint / "config.json").exists():
         parser.error(f"{checkpoint} is not a checkpoint folder (no config.json); pass .../pretrained_model.")
-    obs_type = args.obs_type or _obs_type_of(checkpoint)
-    result = record_pusht_rollout(checkpoint, args.output, obs_type, args.seed, args.max_steps, args.size, args.device)
+    if (args.env_type or _env_type_of(checkpoint)) == "aloha":
+        from lerobot_pam.viz_aloha import record_aloha_rollout
+
+        result = record_aloha_rollout(checkpoint, args.output, args.task, args.seed, args.max_steps or 400, args.device)
+    else:
+        obs_type = args.obs_type or _obs_type_of(checkpoint)
+        result = record_pusht_rollout(checkpoint, args.output, obs_type, args.seed, args.max_steps or 300, args.size, args.device)
     print(
         f"wrote {result.video_path}: {result.steps} steps, {result.replans} replans, "
-        f"max coverage reward {result.max_reward:.3f}, success {result.success}"
+        f"max reward {result.max_reward:.3f}, success {result.success}"
     )
     return 0
+
+
+def _env_type_of(checkpoint: Path) -> str:
+    import json
+
+    state = json.loads((checkpoint / "config.json").read_text()).get("input_features", {}).get("observation.state", {})
+    return "aloha" if list(state.get("shape", [])) == [14] else "pusht"
 
 
 def _obs_type_of(checkpoint: Path) -> str:
