@@ -1,0 +1,258 @@
+"""``lerobot-pam-record-aloha``: scripted gym_aloha demonstrations into a LeRobotDataset v3.
+
+Each attempt resets the standard gym_aloha env with the next seed (``--seed``, ``--seed`` + 1,
+...; the seed sets the object poses), runs the scripted expert of :mod:`lerobot_pam.aloha.expert`
+through ``env.step`` to the end of its script, and keeps the episode only if the env reported
+success (``info["is_success"]``, the reward reaching 4, what ``lerobot-eval`` counts) at some
+step. It stops after ``--num-episodes`` successes (or ``--max-tries`` attempts) and prints how
+many it tried.
+
+Features (names as in the Hub's ``lerobot/aloha_sim_*`` datasets):
+  ``observation.state`` (14) float32: the env's ``agent_pos``, per arm (left first) waist,
+      shoulder, elbow, forearm_roll, wrist_angle, wrist_rotate (rad) and gripper (normalized,
+      0 closed .. 1 open), named ``left_waist`` ... ``right_gripper``;
+  ``action`` (14) float32: the command sent to ``env.step``, same layout and names;
+  ``observation.images.<camera>`` video: the env's 480x640 frame of each ``--cameras`` camera,
+      area-downsampled to ``--image-size`` (default 120x160; the policy resizes the env's
+      480x640 frames to the same size with ``--policy.resize_shape``).
+
+Rate: the env steps at 50 Hz. ``--subsample k`` (or ``--fps 50/k``) keeps every k-th step; the
+action of a kept frame is the command of the last env step of its k-step interval (the joint
+target the arm should reach by the next kept frame). ``lerobot-eval --env.type=aloha`` runs the
+policy at the env's 50 Hz, one action per env step, so a policy meant for that must be trained
+on 50 fps data (the default); ``--subsample 5`` gives 10 Hz data, close to the paper's 8 Hz,
+for offline use.
+
+    lerobot-pam-record-aloha --repo-id local/aloha_transfer_cube --root data/aloha_transfer_cube \\
+        --num-episodes 50 --task transfer_cube --seed 0
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_pam.aloha import ensure_mujoco_gl
+from lerobot_pam.aloha.expert import ENV_FPS, STATE_NAMES, TASK_PROMPTS, TASKS, make_expert
+
+DEFAULT_IMAGE_SIZE = (120, 160)
+DEFAULT_CAMERAS = ("top",)
+RECORDING_FILE = "pam_recording.json"  # next to meta/: task, seeds kept and tried, rate, sizes
+
+
+def aloha_features(cameras: Sequence[str], image_size: tuple[int, int]) -> dict[str, dict]:
+    """LeRobot feature spec of a recording."""
+    features = {
+        f"observation.images.{camera}": {
+            "dtype": "video", "shape": (*image_size, 3), "names": ["height", "width", "channel"],
+        }
+        for camera in cameras
+    }
+    features["observation.state"] = {"dtype": "float32", "shape": (14,), "names": list(STATE_NAMES)}
+    features["action"] = {"dtype": "float32", "shape": (14,), "names": list(STATE_NAMES)}
+    return features
+
+
+def run_episode(env, task: str, seed: int, subsample: int = 1, cameras: Sequence[str] = DEFAULT_CAMERAS,
+                image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE) -> tuple[dict[str, np.ndarray], dict]:
+    """One scripted episode; returns (frames: feature -> (T, ...) array, info).
+
+    Frames are kept every `subsample` env steps, starting at the reset observation. info holds
+    `success` (the env reported success at some step), `first_success_step`, `env_steps`,
+    `max_reward`, `max_ik_error`.
+    """
+    from lerobot_pam.aloha.rendering import downsample
+
+    base = env.unwrapped
+    base.pam_render = bool(cameras)
+    observation, _ = env.reset(seed=seed)
+    expert = make_expert(task)
+    expert.reset(env)
+    states, actions, images = [], [], {camera: [] for camera in cameras}
+    first_success, max_reward, step = None, 0.0, 0
+    interval_start = None
+    while not expert.done:
+        if step % subsample == 0:
+            interval_start = observation["agent_pos"].astype(np.float32)
+            for camera in cameras:
+                images[camera].append(downsample(base.pam_images[camera], *image_size))
+        action = expert.act()
+        base.pam_render = bool(cameras) and (step + 1) % subsample == 0  # render only kept frames
+        observation, reward, _, _, info = env.step(action)
+        step += 1
+        max_reward = max(max_reward, float(reward))
+        if info.get("is_success") and first_success is None:
+            first_success = step
+        if step % subsample == 0 or expert.done:
+            states.append(interval_start)
+            actions.append(action.astype(np.float32))
+    frames = {"observation.state": np.stack(states), "action": np.stack(actions)}
+    for camera in cameras:
+        frames[f"observation.images.{camera}"] = np.stack(images[camera][: len(states)])
+    info = {
+        "success": first_success is not None, "first_success_step": first_success, "env_steps": step,
+        "max_reward": max_reward, "max_ik_error": expert.max_ik_error,
+    }
+    return frames, info
+
+
+def record(
+    repo_id: str,
+    root: str | Path | None,
+    num_episodes: int,
+    task: str = "transfer_cube",
+    seed: int = 0,
+    subsample: int = 1,
+    image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
+    cameras: Sequence[str] = DEFAULT_CAMERAS,
+    overwrite: bool = False,
+    max_tries: int | None = None,
+    progress: bool = True,
+) -> dict:
+    """Record `num_episodes` successful scripted episodes; returns a summary dict (also saved as
+    ``<root>/pam_recording.json``)."""
+    ensure_mujoco_gl()
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.utils.constants import HF_LEROBOT_HOME
+    from tqdm import tqdm
+
+    from lerobot_pam.aloha.env import make_env
+    from lerobot_pam.datasets.pusht import _quiet_libraries, _skip_noop_image_embedding, prepare_root
+
+    if task not in TASKS:
+        raise ValueError(f"Unknown task {task!r}; choose one of {sorted(TASKS)}.")
+    if num_episodes < 1:
+        raise ValueError(f"--num-episodes must be >= 1, got {num_episodes}.")
+    if subsample < 1 or ENV_FPS % subsample:
+        raise ValueError(f"--subsample must divide the env's {ENV_FPS} Hz (1, 2, 5, 10, 25, 50), got {subsample}.")
+    max_tries = max_tries if max_tries is not None else 2 * num_episodes + 5
+    root = Path(root).expanduser() if root is not None else HF_LEROBOT_HOME / repo_id
+    prepare_root(root, overwrite)
+
+    env = make_env(task, cameras=cameras)
+    fps = ENV_FPS // subsample
+    dataset = LeRobotDataset.create(
+        repo_id=repo_id, fps=fps, features=aloha_features(cameras, image_size), root=root,
+        robot_type="aloha", use_videos=True,
+    )
+    kept, failed, tried = [], [], 0
+    start = time.perf_counter()
+    bar = tqdm(total=num_episodes, desc=f"Recording {TASKS[task]}", unit="ep", disable=not progress)
+    with _skip_noop_image_embedding(), _quiet_libraries():
+        try:
+            while len(kept) < num_episodes and tried < max_tries:
+                episode_seed = seed + tried
+                tried += 1
+                frames, info = run_episode(env, task, episode_seed, subsample, cameras, image_size)
+                if not info["success"]:
+                    failed.append(episode_seed)
+                    bar.set_postfix(tried=tried, failed=len(failed))
+                    continue
+                for t in range(len(frames["action"])):
+                    dataset.add_frame({key: values[t] for key, values in frames.items()} | {"task": TASK_PROMPTS[task]})
+                dataset.save_episode()
+                kept.append(episode_seed)
+                bar.update(1)
+                bar.set_postfix(tried=tried, failed=len(failed))
+        finally:
+            bar.close()
+            dataset.finalize()
+            env.close()
+    summary = {
+        "task": task, "env_id": f"gym_aloha/{TASKS[task]}", "repo_id": repo_id, "root": str(root),
+        "episodes": len(kept), "tried": tried, "failed_seeds": failed, "seeds": kept, "first_seed": seed,
+        "fps": fps, "subsample": subsample, "image_size": list(image_size), "cameras": list(cameras),
+        "seconds": round(time.perf_counter() - start, 1),
+    }
+    if kept:
+        (root / RECORDING_FILE).write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        height, width = (int(part) for part in text.lower().replace(",", "x").split("x"))
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(f"expected HxW like 120x160, got {text!r}") from error
+    if height < 8 or width < 8 or height > 480 or width > 640:
+        raise argparse.ArgumentTypeError(f"image size must lie within 8x8 .. 480x640, got {text!r}")
+    return height, width
+
+
+def _cameras(text: str) -> list[str]:
+    from lerobot_pam.aloha.env import CAMERAS
+
+    if text.strip().lower() in ("none", ""):
+        return []
+    names = [name.strip() for name in text.split(",") if name.strip()]
+    unknown = [name for name in names if name not in CAMERAS]
+    if unknown:
+        raise argparse.ArgumentTypeError(
+            f"cameras must be a comma-separated subset of {list(CAMERAS)} (or 'none'), got {text!r}"
+        )
+    return names
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="lerobot-pam-record-aloha",
+        description="Record scripted gym_aloha demonstrations (IK expert) into a LeRobotDataset v3; "
+        "only successful episodes are kept.",
+    )
+    parser.add_argument("--repo-id", default=None, help="dataset id (default local/aloha_<task>)")
+    parser.add_argument("--root", type=Path, default=None, help="output dir (default $HF_LEROBOT_HOME/<repo-id>)")
+    parser.add_argument("--num-episodes", type=int, default=50, help="successful episodes to keep (default %(default)s)")
+    parser.add_argument("--task", choices=sorted(TASKS), default="transfer_cube")
+    parser.add_argument("--seed", type=int, default=0, help="env seed of the first attempt; attempt i uses seed + i")
+    rate = parser.add_mutually_exclusive_group()
+    rate.add_argument("--subsample", type=int, default=None, help="keep every k-th 50 Hz env step (default 1)")
+    rate.add_argument("--fps", type=int, default=None, help="dataset rate; must divide 50 (50, 25, 10, 5, ...)")
+    parser.add_argument("--image-size", type=_size, default=DEFAULT_IMAGE_SIZE, help="HxW of the stored frames (default 120x160)")
+    parser.add_argument("--cameras", type=_cameras, default=list(DEFAULT_CAMERAS),
+                        help="comma-separated cameras (default top; lerobot-eval's aloha env only gives top); "
+                             "'none' records states and actions only (fast: no rendering)")
+    parser.add_argument("--max-tries", type=int, default=None, help="give up after this many attempts (default 2N+5)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --root")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
+    if args.fps is not None:
+        if args.fps < 1 or ENV_FPS % args.fps:
+            parser.error(f"--fps must divide the env's {ENV_FPS} Hz (50, 25, 10, 5, 2, 1), got {args.fps}")
+        subsample = ENV_FPS // args.fps
+    else:
+        subsample = args.subsample or 1
+    repo_id = args.repo_id or f"local/aloha_{args.task}"
+    try:
+        summary = record(repo_id, args.root, args.num_episodes, args.task, args.seed, subsample, args.image_size,
+                         args.cameras, args.overwrite, args.max_tries)
+    except (FileExistsError, ValueError) as error:
+        print(f"lerobot-pam-record-aloha: error: {error}", file=sys.stderr)
+        return 2
+    print(f"Kept {summary['episodes']} successful episodes of {summary['tried']} tried "
+          f"(failed seeds: {summary['failed_seeds'] or 'none'}) at {summary['fps']} fps -> {summary['root']} "
+          f"in {summary['seconds']} s")
+    if summary["episodes"] and args.cameras:
+        h, w = args.image_size
+        print(f"Train PAM on it (the env renders 480x640; resize_shape makes the policy take both):\n"
+              f"  lerobot-train --policy.type=pam --dataset.repo_id={repo_id} --dataset.root={summary['root']} "
+              f"--policy.resize_shape=[{h},{w}] --policy.crop_shape=[{h - h // 12},{w - w // 12}]")
+    return 0 if summary["episodes"] == args.num_episodes else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
