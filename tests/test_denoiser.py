@@ -118,3 +118,15 @@ def test_action_only_backbone_has_no_sketch_parameters():
     _, action, obs = inputs()
     z, a = net(None, action, None, torch.tensor([3.0, 4.0]), net.encode_memory(obs))
     assert z is None and a.shape == action.shape
+
+
+@pytest.mark.parametrize("attention", ["block_causal", "auxiliary_only"])
+def test_sketch_only_pass_matches_the_joint_pass(attention):
+    net = make_denoiser(attention)
+    sketch, action, obs = inputs()
+    levels = torch.tensor([10.0, 50.0])
+    memory = net.encode_memory(obs)
+    joint, _ = net(sketch, action, levels, levels + 3, memory)
+    torch.testing.assert_close(net.forward_sketch(sketch, levels, memory), joint, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="read no action"):
+        make_denoiser("bidirectional").forward_sketch(sketch, levels, memory)

@@ -104,13 +104,17 @@ def setup(checkpoint):
 
 
 def _count_denoiser_calls(policy, fn):
+    """Network evaluations: joint passes plus sketch-only passes (the calls that hold the actions)."""
     denoiser = policy.inference_model.denoiser
     calls = []
     handle = denoiser.register_forward_hook(lambda *_: calls.append(1))
+    sketch_only = denoiser.forward_sketch
+    denoiser.forward_sketch = lambda *args: (calls.append(1), sketch_only(*args))[1]
     try:
         out = fn()
     finally:
         handle.remove()
+        del denoiser.forward_sketch
     return out, len(calls)
 
 

@@ -152,8 +152,9 @@ def test_select_action_queues_and_decoded_sketch():
     policy = PamPolicy(config).eval()
     batch = fake_batch(config, num=2)
     calls = []
-    original = policy.model.denoiser.forward
-    policy.average.denoiser.forward = lambda *a: (calls.append(1), original(*a))[1]
+    joint, sketch_only = policy.average.denoiser.forward, policy.average.denoiser.forward_sketch
+    policy.average.denoiser.forward = lambda *a: (calls.append(1), joint(*a))[1]
+    policy.average.denoiser.forward_sketch = lambda *a: (calls.append(1), sketch_only(*a))[1]
     obs = inference_obs(config, batch)
     actions = [policy.select_action(obs) for _ in range(config.n_action_steps + 1)]
     assert actions[0].shape == (2, 2)
@@ -202,3 +203,18 @@ def test_save_load_round_trip_gives_identical_actions(tmp_path):
     a2 = loaded.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0))
     assert torch.equal(a1, a2)
     assert int(loaded.ema_step) == 3
+
+
+@pytest.mark.parametrize("objective", ["diffusion", "flow"])
+def test_sketch_only_calls_change_no_result(objective):
+    """The k_lead calls that hold the actions run the sketch tokens alone; the chunk is unchanged."""
+    config = tiny_config(objective=objective, sketch_lead=0.5)
+    policy = PamPolicy(config).eval()
+    with torch.no_grad():
+        for param in policy.average.parameters():
+            param.add_(torch.randn_like(param) * 0.1)
+    obs = inference_obs(config, fake_batch(config, num=2))
+    fast = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(1))
+    policy.average.denoiser.sketch_reads_actions = True  # forces the joint pass on every call
+    joint = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(fast, joint, rtol=1e-4, atol=1e-4)

@@ -169,6 +169,7 @@ class JointDenoiser(nn.Module):
     ):
         super().__init__()
         self.use_sketch = sketch_dim is not None and num_sketch_tokens > 0
+        self.sketch_reads_actions = attention == "bidirectional"
         self.num_sketch = num_sketch_tokens if self.use_sketch else 0
         self.memory = ObservationMemory(obs_feature_dim, dim, num_obs)
         self.action_in = nn.Linear(action_dim, dim)
@@ -214,3 +215,19 @@ class JointDenoiser(nn.Module):
         u_action = self.action_out(tokens[:, self.num_sketch :])
         u_sketch = self.sketch_out(tokens[:, : self.num_sketch]) if self.use_sketch else None
         return u_sketch, u_action
+
+    def forward_sketch(self, sketch: Tensor, sketch_level: Tensor, memory: Tensor) -> Tensor:
+        """Sketch outputs alone (B, M-1, d_q), for calls whose action output is unused.
+
+        Exact wherever sketch tokens read no action token (block_causal, auxiliary_only): the same
+        keys, masks and modulation as in the joint pass, without the action tokens' work.
+        """
+        if not self.use_sketch or self.sketch_reads_actions:
+            raise ValueError("forward_sketch needs sketch tokens that read no action token.")
+        size = self.num_sketch
+        tokens = self.sketch_in(sketch) + self.sketch_position + self.sketch_type  # (B, M-1, D)
+        stream_cond = self.sketch_level(sketch_level)[:, None]  # (B, 1, D)
+        self_mask, memory_mask = self.self_mask[:size, :size], self.memory_mask[:size]
+        for block in self.blocks:
+            tokens = block(tokens, stream_cond, [size], memory, self_mask, memory_mask)
+        return self.sketch_out(self.final(tokens, stream_cond, [size]))

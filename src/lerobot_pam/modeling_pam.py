@@ -239,8 +239,14 @@ class PamPolicy(PreTrainedPolicy):
             )
         network_level = self.objective.network_level
 
+        calls = iter(self.schedule)  # staggered_sample calls denoise once per schedule entry, in order
+        sketch_only = self.config.use_sketch and not model.denoiser.sketch_reads_actions
+
         def denoise(z, a, z_level, a_level):
+            call = next(calls)
             z_level = network_level(torch.full((num,), z_level, device=device)) if z is not None else None
+            if sketch_only and call.action_next is None:  # actions held: only the sketch output is used
+                return model.denoiser.forward_sketch(z, z_level, memory), None
             u_sketch, u_action = model.denoiser(z, a, z_level, network_level(torch.full((num,), a_level, device=device)), memory)
             if guide is not None:  # real-time chunking guides the action stream only
                 u_action = guide(a, u_action, a_level)
