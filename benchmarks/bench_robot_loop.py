@@ -237,7 +237,19 @@ def policy_overrides(args) -> dict:
     overrides = {"num_inference_steps": args.steps, "sketch_lead": args.lead}
     if args.layers:
         overrides["n_layers"] = args.layers
+    if args.dim:
+        overrides["dim_model"] = args.dim
     return overrides
+
+
+def parse_sizes(text: str | None) -> list[tuple[int | None, int | None]]:
+    """'8x256,4x128' -> [(8, 256), (4, 128)]; None -> PamConfig's size (or --layers)."""
+    if not text:
+        return [(None, None)]
+    try:
+        return [tuple(int(v) for v in size.lower().split("x")) for size in text.split(",")]
+    except ValueError:
+        raise SystemExit(f"--sizes wants LAYERSxWIDTH items separated by commas (e.g. 8x256,4x128), got {text!r}.")
 
 
 def machine() -> dict:
@@ -277,6 +289,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=16, help="K, base denoising steps")
     parser.add_argument("--lead", type=float, default=0.125, help="sketch lead eta")
     parser.add_argument("--layers", type=int, default=None, help="override n_layers (default: PamConfig's)")
+    parser.add_argument("--dim", type=int, default=None, help="override dim_model (default: PamConfig's)")
+    parser.add_argument("--sizes", default=None, help="backbone sweep LAYERSxWIDTH,... (overrides --layers/--dim)")
     parser.add_argument("--mode", nargs="+", choices=["sync", "rtc"], default=["sync", "rtc"])
     parser.add_argument("--rtc-queue-threshold", type=int, default=12, help="RTC replans when this few actions are left")
     parser.add_argument("--rtc-execution-horizon", type=int, default=8)
@@ -288,7 +302,11 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     load = os.getloadavg()[0]
     runners = {"sync": run_sync, "rtc": run_rtc}
-    rows = [runners[mode](name, args) for name in args.obs for mode in args.mode]
+    rows = []
+    for layers, dim in parse_sizes(args.sizes):
+        if args.sizes:
+            args.layers, args.dim = layers, dim
+        rows += [runners[mode](name, args) for name in args.obs for mode in args.mode]
     result = {
         "command": "python benchmarks/bench_robot_loop.py " + " ".join(sys.argv[1:]),
         "rows": rows,

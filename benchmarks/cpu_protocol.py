@@ -23,6 +23,7 @@ import os
 import subprocess
 import sys
 import time
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -111,7 +112,15 @@ def run_one(arm: str, seed: int, args) -> dict:
     return curve
 
 
+RESULTS_LOCK = threading.Lock()  # runs finish in parallel threads; one read-modify-write at a time
+
+
 def save_result(args, arm: str, seed: int, curve: dict) -> None:
+    with RESULTS_LOCK:
+        _merge_result(args, arm, seed, curve)
+
+
+def _merge_result(args, arm: str, seed: int, curve: dict) -> None:
     path = args.results
     results = json.loads(path.read_text()) if path.exists() else {}
     results.setdefault("protocol", protocol(args))
@@ -131,6 +140,15 @@ def protocol(args) -> dict:
     }
 
 
+MAIN_ARMS = {"pam": "tab:orange", "action_only": "tab:blue"}
+
+
+def late_mean(curve: dict, from_step: int) -> float:
+    """Mean coverage over the checkpoints at or after `from_step` (a steadier figure than the last one)."""
+    values = [v["avg_max_reward"] for s, v in curve.items() if int(s) >= from_step]
+    return sum(values) / len(values)
+
+
 def report(args) -> None:
     import matplotlib
 
@@ -138,24 +156,46 @@ def report(args) -> None:
     import matplotlib.pyplot as plt
 
     results = json.loads(args.results.read_text())
-    print("| arm | seed | " + " | ".join(f"step {s}" for s in range(args.save_freq, args.steps + 1, args.save_freq)) + " |")
-    fig, ax = plt.subplots(figsize=(6, 4))
+    steps = list(range(args.save_freq, args.steps + 1, args.save_freq))
+    late = steps[len(steps) // 2] if len(steps) > 1 else steps[0]
+    print("| arm | seed | " + " | ".join(f"step {s}" for s in steps) + f" | mean from step {late} |")
+    print("|---|---|" + "---:|" * (len(steps) + 1))
     for arm, seeds in results["runs"].items():
-        for seed, curve in seeds.items():
-            steps = sorted(int(s) for s in curve)
-            cells = [f"{curve[str(s)]['avg_max_reward']:.3f} ({curve[str(s)]['pc_success']:.0f}%)" for s in steps]
-            print(f"| {arm} | {seed} | " + " | ".join(cells) + " |")
-            ax.plot(steps, [curve[str(s)]["avg_max_reward"] for s in steps], marker="o",
-                    color={"pam": "tab:orange", "action_only": "tab:blue"}.get(arm), alpha=0.8, label=f"{arm} seed {seed}")
+        for seed, curve in sorted(seeds.items()):
+            cells = [f"{curve[str(s)]['avg_max_reward']:.3f} ({curve[str(s)]['pc_success']:.0f}%)" if str(s) in curve else "-"
+                     for s in steps]
+            print(f"| {arm} | {seed} | " + " | ".join(cells) + f" | {late_mean(curve, late):.3f} |")
+    curves_png = args.results.with_name(args.results.stem + "_curve.png")
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for arm, color in MAIN_ARMS.items():
+        seeds = results["runs"].get(arm, {})
+        for seed, curve in sorted(seeds.items()):
+            ax.plot([int(s) for s in curve], [v["avg_max_reward"] for v in curve.values()], color=color, alpha=0.35,
+                    lw=1, marker=".", label=f"{arm} seed {seed}")
+        complete = [c for c in seeds.values() if all(str(s) in c for s in steps)]
+        if len(complete) > 1:
+            mean = [sum(c[str(s)]["avg_max_reward"] for c in complete) / len(complete) for s in steps]
+            ax.plot(steps, mean, color=color, lw=2.5, marker="o", label=f"{arm} mean of {len(complete)} seeds")
     ax.set_xlabel("training step")
     ax.set_ylabel("coverage (avg max reward, 50 episodes)")
     ax.set_title("Push-T keypoints, CPU protocol")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    png = args.results.with_name("cpu_protocol_curve.png")
-    fig.savefig(png, dpi=120)
-    print(f"\nplot: {png}")
+    fig.savefig(curves_png, dpi=120)
+    print(f"\nplot: {curves_png}")
+    ablation_png = args.results.with_name(args.results.stem + "_ablations.png")
+    rows = [(f"{arm} s{seed}", late_mean(curve, late)) for arm, seeds in results["runs"].items()
+            for seed, curve in sorted(seeds.items()) if all(str(s) in curve for s in steps)]
+    if len(rows) > 2:
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        ax.barh([r[0] for r in rows][::-1], [r[1] for r in rows][::-1], color="tab:gray")
+        ax.set_xlabel(f"coverage, mean of checkpoints from step {late} (50 episodes each)")
+        ax.set_title("Table 5 ablations, CPU protocol (one training seed each)")
+        ax.grid(alpha=0.3, axis="x")
+        fig.tight_layout()
+        fig.savefig(ablation_png, dpi=120)
+        print(f"plot: {ablation_png}")
 
 
 def main() -> None:

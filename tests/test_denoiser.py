@@ -130,3 +130,25 @@ def test_sketch_only_pass_matches_the_joint_pass(attention):
     torch.testing.assert_close(net.forward_sketch(sketch, levels, memory), joint, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="read no action"):
         make_denoiser("bidirectional").forward_sketch(sketch, levels, memory)
+
+
+@pytest.mark.parametrize("attention", ["block_causal", "auxiliary_only", "bidirectional"])
+def test_prepared_memory_gives_the_same_numbers_as_the_raw_memory(attention):
+    # the sampler computes each block's cross-attention keys/values once per chunk and reuses them
+    net = make_denoiser(attention)
+    sketch, action, obs = inputs()
+    levels = torch.tensor([10.0, 50.0])
+    memory = net.encode_memory(obs)
+    prepared = net.prepare_memory(memory)
+    assert len(prepared) == len(net.blocks) and prepared[0][0].shape == (2, 4, NUM_OBS, 8)  # (B, heads, S, D/h)
+    for raw, reused in zip(net(sketch, action, levels, levels + 3, memory), net(sketch, action, levels, levels + 3, prepared)):
+        assert torch.equal(raw, reused)
+    if attention != "bidirectional":
+        assert torch.equal(net.forward_sketch(sketch, levels, memory), net.forward_sketch(sketch, levels, prepared))
+
+
+def test_attention_biases_are_the_masks():
+    net = make_denoiser("block_causal")
+    self_mask, memory_mask = target_masks(NUM_SKETCH, HORIZON, NUM_OBS, "block_causal")
+    assert torch.equal(net.self_bias == 0, self_mask) and torch.equal(net.self_bias.isneginf(), ~self_mask)
+    assert torch.equal(net.memory_bias == 0, memory_mask)

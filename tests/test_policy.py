@@ -147,6 +147,18 @@ def test_ema_tracks_weights_and_is_used_for_inference():
     assert int(policy.ema_step) == 1 and policy.inference_model is policy.average
 
 
+def test_ema_copies_constant_buffers_instead_of_averaging_them():
+    # the attention biases hold -inf, which an average turns into nan (and nan actions)
+    config = tiny_config()
+    policy = PamPolicy(config)
+    for _ in range(3):
+        policy.update()
+    for (name, averaged), (_, live) in zip(policy.average.named_buffers(), policy.model.named_buffers(), strict=True):
+        assert torch.equal(averaged, live), name
+    actions = policy.eval().predict_action_chunk(inference_obs(config, fake_batch(config, num=2)))
+    assert torch.isfinite(actions).all()
+
+
 def test_select_action_queues_and_decoded_sketch():
     config = tiny_config()
     policy = PamPolicy(config).eval()

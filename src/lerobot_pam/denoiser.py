@@ -13,6 +13,12 @@ Masks (True = may attend), built once:
   bidirectional  every target token reads every target token
 Memory: sketch queries read all observation steps; action j reads observation steps <= j
 (action 0 is aligned with the first observation step), except `bidirectional` (all).
+
+Per-call work is kept to what changes between sampler calls: the masks are additive float
+biases built once, each block's cross-attention keys/values of the observation memory can be
+computed once per chunk (`prepare_memory`) and reused by all K + k_lead calls, and a stream's
+modulation is computed on its one row and gathered to its tokens. All of it gives the same
+numbers as the plain formulation.
 """
 
 from __future__ import annotations
@@ -46,10 +52,19 @@ def target_masks(num_sketch: int, horizon: int, num_obs: int, attention: str) ->
     return self_mask, memory_mask
 
 
-def broadcast_streams(per_stream: Tensor, stream_sizes: list[int]) -> Tensor:
-    """(B, n_streams, C) -> (B, T, C): each stream's row repeated over its tokens (expand, no copy per row)."""
-    rows = per_stream.split(1, dim=1)
-    return torch.cat([row.expand(-1, size, -1) for row, size in zip(rows, stream_sizes, strict=True)], dim=1)
+def stream_index(stream_sizes: list[int]) -> Tensor:
+    """Token -> stream id (T,), e.g. [11, 16] -> 11 zeros then 16 ones."""
+    return torch.repeat_interleave(torch.arange(len(stream_sizes)), torch.tensor(stream_sizes))
+
+
+def broadcast_streams(per_stream: Tensor, index: Tensor) -> Tensor:
+    """(B, n_streams, C) -> (B, T, C): each stream's row gathered to its tokens (index from stream_index)."""
+    return per_stream.index_select(1, index)
+
+
+def attention_bias(mask: Tensor) -> Tensor:
+    """Boolean mask (True = may attend) -> the additive bias scaled_dot_product_attention applies (0 / -inf)."""
+    return torch.zeros(mask.shape).masked_fill(~mask, float("-inf"))
 
 
 def level_embedding(levels: Tensor, dim: int, max_period: float = 10_000.0) -> Tensor:
@@ -78,14 +93,20 @@ class Attention(nn.Module):
         self.key_value = nn.Linear(dim, 2 * dim)
         self.out = nn.Linear(dim, dim)
 
-    def forward(self, x: Tensor, context: Tensor, mask: Tensor) -> Tensor:
-        """x (B, T, D) attends context (B, S, D) where mask (T, S) is True."""
-        split = lambda t: t.unflatten(-1, (self.n_heads, -1)).transpose(1, 2)  # noqa: E731  (B, h, n, D/h)
-        query = split(self.query(x))
-        key, value = map(split, self.key_value(context).chunk(2, dim=-1))
+    def keys_values(self, context: Tensor) -> tuple[Tensor, Tensor]:
+        """context (B, S, D) -> keys, values (B, h, S, D/h)."""
+        key, value = self.key_value(context).chunk(2, dim=-1)
+        return self._heads(key), self._heads(value)
+
+    def forward(self, x: Tensor, context: Tensor | tuple[Tensor, Tensor], bias: Tensor) -> Tensor:
+        """x (B, T, D) attends context (B, S, D), or its precomputed keys_values, with additive bias (T, S)."""
+        key, value = self.keys_values(context) if isinstance(context, Tensor) else context
         dropout = self.dropout if self.training else 0.0
-        attended = F.scaled_dot_product_attention(query, key, value, attn_mask=mask, dropout_p=dropout)
+        attended = F.scaled_dot_product_attention(self._heads(self.query(x)), key, value, attn_mask=bias, dropout_p=dropout)
         return self.out(attended.transpose(1, 2).flatten(2))
+
+    def _heads(self, t: Tensor) -> Tensor:  # (B, n, D) -> (B, h, n, D/h)
+        return t.unflatten(-1, (self.n_heads, -1)).transpose(1, 2)
 
 
 class AdaLNZeroBlock(nn.Module):
@@ -104,19 +125,22 @@ class AdaLNZeroBlock(nn.Module):
         nn.init.zeros_(self.modulation[-1].bias)
 
     def forward(
-        self, x: Tensor, stream_cond: Tensor, stream_sizes: list[int], memory: Tensor, self_mask: Tensor, memory_mask: Tensor
+        self, x: Tensor, stream_cond: Tensor, index: Tensor, memory, self_bias: Tensor, memory_bias: Tensor
     ) -> Tensor:
-        """x (B, T, D); stream_cond (B, n_streams, D); stream_sizes tokens per stream; memory (B, S, D).
+        """x (B, T, D); stream_cond (B, n_streams, D); index (T,) token -> stream; memory (B, S, D) or
+        this block's precomputed cross-attention keys_values; biases (T, T) and (T, S).
 
-        The modulation depends only on a stream's level, so it is computed once per stream and
-        broadcast to that stream's tokens (the same numbers as per token, a third of the flops less).
+        The modulation depends only on a stream's level, so it is computed (1 + scale included) on
+        one row per stream and gathered to that stream's tokens: the same numbers as per token.
         """
-        modulation = broadcast_streams(self.modulation(stream_cond), stream_sizes)  # (B, T, 7D)
+        shift_sa, scale_sa, gate_sa, gate_ca, shift_ff, scale_ff, gate_ff = self.modulation(stream_cond).chunk(7, dim=-1)
+        per_stream = (shift_sa, 1 + scale_sa, gate_sa, gate_ca, shift_ff, 1 + scale_ff, gate_ff)  # (B, n_streams, D) each
+        modulation = broadcast_streams(torch.cat(per_stream, dim=-1), index)  # (B, T, 7D)
         shift_sa, scale_sa, gate_sa, gate_ca, shift_ff, scale_ff, gate_ff = modulation.chunk(7, dim=-1)
-        h = self.norm_self(x) * (1 + scale_sa) + shift_sa
-        x = x + gate_sa * self.self_attention(h, h, self_mask)
-        x = x + gate_ca * self.cross_attention(self.norm_cross(x), memory, memory_mask)
-        h = self.norm_ff(x) * (1 + scale_ff) + shift_ff
+        h = self.norm_self(x) * scale_sa + shift_sa
+        x = x + gate_sa * self.self_attention(h, h, self_bias)
+        x = x + gate_ca * self.cross_attention(self.norm_cross(x), memory, memory_bias)
+        h = self.norm_ff(x) * scale_ff + shift_ff
         return x + gate_ff * self.feed_forward(h)
 
 
@@ -130,9 +154,10 @@ class FinalLayer(nn.Module):
         nn.init.zeros_(self.modulation[-1].weight)
         nn.init.zeros_(self.modulation[-1].bias)
 
-    def forward(self, x: Tensor, stream_cond: Tensor, stream_sizes: list[int]) -> Tensor:
-        shift, scale = broadcast_streams(self.modulation(stream_cond), stream_sizes).chunk(2, dim=-1)
-        return self.norm(x) * (1 + scale) + shift
+    def forward(self, x: Tensor, stream_cond: Tensor, index: Tensor) -> Tensor:
+        shift, scale = self.modulation(stream_cond).chunk(2, dim=-1)  # (B, n_streams, D)
+        shift, scale = broadcast_streams(torch.cat([shift, 1 + scale], dim=-1), index).chunk(2, dim=-1)
+        return self.norm(x) * scale + shift
 
 
 class ObservationMemory(nn.Module):
@@ -188,12 +213,21 @@ class JointDenoiser(nn.Module):
             nn.init.zeros_(head.weight)
             nn.init.zeros_(head.bias)
         self_mask, memory_mask = target_masks(self.num_sketch, horizon, num_obs, attention)
-        self.register_buffer("self_mask", self_mask, persistent=False)
-        self.register_buffer("memory_mask", memory_mask, persistent=False)
+        self.register_buffer("self_bias", attention_bias(self_mask), persistent=False)
+        self.register_buffer("memory_bias", attention_bias(memory_mask), persistent=False)
         self.stream_sizes = [self.num_sketch, horizon] if self.use_sketch else [horizon]
+        self.register_buffer("stream_index", stream_index(self.stream_sizes), persistent=False)
+        self.register_buffer("sketch_index", torch.zeros(self.num_sketch, dtype=torch.long), persistent=False)
 
     def encode_memory(self, obs_features: Tensor) -> Tensor:
         return self.memory(obs_features)
+
+    def prepare_memory(self, memory: Tensor) -> list[tuple[Tensor, Tensor]]:
+        """memory (B, S, D) -> each block's cross-attention keys and values, once per chunk for all calls."""
+        return [block.cross_attention.keys_values(memory) for block in self.blocks]
+
+    def _memory_per_block(self, memory) -> list:
+        return self.prepare_memory(memory) if isinstance(memory, Tensor) else memory
 
     def forward(
         self,
@@ -201,7 +235,7 @@ class JointDenoiser(nn.Module):
         action: Tensor,  # (B, H, d_a) noisy normalized actions
         sketch_level: Tensor | None,  # (B,) network levels of the sketch stream
         action_level: Tensor,  # (B,)
-        memory: Tensor,  # (B, S, D) from encode_memory
+        memory,  # (B, S, D) from encode_memory, or prepare_memory's per-block keys/values
     ) -> tuple[Tensor | None, Tensor]:
         tokens = self.action_in(action) + self.action_position  # (B, H, D)
         stream_cond = self.action_level(action_level)[:, None]  # (B, 1, D)
@@ -209,14 +243,14 @@ class JointDenoiser(nn.Module):
             sketch_tokens = self.sketch_in(sketch) + self.sketch_position + self.sketch_type  # (B, M-1, D)
             tokens = torch.cat([sketch_tokens, tokens], dim=1)  # (B, T, D)
             stream_cond = torch.cat([self.sketch_level(sketch_level)[:, None], stream_cond], dim=1)  # (B, 2, D)
-        for block in self.blocks:
-            tokens = block(tokens, stream_cond, self.stream_sizes, memory, self.self_mask, self.memory_mask)
-        tokens = self.final(tokens, stream_cond, self.stream_sizes)
+        for block, block_memory in zip(self.blocks, self._memory_per_block(memory), strict=True):
+            tokens = block(tokens, stream_cond, self.stream_index, block_memory, self.self_bias, self.memory_bias)
+        tokens = self.final(tokens, stream_cond, self.stream_index)
         u_action = self.action_out(tokens[:, self.num_sketch :])
         u_sketch = self.sketch_out(tokens[:, : self.num_sketch]) if self.use_sketch else None
         return u_sketch, u_action
 
-    def forward_sketch(self, sketch: Tensor, sketch_level: Tensor, memory: Tensor) -> Tensor:
+    def forward_sketch(self, sketch: Tensor, sketch_level: Tensor, memory) -> Tensor:
         """Sketch outputs alone (B, M-1, d_q), for calls whose action output is unused.
 
         Exact wherever sketch tokens read no action token (block_causal, auxiliary_only): the same
@@ -227,7 +261,7 @@ class JointDenoiser(nn.Module):
         size = self.num_sketch
         tokens = self.sketch_in(sketch) + self.sketch_position + self.sketch_type  # (B, M-1, D)
         stream_cond = self.sketch_level(sketch_level)[:, None]  # (B, 1, D)
-        self_mask, memory_mask = self.self_mask[:size, :size], self.memory_mask[:size]
-        for block in self.blocks:
-            tokens = block(tokens, stream_cond, [size], memory, self_mask, memory_mask)
-        return self.sketch_out(self.final(tokens, stream_cond, [size]))
+        self_bias, memory_bias = self.self_bias[:size, :size], self.memory_bias[:size]
+        for block, block_memory in zip(self.blocks, self._memory_per_block(memory), strict=True):
+            tokens = block(tokens, stream_cond, self.sketch_index, block_memory, self_bias, memory_bias)
+        return self.sketch_out(self.final(tokens, stream_cond, self.sketch_index))

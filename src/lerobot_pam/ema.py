@@ -28,12 +28,13 @@ def make_average(model: nn.Module) -> nn.Module:
 
 @torch.no_grad()
 def update_average(average: nn.Module, model: nn.Module, decay: float) -> None:
-    """average <- decay * average + (1 - decay) * model, parameters and float buffers alike."""
+    """average <- decay * average + (1 - decay) * model for the parameters; buffers are copied.
+
+    PAM's buffers are constants (attention biases with -inf entries, stream indices), which an
+    average would only corrupt (-inf lerp -inf is nan).
+    """
     average_params = list(average.parameters())
     model_params = list(model.parameters())
     torch._foreach_lerp_(average_params, model_params, 1.0 - decay)
     for average_buffer, buffer in zip(average.buffers(), model.buffers(), strict=True):
-        if buffer.is_floating_point():
-            average_buffer.lerp_(buffer, 1.0 - decay)
-        else:
-            average_buffer.copy_(buffer)
+        average_buffer.copy_(buffer)

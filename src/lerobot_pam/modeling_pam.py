@@ -227,8 +227,9 @@ class PamPolicy(PreTrainedPolicy):
         self, observation, noise, sketch_noise, generator, guide=None, sketch_hook=None
     ) -> tuple[Tensor | None, Tensor]:
         model = self.inference_model
-        memory = model.encode(observation)  # (B, S, D), once per chunk
-        num, device = memory.shape[0], memory.device
+        encoded = model.encode(observation)  # (B, S, D), once per chunk
+        num, device = encoded.shape[0], encoded.device
+        memory = model.denoiser.prepare_memory(encoded)  # each block's cross-attention keys/values, for every call
         action_shape = (num, self.config.horizon, self.config.action_feature.shape[0])
         action = noise if noise is not None else torch.randn(action_shape, device=device, generator=generator)
         sketch = None
