@@ -135,6 +135,23 @@ def recorded(tmp_path_factory):
 
 
 @needs_rendering
+def test_probing_egl_after_mujoco_rendered_keeps_rendering_working():
+    # the probe once terminated the process's one EGL device display, which MuJoCo was using
+    from lerobot_pam.aloha.env import make_env
+
+    env = make_env("transfer_cube", cameras=("top",))
+    try:
+        first = env.reset(seed=0)[0]["pixels"]["top"].copy()
+        if os.environ.get("MUJOCO_GL") == "egl":
+            assert rendering.egl_works()
+        again = env.reset(seed=0)[0]["pixels"]["top"]
+        np.testing.assert_array_equal(first, again)
+        assert first.std() > 0
+    finally:
+        env.close()
+
+
+@needs_rendering
 def test_recorded_dataset_schema_and_episode_boundaries(recorded, state_env):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

@@ -22,6 +22,7 @@ import os
 import sys
 
 EGL_PLATFORM_DEVICE_EXT = 0x313F
+EGL_VERSION = 0x3054
 _CHOSEN: list[str | None] = []  # memo of the first decision in this process
 
 
@@ -48,13 +49,21 @@ def egl_works() -> bool:
         egl.eglInitialize.restype = ctypes.c_uint
         egl.eglInitialize.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
         egl.eglTerminate.argtypes = [ctypes.c_void_p]
+        egl.eglQueryString.restype = ctypes.c_char_p
+        egl.eglQueryString.argtypes = [ctypes.c_void_p, ctypes.c_int]
         devices = (ctypes.c_void_p * 16)()
         count = ctypes.c_int(0)
         if not query_devices(16, devices, ctypes.byref(count)):
             return False
         for device in devices[: count.value]:
             display = get_display(EGL_PLATFORM_DEVICE_EXT, device, None)
-            if display and egl.eglInitialize(display, None, None):
+            if not display:
+                continue
+            # A device display is one per process: if MuJoCo already initialized it, it works and is in
+            # use, and terminating it here would break every later render in this process.
+            if egl.eglQueryString(display, EGL_VERSION):
+                return True
+            if egl.eglInitialize(display, None, None):
                 egl.eglTerminate(display)
                 return True
     except (AttributeError, OSError):
