@@ -185,13 +185,14 @@ def report(args) -> None:
     fig.savefig(curves_png, dpi=120)
     print(f"\nplot: {curves_png}")
     ablation_png = args.results.with_name(args.results.stem + "_ablations.png")
-    rows = [(f"{arm} s{seed}", late_mean(curve, late)) for arm, seeds in results["runs"].items()
-            for seed, curve in sorted(seeds.items()) if all(str(s) in curve for s in steps)]
+    rows = [(f"{arm} seed {seed}", late_mean(curve, late), MAIN_ARMS.get(arm, "tab:gray"))
+            for arm, seeds in results["runs"].items() for seed, curve in sorted(seeds.items())
+            if all(str(s) in curve for s in steps)]
     if len(rows) > 2:
         fig, ax = plt.subplots(figsize=(7, 3.5))
-        ax.barh([r[0] for r in rows][::-1], [r[1] for r in rows][::-1], color="tab:gray")
+        ax.barh([r[0] for r in rows][::-1], [r[1] for r in rows][::-1], color=[r[2] for r in rows][::-1])
         ax.set_xlabel(f"coverage, mean of checkpoints from step {late} (50 episodes each)")
-        ax.set_title("Table 5 ablations, CPU protocol (one training seed each)")
+        ax.set_title("Table 5 ablations, CPU protocol (one bar per training seed)")
         ax.grid(alpha=0.3, axis="x")
         fig.tight_layout()
         fig.savefig(ablation_png, dpi=120)
