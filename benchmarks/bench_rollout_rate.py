@@ -26,6 +26,8 @@ import sys
 import time
 from pathlib import Path
 
+from bench_robot_loop import parse_sizes  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+
 from lerobot_pam.sampler import lead_offset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -91,10 +93,7 @@ def main() -> None:
     parser.add_argument("--work-dir", type=Path, default=REPO / "bench_runs" / "rollout_rate")
     parser.add_argument("--output", type=Path, default=RESULTS)
     args = parser.parse_args()
-    try:
-        sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes.split(",")]
-    except ValueError:
-        raise SystemExit(f"--sizes wants LAYERSxWIDTH items separated by commas (e.g. 8x256,4x128), got {args.sizes!r}.")
+    sizes = parse_sizes(args.sizes)
     args.work_dir.mkdir(parents=True, exist_ok=True)
     log = args.work_dir / "log.txt"
     load = os.getloadavg()[0]
