@@ -183,15 +183,58 @@ def run_arm(arm: str, args, num_control_points: int) -> dict:
 # ----------------------------------------------------------------------------- report
 
 
+STAGES = ("none", "touched (1)", "lifted (2)", "transfer tried (3)", "transferred (4)")  # TransferCube's reward
+
+
+def stage_counts(max_rewards: list[float]) -> list[int]:
+    """Episodes whose highest reward was 0, 1, 2, 3, 4 (gym_aloha TransferCube's stages)."""
+    counts = [0] * len(STAGES)
+    for reward in max_rewards:
+        counts[int(round(reward))] += 1
+    return counts
+
+
+def plot_stages(arms: dict[str, dict], path: Path) -> None:
+    """Grouped bars: per arm, how many evaluation episodes got furthest to each stage."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.4))
+    width = 0.8 / max(1, len(arms))
+    for i, (arm, result) in enumerate(arms.items()):
+        counts = stage_counts(result["max_rewards"])
+        xs = [stage + (i - (len(arms) - 1) / 2) * width for stage in range(len(STAGES))]
+        ax.bar(xs, counts, width, label=f"{arm} ({result['pc_success']:.0f}% success)")
+    ax.set_xticks(range(len(STAGES)), [label.replace(" (", "\n(") for label in STAGES])
+    ax.yaxis.get_major_locator().set_params(integer=True)
+    ax.set_ylabel("episodes")
+    ax.set_title("TransferCube: furthest stage reached per evaluation episode")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def report(path: Path) -> None:
     results = load_results(path)
     if not results:
         raise SystemExit(f"No results at {path} yet.")
     protocol = results.get("protocol", {})
     print(json.dumps(protocol, indent=2))
-    print("\n| arm | success | episodes | avg max reward (0-4) |\n|---|---:|---:|---:|")
-    for arm, result in results.get("arms", {}).items():
-        print(f"| {arm} | {result['pc_success']:.1f}% | {result['n_episodes']} | {result['avg_max_reward']:.2f} |")
+    arms = results.get("arms", {})
+    print("\n| arm | success | episodes | avg max reward (0-4) | episodes per furthest stage 0/1/2/3/4 | train wall | eval wall |")
+    print("|---|---:|---:|---:|---|---:|---:|")
+    for arm, result in arms.items():
+        wall = result.get("wall_s", {})
+        print(f"| {arm} | {result['pc_success']:.1f}% | {result['n_episodes']} | {result['avg_max_reward']:.2f} | "
+              f"{'/'.join(map(str, stage_counts(result['max_rewards'])))} | "
+              f"{wall.get('train', 0) / 60:.0f} min | {wall.get('eval', 0) / 60:.0f} min |")
+    if arms:
+        figure = path.with_name(path.stem + "_stages.png")
+        plot_stages(arms, figure)
+        print(f"\nfigure: {figure.relative_to(REPO) if figure.is_relative_to(REPO) else figure}")
 
 
 def protocol(args, num_control_points: int, data: dict) -> dict:
@@ -221,7 +264,7 @@ def main() -> None:
     parser.add_argument("--work-dir", type=Path, default=REPO / "bench_runs" / "aloha")
     parser.add_argument("--results", type=Path, default=None, help="default benchmarks/results/aloha.json "
                         "(aloha_smoke.json with --smoke)")
-    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--episodes", type=int, default=40)
     parser.add_argument("--image-size", type=parse_size, default=(96, 128))
     parser.add_argument("--crop", type=parse_size, default=(88, 116))
     parser.add_argument("--num-control-points", type=int, default=None, help="default: the audit's recommendation")
@@ -230,9 +273,9 @@ def main() -> None:
     parser.add_argument("--heads", type=int, default=4)
     parser.add_argument("--inference-steps", type=int, default=16)
     parser.add_argument("--batch-size", type=int, default=16)
-    parser.add_argument("--steps", type=int, default=10000)
-    parser.add_argument("--save-freq", type=int, default=2000, help="checkpoint every N steps (~175 MB each); resume granularity")
-    parser.add_argument("--warmup", type=int, default=500)
+    parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--save-freq", type=int, default=1000, help="checkpoint every N steps (~175 MB each); resume granularity")
+    parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--seed", type=int, default=1000)
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--eval-batch", type=int, default=10)

@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -234,14 +235,17 @@ def test_visualize_writes_a_playable_video_with_the_sketch_drawn(pixel_checkpoin
 
     from lerobot_pam.viz import draw_prediction
 
-    video = tmp_path / "rollout.mp4"
+    video, stills = tmp_path / "rollout.mp4", tmp_path / "stills.png"
     result = run([
         str(BIN / "lerobot-pam-visualize"), f"--policy.path={pixel_checkpoint}", f"--output={video}",
-        "--max-steps=6", "--size=192",
+        "--max-steps=6", "--size=192", f"--stills={stills}",
     ])
     assert "6 steps" in result.stdout
     frames = decode_video(video)
     assert len(frames) == 7 and frames[0].shape == (192, 192, 3)
+    sheet = cv2.cvtColor(cv2.imread(str(stills)), cv2.COLOR_BGR2RGB)  # frames 0, 2, 4, 6 side by side
+    assert sheet.shape == (192, 4 * 192, 3)
+    assert np.abs(sheet[40:, 192:384].astype(int) - frames[2][40:].astype(int)).mean() < 3  # below the label
     # frame 0 is the reset scene (deterministic for the seed) with the first replan drawn on
     env = gym.make(
         "gym_pusht/PushT-v0", obs_type="pixels_agent_pos", render_mode="rgb_array",

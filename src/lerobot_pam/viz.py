@@ -111,6 +111,26 @@ def record_pusht_rollout(
     return RolloutResult(output_path, max_reward, success, step + 1, replans)
 
 
+def write_contact_sheet(video_path: str | Path, output_path: str | Path, count: int = 4) -> Path:
+    """`count` evenly spaced frames of a rollout video side by side in one PNG, each labelled with its step."""
+    import av
+
+    with av.open(str(video_path)) as container:
+        frames = [frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)]
+    if not frames:
+        raise ValueError(f"{video_path} holds no video frames.")
+    picks = np.unique(np.linspace(0, len(frames) - 1, count).round().astype(int))
+    tiles = []
+    for index in picks:
+        tile = np.ascontiguousarray(frames[index])
+        cv2.putText(tile, f"step {index}", (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2, cv2.LINE_AA)
+        tiles.append(tile)
+    output_path = Path(output_path)
+    output_path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(output_path), cv2.cvtColor(np.hstack(tiles), cv2.COLOR_RGB2BGR))
+    return output_path
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="lerobot-pam-visualize",
@@ -126,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-steps", type=int, default=None, help="default: 300 (Push-T), 400 (ALOHA)")
     parser.add_argument("--size", type=int, default=384)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--stills", default=None, help="also write a PNG of 4 evenly spaced frames here")
     args = parser.parse_args(argv)
     checkpoint = Path(args.policy_path)
     if not (checkpoint / "config.json").exists():
@@ -141,6 +162,8 @@ def main(argv: list[str] | None = None) -> int:
         f"wrote {result.video_path}: {result.steps} steps, {result.replans} replans, "
         f"max reward {result.max_reward:.3f}, success {result.success}"
     )
+    if args.stills:
+        print(f"wrote {write_contact_sheet(result.video_path, args.stills)}")
     return 0
 
 
