@@ -331,3 +331,21 @@ def test_visualize_cli_routes_a_14_dof_checkpoint_to_aloha(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--help"])
     assert "--env.type {pusht,aloha}" in capsys.readouterr().out
+
+
+def test_contact_sheet_picks_evenly_spaced_frames_and_shrinks_tall_ones(tmp_path):
+    from lerobot.utils.io_utils import write_video
+
+    from lerobot_pam.viz import write_contact_sheet
+
+    # 7 flat 480x640 frames, frame i filled with gray level 30 * i: the sheet must hold 0, 2, 4, 6
+    frames = [np.full((480, 640, 3), 30 * i, dtype=np.uint8) for i in range(7)]
+    write_video(str(tmp_path / "clip.mp4"), frames, fps=10)
+    sheet_path = write_contact_sheet(tmp_path / "clip.mp4", tmp_path / "sheet.png", count=4, max_height=240)
+    sheet = cv2.imread(str(sheet_path))
+    assert sheet.shape == (240, 4 * 320, 3)
+    levels = [int(np.median(sheet[60:, k * 320:(k + 1) * 320])) for k in range(4)]
+    assert all(abs(level - 30 * index) <= 4 for level, index in zip(levels, (0, 2, 4, 6))), levels
+    with pytest.raises(ValueError, match="not a readable video"):
+        (tmp_path / "empty.mp4").write_bytes(b"")
+        write_contact_sheet(tmp_path / "empty.mp4", tmp_path / "x.png")
