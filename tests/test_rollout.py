@@ -346,6 +346,6 @@ def test_contact_sheet_picks_evenly_spaced_frames_and_shrinks_tall_ones(tmp_path
     assert sheet.shape == (240, 4 * 320, 3)
     levels = [int(np.median(sheet[60:, k * 320:(k + 1) * 320])) for k in range(4)]
     assert all(abs(level - 30 * index) <= 4 for level, index in zip(levels, (0, 2, 4, 6))), levels
+    (tmp_path / "empty.mp4").write_bytes(b"")
     with pytest.raises(ValueError, match="not a readable video"):
-        (tmp_path / "empty.mp4").write_bytes(b"")
         write_contact_sheet(tmp_path / "empty.mp4", tmp_path / "x.png")
