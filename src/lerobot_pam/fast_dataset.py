@@ -1,0 +1,189 @@
+"""A LeRobotDataset whose numeric columns live in memory as torch tensors.
+
+LeRobot 0.6.1's reader (``DatasetReader.get_item``) answers each sample with one ``datasets`` row
+query plus one column query per delta-timestamp key (``hf_dataset[key][indices]``), and every
+query deep-copies the dataset's ``Features``: ~3.8 ms a sample on keypoint Push-T, which makes the
+reader, not the model, set the pace of training.
+
+``FastLeRobotDataset`` is a drop-in subclass (same constructor, same ``meta``, ``episodes``,
+``num_frames``, ``absolute_to_relative_idx``, ``hf_dataset``, ... as ``LeRobotDataset``). After
+LeRobot has loaded the dataset it reads the numeric columns once (``with_format("numpy")``) and
+keeps them as tensors; a batch of samples is then gathered with one indexing step per key, and
+delta-timestamp windows are clamped to the episode bounds and padded exactly as
+``DatasetReader._get_query_indices`` does (an out-of-episode step repeats the edge frame and is
+flagged in ``<key>_is_pad``). Everything it does not hold as a tensor goes through LeRobot's own
+code: video frames are decoded by ``DatasetReader._query_videos``, parquet images and language
+columns are read from ``hf_dataset``, then image transforms, depth units and ``task`` follow
+``DatasetReader.get_item``. Items equal ``LeRobotDataset``'s key by key (same keys, order, dtypes,
+shapes and values); ``tests/test_fast_dataset.py`` checks it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from lerobot.configs import DEPTH_METER_UNIT
+from lerobot.datasets.depth_utils import MM_PER_METRE
+from lerobot.datasets.language import is_language_column
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+NON_NUMERIC_DTYPES = ("image", "video", "string", "language")
+
+
+def numeric_keys(dataset: LeRobotDataset) -> list[str]:
+    """Parquet columns of numeric features (not images, videos or text), in column order."""
+    return [
+        key
+        for key in dataset.hf_dataset.column_names
+        if not is_language_column(key)
+        and key in dataset.meta.features
+        and dataset.meta.features[key]["dtype"] not in NON_NUMERIC_DTYPES
+    ]
+
+
+def torch_dtype_like_lerobot(dtype: np.dtype) -> torch.dtype:
+    """The dtype LeRobot's ``hf_transform_to_torch`` gives a column (``torch.tensor`` of Python
+    scalars): floats -> the default float dtype, integers -> int64, booleans -> bool."""
+    if dtype.kind == "f":
+        return torch.get_default_dtype()
+    if dtype.kind in "iu":
+        return torch.int64
+    if dtype.kind == "b":
+        return torch.bool
+    raise TypeError(f"column dtype {dtype} is not numeric")
+
+
+class FastLeRobotDataset(LeRobotDataset):
+    """``LeRobotDataset`` serving the same items from numeric columns held as tensors."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        if self.writer is None:  # read mode (the deprecated write-mode arguments keep LeRobot's reader)
+            self._build_tensors()
+
+    def _build_tensors(self) -> None:
+        hf_dataset = self.hf_dataset
+        self._column_names: list[str] = list(hf_dataset.column_names)
+        self._columns: dict[str, torch.Tensor] = self._numeric_columns(hf_dataset)  # key -> (N, ...)
+        self._hf_only_keys = [key for key in self._column_names if key not in self._columns]
+        for key in ("index", "episode_index", "timestamp", "task_index"):
+            if key not in self._columns:
+                raise ValueError(f"{self.repo_id}: column {key!r} is missing or not numeric; it is required.")
+        episodes = self.meta.episodes
+        self._episode_from = torch.as_tensor(np.asarray(episodes["dataset_from_index"]), dtype=torch.long)
+        self._episode_to = torch.as_tensor(np.asarray(episodes["dataset_to_index"]), dtype=torch.long)
+        self._row_of_index = self._row_lookup()  # None: absolute index == row
+        delta_indices = self.reader.delta_indices or {}
+        self._offsets = {key: torch.tensor(deltas, dtype=torch.long) for key, deltas in delta_indices.items()}
+        self._task_names: list[str] = list(self.meta.tasks.index) if self.meta.tasks is not None else []
+
+    def _numeric_columns(self, hf_dataset) -> dict[str, torch.Tensor]:
+        candidates = numeric_keys(self)
+        arrays = hf_dataset.with_format("numpy", columns=candidates)[:] if candidates else {}
+        columns = {}
+        for key in candidates:
+            array = arrays[key]
+            if isinstance(array, np.ndarray) and array.dtype.kind in "biuf" and len(array) == len(hf_dataset):
+                columns[key] = torch.from_numpy(np.ascontiguousarray(array)).to(torch_dtype_like_lerobot(array.dtype))
+        return columns
+
+    def _row_lookup(self) -> torch.Tensor | None:
+        """Dense absolute-index -> row table mirroring ``absolute_to_relative_idx`` (-1: not loaded)."""
+        if self.absolute_to_relative_idx is None:
+            return None
+        index = self._columns["index"]
+        size = int(max(index.max().item() + 1, self._episode_to.max().item())) if len(index) else 0
+        lookup = torch.full((size,), -1, dtype=torch.long)
+        lookup[index] = torch.arange(len(index))
+        return lookup
+
+    # ── reading ───────────────────────────────────────────────────────────────────────────────
+
+    def __getitem__(self, idx):
+        if not hasattr(self, "_columns") or self.writer is not None:
+            return super().__getitem__(idx)
+        if isinstance(idx, slice):
+            return self.__getitems__(list(range(*idx.indices(len(self)))))
+        return self.__getitems__([idx])[0]
+
+    def __getitems__(self, indices) -> list[dict]:
+        """Items for a list of (relative) indices, as ``[dataset[i] for i in indices]``.
+
+        ``torch.utils.data.DataLoader`` calls this with each batch's indices.
+        """
+        if not hasattr(self, "_columns") or self.writer is not None:
+            return [LeRobotDataset.__getitem__(self, i) for i in indices]
+        rows = self._rows(indices)  # (B,)
+        batch = {key: column[rows] for key, column in self._columns.items()}  # key -> (B, ...)
+        query_rows, padding, windows = self._delta_windows(batch["index"], batch["episode_index"])
+        batch.update(windows)  # key -> (B, n, ...)
+        per_item = {key: value.unbind(0) for key, value in {**batch, **padding}.items()}
+        return [
+            self._finish_item(int(rows[b]), {key: values[b] for key, values in per_item.items()}, query_rows, b)
+            for b in range(len(rows))
+        ]
+
+    def _rows(self, indices) -> torch.Tensor:
+        rows = torch.as_tensor(indices, dtype=torch.long).reshape(-1)
+        n = len(self)
+        if len(rows) and (rows.min() < -n or rows.max() >= n):
+            bad = rows[(rows < -n) | (rows >= n)][0].item()
+            raise IndexError(f"index {bad} is out of range for a dataset of {n} frames")
+        return torch.where(rows < 0, rows + n, rows)
+
+    def _delta_windows(self, abs_index: torch.Tensor, episode: torch.Tensor):
+        """Clamped window rows, ``<key>_is_pad`` masks and gathered windows, as LeRobot's reader.
+
+        Returns (query_rows: key -> (B, n) rows, padding: key_is_pad -> (B, n), windows: key -> (B, n, ...)).
+        """
+        start = self._episode_from[episode][:, None]  # (B, 1)
+        end = self._episode_to[episode][:, None]  # (B, 1), exclusive
+        query_rows, padding, windows = {}, {}, {}
+        for key, offsets in self._offsets.items():
+            wanted = abs_index[:, None] + offsets  # (B, n) absolute indices
+            padding[f"{key}_is_pad"] = (wanted < start) | (wanted >= end)
+            clamped = torch.maximum(start, torch.minimum(end - 1, wanted))
+            query_rows[key] = self._relative(clamped)
+            if key in self._columns:
+                windows[key] = self._columns[key][query_rows[key]]
+        return query_rows, padding, windows
+
+    def _relative(self, abs_index: torch.Tensor) -> torch.Tensor:
+        if self._row_of_index is None:
+            return abs_index
+        inside = abs_index < len(self._row_of_index)
+        rows = torch.where(inside, self._row_of_index[abs_index.clamp(max=len(self._row_of_index) - 1)], -1)
+        if (rows < 0).any():
+            missing = abs_index[rows < 0][0].item()
+            raise KeyError(f"frame {missing} is not in the loaded episodes {self.episodes}")
+        return rows
+
+    def _finish_item(self, row: int, values: dict, query_rows: dict, b: int) -> dict:
+        """One item in ``DatasetReader.get_item``'s key order, with LeRobot's own decoding of the rest."""
+        hf_row = self.hf_dataset[row] if self._hf_only_keys else {}
+        item = {key: values[key] if key in values else hf_row[key] for key in self._column_names}
+        item.update({key: value for key, value in values.items() if key not in item})  # <key>_is_pad
+        for key in self._hf_only_keys:
+            if key in query_rows:
+                item[key] = torch.stack(self.hf_dataset[query_rows[key][b].tolist()][key])
+        if self.meta.video_keys:
+            item = {**self._decode_videos(item, query_rows, b), **item}
+        if self.image_transforms is not None:
+            for cam in self.meta.camera_keys:
+                if cam not in self.meta.depth_keys:
+                    item[cam] = self.image_transforms(item[cam])
+        for key, stored_unit in self.reader._image_depth_units.items():
+            if key in item and stored_unit is not None and stored_unit != self.depth_output_unit:
+                item[key] = item[key] * MM_PER_METRE if stored_unit == DEPTH_METER_UNIT else item[key] / MM_PER_METRE
+        item["task"] = self._task_names[item["task_index"].item()]
+        return item
+
+    def _decode_videos(self, item: dict, query_rows: dict, b: int) -> dict[str, torch.Tensor]:
+        """Frames decoded by LeRobot's ``DatasetReader._query_videos`` at the same timestamps."""
+        timestamps = {
+            key: self._columns["timestamp"][query_rows[key][b]].tolist()
+            if key in query_rows
+            else [item["timestamp"].item()]
+            for key in self.meta.video_keys
+        }
+        return self.reader._query_videos(timestamps, item["episode_index"].item())
