@@ -6,3 +6,7 @@ entry module `lerobot_policy_pam` (imported by LeRobot's plugin discovery) does.
 """
 
 __version__ = "0.1.0"
+
+from lerobot_pam.logs import quiet_pyav_fallback
+
+quiet_pyav_fallback()  # LeRobot's torchcodec -> PyAV fallback: one line, not a traceback

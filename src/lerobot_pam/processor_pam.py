@@ -35,6 +35,7 @@ from lerobot.processor.factory import make_default_policy_processor_steps, make_
 
 from lerobot_pam.configuration_pam import PamConfig
 from lerobot_pam.configurations import ConfigurationTable, resolve_excluded_dims
+from lerobot_pam.finite import check_training_data_finite
 from lerobot_pam.sketch import BatchedSketchFitter, SketchNormalizer
 
 SKETCH_TARGET = "pam.sketch_target"
@@ -193,6 +194,9 @@ def make_pam_pre_post_processors(
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
     """LeRobot's default policy steps with the PAM sketch step before the device move."""
+    meta = dataset_meta if dataset_meta is not None else getattr(config, "_runtime_dataset_meta", None)
+    if meta is not None:
+        check_training_data_finite(config, meta)  # NaN/inf in the trained columns: an error at set-up
     steps = make_default_policy_processor_steps(config, dataset_stats)
     input_steps = [steps.rename_observations, steps.add_batch_dim]
     if config.use_sketch:
