@@ -26,8 +26,8 @@ def _toy_sampler(sketch_hook=None, sketch_start=0.0):
     schedule = discrete_schedule(DiffusionObjective(sampler="ddim").inference_levels(8), 1 / 4)
     calls = []
 
-    def denoise(z, a, z_level, a_level):
-        calls.append((z_level, a_level))
+    def denoise(z, a, call):
+        calls.append((call.sketch_level, call.action_level))
         return 0.5 * z, 0.5 * (a - z.mean())
 
     def update(x, u, level, next_level):

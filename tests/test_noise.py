@@ -2,7 +2,7 @@
 
 import torch
 
-from lerobot_pam.noise import DiffusionObjective, FlowObjective
+from lerobot_pam.noise import CLEAN, DiffusionObjective, FlowObjective
 
 
 def test_diffusion_corruption_and_epsilon_target():
@@ -52,6 +52,6 @@ def test_ddim_update_with_true_noise_recovers_clean_sample():
     clean, noise = torch.randn(4, 2) * 0.5, torch.randn(4, 2)
     timesteps = objective.inference_levels(16)
     x = objective.corrupt(clean, noise, torch.full((4,), timesteps[0]))
-    for t in timesteps:
-        x = objective.update(x, noise, t, None)
+    for t, next_t in zip(timesteps, [*timesteps[1:], CLEAN]):
+        x = objective.update(x, noise, t, next_t)
     torch.testing.assert_close(x, clean, atol=1e-4, rtol=1e-4)

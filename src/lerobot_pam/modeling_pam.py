@@ -127,7 +127,7 @@ class PamPolicy(PreTrainedPolicy):
         action_level = self.objective.sample_levels(num, clean_action.device)
         action_noise = torch.randn_like(clean_action)
         noisy_action = self.objective.corrupt(clean_action, action_noise, action_level)
-        noisy_sketch = sketch_level = None
+        noisy_sketch = sketch_network_level = None
         if self.config.use_sketch:
             clean_sketch = self._sketch_target(batch)  # (B, M-1, d_q)
             sketch_level = action_level if self.config.shared_time_training else (
@@ -135,9 +135,9 @@ class PamPolicy(PreTrainedPolicy):
             )
             sketch_noise = torch.randn_like(clean_sketch)
             noisy_sketch = self.objective.corrupt(clean_sketch, sketch_noise, sketch_level)
-            sketch_level = self.objective.network_level(sketch_level)
+            sketch_network_level = self.objective.network_level(sketch_level)
         u_sketch, u_action = self.model.denoiser(
-            noisy_sketch, noisy_action, sketch_level, self.objective.network_level(action_level), memory
+            noisy_sketch, noisy_action, sketch_network_level, self.objective.network_level(action_level), memory
         )
         action_error = F.mse_loss(u_action, self.objective.target(clean_action, action_noise), reduction="none")
         if self.config.do_mask_loss_for_padding and "action_is_pad" in batch:
@@ -238,19 +238,18 @@ class PamPolicy(PreTrainedPolicy):
             sketch = sketch_noise if sketch_noise is not None else (
                 torch.randn(sketch_shape, device=device, generator=generator)
             )
-        network_level = self.objective.network_level
+        def network_level(level) -> Tensor:  # a timestep or gamma -> what the denoiser embeds (B,)
+            return self.objective.network_level(torch.full((num,), level, device=device))
 
-        calls = iter(self.schedule)  # staggered_sample calls denoise once per schedule entry, in order
         sketch_only = self.config.use_sketch and not model.denoiser.sketch_reads_actions
 
-        def denoise(z, a, z_level, a_level):
-            call = next(calls)
-            z_level = network_level(torch.full((num,), z_level, device=device)) if z is not None else None
+        def denoise(z, a, call):
+            z_level = network_level(call.sketch_level) if z is not None else None
             if sketch_only and call.action_next is None:  # actions held: only the sketch output is used
                 return model.denoiser.forward_sketch(z, z_level, memory), None
-            u_sketch, u_action = model.denoiser(z, a, z_level, network_level(torch.full((num,), a_level, device=device)), memory)
+            u_sketch, u_action = model.denoiser(z, a, z_level, network_level(call.action_level), memory)
             if guide is not None:  # real-time chunking guides the action stream only
-                u_action = guide(a, u_action, a_level)
+                u_action = guide(a, u_action, call.action_level)
             return u_sketch, u_action
 
         def update(x, u, level, next_level):

@@ -2,7 +2,10 @@
 
 A schedule is a precomputed list of `Call`s, one per network evaluation (NFE); each names the
 level at which the network reads each stream and the level each stream moves to (None: the
-stream is held). The sampler is a loop over that list and knows nothing of observations.
+stream is held; CLEAN: its last update, to the clean sample). A level is the objective's own
+coordinate, a diffusion timestep or a flow gamma (noise.py); the sampler never reads it. The
+sampler is a loop over that list, hands each `Call` to `denoise`, and knows nothing of
+observations.
 
 Discrete (DDPM / DDIM over K inference timesteps tau_0 > ... > tau_{K-1}):
     k_lead = floor(eta K + 0.5); call k reads the sketch at tau_min(k, K-1) and the actions at
@@ -23,13 +26,15 @@ from dataclasses import dataclass
 
 from torch import Tensor
 
+from lerobot_pam.noise import CLEAN, Clean, Level
+
 
 @dataclass(frozen=True)
 class Call:
-    sketch_level: float  # level at which the network reads the sketch
-    action_level: float
-    sketch_next: float | None  # level after this call's update; None = held (identity)
-    action_next: float | None
+    sketch_level: Level  # level at which the network reads the sketch (a timestep or a gamma)
+    action_level: Level
+    sketch_next: Level | Clean | None  # level after this call's update; CLEAN: x_0; None: held (identity)
+    action_next: Level | Clean | None
 
 
 def lead_offset(lead: float, num_steps: int) -> int:
@@ -41,14 +46,13 @@ def discrete_schedule(timesteps: Sequence[int], lead: float) -> list[Call]:
     """Schedule over K scheduler timesteps (noisiest first) with the discrete lead offset."""
     num_steps = len(timesteps)
     k_lead = lead_offset(lead, num_steps)
-    clean = -1  # the "next level" after a stream's last update
     calls = []
     for k in range(num_steps + k_lead):
         sketch_pos, action_pos = min(k, num_steps - 1), k - k_lead
-        sketch_next = (timesteps[k + 1] if k + 1 < num_steps else clean) if k < num_steps else None
+        sketch_next = (timesteps[k + 1] if k + 1 < num_steps else CLEAN) if k < num_steps else None
         action_next = None
         if action_pos >= 0:
-            action_next = timesteps[action_pos + 1] if action_pos + 1 < num_steps else clean
+            action_next = timesteps[action_pos + 1] if action_pos + 1 < num_steps else CLEAN
         calls.append(Call(timesteps[sketch_pos], timesteps[max(action_pos, 0)], sketch_next, action_next))
     return calls
 
@@ -70,8 +74,8 @@ def continuous_schedule(num_steps: int, lead: float) -> list[Call]:
 
 
 def staggered_sample(
-    denoise: Callable[[Tensor | None, Tensor, float, float], tuple[Tensor | None, Tensor]],
-    update: Callable[[Tensor, Tensor, float, float], Tensor],
+    denoise: Callable[[Tensor | None, Tensor, Call], tuple[Tensor | None, Tensor | None]],
+    update: Callable[[Tensor, Tensor, Level, Level | Clean], Tensor],
     sketch: Tensor | None,
     action: Tensor,
     schedule: Sequence[Call],
@@ -79,7 +83,8 @@ def staggered_sample(
 ) -> tuple[Tensor | None, Tensor]:
     """Run Algorithm 1. `sketch` may be None (action-only backbone): the sketch fields are ignored.
 
-    denoise(sketch, action, sketch_level, action_level) -> (u_sketch, u_action)
+    denoise(sketch, action, call) -> (u_sketch, u_action): the network at call.sketch_level /
+        call.action_level; u_action may be None where call.action_next is None (actions held)
     update(x, u, level, next_level) -> x at next_level
     sketch_hook(k, call, sketch) -> sketch: optional, sees the sketch state the network reads at
         call k (at call.sketch_level) and returns the one it reads instead; used to record a
@@ -88,7 +93,7 @@ def staggered_sample(
     for k, call in enumerate(schedule):
         if sketch_hook is not None and sketch is not None:
             sketch = sketch_hook(k, call, sketch)
-        u_sketch, u_action = denoise(sketch, action, call.sketch_level, call.action_level)
+        u_sketch, u_action = denoise(sketch, action, call)
         if sketch is not None and call.sketch_next is not None:
             sketch = update(sketch, u_sketch, call.sketch_level, call.sketch_next)
         if call.action_next is not None:
