@@ -9,7 +9,7 @@ from lerobot.utils.feature_utils import dataset_to_policy_features
 from lerobot.configs.types import FeatureType
 
 from lerobot_pam.configuration_pam import PamConfig
-from lerobot_pam.configurations import ConfigurationTable
+from lerobot_pam.configuration_table import ConfigurationTable
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, embedded_dataset_root
 from lerobot_pam.processor_pam import (
     CONFIGURATION, SKETCH_MAX, SKETCH_MIN, SKETCH_TARGET, PamSketchTargetStep, make_pam_pre_post_processors,

@@ -222,7 +222,7 @@ class PamConfig(PreTrainedConfig):
     @property
     def sketch_dims(self) -> list[int]:
         """State dimensions described by the sketch (excluded ones removed)."""
-        from lerobot_pam.configurations import resolve_excluded_dims
+        from lerobot_pam.configuration_table import resolve_excluded_dims
 
         state = self.input_features.get(self.sketch_state_key)
         if state is None:

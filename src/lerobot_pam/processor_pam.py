@@ -34,7 +34,7 @@ from lerobot.lerobot_types import EnvTransition, TransitionKey
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 
 from lerobot_pam.configuration_pam import PamConfig
-from lerobot_pam.configurations import ConfigurationTable, resolve_excluded_dims
+from lerobot_pam.configuration_table import ConfigurationTable, resolve_excluded_dims
 from lerobot_pam.sketch import BatchedSketchFitter, SketchNormalizer
 
 SKETCH_TARGET = "pam.sketch_target"
