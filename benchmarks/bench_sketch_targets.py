@@ -24,8 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lerobot_pam.audit import training_anchors
-from lerobot_pam.configuration_table import ConfigurationTable
+from lerobot_pam.configuration_table import ConfigurationTable, training_anchors
 from lerobot_pam.sketch import BatchedSketchFitter
 
 DEFAULT_ZARR = Path(__file__).resolve().parents[2] / "shared" / "data" / "pusht_cchi_v7_replay.zarr"

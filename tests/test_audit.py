@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lerobot_pam.audit import audit_capacity, delta_step, main, recommend, training_anchors
-from lerobot_pam.configuration_table import ConfigurationTable
-from lerobot_pam.sketch import decode_sketch, fit_sketch, resample_path
+from lerobot_pam.audit import audit_capacity, delta_step, main, recommend
+from lerobot_pam.configuration_table import ConfigurationTable, training_anchors
+from lerobot_pam.sketch import decode_sketch, default_eps, fit_sketch, resample_path
 
 CLI = Path(sys.executable).with_name("lerobot-pam-audit")
 CANDIDATES = [4, 6, 8, 12, 16, 24]
@@ -211,3 +211,26 @@ def test_cli_errors_name_the_fix(tmp_path, tiny_dataset):
         main([])
     with pytest.raises(SystemExit):  # argparse: not integers
         main([f"--dataset.root={tiny_dataset[0]}", "--num-control-points=four"])
+
+
+def test_anchors_and_statistics_follow_the_training_episodes():
+    """One anchor definition: held-out episodes give no anchor, no eps range, no delta_step pair."""
+    episode = np.repeat([0, 1, 2], [10, 5, 8])
+    states = np.r_[np.arange(10.0), 100 + 10 * np.arange(5.0), np.arange(8.0)][:, None]
+    table = ConfigurationTable.from_arrays(states, episode, first_index=50, training_episodes=[2, 0])
+    assert table.training_episodes == [0, 2]
+    np.testing.assert_array_equal(training_anchors(table, 7), [50, 51, 52, 65])
+    np.testing.assert_array_equal(training_anchors(table, 0), np.r_[50:60, 65:73])
+    assert table.eps == default_eps(np.r_[np.arange(10.0), np.arange(8.0)][:, None])  # range 9, not 140
+    assert delta_step(table) == 1.0  # episode 1's steps of 10 are held out
+    assert len(table) == 23 and table.remaining_paths(np.array([55]))[1].tolist() == [5]  # every frame stays
+    with pytest.raises(ValueError, match=r"Training episodes \[3\] are not episodes"):
+        ConfigurationTable.from_arrays(states, episode, training_episodes=[0, 3])
+
+
+def test_cli_audits_the_training_episodes(tiny_dataset, tmp_path):
+    root, _ = tiny_dataset
+    out = tmp_path / "audit"
+    assert main([f"--dataset.root={root}", "--dataset.episodes=1", "--num-control-points=12", f"--output-dir={out}"]) == 0
+    result = json.loads((out / "audit.json").read_text())
+    assert result["num_episodes"] == 1 and result["num_anchors"] == 120 - 7 and result["training_episodes"] == [1]

@@ -9,7 +9,7 @@ from lerobot.utils.feature_utils import dataset_to_policy_features
 from lerobot.configs.types import FeatureType
 
 from lerobot_pam.configuration_pam import PamConfig
-from lerobot_pam.configuration_table import ConfigurationTable
+from lerobot_pam.configuration_table import ConfigurationTable, training_anchors
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, embedded_dataset_root
 from lerobot_pam.processor_pam import (
     CONFIGURATION, SKETCH_MAX, SKETCH_MIN, SKETCH_TARGET, PamSketchTargetStep, make_pam_pre_post_processors,
@@ -37,6 +37,7 @@ def pam_config(meta, **overrides) -> PamConfig:
 
 def test_targets_are_the_normalized_fit_of_the_remaining_path(meta):
     step = PamSketchTargetStep(dataset_root=str(ROOT), drop_n_last_frames=7)
+    step.fit_statistics()
     table = ConfigurationTable.from_dataset(ROOT)
     index = torch.tensor([0, 17, 59, 60, 228])  # episode starts/ends included
     out = step({"observation": {"observation.state": torch.zeros(5, 2, 2)}, "complementary_data": {"index": index}})
@@ -52,7 +53,8 @@ def test_targets_are_the_normalized_fit_of_the_remaining_path(meta):
 
 def test_statistics_cover_the_training_anchors(meta):
     step = PamSketchTargetStep(dataset_root=str(ROOT), drop_n_last_frames=7)
-    anchors = step.training_anchors()
+    step.fit_statistics()
+    anchors = training_anchors(step.configuration_table(), step.drop_n_last_frames)
     assert len(anchors) == 229 - 4 * 7  # 4 episodes, 7 tail frames each never sampled
     normalized = step.normalizer.normalize(step.fit_anchors(anchors))
     assert normalized.min() >= -1 - 1e-5 and normalized.max() <= 1 + 1e-5
@@ -61,7 +63,7 @@ def test_statistics_cover_the_training_anchors(meta):
 
 def test_inference_batches_get_configuration_and_statistics_but_no_target(meta):
     step = PamSketchTargetStep(dataset_root=str(ROOT))
-    step.normalizer  # noqa: B018
+    step.fit_statistics()
     state = torch.tensor([[100.0, 200.0]])
     out = step({"observation": {"observation.state": state}, "complementary_data": {}})
     comp = out["complementary_data"]
@@ -107,3 +109,56 @@ def test_normalizer_constant_dims_keep_unit_scale():
     out = normalizer.normalize(targets)
     assert out[:, 0, 0].tolist() == [-1.0, 1.0] and out[:, 0, 1].tolist() == [0.0, 0.0]
     torch.testing.assert_close(normalizer.unnormalize(out), targets)
+
+
+def episodes_only_root(tmp_path, episodes) -> str:
+    """A copy of the embedded dataset's parquet and info.json holding only `episodes` (global indices kept)."""
+    import shutil
+
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(ROOT / "data" / "chunk-000" / "file-000.parquet")
+    subset = table.filter(pc.is_in(table.column("episode_index"), value_set=pa_array(episodes)))
+    (tmp_path / "data" / "chunk-000").mkdir(parents=True)
+    (tmp_path / "meta").mkdir()
+    pq.write_table(subset, tmp_path / "data" / "chunk-000" / "file-000.parquet")
+    shutil.copy(ROOT / "meta" / "info.json", tmp_path / "meta" / "info.json")
+    return str(tmp_path)
+
+
+def pa_array(values):
+    import pyarrow as pa
+
+    return pa.array(values, type=pa.int64())
+
+
+@pytest.mark.parametrize("episodes", [[0, 1], [2, 3]])
+def test_statistics_and_eps_come_from_the_training_episodes_only(tmp_path, episodes):
+    """meta.training_episodes: min/max and eps are those of a dataset of these episodes alone."""
+    meta = LeRobotDatasetMetadata(EMBEDDED_REPO_IDS[KEYPOINTS], root=ROOT)
+    meta.training_episodes = episodes
+    pre, _ = make_pam_pre_post_processors(pam_config(meta), dataset_stats=meta.stats, dataset_meta=meta)
+    [step] = [s for s in pre.steps if isinstance(s, PamSketchTargetStep)]
+    alone = PamSketchTargetStep(dataset_root=episodes_only_root(tmp_path, episodes), drop_n_last_frames=7)
+    alone.fit_statistics()
+    everything = PamSketchTargetStep(dataset_root=str(ROOT), drop_n_last_frames=7)
+    everything.fit_statistics()
+    assert torch.equal(step.normalizer.minimum, alone.normalizer.minimum)
+    assert torch.equal(step.normalizer.maximum, alone.normalizer.maximum)
+    assert step.configuration_table().eps == alone.configuration_table().eps
+    assert not torch.equal(step.normalizer.minimum, everything.normalizer.minimum)
+    assert not torch.equal(step.normalizer.maximum, everything.normalizer.maximum)
+    # eps follows the largest coordinate range: episodes 0-1 span the whole dataset's y range, 2-3 do not
+    assert (step.configuration_table().eps != everything.configuration_table().eps) == (episodes == [2, 3])
+    assert step.get_config()["training_episodes"] == episodes
+    # targets still exist for every frame, held-out episodes included
+    out = step({"observation": {}, "complementary_data": {"index": torch.tensor([0, 228])}})
+    assert out["complementary_data"][SKETCH_TARGET].shape == (2, 11, 2)
+
+
+def test_unknown_training_episodes_name_the_problem():
+    meta = LeRobotDatasetMetadata(EMBEDDED_REPO_IDS[KEYPOINTS], root=ROOT)
+    meta.training_episodes = [1, 7]
+    with pytest.raises(ValueError, match=r"Training episodes \[7\] are not episodes of this dataset"):
+        make_pam_pre_post_processors(pam_config(meta), dataset_stats=meta.stats, dataset_meta=meta)

@@ -17,8 +17,8 @@ Anchors are the frames a LeRobot `EpisodeAwareSampler` draws with `drop_n_last_f
 (default 7, the value of LeRobot's diffusion policy and of Diffusion Policy's Push-T sampler:
 horizon 16 - n_action_steps 8 - n_obs_steps 2 + 1 = 7, so the last 7 frames of each episode are
 never the current frame of a training sample). Pass 0 to audit every frame (the paper's LIBERO
-audit). The audit runs over the episodes of the dataset it is given: point it at the training
-episodes.
+audit). The audit runs over the training episodes, `--dataset.episodes` (default: every episode
+of the dataset), through the same `training_anchors` as the sketch normalizer.
 
     lerobot-pam-audit --dataset.repo_id=lerobot/pusht --dataset.root=/data/pusht \\
         --num-control-points=4,6,8,10,12,14,16,20,24 --output-dir=outputs/pam_audit
@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from lerobot_pam.configuration_table import ConfigurationTable
+from lerobot_pam.configuration_table import ConfigurationTable, training_anchors
 from lerobot_pam.sketch import DEFAULT_NUM_PHASE_SAMPLES, PARAMETERIZATIONS, BatchedSketchFitter, fit_operator
 
 DEFAULT_CANDIDATES = (4, 6, 8, 10, 12, 14, 16, 20, 24)
@@ -46,19 +46,6 @@ DEFAULT_BATCH_SIZE = 512
 
 
 # ----------------------------------------------------------------------------- the pure audit
-
-
-def training_anchors(table: ConfigurationTable, drop_n_last_frames: int = DEFAULT_DROP_N_LAST_FRAMES) -> np.ndarray:
-    """Global frame indices a LeRobot EpisodeAwareSampler would draw -> (A,) int64.
-
-    Every frame of every episode except its last `drop_n_last_frames`; episodes no longer than
-    that contribute no anchor (the sampler skips them too).
-    """
-    if drop_n_last_frames < 0:
-        raise ValueError(f"drop_n_last_frames must be >= 0, got {drop_n_last_frames}.")
-    rows = np.arange(len(table))  # (F,)
-    anchors = rows[rows < table.episode_end - drop_n_last_frames]
-    return anchors + table.first_index
 
 
 def delta_step(table: ConfigurationTable) -> float:
@@ -115,7 +102,7 @@ def audit_capacity(
     batch_size: int = DEFAULT_BATCH_SIZE,
     progress: bool = False,
 ) -> dict:
-    """Run the Appendix A.3 audit over `table`'s episodes; returns a JSON-ready dict.
+    """Run the Appendix A.3 audit over `table`'s training episodes; returns a JSON-ready dict.
 
     Keys: delta_step, candidates (list of {num_control_points, e_rec, normalized_error}, sorted by
     M), recommended_num_control_points (None if no candidate has E_rec < delta_step), and the
@@ -147,6 +134,7 @@ def audit_capacity(
         "num_degenerate_anchors": num_degenerate,
         "num_frames": len(table),
         "num_episodes": len(table.episode_paths()),
+        "training_episodes": table.training_episodes,
         "sketch_dims": list(table.sketch_dims),
         "eps": table.eps,
         "num_phase_samples": num_phase_samples,
@@ -225,6 +213,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="dataset repo id; locates the dataset under $HF_LEROBOT_HOME when --dataset.root is not given")
     parser.add_argument("--dataset.root", dest="root", default=None,
                         help="local LeRobotDataset root (the folder holding meta/ and data/)")
+    parser.add_argument("--dataset.episodes", dest="episodes", type=_int_list, default=None,
+                        help="training episodes to audit, comma-separated indices (default: every episode)")
     parser.add_argument("--state-key", default="observation.state", help="robot-configuration feature")
     parser.add_argument("--exclude", type=_exclude_list, default=None,
                         help="dims left out of the sketch, indices or names, comma-separated; default: names "
@@ -264,7 +254,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     root = resolve_root(args.repo_id, args.root)
     try:
-        table = ConfigurationTable.from_dataset(root, args.state_key, exclude=args.exclude)
+        table = ConfigurationTable.from_dataset(root, args.state_key, exclude=args.exclude, training_episodes=args.episodes)
         result = audit_capacity(
             table, args.num_control_points, args.num_phase_samples, args.parameterization,
             args.drop_n_last_frames, args.batch_size, progress=True,

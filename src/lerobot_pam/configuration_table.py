@@ -2,8 +2,13 @@
 
 Sketch targets need, for a frame t, the remaining configuration path q_t..q_T to the end of
 t's episode. `ConfigurationTable` holds exactly that and nothing else: the configuration
-column (minus excluded dimensions) and each frame's episode end, read straight from the
+column (minus excluded dimensions) and each frame's episode, read straight from the
 dataset's parquet files (no videos decoded, no hub access).
+
+The table holds every frame, so a target exists for any `index`; the *training statistics*
+(the tolerance eps of Appendix A.1, the sketch normalizer, the capacity audit) come from its
+training episodes only (Appendix A.3, C.2): `training_episodes`, None meaning all of them.
+`training_anchors` is the one definition of the frames those statistics are taken over.
 """
 
 from __future__ import annotations
@@ -66,10 +71,12 @@ def read_state_names(root: str | Path, state_key: str) -> list[str] | None:
 @dataclass
 class ConfigurationTable:
     configurations: np.ndarray  # (F, d_q) float64, row = global frame index - first_index
+    episode_index: np.ndarray  # (F,) each frame's episode
     episode_end: np.ndarray  # (F,) int64, exclusive end row of each frame's episode
     first_index: int  # global `index` of row 0
     sketch_dims: list[int]  # state dimensions kept in the sketch
-    eps: float  # Appendix A.1 tolerance over the whole configuration array
+    training_episodes: list[int] | None  # the episodes statistics come from; None: every episode
+    eps: float  # Appendix A.1 tolerance over the training episodes' configurations
 
     @classmethod
     def from_dataset(
@@ -78,6 +85,7 @@ class ConfigurationTable:
         state_key: str = "observation.state",
         exclude: Sequence[int | str] | None = None,
         state_names: Sequence[str] | None = None,
+        training_episodes: Sequence[int] | None = None,
     ) -> ConfigurationTable:
         """Read `state_key`, `index` and `episode_index` from the dataset's parquet files under `root`.
 
@@ -105,7 +113,7 @@ class ConfigurationTable:
         index = table.column("index").to_numpy()[order]
         episode = table.column("episode_index").to_numpy()[order]
         states = np.stack(table.column(state_key).to_numpy(zero_copy_only=False))[order].astype(np.float64)
-        return cls.from_arrays(states, episode, int(index[0]), exclude, state_names, index=index)
+        return cls.from_arrays(states, episode, int(index[0]), exclude, state_names, index, training_episodes)
 
     @classmethod
     def from_arrays(
@@ -116,8 +124,9 @@ class ConfigurationTable:
         exclude: Sequence[int | str] | None = None,
         state_names: Sequence[str] | None = None,
         index: np.ndarray | None = None,
+        training_episodes: Sequence[int] | None = None,
     ) -> ConfigurationTable:
-        """states (F, d) in frame order with their episode ids (F,)."""
+        """states (F, d) in frame order with their episode ids (F,); eps over `training_episodes`."""
         states = np.asarray(states, dtype=np.float64).reshape(len(states), -1)
         episode_index = np.asarray(episode_index)
         if index is not None and not np.array_equal(index, first_index + np.arange(len(index))):
@@ -132,7 +141,18 @@ class ConfigurationTable:
         change = np.flatnonzero(np.diff(episode_index)) + 1  # first row of each later episode
         ends = np.r_[change, len(episode_index)]
         episode_end = np.repeat(ends, np.diff(np.r_[0, ends]))
-        return cls(configurations, episode_end, first_index, sketch_dims, default_eps(configurations))
+        if training_episodes is not None:
+            training_episodes = sorted({int(e) for e in training_episodes})
+            missing = sorted(set(training_episodes) - set(np.unique(episode_index).tolist()))
+            if not training_episodes or missing:
+                raise ValueError(
+                    f"Training episodes {missing or training_episodes} are not episodes of this dataset "
+                    f"(it has {len(np.unique(episode_index))}, indices {int(episode_index.min())}.."
+                    f"{int(episode_index.max())}); pass indices of the dataset's episodes, or None for all."
+                )
+        training = np.ones(len(episode_index), bool) if training_episodes is None else np.isin(episode_index, training_episodes)
+        eps = default_eps(configurations[training])
+        return cls(configurations, episode_index, episode_end, first_index, sketch_dims, training_episodes, eps)
 
     def __len__(self) -> int:
         return len(self.configurations)
@@ -155,7 +175,28 @@ class ConfigurationTable:
         gather = np.minimum(rows[:, None] + offsets[None], (ends - 1)[:, None])  # (B, L)
         return torch.from_numpy(self.configurations[gather]), torch.from_numpy(lengths)
 
+    def training_rows(self) -> np.ndarray:
+        """(F,) bool: the rows of the training episodes."""
+        if self.training_episodes is None:
+            return np.ones(len(self), dtype=bool)
+        return np.isin(self.episode_index, self.training_episodes)
+
     def episode_paths(self) -> list[np.ndarray]:
-        """Each episode's configuration path (T_e, d_q)."""
+        """Each training episode's configuration path (T_e, d_q)."""
         starts = np.r_[0, np.flatnonzero(np.diff(self.episode_end)) + 1]
-        return [self.configurations[s : self.episode_end[s]] for s in starts]
+        training = self.training_rows()
+        return [self.configurations[s : self.episode_end[s]] for s in starts if training[s]]
+
+
+def training_anchors(table: ConfigurationTable, drop_n_last_frames: int) -> np.ndarray:
+    """Global frame indices a LeRobot EpisodeAwareSampler draws from the training episodes -> (A,) int64.
+
+    Every frame of every training episode except its last `drop_n_last_frames`; episodes no
+    longer than that contribute no anchor (the sampler skips them too). The sketch normalizer
+    (processor_pam) and the capacity audit (audit) both fit over exactly these frames.
+    """
+    if drop_n_last_frames < 0:
+        raise ValueError(f"drop_n_last_frames must be >= 0, got {drop_n_last_frames}.")
+    rows = np.arange(len(table))  # (F,)
+    anchors = rows[(rows < table.episode_end - drop_n_last_frames) & table.training_rows()]
+    return anchors + table.first_index

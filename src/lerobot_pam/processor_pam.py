@@ -11,8 +11,11 @@ puts into the complementary data:
 and, when the batch carries the dataset's `index` (training), the sketch targets
   - `pam.sketch_target` (B, M-1, d_q): the normalized fitted coefficients z_1..z_{M-1}
 of each sample's remaining configuration path to the end of its episode, computed on the fly.
-Without `index` (inference) no target is computed. The normalization statistics are fitted
-once over the dataset's training anchors, saved with the pipeline and restored at load.
+Without `index` (inference) no target is computed. The normalization statistics (and the
+tolerance eps the fits use) come from the training episodes only (`training_episodes`, set from
+`dataset_meta.training_episodes`; None: every episode): `fit_statistics()` fits them over the
+training anchors (make_pam_pre_post_processors calls it), the pipeline saves them, and loading
+restores them without reading the dataset.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ from lerobot.lerobot_types import EnvTransition, TransitionKey
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 
 from lerobot_pam.configuration_pam import PamConfig
-from lerobot_pam.configuration_table import ConfigurationTable, resolve_excluded_dims
+from lerobot_pam.configuration_table import ConfigurationTable, resolve_excluded_dims, training_anchors
 from lerobot_pam.sketch import BatchedSketchFitter, SketchNormalizer
 
 SKETCH_TARGET = "pam.sketch_target"
@@ -57,6 +60,7 @@ class PamSketchTargetStep(ProcessorStep):
     state_names: list[str] | None = None
     dataset_root: str | None = None
     drop_n_last_frames: int = 0
+    training_episodes: list[int] | None = None  # episodes the statistics are fitted on; None: all
 
     _table: ConfigurationTable | None = field(default=None, init=False, repr=False)
     _normalizer: SketchNormalizer | None = field(default=None, init=False, repr=False)
@@ -67,9 +71,8 @@ class PamSketchTargetStep(ProcessorStep):
 
     # ------------------------------------------------------------------ data
 
-    @property
-    def table(self) -> ConfigurationTable:
-        """The dataset's configuration columns, read on first use."""
+    def configuration_table(self) -> ConfigurationTable:
+        """The dataset's configuration columns, read from parquet on the first call and kept."""
         if self._table is None:
             if self.dataset_root is None:
                 raise ValueError(
@@ -78,14 +81,29 @@ class PamSketchTargetStep(ProcessorStep):
                     "--policy.sketch_dataset_root=<LeRobotDataset root>."
                 )
             self._table = ConfigurationTable.from_dataset(
-                self.dataset_root, self.state_key, self.exclude_dims, self.state_names
+                self.dataset_root, self.state_key, self.exclude_dims, self.state_names, self.training_episodes
             )
         return self._table
 
+    def fit_statistics(self) -> SketchNormalizer:
+        """Fit the normalizer's min/max over the training anchors' sketches (reads the dataset)."""
+        anchors = training_anchors(self.configuration_table(), self.drop_n_last_frames)
+        if len(anchors) == 0:
+            raise ValueError(
+                f"No training anchors: every training episode has at most drop_n_last_frames={self.drop_n_last_frames} "
+                "frames. Lower --policy.drop_n_last_frames or train on longer episodes."
+            )
+        self._normalizer = SketchNormalizer.from_targets(self.fit_anchors(anchors))
+        return self._normalizer
+
     @property
     def normalizer(self) -> SketchNormalizer:
+        """The fitted (fit_statistics) or loaded (load_state_dict) statistics."""
         if self._normalizer is None:
-            self._normalizer = SketchNormalizer.from_targets(self.fit_anchors(self.training_anchors()))
+            raise RuntimeError(
+                "The PAM sketch step has no normalization statistics yet: call fit_statistics() "
+                "(make_pam_pre_post_processors does) or load a saved pipeline."
+            )
         return self._normalizer
 
     def sketch_dims(self, state_dim: int) -> list[int]:
@@ -94,20 +112,14 @@ class PamSketchTargetStep(ProcessorStep):
             self._sketch_dims = [i for i in range(state_dim) if i not in excluded]
         return self._sketch_dims
 
-    def training_anchors(self) -> np.ndarray:
-        """Global indices of the frames the training sampler draws (episode tails dropped)."""
-        table = self.table
-        rows = np.arange(len(table))
-        anchors = rows[rows < table.episode_end - self.drop_n_last_frames]
-        return (anchors if anchors.size else rows) + table.first_index
-
     def fit_anchors(self, frame_index: np.ndarray | torch.Tensor) -> torch.Tensor:
         """Un-normalized predicted coefficients z_1..z_{M-1} (B, M-1, d_q) float32."""
         frame_index = np.asarray(torch.as_tensor(frame_index).reshape(-1).cpu())
+        table = self.configuration_table()
         chunks = []
         for start in range(0, len(frame_index), STATS_BATCH):
-            paths, lengths = self.table.remaining_paths(frame_index[start : start + STATS_BATCH])
-            chunks.append(self._fitter(paths, lengths, eps=self.table.eps)[:, 1:].float())
+            paths, lengths = table.remaining_paths(frame_index[start : start + STATS_BATCH])
+            chunks.append(self._fitter(paths, lengths, eps=table.eps)[:, 1:].float())
         return torch.cat(chunks)
 
     # ------------------------------------------------------------------ pipeline step
@@ -139,11 +151,12 @@ class PamSketchTargetStep(ProcessorStep):
             "state_names": self.state_names,
             "dataset_root": self.dataset_root,
             "drop_n_last_frames": self.drop_n_last_frames,
+            "training_episodes": self.training_episodes,
         }
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         if self._normalizer is None and self.dataset_root is not None:
-            self.normalizer  # noqa: B018  (fit the statistics before saving)
+            self.fit_statistics()
         if self._normalizer is None:
             return {}
         return {"sketch_min": self._normalizer.minimum.clone(), "sketch_max": self._normalizer.maximum.clone()}
@@ -158,8 +171,17 @@ class PamSketchTargetStep(ProcessorStep):
         return features
 
 
+def _episode_list(episodes) -> list[int] | None:
+    return None if episodes is None else sorted(int(episode) for episode in episodes)
+
+
 def make_sketch_step(config: PamConfig, dataset_meta: Any | None = None) -> PamSketchTargetStep:
-    """The sketch step for `config`, reading the dataset LeRobot trains on unless told otherwise."""
+    """The sketch step for `config`, reading the dataset LeRobot trains on unless told otherwise.
+
+    Its statistics are fitted here over the training episodes: `meta.training_episodes` (set by
+    lerobot-pam-train from --dataset.episodes; set it on the meta you pass when calling this
+    factory yourself), None or absent meaning every episode under the dataset root.
+    """
     meta = dataset_meta if dataset_meta is not None else getattr(config, "_runtime_dataset_meta", None)
     root = config.sketch_dataset_root or (str(meta.root) if meta is not None else None)
     if config.sketch_state_names is None and meta is not None:
@@ -178,9 +200,10 @@ def make_sketch_step(config: PamConfig, dataset_meta: Any | None = None) -> PamS
         state_names=config.sketch_state_names,
         dataset_root=root,
         drop_n_last_frames=config.drop_n_last_frames,
+        training_episodes=_episode_list(getattr(meta, "training_episodes", None)),
     )
     if root is not None:
-        step.normalizer  # noqa: B018  (statistics over the training anchors, once)
+        step.fit_statistics()
     return step
 
 
