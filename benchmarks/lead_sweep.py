@@ -33,7 +33,8 @@ from tqdm import tqdm
 
 from lerobot_pam.intervention import set_sampling
 from lerobot_pam.sampler import lead_offset
-from lerobot_pam.viz import _obs_type_of, load_policy
+from lerobot_pam.viz import _obs_type_of
+from lerobot_pam.viz_common import load_policy
 
 DEFAULT_LEADS = "0,1/16,1/8,1/4,1/2,1"
 

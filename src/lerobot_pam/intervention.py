@@ -281,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--output-dir", type=Path, default=Path("outputs/intervention"))
     args = parser.parse_args(argv)
 
-    from lerobot_pam.viz import load_policy
+    from lerobot_pam.viz_common import load_policy
 
     if not (Path(args.policy_path) / "config.json").exists():
         parser.error(f"{args.policy_path} is not a checkpoint folder (no config.json); pass .../pretrained_model.")

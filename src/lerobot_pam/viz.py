@@ -3,13 +3,13 @@
 Push-T's configuration is the pusher position in the 512 x 512 world, so the decoded sketch
 path and the action chunk are drawn directly in pixel space (the paper's Figures 1 and 5).
 At every replan the overlay is refreshed; in between, the latest prediction stays drawn.
-ALOHA (joint space) goes through forward kinematics into the camera: see viz_aloha.py.
+ALOHA (joint space) goes through forward kinematics into the camera: see viz_aloha.py; what
+both share (colors, the rollout record, checkpoint loading, contact sheets) is in viz_common.py.
 """
 
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -20,9 +20,9 @@ from lerobot.envs.utils import preprocess_observation
 from lerobot.utils.io_utils import write_video
 from tqdm import trange
 
+from lerobot_pam.viz_common import CHUNK_COLOR, SKETCH_COLOR, RolloutResult, load_policy, write_contact_sheet
+
 PUSHT_WORLD_SIZE = 512.0
-SKETCH_COLOR = (255, 140, 0)  # orange: the sketch (remaining path, never executed)
-CHUNK_COLOR = (0, 170, 255)  # blue: the action chunk that is executed
 
 
 def draw_prediction(
@@ -40,29 +40,6 @@ def draw_prediction(
         for point in to_pixels(action_chunk):
             cv2.circle(frame, tuple(point), 2 * thickness, CHUNK_COLOR, -1, cv2.LINE_AA)
     return frame
-
-
-@dataclass
-class RolloutResult:
-    video_path: Path
-    max_reward: float
-    success: bool
-    steps: int
-    replans: int
-
-
-def load_policy(checkpoint: str | Path, device: str = "cpu"):
-    """A PAM checkpoint with its saved pre/post processors."""
-    from lerobot.policies.factory import make_pre_post_processors
-
-    from lerobot_pam.modeling_pam import PamPolicy
-
-    policy = PamPolicy.from_pretrained(str(checkpoint))
-    policy.config.device = device
-    policy.to(device).eval()
-    overrides = {"device_processor": {"device": device}}
-    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint), preprocessor_overrides=overrides)
-    return policy, pre, post
 
 
 def record_pusht_rollout(
@@ -109,34 +86,6 @@ def record_pusht_rollout(
     output_path.parent.mkdir(parents=True, exist_ok=True)
     write_video(str(output_path), frames, fps=env.metadata.get("render_fps", 10))
     return RolloutResult(output_path, max_reward, success, step + 1, replans)
-
-
-def write_contact_sheet(video_path: str | Path, output_path: str | Path, count: int = 4, max_height: int = 320) -> Path:
-    """`count` evenly spaced frames of a rollout video side by side in one PNG, each labelled with its step.
-
-    Frames taller than `max_height` are shrunk to it (ALOHA's 480x640 would make a 2560-pixel sheet)."""
-    import av
-
-    try:
-        with av.open(str(video_path)) as container:
-            frames = [frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)]
-    except av.FFmpegError as error:
-        raise ValueError(f"{video_path} is not a readable video ({error}); pass the .mp4 the rollout wrote.") from error
-    if not frames:
-        raise ValueError(f"{video_path} holds no video frames.")
-    picks = np.unique(np.linspace(0, len(frames) - 1, count).round().astype(int))
-    tiles = []
-    for index in picks:
-        tile = np.ascontiguousarray(frames[index])
-        if tile.shape[0] > max_height:
-            width = round(tile.shape[1] * max_height / tile.shape[0])
-            tile = cv2.resize(tile, (width, max_height), interpolation=cv2.INTER_AREA)
-        cv2.putText(tile, f"step {index}", (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2, cv2.LINE_AA)
-        tiles.append(tile)
-    output_path = Path(output_path)
-    output_path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(output_path), cv2.cvtColor(np.hstack(tiles), cv2.COLOR_RGB2BGR))
-    return output_path
 
 
 def main(argv: list[str] | None = None) -> int:

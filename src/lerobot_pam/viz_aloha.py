@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import torch
 
-from lerobot_pam.viz import CHUNK_COLOR, SKETCH_COLOR, RolloutResult, load_policy
+from lerobot_pam.viz_common import CHUNK_COLOR, SKETCH_COLOR, RolloutResult, load_policy
 
 ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
 SIDES = ("left", "right")
