@@ -24,7 +24,6 @@ the table.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -32,6 +31,8 @@ import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+from _common import make_parser, markdown_table, write_json
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -69,10 +70,7 @@ def update_results(path: Path, **entries) -> dict:
             results[key].update(value)
         else:
             results[key] = value
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(results, indent=2))
-    tmp.replace(path)
+    write_json(path, results)
     return results
 
 
@@ -224,13 +222,15 @@ def report(path: Path) -> None:
     protocol = results.get("protocol", {})
     print(json.dumps(protocol, indent=2))
     arms = results.get("arms", {})
-    print("\n| arm | success | episodes | avg max reward (0-4) | episodes per furthest stage 0/1/2/3/4 | train wall | eval wall |")
-    print("|---|---:|---:|---:|---|---:|---:|")
-    for arm, result in arms.items():
-        wall = result.get("wall_s", {})
-        print(f"| {arm} | {result['pc_success']:.1f}% | {result['n_episodes']} | {result['avg_max_reward']:.2f} | "
-              f"{'/'.join(map(str, stage_counts(result['max_rewards'])))} | "
-              f"{wall.get('train', 0) / 60:.0f} min | {wall.get('eval', 0) / 60:.0f} min |")
+    header = ["arm", "success", "episodes", "avg max reward (0-4)", "episodes per furthest stage 0/1/2/3/4", "train wall",
+              "eval wall"]
+    print()
+    print("\n".join(markdown_table(header, "lrrrlrr", [
+        [arm, f"{result['pc_success']:.1f}%", result["n_episodes"], f"{result['avg_max_reward']:.2f}",
+         "/".join(map(str, stage_counts(result["max_rewards"]))), f"{result.get('wall_s', {}).get('train', 0) / 60:.0f} min",
+         f"{result.get('wall_s', {}).get('eval', 0) / 60:.0f} min"]
+        for arm, result in arms.items()
+    ])))
     if arms:
         figure = path.with_name(path.stem + "_stages.png")
         plot_stages(arms, figure)
@@ -260,7 +260,7 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = make_parser(__doc__)
     parser.add_argument("--work-dir", type=Path, default=REPO / "bench_runs" / "aloha")
     parser.add_argument("--results", type=Path, default=None, help="default benchmarks/results/aloha.json "
                         "(aloha_smoke.json with --smoke)")

@@ -18,8 +18,6 @@ hits all alike; medians are reported, with ratios to action-only and to diffusio
 
 from __future__ import annotations
 
-import argparse
-import json
 import platform
 import sys
 import time
@@ -28,6 +26,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import make_parser, markdown_table, write_json  # noqa: E402
 from bench_policy_cost import alternate, build, real_batch, replan_timer, train_step_timer  # noqa: E402
 
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, PIXELS, embedded_dataset_root  # noqa: E402
@@ -57,7 +56,7 @@ def build_diffusion(pam_config):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = make_parser(__doc__)
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--train-repeats", type=int, default=10)
     parser.add_argument("--replan-repeats", type=int, default=20)
@@ -96,8 +95,7 @@ def main() -> None:
             "replan_action_only_over_diffusion": replan["action_only"] / replan["diffusion"],
         },
     }
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(results, indent=2))
+    write_json(args.output, results)
     print(markdown(results))
     print(f"\nwrote {args.output}")
 
@@ -107,15 +105,13 @@ def markdown(r: dict) -> str:
         f"Image Push-T, batch {r['batch_size']} (train) / 1 (replan); medians of {r['train_repeats']} / "
         f"{r['replan_repeats']} interleaved repeats; {r['machine']['cpu']}, {r['machine']['threads']} threads",
         "",
-        "| arm | trainable params | NFE | train s/step | replan ms | train / PAM | replan / PAM |",
-        "|---|---:|---:|---:|---:|---:|---:|",
     ]
-    for arm in ("pam", "action_only", "diffusion"):
-        lines.append(
-            f"| {arm} | {r['params'][arm] / 1e6:.1f} M | {r['nfe'][arm]} | {r['train_step_s'][arm]:.3f} "
-            f"| {r['replan_ms'][arm]:.1f} | {r['train_step_s'][arm] / r['train_step_s']['pam']:.2f} "
-            f"| {r['replan_ms'][arm] / r['replan_ms']['pam']:.2f} |"
-        )
+    lines += markdown_table(
+        ["arm", "trainable params", "NFE", "train s/step", "replan ms", "train / PAM", "replan / PAM"], "lrrrrrr",
+        [[arm, f"{r['params'][arm] / 1e6:.1f} M", r["nfe"][arm], f"{r['train_step_s'][arm]:.3f}", f"{r['replan_ms'][arm]:.1f}",
+          f"{r['train_step_s'][arm] / r['train_step_s']['pam']:.2f}", f"{r['replan_ms'][arm] / r['replan_ms']['pam']:.2f}"]
+         for arm in ("pam", "action_only", "diffusion")],
+    )
     q = r["ratios"]
     lines += ["", f"PAM / action-only: train {q['train_pam_over_action_only']:.3f}, replan {q['replan_pam_over_action_only']:.3f}; "
               f"PAM / diffusion: train {q['train_pam_over_diffusion']:.3f}, replan {q['replan_pam_over_diffusion']:.3f}"]

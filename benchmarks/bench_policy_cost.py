@@ -13,8 +13,6 @@ Arms alternate step by step (ABAB...) so machine noise hits both alike; medians 
 
 from __future__ import annotations
 
-import argparse
-import json
 import platform
 import statistics
 import time
@@ -24,6 +22,8 @@ import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.utils.feature_utils import dataset_to_policy_features
 from lerobot.configs.types import FeatureType
+
+from _common import make_parser, markdown_table, write_json
 
 from lerobot_pam.configuration_pam import PamConfig
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, PIXELS, embedded_dataset_root
@@ -147,29 +147,29 @@ def bench_obs_type(obs_type: str, train_repeats: int, replan_repeats: int, batch
 
 
 def markdown(results: dict) -> str:
-    lines = [
-        "| obs | train s/step PAM | action-only | ratio | replan ms PAM (NFE 18) | action-only (NFE 16) | ratio | target |",
-        "|---|---:|---:|---:|---:|---:|---:|---|",
-    ]
-    for obs, r in results["runs"].items():
-        target = f"train <= 1.25, replan <= {1.10 * r['nfe_ratio']:.3f}" if obs == "image" else "as measured"
-        lines.append(
-            f"| {obs} | {r['train_step_s']['pam']:.3f} | {r['train_step_s']['action_only']:.3f} | {r['train_ratio']:.3f} "
-            f"| {r['replan_ms']['pam']:.1f} | {r['replan_ms']['action_only']:.1f} | {r['replan_ratio']:.3f} | {target} |"
-        )
-    lines += ["", "| obs | arm | NFE | replan ms | encoder ms | denoiser ms/call | denoiser total | other (sampler, Python) per call |",
-              "|---|---|---:|---:|---:|---:|---:|---:|"]
-    for obs, r in results["runs"].items():
-        for arm, d in r["breakdown"].items():
-            lines.append(
-                f"| {obs} | {arm} | {d['nfe']} | {d['replan_ms']:.1f} | {d['encoder_ms']:.1f} | {d['denoiser_call_ms']:.2f} "
-                f"| {d['denoiser_total_ms']:.1f} | {d['other_per_call_ms']:.2f} |"
-            )
+    def target(obs: str, r: dict) -> str:
+        return f"train <= 1.25, replan <= {1.10 * r['nfe_ratio']:.3f}" if obs == "image" else "as measured"
+
+    runs = results["runs"].items()
+    lines = markdown_table(
+        ["obs", "train s/step PAM", "action-only", "ratio", "replan ms PAM (NFE 18)", "action-only (NFE 16)", "ratio", "target"],
+        "lrrrrrrl",
+        [[obs, f"{r['train_step_s']['pam']:.3f}", f"{r['train_step_s']['action_only']:.3f}", f"{r['train_ratio']:.3f}",
+          f"{r['replan_ms']['pam']:.1f}", f"{r['replan_ms']['action_only']:.1f}", f"{r['replan_ratio']:.3f}", target(obs, r)]
+         for obs, r in runs],
+    )
+    lines += [""] + markdown_table(
+        ["obs", "arm", "NFE", "replan ms", "encoder ms", "denoiser ms/call", "denoiser total", "other (sampler, Python) per call"],
+        "llrrrrrr",
+        [[obs, arm, d["nfe"], f"{d['replan_ms']:.1f}", f"{d['encoder_ms']:.1f}", f"{d['denoiser_call_ms']:.2f}",
+          f"{d['denoiser_total_ms']:.1f}", f"{d['other_per_call_ms']:.2f}"]
+         for obs, r in runs for arm, d in r["breakdown"].items()],
+    )
     return "\n".join(lines)
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = make_parser(__doc__)
     parser.add_argument("--obs-types", default="image,keypoints")
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--train-repeats", type=int, default=10)
@@ -187,8 +187,7 @@ def main() -> None:
                     "torch": torch.__version__},
         "date": time.strftime("%Y-%m-%d"), "batch_size": args.batch_size, "runs": runs,
     }
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(results, indent=2))
+    write_json(args.output, results)
     print(markdown(results))
 
 

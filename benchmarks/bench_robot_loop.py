@@ -30,8 +30,6 @@ an object tracker would report); images come from the robot's camera as in lerob
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import platform
 import subprocess
@@ -41,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _common import make_parser, markdown_table, write_json
 
 RESULTS = Path(__file__).resolve().parent / "results" / "robot_loop.json"
 OBS_TYPES = {"keypoints": "environment_state_agent_pos", "image": "pixels_agent_pos"}
@@ -264,24 +263,19 @@ def machine() -> dict:
 
 
 def table(rows: list[dict]) -> str:
-    lines = [
-        "| obs | inference | PAM | NFE | replan wall median / p90 / max (ms) | replan CPU median (ms) "
-        "| tick work p90 (ms) | achieved rate (Hz) | ticks over 100 ms | ticks without action |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        lines.append(
-            f"| {r['obs']} | {r['mode']} | {r['n_layers']} x {r['dim_model']}, K={r['num_inference_steps']}, "
-            f"lead {r['sketch_lead']:g} | {r['nfe']} "
-            f"| {r['replan_ms_median']:.0f} / {r['replan_ms_p90']:.0f} / {r['replan_ms_max']:.0f} "
-            f"| {r['replan_cpu_ms_median']:.0f} | {r['tick_work_ms_p90']:.0f} | {r['achieved_hz']:.2f} of {r['target_hz']:g} "
-            f"| {r['ticks_over_budget']} of {r['ticks']} | {r.get('starved_ticks', 0)} |"
-        )
-    return "\n".join(lines)
+    header = ["obs", "inference", "PAM", "NFE", "replan wall median / p90 / max (ms)", "replan CPU median (ms)",
+              "tick work p90 (ms)", "achieved rate (Hz)", "ticks over 100 ms", "ticks without action"]
+    return "\n".join(markdown_table(header, "l" * len(header), [
+        [r["obs"], r["mode"], f"{r['n_layers']} x {r['dim_model']}, K={r['num_inference_steps']}, lead {r['sketch_lead']:g}",
+         r["nfe"], f"{r['replan_ms_median']:.0f} / {r['replan_ms_p90']:.0f} / {r['replan_ms_max']:.0f}",
+         f"{r['replan_cpu_ms_median']:.0f}", f"{r['tick_work_ms_p90']:.0f}", f"{r['achieved_hz']:.2f} of {r['target_hz']:g}",
+         f"{r['ticks_over_budget']} of {r['ticks']}", r.get("starved_ticks", 0)]
+        for r in rows
+    ]))
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = make_parser(__doc__)
     parser.add_argument("--obs", nargs="+", choices=sorted(OBS_TYPES), default=["keypoints", "image"])
     parser.add_argument("--ticks", type=int, default=160, help="timed control ticks per observation type")
     parser.add_argument("--warmup-replans", type=int, default=2)
@@ -314,8 +308,7 @@ def main() -> None:
         "load_average_1min_at_end": os.getloadavg()[0],
         "machine": machine(),
     }
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(result, indent=2))
+    write_json(args.output, result)
     print(table(rows))
     print(f"\nload average (1 min) {load:.2f} -> {result['load_average_1min_at_end']:.2f}; wrote {args.output}")
 

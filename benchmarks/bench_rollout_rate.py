@@ -18,7 +18,6 @@ PAM's defaults otherwise: K = 16 DDIM steps, lead 1/8 (NFE 18), 8 actions per re
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -26,6 +25,7 @@ import sys
 import time
 from pathlib import Path
 
+from _common import make_parser, write_json  # noqa: E402
 from bench_robot_loop import parse_sizes  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 from lerobot_pam.sampler import lead_offset
@@ -80,7 +80,7 @@ def rollout(ckpt: Path, mode: str, steps: int, args, summary: Path, log: Path) -
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = make_parser(__doc__)
     parser.add_argument("--sizes", default="8x256,4x128", help="LAYERSxWIDTH,...")
     parser.add_argument("--modes", default="sync,rtc")
     parser.add_argument("--inference-steps", default="16", help="K values to run, e.g. 16,8 (lead stays 1/8)")
@@ -115,8 +115,7 @@ def main() -> None:
         "load_average_1min_at_start": load, "load_average_1min_at_end": os.getloadavg()[0],
         "machine": f"{os.cpu_count()}-vCPU VM", "date": time.strftime("%Y-%m-%d"),
     }
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(result, indent=2))
+    write_json(args.output, result)
     print(f"wrote {args.output}")
 
 

@@ -12,8 +12,6 @@ synthetic random-walk table with Push-T's episode lengths.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import platform
 import statistics
@@ -23,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _common import make_parser, markdown_table, write_json
 
 from lerobot_pam.configuration_table import ConfigurationTable, training_anchors
 from lerobot_pam.sketch import BatchedSketchFitter
@@ -121,19 +120,18 @@ def run(args) -> dict:
 
 
 def markdown(result: dict) -> str:
-    return "\n".join([
-        "| batch | M | N | median ms / batch (wall) | p90 ms / batch | of which remaining_paths | "
-        "targets / s (wall, 1 thread) | targets / CPU-s | target |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
-        f"| {result['batch_size']} | {result['num_control_points']} | {result['num_phase_samples']} "
-        f"| {result['median_batch_ms']:.3f} | {result['p90_batch_ms']:.3f} | {result['median_remaining_paths_ms']:.3f} "
-        f"| {result['targets_per_second']:,.0f} | {result['targets_per_cpu_second']:,.0f} "
-        f"| >= {result['target_per_second']:,} ({'met' if result['meets_target'] else 'NOT met'}) |",
-    ])
+    r = result
+    header = ["batch", "M", "N", "median ms / batch (wall)", "p90 ms / batch", "of which remaining_paths",
+              "targets / s (wall, 1 thread)", "targets / CPU-s", "target"]
+    return "\n".join(markdown_table(header, "r" * len(header), [[
+        r["batch_size"], r["num_control_points"], r["num_phase_samples"], f"{r['median_batch_ms']:.3f}",
+        f"{r['p90_batch_ms']:.3f}", f"{r['median_remaining_paths_ms']:.3f}", f"{r['targets_per_second']:,.0f}",
+        f"{r['targets_per_cpu_second']:,.0f}", f">= {r['target_per_second']:,} ({'met' if r['meets_target'] else 'NOT met'})",
+    ]]))
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = make_parser(__doc__)
     parser.add_argument("--zarr-path", default=str(DEFAULT_ZARR))
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--num-control-points", type=int, default=12)
@@ -147,8 +145,7 @@ def main() -> None:
     print(f"{result['source']}: {result['num_anchors']} anchors; {result['machine']}; "
           f"1-min load average {result['load_average_1min']:.2f}")
     print(markdown(result))
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(result, indent=2))
+    write_json(args.output, result)
     print(f"wrote {args.output}")
 
 

@@ -17,7 +17,6 @@ shared_time, zero_lead (zero_lead reuses the pam checkpoints and evaluates them 
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -26,6 +25,8 @@ import time
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+from _common import make_parser, markdown_table, write_json
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -125,9 +126,7 @@ def _merge_result(args, arm: str, seed: int, curve: dict) -> None:
     results = json.loads(path.read_text()) if path.exists() else {}
     results.setdefault("protocol", protocol(args))
     results.setdefault("runs", {}).setdefault(arm, {})[str(seed)] = {str(k): v for k, v in curve.items()}
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(results, indent=2))
-    tmp.replace(path)
+    write_json(path, results)
 
 
 def protocol(args) -> dict:
@@ -158,13 +157,14 @@ def report(args) -> None:
     results = json.loads(args.results.read_text())
     steps = list(range(args.save_freq, args.steps + 1, args.save_freq))
     late = steps[len(steps) // 2] if len(steps) > 1 else steps[0]
-    print("| arm | seed | " + " | ".join(f"step {s}" for s in steps) + f" | mean from step {late} |")
-    print("|---|---|" + "---:|" * (len(steps) + 1))
-    for arm, seeds in results["runs"].items():
-        for seed, curve in sorted(seeds.items()):
-            cells = [f"{curve[str(s)]['avg_max_reward']:.3f} ({curve[str(s)]['pc_success']:.0f}%)" if str(s) in curve else "-"
-                     for s in steps]
-            print(f"| {arm} | {seed} | " + " | ".join(cells) + f" | {late_mean(curve, late):.3f} |")
+    def cell(curve: dict, step: int) -> str:
+        return f"{curve[str(step)]['avg_max_reward']:.3f} ({curve[str(step)]['pc_success']:.0f}%)" if str(step) in curve else "-"
+
+    header = ["arm", "seed", *(f"step {s}" for s in steps), f"mean from step {late}"]
+    print("\n".join(markdown_table(header, "ll" + "r" * (len(steps) + 1), [
+        [arm, seed, *(cell(curve, s) for s in steps), f"{late_mean(curve, late):.3f}"]
+        for arm, seeds in results["runs"].items() for seed, curve in sorted(seeds.items())
+    ])))
     curves_png = args.results.with_name(args.results.stem + "_curve.png")
     fig, ax = plt.subplots(figsize=(6, 4))
     for arm, color in MAIN_ARMS.items():
@@ -200,7 +200,7 @@ def report(args) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = make_parser(__doc__)
     parser.add_argument("--arms", default="pam,action_only")
     parser.add_argument("--seeds", default="0,1")
     parser.add_argument("--layers", type=int, default=4)

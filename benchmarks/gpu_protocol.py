@@ -40,7 +40,6 @@ CPU check of the plumbing (what was run without a GPU):
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
@@ -49,6 +48,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+from _common import make_parser, write_json
 
 REPO = Path(__file__).resolve().parents[1]
 PIXELS = "pixels_agent_pos"
@@ -151,7 +152,7 @@ def gpu_name(device: str) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = make_parser(__doc__)
     parser.add_argument("--dataset-root", default="bench_runs/gpu_protocol/data/pusht")
     parser.add_argument("--repo-id", default="local/pusht")
     parser.add_argument("--zarr-path", default=None, help="port pusht_cchi_v7_replay.zarr from here if the dataset is missing")
@@ -233,8 +234,7 @@ def main() -> None:
         "results": evals,
         "seconds": {"port": ported_s, "train": train_s, "eval": eval_s, "total": time.monotonic() - began},
     }
-    output.parent.mkdir(parents=True, exist_ok=True)
-    output.write_text(json.dumps(result, indent=2))
+    write_json(output, result)
     if out_dir:
         for name, log in logs.items():
             copy_log_tail(log, out_dir / f"{name}.log")

@@ -20,7 +20,6 @@ skipped. Writes benchmarks/results/lead_sweep.json and lead_sweep.md (the table)
 
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import time
@@ -29,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _common import make_parser, markdown_table, write_json
 from tqdm import tqdm
 
 from lerobot_pam.intervention import set_sampling
@@ -184,23 +184,25 @@ def markdown(rows: list[dict], meta: dict) -> str:
         f"Lead sweep: {meta['checkpoint']} | {meta['sampler']} | {meta['episodes']} episodes (env seeds "
         f"{meta['env_seeds']}) x sampler seeds {meta['sampler_seeds']} | {meta['machine']}",
         "",
-        "| lead eta | offset k_lead | NFE | coverage (mean ± std over seeds) | success % "
-        f"| paired Δ vs lead {delta_key.removeprefix('paired_delta_vs_lead_')} | latency per chunk, ms (batch 1, median) |",
-        "|---|---:|---:|---|---:|---:|---:|",
     ]
-    for r in rows:
+    fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
+
+    def coverage(r: dict) -> str:
         std = f" ± {r['coverage_std']:.3f}" if r["coverage_std"] is not None else ""
-        cov = f"{r['coverage_mean']:.3f}{std}" if r["coverage_mean"] is not None else "-"
-        fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
-        lines.append(
-            f"| {r['lead']} | {r['k_lead']} | {r['nfe']} | {cov} | {fmt(r['success_pct_mean'], '.1f')} "
-            f"| {fmt(r[delta_key], '+.3f')} | {fmt(r['latency_ms_batch1'], '.1f')} |"
-        )
+        return f"{r['coverage_mean']:.3f}{std}" if r["coverage_mean"] is not None else "-"
+
+    header = ["lead eta", "offset k_lead", "NFE", "coverage (mean ± std over seeds)", "success %",
+              f"paired Δ vs lead {delta_key.removeprefix('paired_delta_vs_lead_')}", "latency per chunk, ms (batch 1, median)"]
+    lines += markdown_table(header, "lrrlrrr", [
+        [r["lead"], r["k_lead"], r["nfe"], coverage(r), fmt(r["success_pct_mean"], ".1f"), fmt(r[delta_key], "+.3f"),
+         fmt(r["latency_ms_batch1"], ".1f")]
+        for r in rows
+    ])
     return "\n".join(lines)
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = make_parser(__doc__)
     parser.add_argument("--policy.path", dest="policy_path", required=True, help="PAM pretrained_model folder")
     parser.add_argument("--leads", default=DEFAULT_LEADS)
     parser.add_argument("--sampler-seeds", default="0,1,2")
@@ -266,7 +268,7 @@ def main() -> None:
                 "seconds": time.perf_counter() - started,
             }
             progress.set_postfix(seed=seed, lead=key, coverage=f"{cells[f'{seed}:{key}']['coverage']:.3f}")
-            _write(args.output, {"protocol": protocol, "cells": cells})
+            write_json(args.output, {"protocol": protocol, "cells": cells})
         progress.close()
         policy.predict_action_chunk = type(policy).predict_action_chunk.__get__(policy)
         observation = rollouts.first_observation(env_seeds[0])
@@ -276,7 +278,7 @@ def main() -> None:
     rows = summarize(cells, leads, seeds, latency)
     meta = {**protocol, "sampler_seeds": seeds, "machine": machine}
     table = markdown(rows, meta)
-    _write(args.output, {
+    write_json(args.output, {
         "protocol": protocol, "sampler_seeds": seeds, "machine": machine, "date": time.strftime("%Y-%m-%d"),
         "latency_repeats": args.latency_repeats,
         "notes": "coverage_std: sample std (ddof=1) of the per-seed coverages; paired delta: mean over seeds of the "
@@ -286,13 +288,6 @@ def main() -> None:
     args.output.with_suffix(".md").write_text(table + "\n")
     print(table)
     print(f"\nwrote {args.output} and {args.output.with_suffix('.md')}")
-
-
-def _write(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(payload, indent=2))
-    tmp.replace(path)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,38 @@
+"""Plumbing the benchmark scripts share: their argument parser, JSON results, markdown tables.
+
+Scripts run as `python benchmarks/<name>.py`, so this folder is on sys.path and they import
+`from _common import ...`. Nothing here measures anything.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+
+def make_parser(doc: str | None) -> argparse.ArgumentParser:
+    """An argument parser described by the first paragraph of the script's docstring."""
+    return argparse.ArgumentParser(description=(doc or "").split("\n\n")[0])
+
+
+def write_json(path: Path, payload: dict) -> None:
+    """Write `payload` (indent 2) to `path`, parents made, through a temporary file: an
+    interrupted run leaves the previous results, never half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(payload, indent=2))
+    tmp.replace(path)
+
+
+def markdown_table(header: Sequence[str], align: str, rows: Iterable[Sequence[object]]) -> list[str]:
+    """The lines of a markdown table; `align` has one letter per column, "l" (left) or "r" (right)."""
+    if len(align) != len(header) or set(align) - {"l", "r"}:
+        raise ValueError(f"align needs one 'l' or 'r' per column ({len(header)}), got {align!r}.")
+    separator = "|" + "".join("---:|" if a == "r" else "---|" for a in align)
+    return [_row(header), separator, *(_row(row) for row in rows)]
+
+
+def _row(cells: Sequence[object]) -> str:
+    return "| " + " | ".join(str(cell) for cell in cells) + " |"
