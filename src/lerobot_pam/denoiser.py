@@ -233,8 +233,8 @@ class JointDenoiser(nn.Module):
         self,
         sketch: Tensor | None,  # (B, M-1, d_q) noisy normalized coefficients, or None
         action: Tensor,  # (B, H, d_a) noisy normalized actions
-        sketch_level: Tensor | None,  # (B,) network levels of the sketch stream
-        action_level: Tensor,  # (B,)
+        sketch_level: Tensor | None,  # (B,) network levels of the sketch stream (objective.network_level)
+        action_level: Tensor,  # (B,) network levels of the action stream
         memory,  # (B, S, D) from encode_memory, or prepare_memory's per-block keys/values
     ) -> tuple[Tensor | None, Tensor]:
         tokens = self.action_in(action) + self.action_position  # (B, H, D)
