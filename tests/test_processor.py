@@ -162,3 +162,14 @@ def test_unknown_training_episodes_name_the_problem():
     meta.training_episodes = [1, 7]
     with pytest.raises(ValueError, match=r"Training episodes \[7\] are not episodes of this dataset"):
         make_pam_pre_post_processors(pam_config(meta), dataset_stats=meta.stats, dataset_meta=meta)
+
+
+@pytest.mark.parametrize("flag", ["--dataset.episodes=[0,1]", "--dataset.eval_split=0.25"])
+def test_plain_lerobot_train_on_an_episode_subset_is_refused(monkeypatch, flag):
+    """lerobot-train hands plugins no episode split: a subset there would leak held-out stats."""
+    meta = LeRobotDatasetMetadata(EMBEDDED_REPO_IDS[KEYPOINTS], root=ROOT)  # no training_episodes
+    monkeypatch.setattr("sys.argv", ["lerobot-train", "--policy.type=pam", flag])
+    with pytest.raises(ValueError, match=r"Run lerobot-pam-train with the same flags"):
+        make_pam_pre_post_processors(pam_config(meta), dataset_stats=meta.stats, dataset_meta=meta)
+    meta.training_episodes = [0, 1]  # what lerobot-pam-train records
+    make_pam_pre_post_processors(pam_config(meta), dataset_stats=meta.stats, dataset_meta=meta)

@@ -40,6 +40,7 @@ from lerobot_pam.configuration_pam import PamConfig
 from lerobot_pam.configuration_table import ConfigurationTable, resolve_excluded_dims, training_anchors
 from lerobot_pam.finite import check_training_data_finite
 from lerobot_pam.sketch import BatchedSketchFitter, SketchNormalizer
+from lerobot_pam.training_stats import require_known_training_episodes
 
 SKETCH_TARGET = "pam.sketch_target"
 CONFIGURATION = "pam.configuration"
@@ -219,6 +220,7 @@ def make_pam_pre_post_processors(
     """LeRobot's default policy steps with the PAM sketch step before the device move."""
     meta = dataset_meta if dataset_meta is not None else getattr(config, "_runtime_dataset_meta", None)
     if meta is not None:
+        require_known_training_episodes(meta)  # plain lerobot-train on a subset: an error, not leaked stats
         check_training_data_finite(config, meta)  # NaN/inf in the trained columns: an error at set-up
     steps = make_default_policy_processor_steps(config, dataset_stats)
     input_steps = [steps.rename_observations, steps.add_batch_dim]

@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 
 import numpy as np
+from lerobot.configs import parser
 from lerobot.datasets.compute_stats import aggregate_stats, compute_episode_stats
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -47,3 +48,23 @@ def use_training_episode_stats(dataset: LeRobotDataset) -> None:
         f"Normalization stats of {sorted(stats)} recomputed over the {len(episodes)} training episodes "
         f"({dataset.num_frames} frames); image stats kept as they are."
     )
+
+
+def require_known_training_episodes(meta) -> None:
+    """Refuse a plain ``lerobot-train`` run on an episode subset, whose split no plugin can see.
+
+    ``lerobot-train`` passes the policy factory only ``dataset.meta``, which does not say which
+    episodes it trains on, so the normalizers would silently include the held-out episodes.
+    ``lerobot-pam-train`` records them (``meta.training_episodes``, even when None).
+    """
+    if hasattr(meta, "training_episodes"):
+        return
+    subset = {flag: parser.parse_arg(flag) for flag in ("dataset.episodes", "dataset.eval_split")}
+    subset = {flag: value for flag, value in subset.items() if value not in (None, "null", "0", "0.0")}
+    if subset:
+        flags = " ".join(f"--{flag}={value}" for flag, value in subset.items())
+        raise ValueError(
+            f"{flags}: plain lerobot-train does not tell the policy which episodes it trains on, so PAM's "
+            "sketch statistics and LeRobot's normalizer would include the held-out episodes. Run "
+            "lerobot-pam-train with the same flags: it is lerobot-train with the training episodes recorded."
+        )
