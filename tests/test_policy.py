@@ -230,3 +230,23 @@ def test_sketch_only_calls_change_no_result(objective):
     policy.average.denoiser.sketch_reads_actions = True  # forces the joint pass on every call
     joint = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(1))
     torch.testing.assert_close(fast, joint, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.slow
+def test_compile_training_gives_the_eager_loss_and_gradients_and_keeps_the_state_dict():
+    """compile_training compiles the training forward only: same loss and gradients, same keys."""
+    eager, compiled = (PamPolicy(tiny_config(n_layers=1, compile_training=flag)) for flag in (False, True))
+    compiled.load_state_dict(eager.state_dict())
+    batch = fake_batch(eager.config)
+    losses = []
+    for policy in (eager, compiled):
+        torch.manual_seed(3)
+        loss, _ = policy.forward(batch)
+        loss.backward()
+        losses.append(loss)
+    assert compiled._compiled_denoiser is not None and eager._compiled_denoiser is None
+    torch.testing.assert_close(losses[1], losses[0], rtol=1e-5, atol=1e-6)
+    for (name, p_eager), (_, p_compiled) in zip(eager.named_parameters(), compiled.named_parameters()):
+        if p_eager.grad is not None:
+            torch.testing.assert_close(p_compiled.grad, p_eager.grad, rtol=1e-4, atol=1e-6, msg=name)
+    assert list(compiled.state_dict()) == list(eager.state_dict())

@@ -49,6 +49,8 @@ class PamConfig(PreTrainedConfig):
         sketch_lead: eta of Eq. 6 (0 ties the schedules at inference only).
 
     Denoiser (Appendix B.1): n_layers / n_heads / dim_model / attention_dropout, adaLN-zero.
+    Training: optimizer_* / scheduler_* (Table 7); compile_training torch.compiles the
+        denoiser for training steps only (evaluation and deployment run it eagerly).
     Objective / sampling (Appendix B.2): objective "diffusion" (epsilon, 100-step cosine) or
         "flow" (rectified flow, velocity); sampler "ddim" / "ddpm" (diffusion) or "euler" (flow),
         None picks ddim or euler; num_inference_steps K.
@@ -128,6 +130,9 @@ class PamConfig(PreTrainedConfig):
     optimizer_grad_clip_norm: float = 10.0
     scheduler_name: str = "cosine"
     scheduler_warmup_steps: int = 1000
+    # torch.compile the denoiser's training forward (inference stays eager). Compiling costs
+    # 1.5-3.5 min up front and pays after a few thousand steps (BENCHMARKS.md, "Training throughput").
+    compile_training: bool = False
 
     # The Hugging Face Hub is not assumed reachable.
     push_to_hub: bool = False

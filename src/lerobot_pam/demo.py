@@ -1,7 +1,7 @@
 """`lerobot-pam-demo`: the whole path on a fresh machine, from the embedded Push-T data.
 
-1. `lerobot-train --policy.type=pam` on the embedded keypoints demonstrations (a small
-   PAM, a few minutes on the CPU),
+1. `lerobot-pam-train --policy.type=pam` (`lerobot-train` with PAM's in-memory reader) on the
+   embedded keypoints demonstrations (a small PAM, a few minutes on the CPU),
 2. `lerobot-eval --policy.path=<checkpoint>` in gym_pusht,
 3. a video of one rollout with the predicted sketch (orange) and action chunk (blue) drawn on.
 
@@ -33,7 +33,7 @@ def _run(cmd: list[str]) -> None:
 
 def train_command(output_dir: Path, steps: int, batch_size: int, seed: int) -> list[str]:
     return [
-        str(BIN / "lerobot-train"),
+        str(BIN / "lerobot-pam-train"),
         f"--dataset.repo_id={EMBEDDED_REPO_IDS[KEYPOINTS]}",
         f"--dataset.root={embedded_dataset_root(KEYPOINTS)}",
         "--policy.type=pam",

@@ -91,6 +91,7 @@ class PamPolicy(PreTrainedPolicy):
         self.schedule = self._build_schedule()
         basis = basis_matrix(config.num_control_points, phase_grid(SKETCH_DECODE_PHASES))
         self.register_buffer("decode_basis", torch.tensor(basis, dtype=torch.float32), persistent=False)
+        self._compiled_denoiser = None  # compile_training: built on the first training step
         self.last_sketch_path: Tensor | None = None  # (B, P, d_q) of the latest replan, for inspection
         self.reset()
 
@@ -156,7 +157,7 @@ class PamPolicy(PreTrainedPolicy):
             sketch_noise = torch.randn_like(clean_sketch)
             noisy_sketch = self.objective.corrupt(clean_sketch, sketch_noise, sketch_level)
             sketch_network_level = self.objective.network_level(sketch_level)
-        u_sketch, u_action = self.model.denoiser(
+        u_sketch, u_action = self._training_denoiser()(
             noisy_sketch, noisy_action, sketch_network_level, self.objective.network_level(action_level), memory
         )
         action_error = F.mse_loss(u_action, self.objective.target(clean_action, action_noise), reduction="none")
@@ -172,6 +173,18 @@ class PamPolicy(PreTrainedPolicy):
         if reduction == "none":
             return per_example, info
         return per_example.mean(), info
+
+    def _training_denoiser(self):
+        """The denoiser's forward for training steps: torch.compiled once with compile_training.
+
+        Kept as a plain attribute (a compiled function, not a submodule), so the state dict, the
+        EMA copy and inference are untouched.
+        """
+        if not self.config.compile_training:
+            return self.model.denoiser
+        if self._compiled_denoiser is None:
+            self._compiled_denoiser = torch.compile(self.model.denoiser.forward)
+        return self._compiled_denoiser
 
     def _sketch_target(self, batch: dict[str, Tensor]) -> Tensor:
         if SKETCH_TARGET not in batch:
