@@ -1,0 +1,540 @@
+"""Precision and compilation on the CPU: bf16 autocast and torch.compile for PAM, model only.
+
+On the full keypoint Push-T port, a 4 x 128 PAM (the CPU protocol's backbone), one torch thread:
+  (a) one training step -- forward, backward, grad clip, AdamW (the policy's parameter groups
+      and optimizer preset), LR scheduler, EMA update() -- on batches collated and passed through
+      PAM's preprocessor beforehand (no data cost), fp32 vs bf16 autocast, interleaved, medians;
+  (b) the loss curve over a few hundred steps, fp32 vs bf16, from the same initial weights on the
+      same batches with the same noise draws (the global RNG is reseeded per step), plus both
+      final models scored in fp32 on held-out batches with fixed noise;
+  (c) torch.compile of the denoiser for training and for inference (predict_action_chunk at the
+      batch sizes lerobot-eval and a robot loop use), cold compile time, speedup vs eager, and
+      whether it pays for itself over a 20k-step training run and a 50-episode evaluation.
+
+bf16 here is exactly what `lerobot-train --policy.use_amp=true` runs on the CPU: PamConfig has no
+`dtype` field, so lerobot-train maps use_amp to torch.get_autocast_dtype("cpu") == bfloat16 and
+Accelerate wraps the policy's forward in torch.autocast("cpu", dtype=torch.bfloat16) with the
+outputs cast back to fp32 (backward and the optimizer run outside autocast, no grad scaler).
+
+    python benchmarks/bench_precision.py                      # ~10 min on a quiet 2-core VM
+    python benchmarks/bench_precision.py --curve-steps 20 --time-steps 3 --skip-compile   # smoke
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import copy
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+ZARR = REPO.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
+REPO_ID = "local/pusht_keypoints"
+OBS_TYPE = "environment_state_agent_pos"
+DEFAULT_ROOT = REPO / "data" / "pusht_keypoints"
+RESULTS = REPO / "benchmarks" / "results"
+
+
+def ensure_dataset(root: Path) -> None:
+    """Port the full keypoint Push-T zarr to `root` unless it is already there."""
+    if (root / "meta" / "info.json").exists():
+        return
+    from lerobot_pam.datasets import port_pusht
+
+    if not ZARR.exists():
+        raise SystemExit(f"Need the Push-T zarr at {ZARR} (or an already ported dataset at {root}).")
+    port_pusht(ZARR, REPO_ID, root, obs_type=OBS_TYPE)
+
+
+# ---------------------------------------------------------------------------------------- setup
+
+
+def load_meta(root: Path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    return LeRobotDatasetMetadata(REPO_ID, root=root)
+
+
+def make_policy(meta, layers: int, dim: int, heads: int, warmup: int, seed: int):
+    """A PAM policy built as lerobot-train builds it from the dataset's features, seeded."""
+    import torch
+    from lerobot.configs.types import FeatureType
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    from lerobot_pam.configuration_pam import PamConfig
+    from lerobot_pam.modeling_pam import PamPolicy
+
+    features = dataset_to_policy_features(meta.features)
+    config = PamConfig(
+        input_features={k: f for k, f in features.items() if f.type is not FeatureType.ACTION},
+        output_features={k: f for k, f in features.items() if f.type is FeatureType.ACTION},
+        device="cpu", n_layers=layers, dim_model=dim, n_heads=heads, num_inference_steps=16, sampler="ddim",
+        scheduler_warmup_steps=warmup,
+    )
+    config.set_dataset_feature_metadata(meta.features)
+    torch.manual_seed(seed)
+    return PamPolicy(config)
+
+
+def make_preprocessor(policy, meta):
+    from lerobot_pam.processor_pam import make_pam_pre_post_processors
+
+    pre, _ = make_pam_pre_post_processors(policy.config, dataset_stats=meta.stats, dataset_meta=meta)
+    return pre
+
+
+def load_batches(root: Path, meta, policy, pre, batch_size: int, count: int, seed: int, desc: str) -> list[dict]:
+    """`count` shuffled training batches, collated and preprocessed once, kept in memory."""
+    import torch
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from tqdm import tqdm
+
+    dataset = LeRobotDataset(REPO_ID, root=root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=batch_size, shuffle=True, drop_last=True, generator=torch.Generator().manual_seed(seed)
+    )
+    batches = []
+    for batch in tqdm(loader, total=count, desc=desc, leave=False):
+        batches.append(pre(batch))
+        if len(batches) == count:
+            break
+    return batches
+
+
+def observation_batch(batch: dict, size: int) -> dict:
+    """The first `size` examples' preprocessed observation keys (what lerobot-eval hands the policy)."""
+    from lerobot_pam.processor_pam import SKETCH_MAX, SKETCH_MIN
+
+    keys = [k for k in batch if k.startswith("observation.")]
+    observation = {k: batch[k][:size] for k in keys}
+    for key in (SKETCH_MIN, SKETCH_MAX):  # per-batch statistics the sketch decoder reads
+        if key in batch:
+            observation[key] = batch[key]
+    return observation
+
+
+def precision_context(precision: str):
+    import torch
+
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    if precision == "bf16":
+        return torch.autocast("cpu", dtype=torch.bfloat16)
+    raise ValueError(f"Unknown precision {precision!r}: use fp32 or bf16.")
+
+
+class TrainStep:
+    """lerobot-train's update_policy without Accelerate: one optimizer step on a preprocessed batch."""
+
+    def __init__(self, policy, precision: str, total_steps: int):
+        self.policy, self.precision = policy, precision
+        config = policy.config
+        self.optimizer = config.get_optimizer_preset().build(policy.get_optim_params())
+        self.scheduler = config.get_scheduler_preset().build(self.optimizer, total_steps)
+        self.clip = config.optimizer_grad_clip_norm
+
+    def __call__(self, batch: dict) -> tuple[float, float]:
+        """-> (loss, seconds)."""
+        import torch
+
+        start = time.perf_counter()
+        self.policy.train()
+        with precision_context(self.precision):
+            loss, _ = self.policy.forward(batch)
+        loss = loss.float()  # Accelerate's convert_outputs_to_fp32
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.clip)
+        self.optimizer.step()
+        self.optimizer.zero_grad()
+        self.scheduler.step()
+        self.policy.update()
+        value = loss.item()
+        return value, time.perf_counter() - start
+
+
+def fresh_step(meta, args, precision: str, compile_target: str | None = None) -> TrainStep:
+    policy = make_policy(meta, args.layers, args.dim, args.heads, args.warmup, args.seed)
+    if compile_target:
+        compile_policy(policy, compile_target, training=True)
+    return TrainStep(policy, precision, args.total_steps)
+
+
+def compile_policy(policy, target: str, training: bool) -> None:
+    """Compile in place: the denoiser (training weights or the EMA copy used at inference), or
+    policy.forward as a whole (training only; it graph-breaks at the loss logging .item())."""
+    import torch
+
+    model = policy.model if training else policy.inference_model
+    if target == "denoiser":
+        model.denoiser.compile()
+    elif target == "model":
+        model.denoiser.compile()
+        model.encoder.compile()
+        model.denoiser.memory.compile()
+    elif target == "forward" and training:
+        policy.forward = torch.compile(policy.forward)
+    else:
+        raise ValueError(f"Unknown compile target {target!r}: use denoiser, model or forward (training only).")
+
+
+# ------------------------------------------------------------------------------------ measures
+
+
+def interleaved(arms: dict, batches: list[dict], warmup: int, repeats: int, desc: str) -> dict[str, list[float]]:
+    """Step every arm on the same batches in alternating order (ABBA...); per-step seconds after warm-up."""
+    from tqdm import tqdm
+
+    names = list(arms)
+    times = {name: [] for name in names}
+    for i in tqdm(range(warmup + repeats), desc=desc, leave=False):
+        order = names if i % 2 == 0 else names[::-1]
+        for name in order:
+            _, seconds = arms[name](batches[i % len(batches)])
+            if i >= warmup:
+                times[name].append(seconds)
+    return times
+
+
+def summary(seconds: list[float]) -> dict:
+    return {"median_s": statistics.median(seconds), "min_s": min(seconds), "n": len(seconds)}
+
+
+def model_step_times(meta, root: Path, args, batch_size: int, precisions: list[str], steps: int) -> dict:
+    """(a): model-only step seconds per precision at one batch size, interleaved."""
+    reference = make_policy(meta, args.layers, args.dim, args.heads, args.warmup, args.seed)
+    pre = make_preprocessor(reference, meta)
+    batches = load_batches(root, meta, reference, pre, batch_size, args.time_batches, args.seed, f"batches b{batch_size}")
+    arms = {p: fresh_step(meta, args, p) for p in precisions}
+    times = interleaved(arms, batches, args.time_warmup, steps, f"step time b{batch_size}")
+    return {p: summary(t) for p, t in times.items()}
+
+
+def loss_curves(meta, root: Path, args) -> dict:
+    """(b): fp32 vs bf16 from the same weights, batches and noise; per-step losses + fp32 held-out scores."""
+    import torch
+    from tqdm import tqdm
+
+    arms = {p: fresh_step(meta, args, p) for p in ("fp32", "bf16")}
+    pre = make_preprocessor(arms["fp32"].policy, meta)
+    count = args.curve_steps + args.heldout_batches
+    batches = load_batches(root, meta, arms["fp32"].policy, pre, args.curve_batch, count, args.seed + 1, "curve batches")
+    train, heldout = batches[: args.curve_steps], batches[args.curve_steps :]
+    losses = {p: [] for p in arms}
+    for step, batch in enumerate(tqdm(train, desc="loss curves", leave=False)):
+        for precision, arm in arms.items():
+            torch.manual_seed(args.seed * 1_000_003 + step)  # same levels, noise and dropout in both arms
+            losses[precision].append(arm(batch)[0])
+    scores = {}
+    for precision, arm in arms.items():
+        arm.policy.eval()
+        values = []
+        with torch.no_grad():
+            for i, batch in enumerate(heldout):
+                torch.manual_seed(10_000 + i)
+                values.append(arm.policy.forward(batch)[0].item())
+        scores[precision] = sum(values) / len(values)
+    return {"losses": losses, "heldout_fp32_loss": scores}
+
+
+def curve_report(curves: dict, window: int) -> dict:
+    fp32, bf16 = curves["losses"]["fp32"], curves["losses"]["bf16"]
+    window = min(window, len(fp32))
+    tail32, tail16 = fp32[-window:], bf16[-window:]
+    diffs = [b - a for a, b in zip(tail32, tail16)]
+    mean32, mean16 = statistics.fmean(tail32), statistics.fmean(tail16)
+    sem = statistics.stdev(diffs) / math.sqrt(len(diffs)) if len(diffs) > 1 else float("nan")
+    held = curves["heldout_fp32_loss"]
+    return {
+        "final_window_steps": window,
+        "final_window_mean_loss": {"fp32": mean32, "bf16": mean16},
+        "relative_gap": (mean16 - mean32) / mean32,
+        "paired_diff_mean": statistics.fmean(diffs), "paired_diff_sem": sem,
+        "heldout_fp32_loss": held, "heldout_relative_gap": (held["bf16"] - held["fp32"]) / held["fp32"],
+    }
+
+
+def smooth(values: list[float], window: int) -> list[float]:
+    out, total = [], 0.0
+    for i, v in enumerate(values):
+        total += v
+        if i >= window:
+            total -= values[i - window]
+        out.append(total / min(i + 1, window))
+    return out
+
+
+def plot_curves(curves: dict, report: dict, window: int, path: Path, batch_size: int) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 6), sharex=True, gridspec_kw={"height_ratios": [3, 1.3]})
+    styles = {"fp32": ("tab:blue", 4.0, "-"), "bf16": ("tab:orange", 1.5, "--")}  # bf16 drawn over a wide fp32 line
+    for precision, losses in curves["losses"].items():
+        steps = range(1, len(losses) + 1)
+        color, width, dash = styles[precision]
+        top.plot(steps, losses, color=color, alpha=0.2, lw=0.8)
+        top.plot(steps, smooth(losses, window), color=color, lw=width, ls=dash,
+                 label=f"{precision} (mean of last {report['final_window_steps']}: "
+                       f"{report['final_window_mean_loss'][precision]:.4f})")
+    top.set_yscale("log")
+    top.set_ylabel("training loss (Eq. 5)")
+    top.set_title(f"PAM 4x128, keypoint Push-T, batch {batch_size}: fp32 vs bf16 autocast")
+    top.legend(fontsize=8)
+    top.grid(alpha=0.3)
+    diff = [b - a for a, b in zip(curves["losses"]["fp32"], curves["losses"]["bf16"])]
+    bottom.plot(range(1, len(diff) + 1), smooth(diff, window), color="tab:gray", lw=1.5)
+    bottom.axhline(0, color="black", lw=0.6)
+    bottom.set_ylabel("bf16 - fp32\n(smoothed)")
+    bottom.set_xlabel("training step (same batches and noise in both)")
+    bottom.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def compile_training(meta, root: Path, args, precision: str) -> dict:
+    """(c) training: eager vs compiled step, same batches, interleaved after the compile."""
+    eager = fresh_step(meta, args, precision)
+    compiled = fresh_step(meta, args, precision, compile_target=args.compile_target)
+    pre = make_preprocessor(eager.policy, meta)
+    batches = load_batches(root, meta, eager.policy, pre, args.compile_batch, args.time_batches, args.seed, "compile batches")
+    first = []
+    for i in range(args.compile_warmup):  # the compile (forward and backward graphs) happens here
+        first.append(compiled(batches[i % len(batches)])[1])
+    for i in range(args.compile_warmup):
+        eager(batches[i % len(batches)])
+    times = interleaved({"eager": eager, "compiled": compiled}, batches, 0, args.compile_steps, f"compile train {precision}")
+    eager_s, compiled_s = statistics.median(times["eager"]), statistics.median(times["compiled"])
+    compile_s = sum(first) - len(first) * compiled_s
+    return {
+        "target": args.compile_target, "batch_size": args.compile_batch, "compile_s": compile_s,
+        "first_steps_s": first, "eager": summary(times["eager"]), "compiled": summary(times["compiled"]),
+        "speedup": eager_s / compiled_s, **payoff(compile_s, eager_s - compiled_s, args.payoff_train_steps, "steps"),
+    }
+
+
+def replan_timer(policy, observation: dict, precision: str):
+    import torch
+
+    policy.eval()
+
+    def replan() -> tuple[object, float]:
+        policy.reset()
+        generator = torch.Generator().manual_seed(0)
+        start = time.perf_counter()
+        with torch.inference_mode(), precision_context(precision):
+            actions = policy.predict_action_chunk(observation, generator=generator)
+        return actions, time.perf_counter() - start
+
+    return replan
+
+
+def compile_inference(meta, root: Path, args) -> dict:
+    """(c) inference: predict_action_chunk (encoder once + NFE denoiser calls) eager vs compiled."""
+    import torch
+
+    eager = make_policy(meta, args.layers, args.dim, args.heads, args.warmup, args.seed)
+    with torch.no_grad():  # off the adaLN-zero init (outputs exactly 0), so eager/compiled outputs can differ
+        generator = torch.Generator().manual_seed(args.seed)
+        for param in eager.parameters():
+            param.add_(0.02 * torch.randn(param.shape, generator=generator))
+    compiled = copy.deepcopy(eager)
+    compile_policy(compiled, "denoiser" if args.compile_target == "forward" else args.compile_target, training=False)
+    pre = make_preprocessor(eager, meta)
+    sizes = args.infer_batches
+    batch = load_batches(root, meta, eager, pre, max(sizes), 1, args.seed, "inference batch")[0]
+    results = {}
+    for size in sizes:
+        observation = observation_batch(batch, size)
+        arms = {"eager": replan_timer(eager, observation, "fp32"), "compiled": replan_timer(compiled, observation, "fp32")}
+        if "bf16" in args.infer_precisions:
+            arms["eager_bf16"] = replan_timer(eager, observation, "bf16")
+        start = time.perf_counter()
+        compiled_actions, _ = arms["compiled"]()  # compiles (or recompiles for a new batch size)
+        compile_s = time.perf_counter() - start
+        eager_actions, _ = arms["eager"]()
+        times = {name: [] for name in arms}
+        from tqdm import tqdm
+
+        for i in tqdm(range(args.infer_repeats), desc=f"compile infer b{size}", leave=False):
+            for name in (list(arms) if i % 2 == 0 else list(arms)[::-1]):
+                times[name].append(arms[name]()[1])
+        eager_s, compiled_s = statistics.median(times["eager"]), statistics.median(times["compiled"])
+        compile_s -= compiled_s
+        replans = math.ceil(args.eval_episodes / size) * math.ceil(args.episode_length / eager.config.n_action_steps)
+        row = {
+            "compile_s": compile_s, "speedup": eager_s / compiled_s,
+            "max_abs_action_diff": float((compiled_actions - eager_actions).abs().max()),
+            **{name: summary(t) for name, t in times.items()},
+            **payoff(compile_s, eager_s - compiled_s, replans, "replans"),
+            "replans_in_eval": replans,
+        }
+        if "eager_bf16" in times:
+            row["bf16_eager_speedup"] = eager_s / statistics.median(times["eager_bf16"])
+        results[f"batch_{size}"] = row
+    if args.warm_cache_check:  # what a second process (lerobot-eval per checkpoint) pays with the on-disk cache
+        torch._dynamo.reset()
+        again = copy.deepcopy(eager)
+        compile_policy(again, "denoiser" if args.compile_target == "forward" else args.compile_target, training=False)
+        observation = observation_batch(batch, sizes[0])
+        timer = replan_timer(again, observation, "fp32")
+        start = time.perf_counter()
+        timer()
+        results["warm_cache_compile_s"] = time.perf_counter() - start - results[f"batch_{sizes[0]}"]["compiled"]["median_s"]
+    return results
+
+
+def fmt_count(value: float | None) -> str:
+    return "never" if value is None else f"{value:.0f}"
+
+
+def payoff(compile_s: float, saving_s: float, count: int, unit: str) -> dict:
+    """Net seconds saved over `count` steps/replans, and the break-even count."""
+    return {
+        f"break_even_{unit}": (compile_s / saving_s) if saving_s > 0 else None,
+        f"net_saving_s_over_{count}_{unit}": count * saving_s - compile_s,
+    }
+
+
+# ----------------------------------------------------------------------------------------- main
+
+
+def environment(args) -> dict:
+    import torch
+
+    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")), platform.processor())
+    return {
+        "torch": torch.__version__, "cpu": cpu, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+        "amx_bf16": "amx_bf16" in Path("/proc/cpuinfo").read_text(), "python": platform.python_version(),
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "backbone": f"{args.layers} layers x {args.dim}, {args.heads} heads", "data": "Push-T keypoints, all 206 episodes",
+    }
+
+
+def parse_ints(text: str) -> list[int]:
+    return [int(x) for x in text.split(",") if x]
+
+
+def parse_list(text: str) -> list[str]:
+    return [x for x in text.split(",") if x]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--data-root", type=Path, default=DEFAULT_ROOT)
+    p.add_argument("--layers", type=int, default=4)
+    p.add_argument("--dim", type=int, default=128)
+    p.add_argument("--heads", type=int, default=4)
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--warmup", type=int, default=50, help="LR scheduler warm-up steps")
+    p.add_argument("--total-steps", type=int, default=2000, help="nominal run length for the cosine schedule")
+    g = p.add_argument_group("(a) step time")
+    g.add_argument("--batch-sizes", type=parse_ints, default=[64, 256])
+    g.add_argument("--time-steps", type=parse_ints, default=[30, 12], help="timed steps per arm, one per batch size")
+    g.add_argument("--time-warmup", type=int, default=3)
+    g.add_argument("--time-batches", type=int, default=4, help="distinct batches cycled while timing")
+    g = p.add_argument_group("(b) loss curve")
+    g.add_argument("--curve-steps", type=int, default=300)
+    g.add_argument("--curve-batch", type=int, default=64)
+    g.add_argument("--heldout-batches", type=int, default=8)
+    g.add_argument("--final-window", type=int, default=50)
+    g.add_argument("--smooth", type=int, default=20)
+    g = p.add_argument_group("(c) torch.compile")
+    g.add_argument("--skip-compile", action="store_true")
+    g.add_argument("--compile-target", default="denoiser", choices=["denoiser", "model", "forward"])
+    g.add_argument("--compile-precisions", type=parse_list, default=["fp32", "bf16"])
+    g.add_argument("--compile-batch", type=int, default=64)
+    g.add_argument("--compile-warmup", type=int, default=3, help="compiled steps counted as compile time")
+    g.add_argument("--compile-steps", type=int, default=20)
+    g.add_argument("--infer-batches", type=parse_ints, default=[1, 10])
+    g.add_argument("--infer-precisions", type=parse_list, default=["fp32", "bf16"],
+                   help="bf16 adds an eager bf16-autocast arm (lerobot-eval's use_amp) for comparison")
+    g.add_argument("--infer-repeats", type=int, default=10)
+    g.add_argument("--warm-cache-check", action=argparse.BooleanOptionalAction, default=True)
+    g.add_argument("--payoff-train-steps", type=int, default=20_000)
+    g.add_argument("--eval-episodes", type=int, default=50)
+    g.add_argument("--episode-length", type=int, default=300, help="Push-T's max episode steps in lerobot-eval")
+    p.add_argument("--output", type=Path, default=RESULTS / "precision.json")
+    p.add_argument("--plot", type=Path, default=RESULTS / "precision_loss.png")
+    p.add_argument("--replot", action="store_true", help="only redraw --plot from the curves in --output")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.replot:
+        saved = json.loads(args.output.read_text())["loss_curve"]
+        plot_curves(saved, saved, saved["smoothing_window"], args.plot, saved["batch_size"])
+        print(f"plot: {args.plot}")
+        return 0
+    if len(args.time_steps) == 1:
+        args.time_steps = args.time_steps * len(args.batch_sizes)
+    if len(args.time_steps) != len(args.batch_sizes):
+        raise SystemExit("--time-steps needs one count, or one per --batch-sizes entry.")
+    os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
+    os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", tempfile.mkdtemp(prefix="pam_inductor_"))  # cold compiles
+    import torch
+
+    torch.set_num_threads(args.threads)
+    ensure_dataset(args.data_root)
+    meta = load_meta(args.data_root)
+    out = {"environment": environment(args), "args": {k: str(v) for k, v in vars(args).items()}}
+    wall = time.perf_counter()
+
+    out["step_time"] = {}
+    for size, steps in zip(args.batch_sizes, args.time_steps):
+        row = model_step_times(meta, args.data_root, args, size, ["fp32", "bf16"], steps)
+        row["bf16_speedup"] = row["fp32"]["median_s"] / row["bf16"]["median_s"]
+        out["step_time"][f"batch_{size}"] = row
+        print(f"(a) batch {size}: fp32 {row['fp32']['median_s'] * 1e3:.0f} ms, bf16 {row['bf16']['median_s'] * 1e3:.0f} ms,"
+              f" speedup {row['bf16_speedup']:.2f}x", flush=True)
+
+    if args.curve_steps > 0:
+        curves = loss_curves(meta, args.data_root, args)
+        report = curve_report(curves, args.final_window)
+        out["loss_curve"] = {"batch_size": args.curve_batch, "steps": args.curve_steps, **report,
+                             "smoothing_window": args.smooth, "losses": curves["losses"],
+                             "smoothed": {p: smooth(v, args.smooth) for p, v in curves["losses"].items()}}
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        plot_curves(curves, report, args.smooth, args.plot, args.curve_batch)
+        print(f"(b) final {report['final_window_steps']} steps: fp32 {report['final_window_mean_loss']['fp32']:.4f},"
+              f" bf16 {report['final_window_mean_loss']['bf16']:.4f}, gap {report['relative_gap'] * 100:+.2f}%;"
+              f" held-out fp32 score gap {report['heldout_relative_gap'] * 100:+.2f}%  plot: {args.plot}", flush=True)
+
+    if not args.skip_compile:
+        out["compile_training"] = {}
+        for precision in args.compile_precisions:
+            row = compile_training(meta, args.data_root, args, precision)
+            out["compile_training"][precision] = row
+            print(f"(c) train {precision} b{args.compile_batch}: compile {row['compile_s']:.0f} s, eager "
+                  f"{row['eager']['median_s'] * 1e3:.0f} ms, compiled {row['compiled']['median_s'] * 1e3:.0f} ms "
+                  f"({row['speedup']:.2f}x), break-even {fmt_count(row['break_even_steps'])} steps", flush=True)
+        out["compile_inference"] = compile_inference(meta, args.data_root, args)
+        for name, row in out["compile_inference"].items():
+            if isinstance(row, dict):
+                print(f"(c) infer {name}: compile {row['compile_s']:.0f} s, eager {row['eager']['median_s'] * 1e3:.1f} ms,"
+                      f" compiled {row['compiled']['median_s'] * 1e3:.1f} ms ({row['speedup']:.2f}x),"
+                      f" net over a {args.eval_episodes}-episode eval {row[f'net_saving_s_over_{row['replans_in_eval']}_replans']:.0f} s",
+                      flush=True)
+    out["wall_s"] = time.perf_counter() - wall
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text(json.dumps(out, indent=2))
+    print(f"wrote {args.output} ({out['wall_s']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
