@@ -1,0 +1,944 @@
+"""Converged Push-T on one CPU (issue #12): PAM vs the action-only switch, trained to convergence.
+
+Keypoint Push-T on Diffusion Policy's training split (seed 42, val_ratio 0.02, 90 of the 202
+non-validation episodes; Chi et al.'s `get_val_mask` + `downsample_mask`), trained through
+`--dataset.episodes=[...]`. The arms share backbone, optimizer, batch, steps and seed; only the
+switch differs. The budget is given in epochs of training anchors (frames a window may start at,
+`drop_n_last_frames` left out per episode): steps = ceil(epochs * anchors / batch).
+
+Every checkpoint is evaluated with `lerobot-eval` on 50 episodes (env seeds 100000..100049,
+DDIM K=16, lead 1/8) keeping the per-episode max reward and success, so PAM - action-only can
+be paired over the 50 initial conditions; the last checkpoint is also evaluated under 100-step
+DDPM. Resumable: rerun the same command and it continues (training resumes from
+checkpoints/last, evaluated checkpoints are skipped). Runs go `--parallel` at a time, one torch
+thread each; jobs are ordered seed by seed, PAM first, so both arms of a seed start side by side
+and every training run shares the machine with exactly one other single-threaded process.
+
+    python benchmarks/converged_pusht.py --pilot --seeds 0      # recipe pilot: 40 epochs, lr 1e-4 / 3e-4 / 3e-4 at 4x256
+    python benchmarks/converged_pusht.py                         # the four main runs (nohup ... &): 200 epochs
+    python benchmarks/converged_pusht.py --arms auxiliary_only,bidirectional,zero_lead --seeds 0   # Table 5
+    python benchmarks/converged_pusht.py --report                # tables + plots from the results
+
+Defaults: 4 x 128 decoder, batch 256, lr 1e-4 with 500 warmup steps (Diffusion Policy's), bf16
+autocast, 200 epochs = 8,380 steps, 20 checkpoints (every 10 epochs). Carry a pilot's choice over
+with the same flags (e.g. --lr 3e-4 --dim 256). Outputs: <out>/<arm>_seed<s>/ (lerobot-train
+runs), <out>/evals/, <out>/sketch_error/, logs beside them; results in
+benchmarks/results/converged_pusht.json (runs, pilot, split, stages, summary) and
+converged_pusht_curve.png / converged_pusht_pilot.png.
+
+Sketch error (sketch arms, not in --pilot): per checkpoint, the decoded DDIM-16 sketch against
+the true remaining path resampled by arc length onto the same 64 phases, RMSE over phases and
+dimensions (E_rec's convention, pixels on Push-T), median over every 4th anchor of the 4
+validation episodes (102 anchors), for one sample and the best of 8. Evaluation precision follows
+the checkpoint's use_amp (LeRobot evaluates with the precision it trained with).
+
+Training wall time per checkpoint: each `lerobot-train` segment's start time is recorded in
+<out>/<run>.timing.json; a checkpoint's wall time is the wall time of the checkpoint its segment
+resumed from plus (checkpoint mtime - segment start), so time lost after the last checkpoint of
+an interrupted segment is not counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+ZARR = REPO.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
+REPO_ID = "local/pusht_keypoints"
+OBS_TYPE = "environment_state_agent_pos"
+DROP_N_LAST_FRAMES = 7  # PamConfig.drop_n_last_frames (the default; the runs do not change it)
+
+ARMS: dict[str, list[str]] = {
+    "pam": [],
+    "action_only": ["--policy.use_sketch=false"],
+    "auxiliary_only": ["--policy.attention=auxiliary_only"],
+    "bidirectional": ["--policy.attention=bidirectional"],
+}
+EVAL_ONLY_ARMS: dict[str, tuple[str, float]] = {"zero_lead": ("pam", 0.0)}  # arm -> (trained arm, eval lead)
+MAIN_ARMS = {"pam": "tab:orange", "action_only": "tab:blue"}
+SAMPLERS = {"ddim16": ("ddim", 16), "ddpm100": ("ddpm", 100)}
+LAST_K = 5
+BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED = 10_000, 0
+
+
+# ── Split (Diffusion Policy's, exactly) ───────────────────────────────────────────────────
+
+
+def dp_val_mask(n_episodes: int, val_ratio: float, seed: int) -> np.ndarray:
+    """diffusion_policy.common.sampler.get_val_mask."""
+    val_mask = np.zeros(n_episodes, dtype=bool)
+    if val_ratio <= 0:
+        return val_mask
+    n_val = min(max(1, round(n_episodes * val_ratio)), n_episodes - 1)
+    val_mask[np.random.default_rng(seed=seed).choice(n_episodes, size=n_val, replace=False)] = True
+    return val_mask
+
+
+def dp_downsample_mask(mask: np.ndarray, max_n: int | None, seed: int) -> np.ndarray:
+    """diffusion_policy.common.sampler.downsample_mask."""
+    if max_n is None or mask.sum() <= max_n:
+        return mask
+    current = np.nonzero(mask)[0]
+    chosen = current[np.random.default_rng(seed=seed).choice(len(current), size=int(max_n), replace=False)]
+    train_mask = np.zeros_like(mask)
+    train_mask[chosen] = True
+    return train_mask
+
+
+def dp_split(lengths: list[int], seed: int, val_ratio: float, max_train_episodes: int | None) -> dict:
+    """Train/val episode indices, frames and anchors of Chi et al.'s split (PushTLowdimDataset)."""
+    n = len(lengths)
+    if not 0 <= val_ratio < 1:
+        raise SystemExit(f"--val-ratio must lie in [0, 1), got {val_ratio}.")
+    val_mask = dp_val_mask(n, val_ratio, seed)
+    if max_train_episodes is not None and not 1 <= max_train_episodes <= n - val_mask.sum():
+        raise SystemExit(f"--max-train-episodes must lie in [1, {n - val_mask.sum()}] for {n} episodes with "
+                         f"val_ratio {val_ratio}, got {max_train_episodes}.")
+    train = np.nonzero(dp_downsample_mask(~val_mask, max_train_episodes, seed))[0].tolist()
+    lengths_arr = np.asarray(lengths)
+    return {
+        "seed": seed, "val_ratio": val_ratio, "max_train_episodes": max_train_episodes,
+        "val": np.nonzero(val_mask)[0].tolist(), "train": train,
+        "frames": int(lengths_arr[train].sum()),
+        "anchors": int(np.maximum(lengths_arr[train] - DROP_N_LAST_FRAMES, 0).sum()),
+    }
+
+
+# ── Recipe and schedule ──────────────────────────────────────────────────────────────────
+
+
+@dataclass(frozen=True)
+class Recipe:
+    layers: int = 4
+    dim: int = 128
+    heads: int = 4
+    batch: int = 256
+    lr: float = 1e-4
+    warmup: int = 500
+    epochs: float = 200.0
+
+    @property
+    def name(self) -> str:
+        return f"{self.layers}x{self.dim}_b{self.batch}_lr{self.lr:g}_w{self.warmup}_e{self.epochs:g}"
+
+    def validate(self) -> None:
+        problems = [msg for bad, msg in [
+            (self.layers < 1 or self.dim < 1 or self.heads < 1, "layers, dim and heads must be >= 1"),
+            (self.dim % max(self.heads, 1) != 0, f"dim {self.dim} must be divisible by heads {self.heads}"),
+            (self.batch < 1, "batch size must be >= 1"), (not self.lr > 0, "lr must be > 0"),
+            (self.warmup < 0, "warmup must be >= 0"), (not self.epochs > 0, "epochs must be > 0"),
+        ] if bad]
+        if problems:
+            raise SystemExit(f"Bad recipe {asdict(self)}: " + "; ".join(problems) + ".")
+
+
+def steps_for(epochs: float, anchors: int, batch: int) -> int:
+    return max(1, math.ceil(epochs * anchors / batch))
+
+
+def checkpoint_steps(steps: int, save_freq: int) -> list[int]:
+    """The steps lerobot-train saves at: every save_freq and always the last (train_utils.should_save_checkpoint)."""
+    saved = list(range(save_freq, steps + 1, save_freq))
+    return saved if saved and saved[-1] == steps else [*saved, steps]
+
+
+GRID_KEYS = {"lr": float, "warmup": int, "dim": int, "layers": int, "heads": int, "batch": int}
+
+
+def parse_grid(spec: str, base: Recipe) -> list[Recipe]:
+    """'lr=1e-4;lr=3e-4,dim=256' -> one Recipe per ';'-separated cell, overriding `base`."""
+    recipes = []
+    for cell in filter(None, (c.strip() for c in spec.split(";"))):
+        overrides = {}
+        for item in cell.split(","):
+            key, sep, value = item.partition("=")
+            if not sep or key.strip() not in GRID_KEYS:
+                raise SystemExit(f"Bad --pilot-grid cell {cell!r}: use key=value pairs with keys {list(GRID_KEYS)}.")
+            overrides[key.strip()] = GRID_KEYS[key.strip()](value)
+        recipes.append(replace(base, **overrides))
+    if not recipes:
+        raise SystemExit("--pilot-grid is empty; give at least one cell, e.g. 'lr=1e-4;lr=3e-4'.")
+    return recipes
+
+
+# ── Statistics ───────────────────────────────────────────────────────────────────────────
+
+
+def bootstrap_ci(
+    values: np.ndarray, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED
+) -> tuple[float, float]:
+    """Percentile 95% interval of the mean, resampling the entries (initial conditions) with replacement."""
+    values = np.asarray(values, dtype=float)
+    indices = np.random.default_rng(seed).integers(0, len(values), size=(resamples, len(values)))
+    low, high = np.percentile(values[indices].mean(axis=1), [2.5, 97.5])
+    return float(low), float(high)
+
+
+def per_episode(curve: dict, steps: list[int]) -> np.ndarray:
+    """(len(steps), n_episodes) per-episode max rewards at the given checkpoints."""
+    return np.array([curve[str(s)]["max_rewards"] for s in steps], dtype=float)
+
+
+def paired_difference(first: np.ndarray, second: np.ndarray) -> dict:
+    """Mean of first - second over initial conditions (paired), with its bootstrap 95% interval."""
+    diff = np.asarray(first, dtype=float) - np.asarray(second, dtype=float)
+    low, high = bootstrap_ci(diff)
+    return {"mean": float(diff.mean()), "ci95": [low, high], "n": int(diff.size)}
+
+
+def train_wall_times(segments: list[dict], checkpoint_mtimes: dict) -> dict[int, float]:
+    """Cumulative training wall time at each checkpoint (see the module docstring)."""
+    walls: dict[int, float] = {0: 0.0}
+    starts = sorted(segments, key=lambda s: s["start"])
+    for step in sorted(int(s) for s in checkpoint_mtimes):
+        mtime = checkpoint_mtimes[str(step)]
+        producers = [seg for seg in starts if seg["start"] <= mtime]
+        if producers and producers[-1]["resume_step"] in walls:
+            segment = producers[-1]
+            walls[step] = walls[segment["resume_step"]] + mtime - segment["start"]
+    walls.pop(0)
+    return walls
+
+
+# ── Subprocesses, files ──────────────────────────────────────────────────────────────────
+
+
+RESULTS_LOCK = threading.Lock()  # jobs finish in parallel threads; one read-modify-write at a time
+RUN_LOCKS: dict[str, threading.Lock] = {}  # one trainer per run dir (zero_lead waits for the pam run)
+
+
+def read_json(path: Path, default=None):
+    return json.loads(path.read_text()) if path.exists() else default
+
+
+def write_json(path: Path, data) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    tmp.replace(path)
+
+
+def update_results(path: Path, keys: list[str], value) -> None:
+    with RESULTS_LOCK:
+        results = read_json(path, {})
+        node = results
+        for key in keys[:-1]:
+            node = node.setdefault(key, {})
+        node[keys[-1]] = value
+        write_json(path, results)
+
+
+def _die_with_parent() -> None:
+    """Linux prctl(PR_SET_PDEATHSIG, SIGTERM): a killed driver takes its trainer along (no orphan on the run dir)."""
+    import ctypes
+    import signal
+
+    ctypes.CDLL(None).prctl(1, signal.SIGTERM)
+
+
+def lock_out_dir(out: Path):
+    """One driver per --out: a second one would start a second trainer on the same run dir."""
+    import fcntl
+
+    handle = (out / ".driver.lock").open("w")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise SystemExit(f"Another converged_pusht.py is running on {out}; wait for it or pass another --out.") from None
+    return handle
+
+
+def run_logged(cmd: list[str], log: Path, threads: int) -> float:
+    """Run `cmd`, appending its output to `log`; returns its wall time in seconds."""
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "WANDB_MODE": "disabled",
+           "HF_HUB_OFFLINE": "1"}
+    start = time.time()
+    with log.open("a") as handle:
+        handle.write(f"\n$ {' '.join(cmd)}\n")
+        handle.flush()
+        result = subprocess.run(cmd, stdout=handle, stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent)
+    if result.returncode != 0:
+        program = Path(cmd[1] if Path(cmd[0]).name.startswith("python") else cmd[0]).name
+        raise RuntimeError(f"{program} failed (exit {result.returncode}); see {log}")
+    return time.time() - start
+
+
+def resolve_cli(name: str) -> str:
+    path = BIN / name if (BIN / name).exists() else shutil.which(name)
+    if path is None:
+        hint = " (it lands with the training-throughput issue; until then pass --train-cli lerobot-train)" \
+            if name == "lerobot-pam-train" else ""
+        raise SystemExit(f"Training CLI {name!r} not found next to {sys.executable} or on PATH{hint}.")
+    return str(path)
+
+
+def ensure_dataset(root: Path) -> float | None:
+    """Port keypoint Push-T into `root` if absent; returns the port's wall time (None when already there)."""
+    if (root / "meta" / "info.json").exists():
+        return None
+    from lerobot_pam.datasets import port_pusht
+
+    if not ZARR.exists():
+        raise SystemExit(f"Need the Push-T zarr at {ZARR} (or an already ported dataset at {root}).")
+    start = time.time()
+    port_pusht(ZARR, REPO_ID, root, obs_type=OBS_TYPE)
+    return time.time() - start
+
+
+def episode_lengths(root: Path) -> list[int]:
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    meta = LeRobotDatasetMetadata(REPO_ID, root=root)
+    episodes = meta.episodes
+    order = np.argsort(episodes["episode_index"])
+    return [int(episodes["length"][i]) for i in order]
+
+
+# ── One run: train, then evaluate every checkpoint ──────────────────────────────────────
+
+
+@dataclass(frozen=True)
+class Job:
+    arm: str
+    seed: int
+    recipe: Recipe
+    group: tuple[str, ...]  # results keys above the arm: ("runs",) or ("pilot", recipe name)
+    run_dir: Path  # the trained run's output dir (the pam run for zero_lead)
+    steps: int
+    save_freq: int
+    ddpm: bool
+
+    @property
+    def trained_arm(self) -> str:
+        return EVAL_ONLY_ARMS.get(self.arm, (self.arm, None))[0]
+
+    @property
+    def lead(self) -> float | None:
+        return EVAL_ONLY_ARMS.get(self.arm, (None, None))[1]
+
+    @property
+    def timing_path(self) -> Path:
+        return self.run_dir.parent / f"{self.run_dir.name}.timing.json"
+
+
+def train_command(job: Job, args, split: dict) -> list[str]:
+    r = job.recipe
+    return [
+        args.train_cli_path, f"--dataset.repo_id={REPO_ID}", f"--dataset.root={args.data_root}",
+        "--dataset.episodes=[" + ",".join(map(str, split["train"])) + "]", "--policy.type=pam", "--policy.device=cpu",
+        f"--policy.n_layers={r.layers}", f"--policy.dim_model={r.dim}", f"--policy.n_heads={r.heads}",
+        f"--policy.optimizer_lr={r.lr}", f"--policy.scheduler_warmup_steps={r.warmup}",
+        f"--policy.use_amp={str(args.amp).lower()}", "--policy.sampler=ddim", "--policy.num_inference_steps=16",
+        "--policy.push_to_hub=false", *ARMS[job.trained_arm], f"--steps={job.steps}", f"--batch_size={r.batch}",
+        f"--save_freq={job.save_freq}", "--env_eval_freq=0", "--log_freq=100", "--num_workers=0",
+        f"--seed={job.seed}", f"--output_dir={job.run_dir}", "--wandb.enable=false",
+    ]
+
+
+def check_resumable(job: Job, args, split: dict) -> None:
+    """A run dir started with another command (recipe, split, arm, CLI) cannot be continued: say so up front."""
+    timing = read_json(job.timing_path)
+    if timing is None:
+        if (job.run_dir / "checkpoints").exists():
+            raise SystemExit(f"{job.run_dir} has checkpoints but no {job.timing_path.name} (not started by this "
+                             "script), so neither its command nor its wall times are known; pass a new --out.")
+        return
+    wanted = train_command(job, args, split)
+    if timing["command"] != wanted:
+        changed = sorted(set(timing["command"]) ^ set(wanted))
+        raise SystemExit(f"{job.run_dir} was started with a different command (differs in {changed}). "
+                         "Rerun with the original flags, or pass a new --out.")
+
+
+def checkpoint_mtimes(run_dir: Path) -> dict[str, float]:
+    found = {}
+    for ckpt in (run_dir / "checkpoints").glob("[0-9]*"):
+        files = [p.stat().st_mtime for p in ckpt.rglob("*") if p.is_file()]
+        if files:
+            found[str(int(ckpt.name))] = max(files)
+    return found
+
+
+def fresh_checkpoint_times(recorded: dict, on_disk: dict, segment_start: float) -> dict:
+    """Add the checkpoints the latest segment wrote (mtime after its start) to `recorded`, keeping values
+    already there (a copied run dir gets new mtimes; the recorded ones stay right)."""
+    merged = dict(recorded)
+    for step, mtime in on_disk.items():
+        if mtime >= segment_start:
+            merged.setdefault(step, mtime)
+    return merged
+
+
+def record_checkpoints(job: Job) -> dict:
+    timing = read_json(job.timing_path)
+    if timing["segments"]:
+        timing["checkpoints"] = fresh_checkpoint_times(timing["checkpoints"], checkpoint_mtimes(job.run_dir),
+                                                       timing["segments"][-1]["start"])
+    write_json(job.timing_path, timing)
+    return timing
+
+
+def train(job: Job, args, split: dict) -> None:
+    job.run_dir.parent.mkdir(parents=True, exist_ok=True)
+    with RUN_LOCKS.setdefault(str(job.run_dir), threading.Lock()):
+        final = job.run_dir / "checkpoints" / f"{job.steps:06d}" / "pretrained_model" / "model.safetensors"
+        last = job.run_dir / "checkpoints" / "last"
+        if final.exists():
+            return
+        if not (last / "pretrained_model" / "train_config.json").exists():
+            if job.run_dir.exists():  # killed before its first checkpoint: nothing to resume
+                shutil.rmtree(job.run_dir)
+            cmd, resume_step = train_command(job, args, split), 0
+            write_json(job.timing_path, {"command": cmd, "segments": [], "checkpoints": {}})
+        else:
+            cmd = [args.train_cli_path, f"--config_path={last / 'pretrained_model' / 'train_config.json'}",
+                   "--resume=true", "--policy.device=cpu"]
+            resume_step = json.loads((last / "training_state" / "training_step.json").read_text())["step"]
+        timing = record_checkpoints(job)  # those of a segment whose driver was killed
+        # checkpoints past the resume point belong to a lost segment and will be written again
+        timing["checkpoints"] = {k: v for k, v in timing["checkpoints"].items() if int(k) <= resume_step}
+        segment = {"start": time.time(), "resume_step": resume_step, "end": None}
+        timing["segments"].append(segment)
+        write_json(job.timing_path, timing)
+        try:
+            run_logged(cmd, job.run_dir.parent / f"{job.run_dir.name}.log", args.threads)
+        finally:
+            timing = record_checkpoints(job)
+            timing["segments"][-1]["end"] = time.time()
+            write_json(job.timing_path, timing)
+
+
+def eval_spec(job: Job, args, sampler: str) -> tuple[str, list[str]]:
+    name, nfe = SAMPLERS[sampler]
+    lead = args.eval_lead if job.lead is None else job.lead
+    tag = f"{sampler}_lead{lead:g}_ep{args.eval_episodes}_seed{args.eval_seed}"
+    flags = [f"--policy.sampler={name}", f"--policy.num_inference_steps={nfe}", f"--policy.sketch_lead={lead}"]
+    if args.eval_episode_length:
+        tag += f"_len{args.eval_episode_length}"
+        flags.append(f"--env.episode_length={args.eval_episode_length}")
+    return tag, flags
+
+
+def evaluate(checkpoint: Path, out: Path, flags: list[str], args, log: Path) -> dict:
+    info_path, stage_path = out / "eval_info.json", out / "stage.json"
+    if not info_path.exists():
+        if out.exists():
+            shutil.rmtree(out)
+        cmd = [
+            str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu", "--env.type=pusht",
+            f"--env.obs_type={OBS_TYPE}", f"--eval.n_episodes={args.eval_episodes}",
+            f"--eval.batch_size={args.eval_batch}",
+            "--eval.use_async_envs=false", f"--seed={args.eval_seed}", f"--output_dir={out}", *flags,
+        ]
+        wall = run_logged(cmd, log, args.threads)
+        write_json(stage_path, {"wall_s": wall})
+    info = json.loads(info_path.read_text())
+    return eval_record(info, read_json(stage_path, {}).get("wall_s"), args.eval_seed)
+
+
+def eval_record(info: dict, wall_s: float | None, first_seed: int) -> dict:
+    """Coverage, success and the per-episode values (episode i has env seed first_seed + i) of eval_info.json."""
+    (task,) = info["per_task"]  # Push-T has one task
+    metrics, overall = task["metrics"], info["overall"]
+    return {
+        "avg_max_reward": overall["avg_max_reward"], "pc_success": overall["pc_success"], "n": overall["n_episodes"],
+        "max_rewards": [float(v) for v in metrics["max_rewards"]], "successes": [bool(v) for v in metrics["successes"]],
+        "first_env_seed": first_seed, "eval_s": wall_s if wall_s is not None else overall.get("eval_s"),
+        "rollout_s": overall.get("eval_s"),  # inside lerobot-eval, without its start-up
+    }
+
+
+def run_job(job: Job, args, split: dict) -> dict:
+    train(job, args, split)
+    timing = read_json(job.timing_path)
+    walls = train_wall_times(timing["segments"], timing["checkpoints"])
+    keys = [*job.group, job.arm, str(job.seed)]
+    run_name = f"{job.arm}_seed{job.seed}"
+    log = job.run_dir.parent / f"{run_name}.eval.log"
+    meta = {"recipe": asdict(job.recipe), "steps": job.steps, "save_freq": job.save_freq,
+            "train_segments": timing["segments"], "train_wall_s": {str(s): w for s, w in walls.items()}}
+    update_results(args.results, [*keys, "meta"], meta)
+    tag, flags = eval_spec(job, args, "ddim16")
+    curve = {}
+    for step in checkpoint_steps(job.steps, job.save_freq):
+        checkpoint = job.run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
+        curve[str(step)] = evaluate(checkpoint, job.run_dir.parent / "evals" / run_name / tag / f"{step:06d}", flags,
+                                    args, log)
+        update_results(args.results, [*keys, "ddim16"], curve)
+    if job.ddpm:
+        tag, flags = eval_spec(job, args, "ddpm100")
+        record = evaluate(checkpoint, job.run_dir.parent / "evals" / run_name / tag / f"{step:06d}", flags, args, log)
+        update_results(args.results, [*keys, "ddpm100"], {"step": step, **record})
+    if args.sketch_error and ARMS.get(job.arm) is not None and "--policy.use_sketch=false" not in ARMS[job.arm] \
+            and not args.pilot:
+        update_results(args.results, [*keys, "sketch_error"], sketch_errors(job, args))
+    return curve
+
+
+# ── Sketch error against the true remaining path (validation episodes) ──────────────────
+
+
+def path_rmse(predicted: np.ndarray, true: np.ndarray) -> np.ndarray:
+    """(S, B, P, d) vs (B, P, d) -> (S, B): RMSE over phases and dimensions, E_rec's convention."""
+    return np.sqrt(((predicted - true[None]) ** 2).mean(axis=(-2, -1)))
+
+
+def true_sketch_paths(table, anchors: np.ndarray, num_phases: int) -> tuple[np.ndarray, np.ndarray]:
+    """Remaining paths resampled by arc length onto `num_phases` phases, absolute (B, P, d); kept mask (B,)."""
+    from lerobot_pam.sketch import resample_path
+
+    paths, lengths = table.remaining_paths(anchors)
+    resampled = [resample_path(p[:n].numpy(), num_phases, eps=table.eps) for p, n in zip(paths, lengths.tolist())]
+    kept = np.array([r is not None for r in resampled])
+    true = np.stack([r + p[0].numpy() for r, p in zip(resampled, paths) if r is not None])
+    return true, kept
+
+
+def sketch_error_of_checkpoint(checkpoint: Path, data_root: Path, split: dict, stride: int, samples: int,
+                               lead: float) -> dict:
+    """One and best-of-`samples` sketch error (pixels for Push-T) on every `stride`-th validation anchor."""
+    import torch
+
+    from lerobot_pam.configuration_table import ConfigurationTable
+    from lerobot_pam.intervention import observation_window, open_dataset, set_sampling
+    from lerobot_pam.viz_common import load_policy
+
+    policy, pre, _ = load_policy(checkpoint)
+    config = policy.config
+    if not config.use_sketch:
+        raise SystemExit(f"{checkpoint} has no sketch (use_sketch=false); its sketch error is undefined.")
+    set_sampling(policy, "ddim", 16, lead)
+    dataset, keys = open_dataset(REPO_ID, data_root, config)
+    episodes = dataset.meta.episodes
+    bounds = {int(e): (int(a), int(b)) for e, a, b in zip(episodes["episode_index"], episodes["dataset_from_index"],
+                                                         episodes["dataset_to_index"])}
+    anchors = np.concatenate([np.arange(bounds[e][0], bounds[e][1] - config.drop_n_last_frames, stride)
+                              for e in split["val"]])
+    table = ConfigurationTable.from_dataset(data_root, config.sketch_state_key, config.sketch_exclude_dims,
+                                            config.sketch_state_names, training_episodes=split["train"])
+    true, kept = true_sketch_paths(table, anchors, 64)
+    windows = [observation_window(dataset, int(i), keys) for i in anchors[kept]]
+    batch = pre({k: torch.cat([w[k] for w in windows]) for k in keys})
+    predicted = []
+    for sample in range(samples):
+        policy.reset()
+        generator = torch.Generator().manual_seed(sample)
+        _, path = policy.predict_action_chunk(batch, return_sketch=True, generator=generator)  # (B, P, d)
+        predicted.append(path.float().numpy())
+    predicted = np.stack(predicted)
+    if predicted.shape[2] != true.shape[1]:
+        raise RuntimeError(f"Decoded sketch has {predicted.shape[2]} phases, the reference {true.shape[1]}.")
+    errors = path_rmse(predicted, true)  # (S, B)
+    return {"anchors": int(kept.sum()), "degenerate": int((~kept).sum()), "samples": samples, "stride": stride,
+            "single_median": float(np.median(errors[0])), "single_mean": float(errors[0].mean()),
+            f"best_of_{samples}_median": float(np.median(errors.min(0))),
+            f"best_of_{samples}_mean": float(errors.min(0).mean())}
+
+
+def sketch_error_main(args, split: dict) -> None:
+    """Subprocess mode: every checkpoint of --sketch-error-run, one JSON per checkpoint under --sketch-error-out."""
+    out = args.sketch_error_out
+    out.mkdir(parents=True, exist_ok=True)
+    for ckpt in sorted((args.sketch_error_run / "checkpoints").glob("[0-9]*")):
+        target = out / f"{ckpt.name}.json"
+        if not target.exists():
+            result = sketch_error_of_checkpoint(ckpt / "pretrained_model", args.data_root, split,
+                                                args.sketch_stride, args.sketch_samples, args.eval_lead)
+            write_json(target, {"step": int(ckpt.name), **result})
+
+
+def sketch_errors(job: Job, args) -> dict:
+    out = job.run_dir.parent / "sketch_error" / f"{job.trained_arm}_seed{job.seed}_lead{args.eval_lead:g}"
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--sketch-error-run", str(job.run_dir),
+           "--sketch-error-out", str(out), f"--data-root={args.data_root}", f"--sketch-stride={args.sketch_stride}",
+           f"--sketch-samples={args.sketch_samples}", f"--eval-lead={args.eval_lead}",
+           f"--split-seed={args.split_seed}", f"--val-ratio={args.val_ratio}",
+           f"--max-train-episodes={args.max_train_episodes}"]
+    wall = run_logged(cmd, job.run_dir.parent / f"{job.trained_arm}_seed{job.seed}.sketch.log", args.threads)
+    return {"wall_s": wall, "checkpoints": {str(int(p.stem)): read_json(p) for p in sorted(out.glob("*.json"))}}
+
+
+# ── Report ───────────────────────────────────────────────────────────────────────────────
+
+
+def steady_seconds_per_step(walls: dict) -> float | None:
+    """Training seconds per step between the first and the last checkpoint (start-up left out)."""
+    steps = sorted(int(s) for s in walls)
+    if len(steps) < 2:
+        return None
+    return (walls[str(steps[-1])] - walls[str(steps[0])]) / (steps[-1] - steps[0])
+
+
+def summarize(run: dict) -> dict:
+    curve = run["ddim16"]
+    steps = sorted(int(s) for s in curve)
+    best = max(steps, key=lambda s: curve[str(s)]["avg_max_reward"])
+    last = steps[-LAST_K:]
+    walls = run["meta"]["train_wall_s"]
+    final = str(run["meta"]["steps"])
+    return {
+        "max": curve[str(best)]["avg_max_reward"], "max_step": best,
+        f"last{LAST_K}_mean": float(np.mean([curve[str(s)]["avg_max_reward"] for s in last])),
+        f"last{LAST_K}_success": float(np.mean([curve[str(s)]["pc_success"] for s in last])),
+        "last": curve[str(steps[-1])]["avg_max_reward"], "last_step": steps[-1], "checkpoints": len(steps),
+        "complete": steps[-1] == run["meta"]["steps"],
+        "train_wall_s": walls.get(final), "s_per_step": steady_seconds_per_step(walls),
+        "ddpm100": (run.get("ddpm100") or {}).get("avg_max_reward"),
+    }
+
+
+def paired_rows(runs: dict) -> dict:
+    """PAM - action-only over the initial conditions, per seed and pooled over seeds (per-episode seed mean)."""
+    rows, pooled = {}, {"last5": [], "last": []}
+    for seed in sorted(set(runs.get("pam", {})) & set(runs.get("action_only", {}))):
+        pam, base = runs["pam"][seed]["ddim16"], runs["action_only"][seed]["ddim16"]
+        common = sorted(set(map(int, pam)) & set(map(int, base)))
+        if not common:
+            continue
+        last5 = common[-LAST_K:]
+        per_arm = {"last5": (per_episode(pam, last5).mean(0), per_episode(base, last5).mean(0)),
+                   "last": (per_episode(pam, common[-1:])[0], per_episode(base, common[-1:])[0])}
+        rows[seed] = {kind: {**paired_difference(*values), "steps": last5 if kind == "last5" else common[-1:]}
+                      for kind, values in per_arm.items()}
+        for kind, (first, second) in per_arm.items():
+            pooled[kind].append(first - second)
+    if len(pooled["last5"]) > 1:
+        rows["pooled"] = {kind: {**paired_difference(np.mean(diffs, axis=0), 0.0), "seeds": len(diffs)}
+                          for kind, diffs in pooled.items()}
+    return rows
+
+
+def fmt(value, spec=".3f") -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def print_run_table(title: str, runs: dict) -> dict:
+    print(f"\n### {title}\n")
+    print(f"| arm | seed | ckpts | max (step) | mean last {LAST_K} | success last {LAST_K} | last | DDPM-100 last "
+          "| train h | s/step |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    summary = {}
+    for arm, seeds in runs.items():
+        for seed, run in sorted(seeds.items()):
+            if not run.get("ddim16"):
+                continue
+            s = summary.setdefault(arm, {})[seed] = summarize(run)
+            hours = None if s["train_wall_s"] is None else s["train_wall_s"] / 3600
+            print(f"| {arm} | {seed} | {s['checkpoints']}{'' if s['complete'] else ' (running)'} | "
+                  f"{s['max']:.3f} ({s['max_step']}) | {s[f'last{LAST_K}_mean']:.3f} | {s[f'last{LAST_K}_success']:.0f}% | "
+                  f"{s['last']:.3f} | {fmt(s['ddpm100'])} | {fmt(hours, '.2f')} | {fmt(s['s_per_step'], '.2f')} |")
+    return summary
+
+
+def print_paired(rows: dict) -> None:
+    print(f"\n### Paired difference PAM - action-only over the initial conditions (bootstrap 95%, "
+          f"{BOOTSTRAP_RESAMPLES} resamples, seed {BOOTSTRAP_SEED})\n")
+    print(f"| seed | per episode: mean of last {LAST_K} checkpoints | per episode: last checkpoint |")
+    print("|---|---:|---:|")
+    for seed, row in rows.items():
+        cells = [f"{row[k]['mean']:+.3f} [{row[k]['ci95'][0]:+.3f}, {row[k]['ci95'][1]:+.3f}]" for k in ("last5", "last")]
+        print(f"| {seed} | " + " | ".join(cells) + " |")
+    print("\nThe interval resamples the initial conditions only (checkpoints and training seeds held fixed); "
+          "'pooled' averages each episode's difference over the seeds first.")
+
+
+def equal_time_rows(runs: dict) -> dict:
+    """PAM's coverage at the last checkpoint it reached within action-only's total training wall time."""
+    rows = {}
+    for seed in sorted(set(runs.get("pam", {})) & set(runs.get("action_only", {}))):
+        pam, base = runs["pam"][seed], runs["action_only"][seed]
+        budget = base["meta"]["train_wall_s"].get(str(base["meta"]["steps"]))
+        within = [int(s) for s, w in pam["meta"]["train_wall_s"].items() if budget and w <= budget and s in pam["ddim16"]]
+        if budget and within:
+            step = max(within)
+            rows[seed] = {"wall_s": budget, "pam_step": step, "pam": pam["ddim16"][str(step)]["avg_max_reward"],
+                          "action_only": base["ddim16"][str(base["meta"]["steps"])]["avg_max_reward"]
+                          if str(base["meta"]["steps"]) in base["ddim16"] else None}
+    return rows
+
+
+def plot_curves(runs: dict, anchors: int, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (by_step, by_time) = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    for arm, seeds in runs.items():
+        color = MAIN_ARMS.get(arm)
+        if color is None:
+            continue
+        for (seed, run), style in zip(sorted(seeds.items()), ["-", "--", ":", "-."]):
+            curve, walls = run.get("ddim16", {}), run["meta"]["train_wall_s"]
+            steps = sorted(int(s) for s in curve)
+            cover = [curve[str(s)]["avg_max_reward"] for s in steps]
+            label = f"{arm} seed {seed}"
+            by_step.plot(steps, cover, style, color=color, marker=".", label=label)
+            timed = [(walls[str(s)] / 3600, c) for s, c in zip(steps, cover) if str(s) in walls]
+            if timed:
+                by_time.plot(*zip(*timed), style, color=color, marker=".", label=label)
+    batch = next((r["meta"]["recipe"]["batch"] for seeds in runs.values() for r in seeds.values()), None)
+    if batch:
+        top = by_step.secondary_xaxis("top", functions=(lambda s: s * batch / anchors, lambda e: e * anchors / batch))
+        top.set_xlabel("epoch")
+    by_step.set_xlabel("training step")
+    by_time.set_xlabel("training wall time (h, one thread, two runs side by side)")
+    episodes = next((c["n"] for seeds in runs.values() for r in seeds.values() for c in r.get("ddim16", {}).values()), 0)
+    by_step.set_ylabel(f"coverage (avg max reward)\n{episodes} episodes, DDIM-16, lead 1/8")
+    for ax in (by_step, by_time):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    print(f"\nplot: {path}")
+
+
+def print_sketch_errors(runs: dict) -> None:
+    """Median sketch RMSE (E_rec's convention, pixels) per checkpoint: one sample and the best of several."""
+    rows = [(arm, seed, run["sketch_error"]) for arm, seeds in runs.items() for seed, run in sorted(seeds.items())
+            if run.get("sketch_error")]
+    if not rows:
+        return
+    print("\n### Sketch error vs the true remaining path, validation episodes (median RMSE over anchors, px; "
+          "B-spline floor E_rec = 3.2 px, delta_step = 8 px)\n")
+    print("| arm | seed | step | anchors | one sample | best of K |")
+    print("|---|---|---:|---:|---:|---:|")
+    for arm, seed, errors in rows:
+        for step, e in sorted(errors["checkpoints"].items(), key=lambda kv: int(kv[0])):
+            k = e["samples"]
+            print(f"| {arm} | {seed} | {step} | {e['anchors']} | {e['single_median']:.1f} | "
+                  f"{e[f'best_of_{k}_median']:.1f} (K={k}) |")
+
+
+def print_stage_times(results: dict) -> None:
+    print("\n### Stage wall times\n")
+    print(f"port: {fmt(results.get('stages', {}).get('port_s'), '.0f')} s")
+    print("\n| group | arm | seed | train segments (s) | train total h | evals | eval total h | sketch error h |")
+    print("|---|---|---|---|---:|---:|---:|---:|")
+    groups = [("main", results.get("runs", {}))] + [(f"pilot {k}", v) for k, v in results.get("pilot", {}).items()]
+    for group, runs in groups:
+        for arm, seeds in runs.items():
+            for seed, run in sorted(seeds.items()):
+                segs = [s["end"] - s["start"] for s in run["meta"]["train_segments"] if s.get("end")]
+                if arm in EVAL_ONLY_ARMS:  # trains nothing: its checkpoints are the source arm's
+                    segs = []
+                evals = [r["eval_s"] for r in run.get("ddim16", {}).values() if r.get("eval_s")]
+                evals += [run["ddpm100"]["eval_s"]] if run.get("ddpm100", {}).get("eval_s") else []
+                print(f"| {group} | {arm} | {seed} | {', '.join(f'{s:.0f}' for s in segs)} | {sum(segs) / 3600:.2f} | "
+                      f"{len(evals)} | {sum(evals) / 3600:.2f} | "
+                      f"{fmt((run.get('sketch_error') or {}).get('wall_s', 0) / 3600, '.2f')} |")
+
+
+def report(args) -> None:
+    results = read_json(args.results)
+    if results is None:
+        raise SystemExit(f"No results at {args.results}; run the benchmark first.")
+    anchors = results["split"]["anchors"]
+    summary = {"last_k": LAST_K}
+    for name, runs in results.get("pilot", {}).items():
+        summary.setdefault("pilot", {})[name] = print_run_table(f"Pilot {name}", runs)
+    if results.get("pilot"):
+        pilot_runs = {f"{arm} {name}": seeds for name, runs in results["pilot"].items() for arm, seeds in runs.items()}
+        plot_pilot(pilot_runs, anchors, args.results.with_name(args.results.stem + "_pilot.png"))
+    runs = results.get("runs", {})
+    if runs:
+        summary["runs"] = print_run_table("Main runs and ablations (DDIM K=16, lead 1/8; zero_lead at lead 0)", runs)
+        summary["paired"] = paired_rows(runs)
+        if summary["paired"]:
+            print_paired(summary["paired"])
+        summary["equal_time"] = equal_time_rows(runs)
+        for seed, row in summary["equal_time"].items():
+            print(f"\nequal time, seed {seed}: within action-only's {row['wall_s'] / 3600:.2f} h PAM reached step "
+                  f"{row['pam_step']}, coverage {row['pam']:.3f} vs action-only's final {fmt(row['action_only'])}")
+        plot_curves(runs, anchors, args.results.with_name(args.results.stem + "_curve.png"),
+                    "Push-T keypoints, DP split (90 episodes), converged CPU protocol")
+    print_sketch_errors(runs)
+    print_stage_times(results)
+    update_results(args.results, ["summary"], summary)
+
+
+def plot_pilot(runs: dict, anchors: int, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for label, seeds in runs.items():
+        for seed, run in sorted(seeds.items()):
+            curve, batch = run.get("ddim16", {}), run["meta"]["recipe"]["batch"]
+            steps = sorted(int(s) for s in curve)
+            ax.plot([s * batch / anchors for s in steps], [curve[str(s)]["avg_max_reward"] for s in steps],
+                    "-" if label.startswith("pam") else "--", marker=".", label=f"{label} seed {seed}")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("coverage (avg max reward, DDIM-16)")
+    ax.set_title("Recipe pilot")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    print(f"\nplot: {path}")
+
+
+# ── Main ─────────────────────────────────────────────────────────────────────────────────
+
+
+def parse_list(spec: str, what: str, cast=str) -> list:
+    try:
+        items = [cast(x.strip()) for x in spec.split(",") if x.strip()]
+    except ValueError as error:
+        raise SystemExit(f"Bad --{what} {spec!r}: {error}.") from None
+    if not items or len(items) != len(set(items)):
+        raise SystemExit(f"--{what} {spec!r} must be a non-empty comma-separated list without repeats.")
+    return items
+
+
+def parse_arms_and_seeds(args) -> tuple[list[str], list[int]]:
+    seeds = parse_list(args.seeds, "seeds", int)
+    arms = parse_list(args.arms, "arms")
+    unknown = [a for a in arms if a not in ARMS and a not in EVAL_ONLY_ARMS]
+    if unknown:
+        raise SystemExit(f"Unknown arms {unknown}; choose from {list(ARMS) + list(EVAL_ONLY_ARMS)}.")
+    if args.pilot and not set(arms) <= set(MAIN_ARMS):
+        raise SystemExit(f"--pilot runs only {list(MAIN_ARMS)}; drop the ablation arms from --arms.")
+    return arms, seeds
+
+
+def make_jobs(args, split: dict) -> list[Job]:
+    base = Recipe(args.layers, args.dim, args.heads, args.batch_size, args.lr, args.warmup, args.epochs)
+    arms, seeds = parse_arms_and_seeds(args)
+    if args.pilot:
+        recipes = [replace(r, epochs=args.pilot_epochs) for r in parse_grid(args.pilot_grid, base)]
+        groups = [(("pilot", r.name), args.out / "pilot" / r.name, r) for r in recipes]
+    else:
+        groups = [(("runs",), args.out, base)]
+    jobs = []
+    for group, root, recipe in groups:
+        recipe.validate()
+        steps = steps_for(recipe.epochs, split["anchors"], recipe.batch)
+        n_ckpt = args.pilot_checkpoints if args.pilot else args.checkpoints
+        save_freq = args.save_freq or max(1, math.ceil(steps / n_ckpt))
+        if not args.pilot and len(checkpoint_steps(steps, save_freq)) < 10:
+            count = len(checkpoint_steps(steps, save_freq))
+            print(f"warning: {count} checkpoints per run; the protocol asks for >= 10.")
+        ordered = sorted(arms, key=lambda a: (a in EVAL_ONLY_ARMS, a != "pam"))  # trainers first, PAM leading
+        for seed in seeds:
+            for arm in ordered:
+                trained = EVAL_ONLY_ARMS.get(arm, (arm, None))[0]
+                jobs.append(Job(arm, seed, recipe, group, root / f"{trained}_seed{seed}", steps, save_freq,
+                                ddpm=args.ddpm and not args.pilot))
+    return sorted(jobs, key=lambda j: j.arm in EVAL_ONLY_ARMS)  # eval-only jobs wait for their trainer: last
+
+
+def protocol(args, split: dict) -> dict:
+    return {
+        "data": f"Push-T keypoints ({OBS_TYPE}), Diffusion Policy split: {len(split['train'])} training episodes, "
+                f"{split['frames']} frames, {split['anchors']} anchors (drop_n_last_frames {DROP_N_LAST_FRAMES})",
+        "train_cli": Path(args.train_cli_path).name, "amp_bf16": args.amp, "threads_per_run": args.threads,
+        "parallel_runs": args.parallel, "eval": f"{args.eval_episodes} episodes, env seeds {args.eval_seed}.."
+        f"{args.eval_seed + args.eval_episodes - 1}, DDIM K=16 lead {args.eval_lead:g} (zero_lead: 0); last "
+        "checkpoint also DDPM K=100; eval precision follows the checkpoint's use_amp",
+        "machine": f"{os.cpu_count()}-core CPU", "date": time.strftime("%Y-%m-%d"),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--arms", default="pam,action_only", help=f"of {list(ARMS) + list(EVAL_ONLY_ARMS)}")
+    parser.add_argument("--seeds", default="0,1", help="training seeds")
+    parser.add_argument("--layers", type=int, default=4)
+    parser.add_argument("--dim", type=int, default=128)
+    parser.add_argument("--heads", type=int, default=4)
+    parser.add_argument("--batch-size", type=int, default=256)
+    parser.add_argument("--lr", type=float, default=1e-4, help="--policy.optimizer_lr")
+    parser.add_argument("--warmup", type=int, default=500, help="--policy.scheduler_warmup_steps (DP uses 500)")
+    parser.add_argument("--epochs", type=float, default=200.0, help="budget in epochs of training anchors")
+    parser.add_argument("--checkpoints", type=int, default=20, help="evenly spaced checkpoints per run")
+    parser.add_argument("--save-freq", type=int, default=None, help="overrides --checkpoints")
+    parser.add_argument("--amp", action=argparse.BooleanOptionalAction, default=True, help="bf16 autocast")
+    parser.add_argument("--train-cli", default="lerobot-pam-train")
+    parser.add_argument("--pilot", action="store_true", help="short runs over --pilot-grid, results under 'pilot'")
+    parser.add_argument("--pilot-grid", default="lr=1e-4;lr=3e-4;lr=3e-4,dim=256",
+                        help="';'-separated cells of key=value overrides (lr, warmup, dim, layers, heads, batch)")
+    parser.add_argument("--pilot-epochs", type=float, default=40.0)
+    parser.add_argument("--pilot-checkpoints", type=int, default=4)
+    parser.add_argument("--split-seed", type=int, default=42)
+    parser.add_argument("--val-ratio", type=float, default=0.02)
+    parser.add_argument("--max-train-episodes", type=int, default=90)
+    parser.add_argument("--eval-episodes", type=int, default=50)
+    parser.add_argument("--eval-batch", type=int, default=10)
+    parser.add_argument("--eval-seed", type=int, default=100000)
+    parser.add_argument("--eval-lead", type=float, default=0.125)
+    parser.add_argument("--eval-episode-length", type=int, default=None, help="shorter episodes (smoke tests only)")
+    parser.add_argument("--ddpm", action=argparse.BooleanOptionalAction, default=True,
+                        help="also evaluate the last checkpoint with 100-step DDPM (not in --pilot)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--parallel", type=int, default=2, help="runs at a time")
+    parser.add_argument("--data-root", type=Path, default=REPO / "bench_runs" / "data" / "pusht_keypoints")
+    parser.add_argument("--out", type=Path, default=REPO / "bench_runs" / "converged_pusht")
+    parser.add_argument("--results", type=Path, default=REPO / "benchmarks" / "results" / "converged_pusht.json")
+    parser.add_argument("--sketch-error", action=argparse.BooleanOptionalAction, default=True,
+                        help="sketch error vs the true remaining path on the validation episodes (sketch arms)")
+    parser.add_argument("--sketch-stride", type=int, default=4, help="every k-th validation anchor (4: 102 anchors)")
+    parser.add_argument("--sketch-samples", type=int, default=8, help="samples per anchor (best-of)")
+    parser.add_argument("--sketch-error-run", type=Path, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--sketch-error-out", type=Path, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--report", action="store_true")
+    args = parser.parse_args(argv)
+    if args.report:
+        return report(args)
+    if args.eval_batch > args.eval_episodes or args.eval_episodes < 1:
+        raise SystemExit("--eval-batch must be <= --eval-episodes, and --eval-episodes >= 1.")
+    small = [f"--{name.replace('_', '-')}" for name in ("checkpoints", "pilot_checkpoints", "sketch_samples",
+                                                          "sketch_stride", "parallel", "threads")
+             if getattr(args, name) < 1] + (["--save-freq"] if args.save_freq is not None and args.save_freq < 1 else [])
+    if small:
+        raise SystemExit(f"{', '.join(small)} must be >= 1.")
+    parse_arms_and_seeds(args)  # before any porting or training
+    if args.sketch_error_run is not None:
+        lengths = episode_lengths(args.data_root)
+        return sketch_error_main(args, dp_split(lengths, args.split_seed, args.val_ratio, args.max_train_episodes))
+    args.train_cli_path = resolve_cli(args.train_cli)
+    args.data_root, args.out = args.data_root.resolve(), args.out.resolve()
+    port_s = ensure_dataset(args.data_root)
+    split = dp_split(episode_lengths(args.data_root), args.split_seed, args.val_ratio, args.max_train_episodes)
+    jobs = make_jobs(args, split)
+    for job in jobs:
+        check_resumable(job, args, split)
+    args.out.mkdir(parents=True, exist_ok=True)
+    lock = lock_out_dir(args.out)  # noqa: F841 (held until exit)
+    args.results.parent.mkdir(parents=True, exist_ok=True)
+    if port_s is not None:
+        update_results(args.results, ["stages", "port_s"], port_s)
+    update_results(args.results, ["split"], split)
+    update_results(args.results, ["protocol"], protocol(args, split))
+    print(f"split: val {split['val']}, {len(split['train'])} train episodes, {split['frames']} frames, "
+          f"{split['anchors']} anchors; {len(jobs)} jobs, {jobs[0].steps} steps each (save every {jobs[0].save_freq})",
+          flush=True)
+    with ThreadPoolExecutor(max_workers=args.parallel) as pool:
+        futures = [(job, pool.submit(run_job, job, args, split)) for job in jobs]
+        for job, future in futures:
+            curve = future.result()
+            print(f"{'/'.join(job.group)} {job.arm} seed {job.seed}: "
+                  + ", ".join(f"{s}: {v['avg_max_reward']:.3f}" for s, v in curve.items()), flush=True)
+    report(args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,131 @@
+"""Pure helpers of benchmarks/converged_pusht.py: DP's split, schedule, wall times, paired bootstrap."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+ZARR = ROOT.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
+
+
+def _load():
+    spec = importlib.util.spec_from_file_location("converged_pusht", ROOT / "benchmarks" / "converged_pusht.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up while the file executes
+    spec.loader.exec_module(module)
+    return module
+
+
+bench = _load()
+
+
+def test_dp_val_mask_on_206_episodes_gives_chi_et_al_validation_episodes():
+    assert np.nonzero(bench.dp_val_mask(206, 0.02, 42))[0].tolist() == [18, 90, 134, 157]
+
+
+def test_dp_split_keeps_val_out_and_sorts_train():
+    split = bench.dp_split([20] * 206, seed=42, val_ratio=0.02, max_train_episodes=90)
+    assert len(split["train"]) == 90 and split["train"] == sorted(split["train"])
+    assert not set(split["train"]) & set(split["val"])
+    assert split["frames"] == 90 * 20 and split["anchors"] == 90 * (20 - bench.DROP_N_LAST_FRAMES)
+
+
+def test_dp_split_rejects_too_many_train_episodes():
+    with pytest.raises(SystemExit, match="max-train-episodes"):
+        bench.dp_split([20] * 10, seed=42, val_ratio=0.2, max_train_episodes=9)
+
+
+@pytest.mark.full_data
+def test_dp_split_on_real_pusht_frames_and_anchors():
+    if not ZARR.exists():
+        pytest.skip(f"needs {ZARR}")
+    import zarr
+
+    ends = np.asarray(zarr.open(str(ZARR), mode="r")["meta/episode_ends"][:])
+    split = bench.dp_split(np.diff(np.concatenate([[0], ends])).tolist(), 42, 0.02, 90)
+    assert split["val"] == [18, 90, 134, 157]
+    assert (split["frames"], split["anchors"]) == (11356, 10726)
+
+
+def test_steps_and_checkpoints():
+    assert bench.steps_for(200, 10726, 256) == 8380
+    assert bench.checkpoint_steps(8380, 419) == [419 * k for k in range(1, 21)]
+    assert bench.checkpoint_steps(7, 2) == [2, 4, 6, 7]
+
+
+def test_parse_grid_overrides_base_and_rejects_unknown_keys():
+    base = bench.Recipe()
+    cells = bench.parse_grid("lr=3e-4;lr=3e-4,dim=256", base)
+    assert [(r.lr, r.dim, r.layers) for r in cells] == [(3e-4, 128, 4), (3e-4, 256, 4)]
+    with pytest.raises(SystemExit, match="keys"):
+        bench.parse_grid("width=256", base)
+
+
+def test_train_wall_times_across_an_interrupted_segment():
+    # segment 1 starts at t=100, writes step 10 at 130 and step 20 at 160, then dies at 190;
+    # segment 2 resumes from step 20 at t=1000 and writes step 30 at 1025.
+    segments = [{"start": 100.0, "resume_step": 0}, {"start": 1000.0, "resume_step": 20}]
+    walls = bench.train_wall_times(segments, {"10": 130.0, "20": 160.0, "30": 1025.0})
+    assert walls == {10: 30.0, 20: 60.0, 30: 85.0}
+
+
+def test_bootstrap_ci_brackets_the_mean_and_is_reproducible():
+    values = np.random.default_rng(1).normal(0.1, 0.2, size=50)
+    low, high = bench.bootstrap_ci(values)
+    assert low < values.mean() < high and (low, high) == bench.bootstrap_ci(values)
+    assert bench.bootstrap_ci(np.full(50, 0.3)) == pytest.approx((0.3, 0.3))
+
+
+def test_paired_rows_pairs_episodes_and_pools_seeds():
+    def run(rewards_by_step):
+        return {"ddim16": {str(s): {"max_rewards": r} for s, r in rewards_by_step.items()}}
+
+    steps = range(1, 7)
+    runs = {
+        "pam": {"0": run({s: [0.5, 0.9] for s in steps}), "1": run({s: [0.4, 0.8] for s in steps})},
+        "action_only": {"0": run({s: [0.3, 0.9] for s in steps}), "1": run({s: [0.4, 0.6] for s in steps})},
+    }
+    rows = bench.paired_rows(runs)
+    assert rows["0"]["last5"]["mean"] == pytest.approx(0.1) and rows["0"]["last5"]["steps"] == [2, 3, 4, 5, 6]
+    assert rows["1"]["last"]["mean"] == pytest.approx(0.1)
+    assert rows["pooled"]["last5"]["mean"] == pytest.approx(0.1) and rows["pooled"]["last5"]["seeds"] == 2
+
+
+def test_eval_record_reads_lerobot_eval_per_episode_values():
+    info = {"per_task": [{"task_group": "pusht", "task_id": 0,
+                          "metrics": {"max_rewards": [0.2, 1.0], "successes": [False, True], "sum_rewards": [1, 2]}}],
+            "overall": {"avg_max_reward": 0.6, "pc_success": 50.0, "n_episodes": 2, "eval_s": 9.0}}
+    record = bench.eval_record(info, None, 100000)
+    assert record["max_rewards"] == [0.2, 1.0] and record["successes"] == [False, True]
+    assert record["eval_s"] == 9.0 and record["first_env_seed"] == 100000
+
+
+def test_fresh_checkpoint_times_skips_stale_dirs_and_keeps_recorded_values():
+    # step 6 on disk is a stale leftover (written before the segment started at t=500);
+    # step 4 was recorded at t=300 and has since been copied (disk mtime 900).
+    on_disk = {"4": 900.0, "6": 400.0, "8": 620.0}
+    merged = bench.fresh_checkpoint_times({"4": 300.0}, on_disk, segment_start=500.0)
+    assert merged == {"4": 300.0, "8": 620.0}
+
+
+def test_true_sketch_paths_match_a_fitted_spline_decoded_like_the_policy():
+    """The reference path and the policy's decoded sketch share the phase grid: a fit of the path itself is close."""
+    from lerobot_pam.configuration_table import ConfigurationTable
+    from lerobot_pam.sketch import decode_sketch, fit_sketch
+
+    t = np.linspace(0, 1, 80)
+    states = np.stack([200 + 150 * np.cos(3 * t), 250 + 120 * np.sin(2 * t)], axis=1)  # (80, 2) pixels
+    table = ConfigurationTable.from_arrays(states, np.zeros(80, dtype=int))
+    anchors = np.array([0, 20, 50])
+    true, kept = bench.true_sketch_paths(table, anchors, 64)
+    assert kept.all() and true.shape == (3, 64, 2)
+    np.testing.assert_allclose(true[:, 0], states[anchors])  # each path starts at the current configuration
+    fitted = np.stack([decode_sketch(fit_sketch(states[a:], 12, eps=table.eps), 64) + states[a] for a in anchors])
+    errors = bench.path_rmse(fitted[None], true)  # (1, 3)
+    assert errors.max() < 1.0
+    assert bench.path_rmse(fitted[None] + 10.0, true).min() == pytest.approx(10.0, abs=1.0)
