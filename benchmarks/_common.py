@@ -1,4 +1,5 @@
-"""Plumbing the benchmark scripts share: their argument parser, JSON results, markdown tables.
+"""Plumbing the benchmark scripts share: their argument parser and its comma-list types, JSON
+results, markdown tables.
 
 Scripts run as `python benchmarks/<name>.py`, so this folder is on sys.path and they import
 `from _common import ...`. Nothing here measures anything.
@@ -17,11 +18,21 @@ def make_parser(doc: str | None) -> argparse.ArgumentParser:
     return argparse.ArgumentParser(description=(doc or "").split("\n\n")[0])
 
 
+def parse_ints(text: str) -> list[int]:
+    """An argparse `type`: '64,256' -> [64, 256] (empty items skipped)."""
+    return [int(item) for item in text.split(",") if item]
+
+
+def parse_list(text: str) -> list[str]:
+    """An argparse `type`: 'fp32,bf16' -> ['fp32', 'bf16'] (empty items skipped)."""
+    return [item for item in text.split(",") if item]
+
+
 def write_json(path: Path, payload: dict) -> None:
-    """Write `payload` (indent 2) to `path`, parents made, through a temporary file: an
-    interrupted run leaves the previous results, never half a file."""
+    """Write `payload` (indent 2) to `path`, parents made, through a temporary file beside it
+    (`<name>.tmp`): an interrupted run leaves the previous results, never half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(payload, indent=2))
     tmp.replace(path)
 

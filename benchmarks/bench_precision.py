@@ -35,6 +35,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from _common import make_parser, parse_ints, parse_list, write_json
+
 REPO = Path(__file__).resolve().parents[1]
 ZARR = REPO.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
 REPO_ID = "local/pusht_keypoints"
@@ -423,16 +425,8 @@ def environment(args) -> dict:
     }
 
 
-def parse_ints(text: str) -> list[int]:
-    return [int(x) for x in text.split(",") if x]
-
-
-def parse_list(text: str) -> list[str]:
-    return [x for x in text.split(",") if x]
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = make_parser(__doc__)
     p.add_argument("--data-root", type=Path, default=DEFAULT_ROOT)
     p.add_argument("--layers", type=int, default=4)
     p.add_argument("--dim", type=int, default=128)
@@ -530,8 +524,7 @@ def main(argv: list[str] | None = None) -> int:
                       f" net over a {args.eval_episodes}-episode eval {row[f'net_saving_s_over_{row['replans_in_eval']}_replans']:.0f} s",
                       flush=True)
     out["wall_s"] = time.perf_counter() - wall
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(out, indent=2))
+    write_json(args.output, out)
     print(f"wrote {args.output} ({out['wall_s']:.0f} s)")
     return 0
 

@@ -13,8 +13,6 @@ medians of samples/s and their ratio, and checks the two readers' batches are eq
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import platform
 import random
@@ -26,6 +24,7 @@ import torch
 from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from _common import make_parser, write_json
 
 from lerobot_pam.configuration_pam import PamConfig
 from lerobot_pam.datasets import KEYPOINTS, port_pusht
@@ -78,7 +77,7 @@ def batches_equal(readers: dict, indices: list[int], batch_size: int) -> bool:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = make_parser(__doc__)
     parser.add_argument("--root", type=Path, default=REPO / "data" / "pusht_keypoints")
     parser.add_argument("--repo-id", default="local/pusht_keypoints")
     parser.add_argument("--batch-size", type=int, default=64)
@@ -129,8 +128,7 @@ def main() -> None:
         "batches_equal": batches_equal(readers, rng.sample(range(n), args.batch_size), args.batch_size),
         **summary,
     }
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(result, indent=2) + "\n")
+    write_json(args.output, result)
     for mode in ("batch", "item"):
         s = summary[mode]
         print(

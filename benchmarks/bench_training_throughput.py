@@ -24,7 +24,6 @@ setting too (its data_s then only shows waiting for the workers).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import shutil
@@ -37,6 +36,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_precision as bp  # noqa: E402  (the model-only step and the dataset port)
+from _common import make_parser, markdown_table, parse_ints, parse_list, write_json  # noqa: E402
 
 BIN = Path(sys.executable).parent
 CLIS = {"lerobot-train": "lerobot.scripts.lerobot_train", "lerobot-pam-train": "lerobot_pam.train"}
@@ -105,9 +105,10 @@ def model_only(args, batch_size: int) -> dict:
 
 
 def table(results: dict, args) -> str:
-    lines = ["| batch | precision | model-only ms | " + " | ".join(f"{c} ms (data + updt) | {c} steps/s | {c} / model"
-                                                          for c in args.clis) + " |",
-             "|---:|---|---:|" + "---:|---:|---:|" * len(args.clis)]
+    header = ["batch", "precision", "model-only ms"]
+    for cli in args.clis:
+        header += [f"{cli} ms (data + updt)", f"{cli} steps/s", f"{cli} / model"]
+    rows = []
     for size in args.batch_sizes:
         for precision in args.precisions:
             cell = results[f"batch_{size}"][precision]
@@ -117,20 +118,12 @@ def table(results: dict, args) -> str:
                 e2e = cell[cli]
                 row += [f"{e2e['median_step_s'] * 1e3:.0f} ({e2e['median_data_s'] * 1e3:.0f} + {e2e['median_updt_s'] * 1e3:.0f})",
                         f"{e2e['steps_per_s']:.2f}", f"{e2e['ratio_to_model_only']:.2f}x"]
-            lines.append("| " + " | ".join(row) + " |")
-    return "\n".join(lines)
-
-
-def parse_ints(text: str) -> list[int]:
-    return [int(x) for x in text.split(",") if x]
-
-
-def parse_list(text: str) -> list[str]:
-    return [x for x in text.split(",") if x]
+            rows.append(row)
+    return "\n".join(markdown_table(header, "rlr" + "rrr" * len(args.clis), rows))
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = make_parser(__doc__)
     p.add_argument("--data-root", type=Path, default=bp.DEFAULT_ROOT)
     p.add_argument("--layers", type=int, default=4)
     p.add_argument("--dim", type=int, default=128)
@@ -185,8 +178,7 @@ def main(argv: list[str] | None = None) -> int:
         "method": "median over timed steps of data_s + updt_s from lerobot-train's per-step log lines (--log_freq=1)",
         "results": results, "wall_s": time.perf_counter() - start, "logs": str(workdir),
     }
-    args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(json.dumps(out, indent=2))
+    write_json(args.output, out)
     print(table(results, args))
     print(f"\nwrote {args.output}; logs in {workdir} ({out['wall_s']:.0f} s)")
     return 0

@@ -13,7 +13,6 @@ The backends alternate pass by pass; the best pass is the figure least disturbed
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -26,6 +25,7 @@ import numpy as np
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot.datasets.video_utils import decode_video_frames
+from _common import make_parser, write_json
 
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, PIXELS, embedded_dataset_root
 
@@ -62,7 +62,7 @@ def time_query_pass(path: Path, batch: list[list[float]], tolerance_s: float, ba
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = make_parser(__doc__)
     parser.add_argument("--queries", type=int, default=200)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--seed", type=int, default=0)
@@ -112,8 +112,7 @@ def main() -> None:
     }
     print(json.dumps(report, indent=2))
     if args.output is not None:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        args.output.write_text(json.dumps(report, indent=2) + "\n")
+        write_json(args.output, report)
 
 
 if __name__ == "__main__":

@@ -55,6 +55,9 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # _common, also when imported by file path (tests)
+from _common import make_parser, markdown_table, write_json  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 ZARR = REPO.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
@@ -223,12 +226,6 @@ RUN_LOCKS: dict[str, threading.Lock] = {}  # one trainer per run dir (zero_lead 
 
 def read_json(path: Path, default=None):
     return json.loads(path.read_text()) if path.exists() else default
-
-
-def write_json(path: Path, data) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    tmp.replace(path)
 
 
 def update_results(path: Path, keys: list[str], value) -> None:
@@ -627,30 +624,30 @@ def fmt(value, spec=".3f") -> str:
 
 def print_run_table(title: str, runs: dict) -> dict:
     print(f"\n### {title}\n")
-    print(f"| arm | seed | ckpts | max (step) | mean last {LAST_K} | success last {LAST_K} | last | DDPM-100 last "
-          "| train h | s/step |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-    summary = {}
+    header = ["arm", "seed", "ckpts", "max (step)", f"mean last {LAST_K}", f"success last {LAST_K}", "last",
+              "DDPM-100 last", "train h", "s/step"]
+    summary, rows = {}, []
     for arm, seeds in runs.items():
         for seed, run in sorted(seeds.items()):
             if not run.get("ddim16"):
                 continue
             s = summary.setdefault(arm, {})[seed] = summarize(run)
             hours = None if s["train_wall_s"] is None else s["train_wall_s"] / 3600
-            print(f"| {arm} | {seed} | {s['checkpoints']}{'' if s['complete'] else ' (running)'} | "
-                  f"{s['max']:.3f} ({s['max_step']}) | {s[f'last{LAST_K}_mean']:.3f} | {s[f'last{LAST_K}_success']:.0f}% | "
-                  f"{s['last']:.3f} | {fmt(s['ddpm100'])} | {fmt(hours, '.2f')} | {fmt(s['s_per_step'], '.2f')} |")
+            rows.append([arm, seed, f"{s['checkpoints']}{'' if s['complete'] else ' (running)'}",
+                         f"{s['max']:.3f} ({s['max_step']})", f"{s[f'last{LAST_K}_mean']:.3f}",
+                         f"{s[f'last{LAST_K}_success']:.0f}%", f"{s['last']:.3f}", fmt(s["ddpm100"]),
+                         fmt(hours, ".2f"), fmt(s["s_per_step"], ".2f")])
+    print("\n".join(markdown_table(header, "llrrrrrrrr", rows)))
     return summary
 
 
 def print_paired(rows: dict) -> None:
     print(f"\n### Paired difference PAM - action-only over the initial conditions (bootstrap 95%, "
           f"{BOOTSTRAP_RESAMPLES} resamples, seed {BOOTSTRAP_SEED})\n")
-    print(f"| seed | per episode: mean of last {LAST_K} checkpoints | per episode: last checkpoint |")
-    print("|---|---:|---:|")
-    for seed, row in rows.items():
-        cells = [f"{row[k]['mean']:+.3f} [{row[k]['ci95'][0]:+.3f}, {row[k]['ci95'][1]:+.3f}]" for k in ("last5", "last")]
-        print(f"| {seed} | " + " | ".join(cells) + " |")
+    header = ["seed", f"per episode: mean of last {LAST_K} checkpoints", "per episode: last checkpoint"]
+    cells = [[seed] + [f"{row[k]['mean']:+.3f} [{row[k]['ci95'][0]:+.3f}, {row[k]['ci95'][1]:+.3f}]" for k in ("last5", "last")]
+             for seed, row in rows.items()]
+    print("\n".join(markdown_table(header, "lrr", cells)))
     print("\nThe interval resamples the initial conditions only (checkpoints and training seeds held fixed); "
           "'pooled' averages each episode's difference over the seeds first.")
 
@@ -716,20 +713,19 @@ def print_sketch_errors(runs: dict) -> None:
         return
     print("\n### Sketch error vs the true remaining path, validation episodes (median RMSE over anchors, px; "
           "B-spline floor E_rec = 3.2 px, delta_step = 8 px)\n")
-    print("| arm | seed | step | anchors | one sample | best of K |")
-    print("|---|---|---:|---:|---:|---:|")
+    cells = []
     for arm, seed, errors in rows:
         for step, e in sorted(errors["checkpoints"].items(), key=lambda kv: int(kv[0])):
             k = e["samples"]
-            print(f"| {arm} | {seed} | {step} | {e['anchors']} | {e['single_median']:.1f} | "
-                  f"{e[f'best_of_{k}_median']:.1f} (K={k}) |")
+            cells.append([arm, seed, step, e["anchors"], f"{e['single_median']:.1f}", f"{e[f'best_of_{k}_median']:.1f} (K={k})"])
+    print("\n".join(markdown_table(["arm", "seed", "step", "anchors", "one sample", "best of K"], "llrrrr", cells)))
 
 
 def print_stage_times(results: dict) -> None:
     print("\n### Stage wall times\n")
     print(f"port: {fmt(results.get('stages', {}).get('port_s'), '.0f')} s")
-    print("\n| group | arm | seed | train segments (s) | train total h | evals | eval total h | sketch error h |")
-    print("|---|---|---|---|---:|---:|---:|---:|")
+    header = ["group", "arm", "seed", "train segments (s)", "train total h", "evals", "eval total h", "sketch error h"]
+    rows = []
     groups = [("main", results.get("runs", {}))] + [(f"pilot {k}", v) for k, v in results.get("pilot", {}).items()]
     for group, runs in groups:
         for arm, seeds in runs.items():
@@ -739,9 +735,9 @@ def print_stage_times(results: dict) -> None:
                     segs = []
                 evals = [r["eval_s"] for r in run.get("ddim16", {}).values() if r.get("eval_s")]
                 evals += [run["ddpm100"]["eval_s"]] if run.get("ddpm100", {}).get("eval_s") else []
-                print(f"| {group} | {arm} | {seed} | {', '.join(f'{s:.0f}' for s in segs)} | {sum(segs) / 3600:.2f} | "
-                      f"{len(evals)} | {sum(evals) / 3600:.2f} | "
-                      f"{fmt((run.get('sketch_error') or {}).get('wall_s', 0) / 3600, '.2f')} |")
+                rows.append([group, arm, seed, ", ".join(f"{s:.0f}" for s in segs), f"{sum(segs) / 3600:.2f}", len(evals),
+                             f"{sum(evals) / 3600:.2f}", fmt((run.get("sketch_error") or {}).get("wall_s", 0) / 3600, ".2f")])
+    print("\n" + "\n".join(markdown_table(header, "llllrrrr", rows)))
 
 
 def report(args) -> None:
@@ -859,7 +855,7 @@ def protocol(args, split: dict) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = make_parser(__doc__)
     parser.add_argument("--arms", default="pam,action_only", help=f"of {list(ARMS) + list(EVAL_ONLY_ARMS)}")
     parser.add_argument("--seeds", default="0,1", help="training seeds")
     parser.add_argument("--layers", type=int, default=4)
