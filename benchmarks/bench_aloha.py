@@ -28,6 +28,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -63,14 +64,18 @@ def load_results(path: Path) -> dict:
     return json.loads(path.read_text()) if path.exists() else {}
 
 
+RESULTS_LOCK = threading.Lock()  # the arms' threads update one results file
+
+
 def update_results(path: Path, **entries) -> dict:
-    results = load_results(path)
-    for key, value in entries.items():
-        if isinstance(value, dict) and isinstance(results.get(key), dict):
-            results[key].update(value)
-        else:
-            results[key] = value
-    write_json(path, results)
+    with RESULTS_LOCK:
+        results = load_results(path)
+        for key, value in entries.items():
+            if isinstance(value, dict) and isinstance(results.get(key), dict):
+                results[key].update(value)
+            else:
+                results[key] = value
+        write_json(path, results)
     return results
 
 

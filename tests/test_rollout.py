@@ -330,7 +330,7 @@ def test_visualize_cli_routes_a_14_dof_checkpoint_to_aloha(tmp_path, capsys):
     assert _env_type_of(tmp_path) == "pusht"
     with pytest.raises(SystemExit):
         main(["--help"])
-    assert "--env.type {pusht,aloha}" in capsys.readouterr().out
+    assert "--env.type {pusht,aloha,aloha_state}" in capsys.readouterr().out
 
 
 def test_contact_sheet_picks_evenly_spaced_frames_and_shrinks_tall_ones(tmp_path):

@@ -95,9 +95,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--policy.path", dest="policy_path", required=True, help="PAM pretrained_model folder")
     parser.add_argument("--output", default="outputs/pam_rollout.mp4")
-    parser.add_argument("--env.type", dest="env_type", choices=["pusht", "aloha"], default=None,
-                        help="default: aloha for a 14-d observation.state, else pusht")
-    parser.add_argument("--env.task", dest="task", default="insertion", help="ALOHA: insertion or transfer_cube")
+    parser.add_argument("--env.type", dest="env_type", choices=["pusht", "aloha", "aloha_state"], default=None,
+                        help="default: aloha for a 14-d observation.state (aloha_state when it also takes "
+                             "observation.environment_state), else pusht")
+    parser.add_argument("--env.task", dest="task", default="insertion",
+                        help="ALOHA: insertion or transfer_cube (or AlohaInsertion-v0, AlohaTransferCube-v0)")
+    parser.add_argument("--env.action_repeat", dest="action_repeat", type=int, default=None,
+                        help="aloha_state: physics steps per action (default: 50 / the training data's fps)")
+    parser.add_argument("--env.action_interpolation", dest="action_interpolation", choices=["linear", "hold"],
+                        default=None, help="aloha_state: default: the training data's (else linear)")
     parser.add_argument("--env.obs_type", dest="obs_type", default=None, help="Push-T; default: from the checkpoint")
     parser.add_argument("--seed", type=int, default=100000)
     parser.add_argument("--max-steps", type=int, default=None, help="default: 300 (Push-T), 400 (ALOHA)")
@@ -108,10 +114,23 @@ def main(argv: list[str] | None = None) -> int:
     checkpoint = Path(args.policy_path)
     if not (checkpoint / "config.json").exists():
         parser.error(f"{checkpoint} is not a checkpoint folder (no config.json); pass .../pretrained_model.")
-    if (args.env_type or _env_type_of(checkpoint)) == "aloha":
+    env_type = args.env_type or _env_type_of(checkpoint)
+    if env_type in ("aloha", "aloha_state"):
+        from lerobot_pam.aloha.state_env import task_name
         from lerobot_pam.viz_aloha import record_aloha_rollout
 
-        result = record_aloha_rollout(checkpoint, args.output, args.task, args.seed, args.max_steps or 400, args.device)
+        try:
+            task = task_name(args.task)
+        except ValueError as error:
+            parser.error(str(error))
+        repeat, interpolation = 1, "linear"
+        if env_type == "aloha_state":
+            recorded_repeat, recorded_interpolation = _control_of(checkpoint)
+            repeat = args.action_repeat or recorded_repeat
+            interpolation = args.action_interpolation or recorded_interpolation
+        max_steps = args.max_steps or 400 // repeat
+        result = record_aloha_rollout(checkpoint, args.output, task, args.seed, max_steps, args.device,
+                                      env_type=env_type, action_repeat=repeat, action_interpolation=interpolation)
     else:
         obs_type = args.obs_type or _obs_type_of(checkpoint)
         result = record_pusht_rollout(checkpoint, args.output, obs_type, args.seed, args.max_steps or 300, args.size, args.device)
@@ -127,8 +146,29 @@ def main(argv: list[str] | None = None) -> int:
 def _env_type_of(checkpoint: Path) -> str:
     import json
 
-    state = json.loads((checkpoint / "config.json").read_text()).get("input_features", {}).get("observation.state", {})
-    return "aloha" if list(state.get("shape", [])) == [14] else "pusht"
+    features = json.loads((checkpoint / "config.json").read_text()).get("input_features", {})
+    if list(features.get("observation.state", {}).get("shape", [])) != [14]:
+        return "pusht"
+    return "aloha_state" if "observation.environment_state" in features else "aloha"
+
+
+def _control_of(checkpoint: Path) -> tuple[int, str]:
+    """(action_repeat, action_interpolation) of the data the checkpoint was trained on: 50 Hz / its
+    fps, and what lerobot-pam-record-aloha noted; (1, "linear") where unknown."""
+    import json
+
+    try:
+        root = Path(json.loads((checkpoint / "train_config.json").read_text())["dataset"]["root"])
+        fps = json.loads((root / "meta" / "info.json").read_text())["fps"]
+    except (OSError, KeyError, TypeError, ValueError):
+        print("lerobot-pam-visualize: the training data's fps is unknown; one physics step per action "
+              "(pass --env.action_repeat to change)")
+        return 1, "linear"
+    try:
+        interpolation = json.loads((root / "pam_recording.json").read_text()).get("action_interpolation") or "linear"
+    except (OSError, ValueError):
+        interpolation = "linear"
+    return max(1, 50 // int(fps)), interpolation
 
 
 def _obs_type_of(checkpoint: Path) -> str:

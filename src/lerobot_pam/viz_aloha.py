@@ -10,6 +10,11 @@ pixels with a pinhole model. The live simulation is never touched.
 
     lerobot-pam-visualize --policy.path=<ALOHA PAM checkpoint> --env.type=aloha --env.task=insertion
 
+A state checkpoint (``observation.environment_state``, trained on ``--obs-type state`` data)
+rolls out in :class:`lerobot_pam.aloha.state_env.AlohaStateEnv` (``--env.type=aloha_state``,
+with the data's ``--env.action_repeat``); the policy sees no image, and the top camera is
+rendered only for the video, once per control step.
+
 Orange: the sketch (remaining path of each gripper, never executed); blue: the action chunk.
 """
 
@@ -133,6 +138,13 @@ def make_aloha_env(task: str):
         return gym.make(ENV_IDS[task], obs_type="pixels_agent_pos")
 
 
+def make_aloha_state_env(task: str, action_repeat: int = 1, action_interpolation: str = "linear"):
+    """The object-state env (no camera in its observations; ``render()`` draws the top camera)."""
+    from lerobot_pam.aloha.state_env import AlohaStateEnv
+
+    return AlohaStateEnv(task, action_repeat=action_repeat, action_interpolation=action_interpolation)
+
+
 def record_aloha_rollout(
     checkpoint: str | Path | None,
     output_path: str | Path,
@@ -142,8 +154,17 @@ def record_aloha_rollout(
     device: str = "cpu",
     policy_and_processors: tuple | None = None,
     fps: int = 50,
+    env_type: str = "aloha",
+    action_repeat: int = 1,
+    action_interpolation: str = "linear",
 ) -> RolloutResult:
-    """Roll a PAM checkpoint out in gym_aloha; write the top camera with both grippers' sketch and chunk."""
+    """Roll a PAM checkpoint out in gym_aloha; write the top camera with both grippers' sketch and chunk.
+
+    `env_type` "aloha": the image env at 50 Hz (frames are the policy's own observations);
+    "aloha_state": :class:`AlohaStateEnv`, each action spanning `action_repeat` physics steps,
+    rendered only for the video (which then plays at 50 / `action_repeat` fps; `max_steps`
+    counts control steps).
+    """
     from lerobot.envs.utils import preprocess_observation
     from lerobot.utils.io_utils import write_video
     from tqdm import trange
@@ -154,7 +175,20 @@ def record_aloha_rollout(
     state_dim = policy.config.input_features["observation.state"].shape[0]
     if state_dim != STATE_DIM:
         raise ValueError(f"An ALOHA checkpoint has a {STATE_DIM}-d observation.state; this one has {state_dim}.")
-    env = make_aloha_env(task)
+    uses_env_state = "observation.environment_state" in policy.config.input_features
+    if env_type == "aloha_state":
+        if not uses_env_state:
+            raise ValueError("This checkpoint takes no observation.environment_state; roll it out with --env.type=aloha.")
+        env = make_aloha_state_env(task, action_repeat, action_interpolation)
+        fps = env.metadata["render_fps"]
+        camera_frame = lambda observation: env.render()  # noqa: E731
+    elif env_type == "aloha":
+        if uses_env_state:
+            raise ValueError("This checkpoint takes observation.environment_state; roll it out with --env.type=aloha_state.")
+        env = make_aloha_env(task)
+        camera_frame = lambda observation: np.ascontiguousarray(observation["pixels"]["top"]).copy()  # noqa: E731
+    else:
+        raise ValueError(f"env_type must be 'aloha' or 'aloha_state', got {env_type!r}.")
     observation, _ = env.reset(seed=seed)
     projector = GripperProjector(env.unwrapped._env.physics, "top")
     policy.reset()
@@ -171,14 +205,13 @@ def record_aloha_rollout(
             sketch = sketch_to_arm_joints(policy, policy.last_sketch_path[0].cpu().numpy(), state)
             queued = [action] + list(policy._queues["action"])
             chunk = GripperProjector.arm_joints(np.stack([post(a)[0].cpu().numpy() for a in queued]))
-        frame = np.ascontiguousarray(observation["pixels"]["top"]).copy()
-        frames.append(draw_aloha_prediction(frame, projector, sketch, chunk))
+        frames.append(draw_aloha_prediction(camera_frame(observation), projector, sketch, chunk))
         observation, reward, terminated, truncated, info = env.step(post(action)[0].cpu().numpy())
         max_reward = max(max_reward, float(reward))
         success = success or bool(info.get("is_success", False))
         if terminated or truncated:
             break
-    frames.append(draw_aloha_prediction(np.ascontiguousarray(observation["pixels"]["top"]).copy(), projector, sketch, chunk))
+    frames.append(draw_aloha_prediction(camera_frame(observation), projector, sketch, chunk))
     env.close()
     output_path = Path(output_path)
     output_path.parent.mkdir(parents=True, exist_ok=True)

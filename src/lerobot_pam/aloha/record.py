@@ -25,6 +25,23 @@ for offline use.
 
     lerobot-pam-record-aloha --repo-id local/aloha_transfer_cube --root data/aloha_transfer_cube \\
         --num-episodes 50 --task transfer_cube --seed 0
+
+State mode (``--obs-type state``): no camera is rendered; the features are
+  ``observation.state`` (14) and ``action`` (14) as above, and
+  ``observation.environment_state`` (7 or 14) float32: the object poses, gym_aloha's
+      ``env_state`` (cube; peg then socket), xyz then quaternion wxyz, named ``cube_x`` ...
+      (:data:`lerobot_pam.aloha.state_env.ENV_STATE_NAMES`).
+The episode runs through :class:`~lerobot_pam.aloha.state_env.AlohaStateEnv` with
+``action_repeat = --subsample`` and ``--action-interpolation``: the expert plans at 50 Hz, and
+every k-th command (the one for the end of each k-step interval) is sent as one action, which
+the env spreads over k physics steps (linear: from the previous action; hold: unchanged), which
+is exactly what ``lerobot-eval --env.type=aloha_state --env.action_repeat=k
+--env.action_interpolation=...`` executes. A frame is the state at the start of an interval and
+the action sent for it; success is checked in that execution, so only demonstrations that
+succeed at the policy's own control rate are kept.
+
+    lerobot-pam-record-aloha --obs-type state --subsample 5 --repo-id local/aloha_state_tc \\
+        --root data/aloha_state_tc --num-episodes 50 --task transfer_cube
 """
 
 from __future__ import annotations
@@ -44,6 +61,7 @@ from lerobot_pam.aloha.expert import ENV_FPS, STATE_NAMES, TASK_PROMPTS, TASKS, 
 
 DEFAULT_IMAGE_SIZE = (120, 160)
 DEFAULT_CAMERAS = ("top",)
+OBS_TYPES = ("image", "state")
 RECORDING_FILE = "pam_recording.json"  # next to meta/: task, seeds kept and tried, rate, sizes
 
 
@@ -58,6 +76,54 @@ def aloha_features(cameras: Sequence[str], image_size: tuple[int, int]) -> dict[
     features["observation.state"] = {"dtype": "float32", "shape": (14,), "names": list(STATE_NAMES)}
     features["action"] = {"dtype": "float32", "shape": (14,), "names": list(STATE_NAMES)}
     return features
+
+
+def state_features(task: str) -> dict[str, dict]:
+    """LeRobot feature spec of a state recording (no cameras)."""
+    from lerobot_pam.aloha.state_env import ENV_STATE_NAMES
+
+    names = ENV_STATE_NAMES[task]
+    return {
+        "observation.state": {"dtype": "float32", "shape": (14,), "names": list(STATE_NAMES)},
+        "observation.environment_state": {"dtype": "float32", "shape": (len(names),), "names": list(names)},
+        "action": {"dtype": "float32", "shape": (14,), "names": list(STATE_NAMES)},
+    }
+
+
+def run_state_episode(env, task: str, seed: int) -> tuple[dict[str, np.ndarray], dict]:
+    """One scripted episode through an :class:`AlohaStateEnv` (which holds each command for its
+    ``action_repeat`` physics steps); returns (frames: feature -> (T, ...) float32 array, info).
+
+    Frame t is the observation before control step t and the command held over it: the expert's
+    command for the last physics step of the interval. info as in :func:`run_episode`, with
+    `env_steps` counted in physics steps and `first_success_step` in control steps.
+    """
+    k = env.unwrapped.action_repeat
+    observation, _ = env.reset(seed=seed)
+    expert = make_expert(task)
+    expert.reset(env)
+    states, env_states, actions = [], [], []
+    first_success, max_reward, step = None, 0.0, 0
+    while not expert.done:
+        for _ in range(k):
+            action = expert.act()  # the plan at 50 Hz; the interval's last command is the one held
+        states.append(observation["agent_pos"].astype(np.float32))
+        env_states.append(observation["environment_state"].astype(np.float32))
+        actions.append(action.astype(np.float32))
+        observation, reward, _, _, info = env.step(action)  # keeps going after success, to the script's end
+        step += 1
+        max_reward = max(max_reward, float(reward))
+        if info["is_success"] and first_success is None:
+            first_success = step
+    frames = {
+        "observation.state": np.stack(states), "observation.environment_state": np.stack(env_states),
+        "action": np.stack(actions),
+    }
+    info = {
+        "success": first_success is not None, "first_success_step": first_success, "env_steps": step * k,
+        "max_reward": max_reward, "max_ik_error": expert.max_ik_error,
+    }
+    return frames, info
 
 
 def run_episode(env, task: str, seed: int, subsample: int = 1, cameras: Sequence[str] = DEFAULT_CAMERAS,
@@ -115,9 +181,12 @@ def record(
     overwrite: bool = False,
     max_tries: int | None = None,
     progress: bool = True,
+    obs_type: str = "image",
+    action_interpolation: str = "linear",
 ) -> dict:
     """Record `num_episodes` successful scripted episodes; returns a summary dict (also saved as
-    ``<root>/pam_recording.json``)."""
+    ``<root>/pam_recording.json``). `obs_type` "state" records object state and renders nothing
+    (`cameras` and `image_size` are then unused)."""
     ensure_mujoco_gl()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.utils.constants import HF_LEROBOT_HOME
@@ -130,17 +199,27 @@ def record(
         raise ValueError(f"Unknown task {task!r}; choose one of {sorted(TASKS)}.")
     if num_episodes < 1:
         raise ValueError(f"--num-episodes must be >= 1, got {num_episodes}.")
+    if obs_type not in OBS_TYPES:
+        raise ValueError(f"--obs-type must be one of {list(OBS_TYPES)}, got {obs_type!r}.")
     if subsample < 1 or ENV_FPS % subsample:
         raise ValueError(f"--subsample must divide the env's {ENV_FPS} Hz (1, 2, 5, 10, 25, 50), got {subsample}.")
     max_tries = max_tries if max_tries is not None else 2 * num_episodes + 5
     root = Path(root).expanduser() if root is not None else HF_LEROBOT_HOME / repo_id
     prepare_root(root, overwrite)
 
-    env = make_env(task, cameras=cameras)
+    state = obs_type == "state"
+    if state:
+        from lerobot_pam.aloha.state_env import AlohaStateEnv
+
+        cameras = ()
+        env = AlohaStateEnv(task, action_repeat=subsample, action_interpolation=action_interpolation)
+        features = state_features(task)
+    else:
+        env = make_env(task, cameras=cameras)
+        features = aloha_features(cameras, image_size)
     fps = ENV_FPS // subsample
     dataset = LeRobotDataset.create(
-        repo_id=repo_id, fps=fps, features=aloha_features(cameras, image_size), root=root,
-        robot_type="aloha", use_videos=True,
+        repo_id=repo_id, fps=fps, features=features, root=root, robot_type="aloha", use_videos=bool(cameras),
     )
     kept, failed, tried = [], [], 0
     start = time.perf_counter()
@@ -150,7 +229,10 @@ def record(
             while len(kept) < num_episodes and tried < max_tries:
                 episode_seed = seed + tried
                 tried += 1
-                frames, info = run_episode(env, task, episode_seed, subsample, cameras, image_size)
+                if state:
+                    frames, info = run_state_episode(env, task, episode_seed)
+                else:
+                    frames, info = run_episode(env, task, episode_seed, subsample, cameras, image_size)
                 if not info["success"]:
                     failed.append(episode_seed)
                     bar.set_postfix(tried=tried, failed=len(failed))
@@ -166,9 +248,15 @@ def record(
             dataset.finalize()
             env.close()
     summary = {
-        "task": task, "env_id": f"gym_aloha/{TASKS[task]}", "repo_id": repo_id, "root": str(root),
+        "task": task, "env_id": f"{'lerobot_env_aloha_state' if state else 'gym_aloha'}/{TASKS[task]}",
+        "repo_id": repo_id, "root": str(root),
         "episodes": len(kept), "tried": tried, "failed_seeds": failed, "seeds": kept, "first_seed": seed,
-        "fps": fps, "subsample": subsample, "image_size": list(image_size), "cameras": list(cameras),
+        "obs_type": obs_type, "fps": fps, "subsample": subsample,
+        "action_interpolation": action_interpolation if state else None,
+        "execution": f"every {subsample}-th command sent, spread over {subsample} physics steps "
+        f"(AlohaStateEnv action_repeat={subsample}, action_interpolation={action_interpolation})" if state
+        else "the expert's 50 Hz commands, every subsample-th frame kept",
+        "image_size": None if state else list(image_size), "cameras": list(cameras),
         "seconds": round(time.perf_counter() - start, 1),
     }
     if kept:
@@ -215,10 +303,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--task", choices=sorted(TASKS), default="transfer_cube")
     parser.add_argument("--seed", type=int, default=0, help="env seed of the first attempt; attempt i uses seed + i")
     rate = parser.add_mutually_exclusive_group()
-    rate.add_argument("--subsample", type=int, default=None, help="keep every k-th 50 Hz env step (default 1)")
+    rate.add_argument("--subsample", type=int, default=None, help="keep every k-th 50 Hz env step (default 1); "
+                      "state: hold each command k physics steps")
     rate.add_argument("--fps", type=int, default=None, help="dataset rate; must divide 50 (50, 25, 10, 5, ...)")
-    parser.add_argument("--image-size", type=_size, default=DEFAULT_IMAGE_SIZE, help="HxW of the stored frames (default 120x160)")
-    parser.add_argument("--cameras", type=_cameras, default=list(DEFAULT_CAMERAS),
+    parser.add_argument("--obs-type", choices=OBS_TYPES, default="image",
+                        help="image: camera frames (lerobot-eval --env.type=aloha); state: object poses as "
+                             "observation.environment_state, nothing rendered, each command held for --subsample "
+                             "physics steps (lerobot-eval --env.type=aloha_state --env.action_repeat=k)")
+    parser.add_argument("--action-interpolation", choices=("linear", "hold"), default=None,
+                        help="state: how each action spreads over its --subsample physics steps (default linear: "
+                             "from the previous action; hold: unchanged); evaluate with the same")
+    parser.add_argument("--image-size", type=_size, default=None, help="HxW of the stored frames (default 120x160)")
+    parser.add_argument("--cameras", type=_cameras, default=None,
                         help="comma-separated cameras (default top; lerobot-eval's aloha env only gives top); "
                              "'none' records states and actions only (fast: no rendering)")
     parser.add_argument("--max-tries", type=int, default=None, help="give up after this many attempts (default 2N+5)")
@@ -236,18 +332,32 @@ def main(argv: Sequence[str] | None = None) -> int:
         subsample = ENV_FPS // args.fps
     else:
         subsample = args.subsample or 1
-    repo_id = args.repo_id or f"local/aloha_{args.task}"
+    state = args.obs_type == "state"
+    if state and (args.cameras is not None or args.image_size is not None):
+        parser.error("--cameras and --image-size apply to --obs-type image; a state recording renders nothing")
+    if not state and args.action_interpolation is not None:
+        parser.error("--action-interpolation applies to --obs-type state (image recordings keep the 50 Hz commands)")
+    args.action_interpolation = args.action_interpolation or "linear"
+    cameras = [] if state else (args.cameras if args.cameras is not None else list(DEFAULT_CAMERAS))
+    image_size = args.image_size or DEFAULT_IMAGE_SIZE
+    repo_id = args.repo_id or f"local/aloha_{'state_' if state else ''}{args.task}"
     try:
-        summary = record(repo_id, args.root, args.num_episodes, args.task, args.seed, subsample, args.image_size,
-                         args.cameras, args.overwrite, args.max_tries)
+        summary = record(repo_id, args.root, args.num_episodes, args.task, args.seed, subsample, image_size,
+                         cameras, args.overwrite, args.max_tries, obs_type=args.obs_type,
+                         action_interpolation=args.action_interpolation)
     except (FileExistsError, ValueError) as error:
         print(f"lerobot-pam-record-aloha: error: {error}", file=sys.stderr)
         return 2
     print(f"Kept {summary['episodes']} successful episodes of {summary['tried']} tried "
           f"(failed seeds: {summary['failed_seeds'] or 'none'}) at {summary['fps']} fps -> {summary['root']} "
           f"in {summary['seconds']} s")
-    if summary["episodes"] and args.cameras:
-        h, w = args.image_size
+    if summary["episodes"] and state:
+        print(f"Train PAM on it, then evaluate at the same rate:\n"
+              f"  lerobot-train --policy.type=pam --dataset.repo_id={repo_id} --dataset.root={summary['root']}\n"
+              f"  lerobot-eval --policy.path=<checkpoint> --env.type=aloha_state --env.task={TASKS[args.task]} "
+              f"--env.action_repeat={subsample} --env.action_interpolation={args.action_interpolation}")
+    elif summary["episodes"] and cameras:
+        h, w = image_size
         print(f"Train PAM on it (the env renders 480x640; resize_shape makes the policy take both):\n"
               f"  lerobot-train --policy.type=pam --dataset.repo_id={repo_id} --dataset.root={summary['root']} "
               f"--policy.resize_shape=[{h},{w}] --policy.crop_shape=[{h - h // 12},{w - w // 12}]")
