@@ -71,7 +71,7 @@ def eval_command(checkpoint: Path, output_dir: Path, episodes: int) -> list[str]
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="lerobot-pam-demo", description=__doc__.splitlines()[0])
     parser.add_argument("--output-dir", type=Path, default=Path("outputs/pam_demo"))
-    parser.add_argument("--steps", type=int, default=600, help="training steps (about 4 minutes on 2 CPU cores)")
+    parser.add_argument("--steps", type=int, default=600, help="training steps (about 75 s on 2 CPU cores)")
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--seed", type=int, default=1000)
