@@ -1,5 +1,5 @@
 """Plumbing the benchmark scripts share: their argument parser and its comma-list types, JSON
-results, markdown tables.
+results, markdown tables, and running a CLI stage into a log.
 
 Scripts run as `python benchmarks/<name>.py`, so this folder is on sys.path and they import
 `from _common import ...`. Nothing here measures anything.
@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
+import time
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
@@ -47,3 +50,32 @@ def markdown_table(header: Sequence[str], align: str, rows: Iterable[Sequence[ob
 
 def _row(cells: Sequence[object]) -> str:
     return "| " + " | ".join(str(cell) for cell in cells) + " |"
+
+
+def _die_with_parent() -> None:
+    """Linux prctl(PR_SET_PDEATHSIG, SIGTERM): a killed driver takes its stage along (no orphan on a run dir)."""
+    import ctypes
+    import signal
+
+    ctypes.CDLL(None).prctl(1, signal.SIGTERM)
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_logged(cmd: list[str], log: Path, threads: int) -> float:
+    """Run `cmd` from the repository root with `threads` torch threads, offline, appending its output to
+    `log`; returns its wall time in seconds. A failure raises, naming the program and the log."""
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "WANDB_MODE": "disabled",
+           "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
+    log.parent.mkdir(parents=True, exist_ok=True)
+    start = time.time()
+    with log.open("a") as handle:
+        handle.write(f"\n$ {' '.join(map(str, cmd))}\n")
+        handle.flush()
+        result = subprocess.run(cmd, stdout=handle, stderr=subprocess.STDOUT, env=env, cwd=REPO,
+                                preexec_fn=_die_with_parent)
+    if result.returncode != 0:
+        program = Path(cmd[1] if Path(cmd[0]).name.startswith("python") else cmd[0]).name
+        raise RuntimeError(f"{program} failed (exit {result.returncode}); see {log}")
+    return time.time() - start

@@ -25,32 +25,18 @@ the table.
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from _common import make_parser, markdown_table, write_json
+from _common import make_parser, markdown_table, run_logged, write_json
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 ARMS: dict[str, list[str]] = {"pam": [], "action_only": ["--policy.use_sketch=false"]}
 REPO_ID = "local/aloha_transfer_cube_bench"
-
-
-def run_logged(cmd: list[str], log: Path, threads: int) -> None:
-    env = {
-        **os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "WANDB_MODE": "disabled",
-        "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore",
-    }
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with log.open("a") as handle:
-        handle.write(f"\n$ {' '.join(cmd)}\n")
-        handle.flush()
-        subprocess.run(cmd, stdout=handle, stderr=subprocess.STDOUT, env=env, check=True, cwd=REPO)
 
 
 def say(message: str) -> None:

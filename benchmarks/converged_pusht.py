@@ -15,12 +15,15 @@ thread each; jobs are ordered seed by seed, PAM first, so both arms of a seed st
 and every training run shares the machine with exactly one other single-threaded process.
 
     python benchmarks/converged_pusht.py --pilot --seeds 0      # recipe pilot: 40 epochs, lr 1e-4 / 3e-4 / 3e-4 at 4x256
-    python benchmarks/converged_pusht.py                         # the four main runs (nohup ... &): 200 epochs
+    python benchmarks/converged_pusht.py                         # the four main runs (nohup ... &): 150 epochs
     python benchmarks/converged_pusht.py --arms auxiliary_only,bidirectional,zero_lead --seeds 0   # Table 5
+    python benchmarks/converged_pusht.py --arms sketch_weight_1 --seeds 0   # lambda_Z = 1 instead of 0.2
     python benchmarks/converged_pusht.py --report                # tables + plots from the results
+    python benchmarks/converged_pusht.py --ship                  # final checkpoints -> benchmarks/checkpoints/
 
-Defaults: 4 x 128 decoder, batch 256, lr 1e-4 with 500 warmup steps (Diffusion Policy's), bf16
-autocast, 200 epochs = 8,380 steps, 20 checkpoints (every 10 epochs). Carry a pilot's choice over
+Defaults (the pilot's choice, BENCHMARKS.md): 4 x 128 decoder, batch 256, lr 3e-4 with 500
+warmup steps (Diffusion Policy's warmup), bf16 autocast, 150 epochs = 6,285 steps, 15 checkpoints
+(every 10 epochs). Carry a pilot's choice over
 with the same flags (e.g. --lr 3e-4 --dim 256). Outputs: <out>/<arm>_seed<s>/ (lerobot-train
 runs), <out>/evals/, <out>/sketch_error/, logs beside them; results in
 benchmarks/results/converged_pusht.json (runs, pilot, split, stages, summary) and
@@ -45,7 +48,6 @@ import json
 import math
 import os
 import shutil
-import subprocess
 import sys
 import threading
 import time
@@ -56,7 +58,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # _common, also when imported by file path (tests)
-from _common import make_parser, markdown_table, write_json  # noqa: E402
+from _common import make_parser, markdown_table, run_logged, write_json  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -70,6 +72,7 @@ ARMS: dict[str, list[str]] = {
     "action_only": ["--policy.use_sketch=false"],
     "auxiliary_only": ["--policy.attention=auxiliary_only"],
     "bidirectional": ["--policy.attention=bidirectional"],
+    "sketch_weight_1": ["--policy.sketch_loss_weight=1.0"],  # lambda_Z = lambda_A: is 0.2 too little sketch?
 }
 EVAL_ONLY_ARMS: dict[str, tuple[str, float]] = {"zero_lead": ("pam", 0.0)}  # arm -> (trained arm, eval lead)
 MAIN_ARMS = {"pam": "tab:orange", "action_only": "tab:blue"}
@@ -130,9 +133,9 @@ class Recipe:
     dim: int = 128
     heads: int = 4
     batch: int = 256
-    lr: float = 1e-4
+    lr: float = 3e-4
     warmup: int = 500
-    epochs: float = 200.0
+    epochs: float = 150.0
 
     @property
     def name(self) -> str:
@@ -191,9 +194,9 @@ def bootstrap_ci(
     return float(low), float(high)
 
 
-def per_episode(curve: dict, steps: list[int]) -> np.ndarray:
-    """(len(steps), n_episodes) per-episode max rewards at the given checkpoints."""
-    return np.array([curve[str(s)]["max_rewards"] for s in steps], dtype=float)
+def per_episode(curve: dict, steps: list[int], key: str = "max_rewards") -> np.ndarray:
+    """(len(steps), n_episodes) per-episode max rewards (or successes, as 0/1) at the given checkpoints."""
+    return np.array([curve[str(s)][key] for s in steps], dtype=float)
 
 
 def paired_difference(first: np.ndarray, second: np.ndarray) -> dict:
@@ -238,14 +241,6 @@ def update_results(path: Path, keys: list[str], value) -> None:
         write_json(path, results)
 
 
-def _die_with_parent() -> None:
-    """Linux prctl(PR_SET_PDEATHSIG, SIGTERM): a killed driver takes its trainer along (no orphan on the run dir)."""
-    import ctypes
-    import signal
-
-    ctypes.CDLL(None).prctl(1, signal.SIGTERM)
-
-
 def lock_out_dir(out: Path):
     """One driver per --out: a second one would start a second trainer on the same run dir."""
     import fcntl
@@ -256,21 +251,6 @@ def lock_out_dir(out: Path):
     except BlockingIOError:
         raise SystemExit(f"Another converged_pusht.py is running on {out}; wait for it or pass another --out.") from None
     return handle
-
-
-def run_logged(cmd: list[str], log: Path, threads: int) -> float:
-    """Run `cmd`, appending its output to `log`; returns its wall time in seconds."""
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "WANDB_MODE": "disabled",
-           "HF_HUB_OFFLINE": "1"}
-    start = time.time()
-    with log.open("a") as handle:
-        handle.write(f"\n$ {' '.join(cmd)}\n")
-        handle.flush()
-        result = subprocess.run(cmd, stdout=handle, stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent)
-    if result.returncode != 0:
-        program = Path(cmd[1] if Path(cmd[0]).name.startswith("python") else cmd[0]).name
-        raise RuntimeError(f"{program} failed (exit {result.returncode}); see {log}")
-    return time.time() - start
 
 
 def resolve_cli(name: str) -> str:
@@ -429,18 +409,20 @@ def eval_spec(job: Job, args, sampler: str) -> tuple[str, list[str]]:
     return tag, flags
 
 
+def eval_command(cli: str, checkpoint: Path | str, out: Path | str, flags: list[str], args) -> list[str]:
+    return [
+        cli, f"--policy.path={checkpoint}", "--policy.device=cpu", "--env.type=pusht", f"--env.obs_type={OBS_TYPE}",
+        f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={args.eval_batch}",
+        "--eval.use_async_envs=false", f"--seed={args.eval_seed}", f"--output_dir={out}", *flags,
+    ]
+
+
 def evaluate(checkpoint: Path, out: Path, flags: list[str], args, log: Path) -> dict:
     info_path, stage_path = out / "eval_info.json", out / "stage.json"
     if not info_path.exists():
         if out.exists():
             shutil.rmtree(out)
-        cmd = [
-            str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu", "--env.type=pusht",
-            f"--env.obs_type={OBS_TYPE}", f"--eval.n_episodes={args.eval_episodes}",
-            f"--eval.batch_size={args.eval_batch}",
-            "--eval.use_async_envs=false", f"--seed={args.eval_seed}", f"--output_dir={out}", *flags,
-        ]
-        wall = run_logged(cmd, log, args.threads)
+        wall = run_logged(eval_command(str(BIN / "lerobot-eval"), checkpoint, out, flags, args), log, args.threads)
         write_json(stage_path, {"wall_s": wall})
     info = json.loads(info_path.read_text())
     return eval_record(info, read_json(stage_path, {}).get("wall_s"), args.eval_seed)
@@ -483,6 +465,71 @@ def run_job(job: Job, args, split: dict) -> dict:
             and not args.pilot:
         update_results(args.results, [*keys, "sketch_error"], sketch_errors(job, args))
     return curve
+
+
+# ── Ship: each run's final checkpoint, exported, with the commands behind its row ─────────
+
+SHIP_DIR = REPO / "benchmarks" / "checkpoints" / "pusht_keypoints"
+PACKAGED = ("pam", 0)  # the run whose checkpoint ships inside the package (lerobot_pam.checkpoints)
+REPRODUCE_FILE = "reproduce.json"
+
+
+def relative(text: str) -> str:
+    """A command as a user types it from the repository root: repo-relative paths, CLIs by name."""
+    return text.replace(f"{BIN}/", "").replace(f"{REPO}/", "")
+
+
+def ship_run(job: Job, args, results: dict) -> Path | None:
+    """Export `job`'s final checkpoint to SHIP_DIR/<arm>_seed<s> with reproduce.json; None if not evaluated yet."""
+    import shlex
+
+    from lerobot_pam.export import export
+
+    record = results.get("runs", {}).get(job.arm, {}).get(str(job.seed), {})
+    final = record.get("ddim16", {}).get(str(job.steps))
+    if final is None:
+        return None
+    dest = SHIP_DIR / f"{job.arm}_seed{job.seed}"
+    if dest.exists():
+        shutil.rmtree(dest)
+    export(job.run_dir / "checkpoints" / f"{job.steps:06d}" / "pretrained_model", dest)
+    rows = {"ddim16": final}
+    if "ddpm100" in record:
+        rows["ddpm100"] = {k: v for k, v in record["ddpm100"].items() if k != "step"}
+    shown = dest.relative_to(REPO)
+    reproduce = {
+        "run": f"runs/{job.arm}/seed {job.seed}", "step": job.steps, "recipe": asdict(job.recipe),
+        "train_command": relative(shlex.join(read_json(job.timing_path)["command"])),
+        "rows": {
+            sampler: {
+                "eval_command": relative(shlex.join(eval_command(
+                    "lerobot-eval", shown, f"outputs/eval/{dest.name}_{sampler}", eval_spec(job, args, sampler)[1], args))),
+                "expected": {k: row[k] for k in ("avg_max_reward", "pc_success", "n", "first_env_seed", "max_rewards",
+                                                 "successes")},
+            }
+            for sampler, row in rows.items()
+        },
+    }
+    write_json(dest / REPRODUCE_FILE, reproduce)
+    return dest
+
+
+def ship(args, split: dict) -> None:
+    import lerobot_pam.checkpoints as packaged
+
+    shipped = {}
+    for job in make_jobs(args, split):
+        if job.arm in EVAL_ONLY_ARMS:
+            continue
+        dest = ship_run(job, args, read_json(args.results, {}))
+        print(f"{job.arm} seed {job.seed}: " + (f"shipped to {dest.relative_to(REPO)}" if dest else "not evaluated yet"))
+        shipped[(job.arm, job.seed)] = dest
+    if shipped.get(PACKAGED):
+        inside = packaged.HERE / packaged.CONVERGED_PUSHT
+        if inside.exists():
+            shutil.rmtree(inside)
+        shutil.copytree(shipped[PACKAGED], inside)
+        print(f"{PACKAGED[0]} seed {PACKAGED[1]} also ships inside the package: {inside.relative_to(REPO)}")
 
 
 # ── Sketch error against the true remaining path (validation episodes) ──────────────────
@@ -599,7 +646,7 @@ def summarize(run: dict) -> dict:
 
 def paired_rows(runs: dict) -> dict:
     """PAM - action-only over the initial conditions, per seed and pooled over seeds (per-episode seed mean)."""
-    rows, pooled = {}, {"last5": [], "last": []}
+    rows, pooled = {}, {"last5": [], "last": [], "success_last5": []}
     for seed in sorted(set(runs.get("pam", {})) & set(runs.get("action_only", {}))):
         pam, base = runs["pam"][seed]["ddim16"], runs["action_only"][seed]["ddim16"]
         common = sorted(set(map(int, pam)) & set(map(int, base)))
@@ -607,8 +654,10 @@ def paired_rows(runs: dict) -> dict:
             continue
         last5 = common[-LAST_K:]
         per_arm = {"last5": (per_episode(pam, last5).mean(0), per_episode(base, last5).mean(0)),
-                   "last": (per_episode(pam, common[-1:])[0], per_episode(base, common[-1:])[0])}
-        rows[seed] = {kind: {**paired_difference(*values), "steps": last5 if kind == "last5" else common[-1:]}
+                   "last": (per_episode(pam, common[-1:])[0], per_episode(base, common[-1:])[0]),
+                   "success_last5": (per_episode(pam, last5, "successes").mean(0),
+                                     per_episode(base, last5, "successes").mean(0))}
+        rows[seed] = {kind: {**paired_difference(*values), "steps": common[-1:] if kind == "last" else last5}
                       for kind, values in per_arm.items()}
         for kind, (first, second) in per_arm.items():
             pooled[kind].append(first - second)
@@ -644,10 +693,12 @@ def print_run_table(title: str, runs: dict) -> dict:
 def print_paired(rows: dict) -> None:
     print(f"\n### Paired difference PAM - action-only over the initial conditions (bootstrap 95%, "
           f"{BOOTSTRAP_RESAMPLES} resamples, seed {BOOTSTRAP_SEED})\n")
-    header = ["seed", f"per episode: mean of last {LAST_K} checkpoints", "per episode: last checkpoint"]
-    cells = [[seed] + [f"{row[k]['mean']:+.3f} [{row[k]['ci95'][0]:+.3f}, {row[k]['ci95'][1]:+.3f}]" for k in ("last5", "last")]
+    header = ["seed", f"coverage: mean of last {LAST_K} checkpoints", "coverage: last checkpoint",
+              f"success rate: mean of last {LAST_K}"]
+    cells = [[seed] + [f"{row[k]['mean']:+.3f} [{row[k]['ci95'][0]:+.3f}, {row[k]['ci95'][1]:+.3f}]"
+                       for k in ("last5", "last", "success_last5")]
              for seed, row in rows.items()]
-    print("\n".join(markdown_table(header, "lrr", cells)))
+    print("\n".join(markdown_table(header, "lrrr", cells)))
     print("\nThe interval resamples the initial conditions only (checkpoints and training seeds held fixed); "
           "'pooled' averages each episode's difference over the seeds first.")
 
@@ -862,10 +913,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--dim", type=int, default=128)
     parser.add_argument("--heads", type=int, default=4)
     parser.add_argument("--batch-size", type=int, default=256)
-    parser.add_argument("--lr", type=float, default=1e-4, help="--policy.optimizer_lr")
+    parser.add_argument("--lr", type=float, default=3e-4, help="--policy.optimizer_lr (3e-4: the pilot's choice)")
     parser.add_argument("--warmup", type=int, default=500, help="--policy.scheduler_warmup_steps (DP uses 500)")
-    parser.add_argument("--epochs", type=float, default=200.0, help="budget in epochs of training anchors")
-    parser.add_argument("--checkpoints", type=int, default=20, help="evenly spaced checkpoints per run")
+    parser.add_argument("--epochs", type=float, default=150.0, help="budget in epochs of training anchors")
+    parser.add_argument("--checkpoints", type=int, default=15, help="evenly spaced checkpoints per run")
     parser.add_argument("--save-freq", type=int, default=None, help="overrides --checkpoints")
     parser.add_argument("--amp", action=argparse.BooleanOptionalAction, default=True, help="bf16 autocast")
     parser.add_argument("--train-cli", default="lerobot-pam-train")
@@ -896,6 +947,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--sketch-error-run", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--sketch-error-out", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--report", action="store_true")
+    parser.add_argument("--ship", action="store_true",
+                        help="export every evaluated run's final checkpoint to benchmarks/checkpoints/ (EMA only) with "
+                             "its commands and expected numbers; seed-0 PAM also into the package")
     args = parser.parse_args(argv)
     if args.report:
         return report(args)
@@ -914,6 +968,8 @@ def main(argv: list[str] | None = None) -> None:
     args.data_root, args.out = args.data_root.resolve(), args.out.resolve()
     port_s = ensure_dataset(args.data_root)
     split = dp_split(episode_lengths(args.data_root), args.split_seed, args.val_ratio, args.max_train_episodes)
+    if args.ship:
+        return ship(args, split)
     jobs = make_jobs(args, split)
     for job in jobs:
         check_resumable(job, args, split)

@@ -18,15 +18,13 @@ shared_time, zero_lead (zero_lead reuses the pam checkpoints and evaluates them 
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 import time
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from _common import make_parser, markdown_table, write_json
+from _common import make_parser, markdown_table, run_logged, write_json
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -60,14 +58,6 @@ def ensure_dataset(root: Path) -> None:
     if not ZARR.exists():
         raise SystemExit(f"Need the Push-T zarr at {ZARR} (or an already ported dataset at {root}).")
     port_pusht(ZARR, "local/pusht_keypoints", root, obs_type=OBS_TYPE)
-
-
-def run_logged(cmd: list[str], log: Path, threads: int) -> None:
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "WANDB_MODE": "disabled"}
-    with log.open("a") as handle:
-        handle.write(f"\n$ {' '.join(cmd)}\n")
-        handle.flush()
-        subprocess.run(cmd, stdout=handle, stderr=subprocess.STDOUT, env=env, check=True)
 
 
 def train(arm: str, seed: int, args, run_dir: Path) -> None:

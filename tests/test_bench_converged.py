@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import importlib.util
 import sys
 from pathlib import Path
@@ -82,8 +83,9 @@ def test_bootstrap_ci_brackets_the_mean_and_is_reproducible():
 
 
 def test_paired_rows_pairs_episodes_and_pools_seeds():
-    def run(rewards_by_step):
-        return {"ddim16": {str(s): {"max_rewards": r} for s, r in rewards_by_step.items()}}
+    def run(rewards_by_step):  # success: reward above 0.85 here
+        return {"ddim16": {str(s): {"max_rewards": r, "successes": [v > 0.85 for v in r]}
+                           for s, r in rewards_by_step.items()}}
 
     steps = range(1, 7)
     runs = {
@@ -94,6 +96,10 @@ def test_paired_rows_pairs_episodes_and_pools_seeds():
     assert rows["0"]["last5"]["mean"] == pytest.approx(0.1) and rows["0"]["last5"]["steps"] == [2, 3, 4, 5, 6]
     assert rows["1"]["last"]["mean"] == pytest.approx(0.1)
     assert rows["pooled"]["last5"]["mean"] == pytest.approx(0.1) and rows["pooled"]["last5"]["seeds"] == 2
+    # success: seed 0 ties (both succeed on episode 2 only), seed 1 none vs none -> 0; pooled 0
+    assert rows["0"]["success_last5"]["mean"] == 0.0 and rows["1"]["success_last5"]["mean"] == 0.0
+    runs["pam"]["1"] = run({s: [0.4, 0.9] for s in steps})  # PAM now succeeds on episode 2 of seed 1
+    assert bench.paired_rows(runs)["1"]["success_last5"]["mean"] == pytest.approx(0.5)
 
 
 def test_eval_record_reads_lerobot_eval_per_episode_values():
@@ -129,3 +135,36 @@ def test_true_sketch_paths_match_a_fitted_spline_decoded_like_the_policy():
     errors = bench.path_rmse(fitted[None], true)  # (1, 3)
     assert errors.max() < 1.0
     assert bench.path_rmse(fitted[None] + 10.0, true).min() == pytest.approx(10.0, abs=1.0)
+
+
+def test_ship_run_exports_the_final_checkpoint_with_its_commands_and_expected_numbers(tmp_path, monkeypatch):
+    import json
+
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_export import trained_checkpoint
+
+    from lerobot_pam.modeling_pam import PamPolicy
+
+    monkeypatch.setattr(bench, "SHIP_DIR", tmp_path / "shipped")
+    monkeypatch.setattr(bench, "REPO", tmp_path)
+    run_dir = tmp_path / "runs" / "pam_seed0"
+    job = bench.Job("pam", 0, bench.Recipe(), ("runs",), run_dir, steps=4, save_freq=2, ddpm=True)
+    trained_checkpoint(run_dir / "checkpoints" / "000004" / "pretrained_model")
+    (run_dir.parent / "pam_seed0.timing.json").write_text(json.dumps(
+        {"command": [f"{bench.BIN}/lerobot-pam-train", f"--output_dir={run_dir}", "--steps=4"]}))
+    args = argparse.Namespace(eval_episodes=2, eval_batch=2, eval_seed=7, eval_lead=0.125, eval_episode_length=None)
+    row = {"avg_max_reward": 0.5, "pc_success": 50.0, "n": 2, "first_env_seed": 7, "max_rewards": [0.2, 0.8],
+           "successes": [False, True], "eval_s": 3.0}
+    assert bench.ship_run(job, args, {"runs": {"pam": {"0": {"ddim16": {"2": row}}}}}) is None  # final not evaluated
+    results = {"runs": {"pam": {"0": {"ddim16": {"4": row}, "ddpm100": {"step": 4, **row}}}}}
+    dest = bench.ship_run(job, args, results)
+
+    assert dest == tmp_path / "shipped" / "pam_seed0"
+    assert PamPolicy.from_pretrained(dest).average is None
+    reproduce = json.loads((dest / "reproduce.json").read_text())
+    assert reproduce["train_command"] == "lerobot-pam-train --output_dir=runs/pam_seed0 --steps=4"
+    ddim = reproduce["rows"]["ddim16"]
+    assert ddim["eval_command"].startswith("lerobot-eval --policy.path=shipped/pam_seed0 ")
+    assert "--policy.num_inference_steps=16" in ddim["eval_command"] and "--seed=7" in ddim["eval_command"]
+    assert ddim["expected"]["max_rewards"] == [0.2, 0.8] and "eval_s" not in ddim["expected"]
+    assert "--policy.sampler=ddpm --policy.num_inference_steps=100" in reproduce["rows"]["ddpm100"]["eval_command"]

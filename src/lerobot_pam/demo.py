@@ -3,7 +3,10 @@
 1. `lerobot-pam-train --policy.type=pam` (`lerobot-train` with PAM's in-memory reader) on the
    embedded keypoints demonstrations (a small PAM, a few minutes on the CPU),
 2. `lerobot-eval --policy.path=<checkpoint>` in gym_pusht,
-3. a video of one rollout with the predicted sketch (orange) and action chunk (blue) drawn on.
+3. a video of one rollout with the predicted sketch (orange) and action chunk (blue) drawn on,
+4. the same evaluation and video for the converged PAM that ships with the package
+   (`lerobot_pam.checkpoints`, trained for 150 epochs on the 90 training demonstrations of
+   the full Push-T data), so a new user also sees a policy that works.
 
 Each stage is LeRobot's own CLI run as a subprocess, exactly as a user would type it; the
 commands are printed so they can be rerun by hand.
@@ -22,6 +25,7 @@ from pathlib import Path
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, embedded_dataset_root
 
 BIN = Path(sys.executable).parent
+EVAL_SEED = 100000  # first env seed of every evaluation (the benchmarks' test seeds)
 
 
 def _run(cmd: list[str]) -> None:
@@ -63,9 +67,39 @@ def eval_command(checkpoint: Path, output_dir: Path, episodes: int) -> list[str]
         f"--eval.n_episodes={episodes}",
         f"--eval.batch_size={min(episodes, 5)}",
         "--eval.use_async_envs=false",
-        "--seed=100000",
+        f"--seed={EVAL_SEED}",
         f"--output_dir={output_dir}",
     ]
+
+
+def run_converged(output_dir: Path, episodes: int):
+    """lerobot-eval and a sketch video (of its best episode's env seed) for the shipped converged PAM."""
+    from lerobot_pam.checkpoints import shipped_checkpoint
+    from lerobot_pam.viz import record_pusht_rollout
+
+    checkpoint = shipped_checkpoint()
+    eval_dir = output_dir / "converged_eval"
+    _run(eval_command(checkpoint, eval_dir, episodes))
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    seed, coverage = best_episode_seed(info, EVAL_SEED)
+    video = record_pusht_rollout(checkpoint, output_dir / "converged_pam_sketch_rollout.mp4", KEYPOINTS, seed=seed)
+    return checkpoint, info["overall"], seed, coverage, video
+
+
+def print_converged(checkpoint: Path, overall: dict, seed: int, coverage: float, video) -> None:
+    print(f"\nconverged PAM   {checkpoint} (shipped with the package)")
+    print(f"lerobot-eval    coverage (avg_max_reward) {overall['avg_max_reward']:.3f}, success {overall['pc_success']:.0f}% "
+          f"over {overall['n_episodes']} episodes")
+    print(f"sketch video    {video.video_path}: env seed {seed} (the best of those episodes, coverage {coverage:.3f}); "
+          f"this rollout reached {video.max_reward:.3f}{', success' if video.success else ''}")
+
+
+def best_episode_seed(eval_info: dict, first_seed: int) -> tuple[int, float]:
+    """The env seed (and coverage) of the best episode of a lerobot-eval run seeded from `first_seed`."""
+    (task,) = eval_info["per_task"]
+    rewards = task["metrics"]["max_rewards"]
+    best = max(range(len(rewards)), key=rewards.__getitem__)
+    return first_seed + best, float(rewards[best])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -75,6 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--seed", type=int, default=1000)
+    parser.add_argument("--converged", action=argparse.BooleanOptionalAction, default=True,
+                        help="also evaluate the shipped converged PAM and draw its sketch video")
     args = parser.parse_args(argv)
     if args.output_dir.exists() and any(args.output_dir.iterdir()):
         parser.error(f"{args.output_dir} is not empty; pass --output-dir to a new folder or delete it.")
@@ -87,13 +123,16 @@ def main(argv: list[str] | None = None) -> int:
 
     from lerobot_pam.viz import record_pusht_rollout
 
-    video = record_pusht_rollout(checkpoint, args.output_dir / "pam_sketch_rollout.mp4", KEYPOINTS, seed=100000)
+    video = record_pusht_rollout(checkpoint, args.output_dir / "pam_sketch_rollout.mp4", KEYPOINTS, seed=EVAL_SEED)
+    converged = run_converged(args.output_dir, args.eval_episodes) if args.converged else None
     print("\n== PAM demo ==")
     print(f"checkpoint      {checkpoint}")
     print(f"lerobot-eval    coverage (avg_max_reward) {overall['avg_max_reward']:.3f}, success {overall['pc_success']:.0f}% "
           f"over {overall['n_episodes']} episodes")
     print(f"sketch video    {video.video_path} ({video.steps} steps, {video.replans} replans)")
     print("Trained on 4 embedded demonstrations for a few minutes: expect low coverage; the full recipe is in README.")
+    if converged is not None:
+        print_converged(*converged)
     return 0
 
 

@@ -246,8 +246,10 @@ class JointDenoiser(nn.Module):
         for block, block_memory in zip(self.blocks, self._memory_per_block(memory), strict=True):
             tokens = block(tokens, stream_cond, self.stream_index, block_memory, self.self_bias, self.memory_bias)
         tokens = self.final(tokens, stream_cond, self.stream_index)
-        u_action = self.action_out(tokens[:, self.num_sketch :])
-        u_sketch = self.sketch_out(tokens[:, : self.num_sketch]) if self.use_sketch else None
+        # contiguous slices: on a strided input, matmul's folding (hence float rounding) depends on
+        # whether the weight requires grad, which would make an EMA copy round unlike the same weights
+        u_action = self.action_out(tokens[:, self.num_sketch :].contiguous())
+        u_sketch = self.sketch_out(tokens[:, : self.num_sketch].contiguous()) if self.use_sketch else None
         return u_sketch, u_action
 
     def forward_sketch(self, sketch: Tensor, sketch_level: Tensor, memory) -> Tensor:
