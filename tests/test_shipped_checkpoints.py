@@ -22,7 +22,7 @@ from lerobot_pam.modeling_pam import PamPolicy
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 RESULTS = ROOT / "benchmarks" / "results" / "converged_pusht.json"
-SHIPPED = sorted(path.parent for path in (ROOT / "benchmarks" / "checkpoints").glob("*/*/reproduce.json"))
+SHIPPED = sorted(path.parent for path in (ROOT / "benchmarks" / "checkpoints" / "pusht_keypoints").glob("*/reproduce.json"))
 FIRST_BATCH = 10  # the benchmark evaluates in batches of 10: its first batch replays exactly on its own
 
 
