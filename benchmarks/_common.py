@@ -63,6 +63,14 @@ def _die_with_parent() -> None:
 REPO = Path(__file__).resolve().parents[1]
 
 
+def as_typed(cmd: list[str], root: Path = REPO) -> str:
+    """A command as a user types it from the repository `root`: root-relative paths, CLIs by name."""
+    import shlex
+    import sys
+
+    return shlex.join(map(str, cmd)).replace(f"{Path(sys.executable).parent}/", "").replace(f"{root}/", "")
+
+
 def run_logged(cmd: list[str], log: Path, threads: int) -> float:
     """Run `cmd` from the repository root with `threads` torch threads, offline, appending its output to
     `log`; returns its wall time in seconds. A failure raises, naming the program and the log."""

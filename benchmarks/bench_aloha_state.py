@@ -32,6 +32,7 @@ stage) and writes the stage histogram and learning curves next to the results.
 
     nohup .venv/bin/python benchmarks/bench_aloha_state.py > bench_runs/aloha_state.log 2>&1 &   # the real run
     .venv/bin/python benchmarks/bench_aloha_state.py --report
+    .venv/bin/python benchmarks/bench_aloha_state.py --ship      # final checkpoints -> benchmarks/checkpoints/
     .venv/bin/python benchmarks/bench_aloha_state.py --smoke --work-dir /tmp/aloha_state_smoke     # minutes
 """
 
@@ -44,7 +45,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from _common import make_parser, markdown_table, write_json
+from _common import as_typed, make_parser, markdown_table, write_json
 from bench_aloha import load_results, run_logged, say, update_results  # shared stage plumbing
 
 REPO = Path(__file__).resolve().parents[1]
@@ -152,20 +153,25 @@ def train(run_dir: Path, arm: str, args, repeat: int, steps: int, num_control_po
     return final
 
 
+def eval_command(cli: str, checkpoint: Path | str, out: Path | str, args, repeat: int, episodes: int,
+                 seed: int) -> list[str]:
+    return [
+        cli, f"--policy.path={checkpoint}", "--policy.device=cpu", "--env.type=aloha_state",
+        f"--env.task={GYM_TASKS[args.task]}", f"--env.action_repeat={repeat}",
+        f"--env.action_interpolation={args.interpolation}", "--env.render_shadows=false",
+        "--env.visualization_width=320", "--env.visualization_height=240",
+        f"--env.episode_length={args.episode_seconds * 50 // repeat}", f"--eval.n_episodes={episodes}",
+        f"--eval.batch_size={min(args.eval_batch, episodes)}", "--eval.use_async_envs=false", f"--seed={seed}",
+        f"--output_dir={out}",
+    ]
+
+
 def evaluate(checkpoint: Path, out: Path, args, repeat: int, episodes: int, seed: int, log: Path) -> dict:
     info_path = out / "eval_info.json"
     if not info_path.exists():
         say(f"evaluating {out.relative_to(args.work_dir / 'eval')} on {episodes} episodes (env seeds {seed}..{seed + episodes - 1})")
-        cmd = [
-            str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu", "--env.type=aloha_state",
-            f"--env.task={GYM_TASKS[args.task]}", f"--env.action_repeat={repeat}",
-            f"--env.action_interpolation={args.interpolation}", "--env.render_shadows=false",
-            "--env.visualization_width=320", "--env.visualization_height=240",
-            f"--env.episode_length={args.episode_seconds * 50 // repeat}", f"--eval.n_episodes={episodes}",
-            f"--eval.batch_size={min(args.eval_batch, episodes)}", "--eval.use_async_envs=false", f"--seed={seed}",
-            f"--output_dir={out}",
-        ]
-        run_logged(cmd, log, args.threads)
+        run_logged(eval_command(str(BIN / "lerobot-eval"), checkpoint, out, args, repeat, episodes, seed), log,
+                   args.threads)
     info = json.loads(info_path.read_text())
     metrics = info["per_task"][0]["metrics"]
     successes = [bool(s) for s in metrics["successes"]]
@@ -242,6 +248,40 @@ def run_arm(arm: str, args, repeat: int, steps: int, num_control_points: int) ->
     say(f"{arm}: {result['pc_success']:.1f}% success ({sum(result['successes'])}/{result['n_episodes']}, 95% "
         f"{100 * result['wilson95'][0]:.0f}-{100 * result['wilson95'][1]:.0f}%), avg max reward {result['avg_max_reward']:.2f}")
     return result
+
+
+# ----------------------------------------------------------------------------- ship
+
+
+def first_command(log: Path) -> list[str]:
+    """The first command a stage log records (run_logged writes '$ <cmd>' before each run)."""
+    for line in log.read_text().splitlines():
+        if line.startswith("$ "):
+            return line[2:].split(" ")
+    raise SystemExit(f"{log} records no command; was the stage run by this driver?")
+
+
+def ship(args) -> None:
+    """Each evaluated arm's final checkpoint, exported (EMA only), with its commands and per-episode results."""
+    from lerobot_pam.export import export
+
+    results = load_results(args.results)
+    chosen = results.get("pilot", {}).get("chosen") or {"repeat": args.repeat}
+    repeat = chosen["repeat"]
+    for arm, result in results.get("arms", {}).items():
+        dest = REPO / "benchmarks" / "checkpoints" / f"aloha_state_{args.task}" / f"{arm}_k{repeat}"
+        if dest.exists():
+            shutil.rmtree(dest)
+        export(REPO / result["checkpoint"], dest)
+        out = f"outputs/eval/aloha_state_{args.task}_{arm}"
+        write_json(dest / "reproduce.json", {
+            "train_command": as_typed(first_command(args.work_dir / f"{arm}.train.log"), REPO),
+            "eval_command": as_typed(eval_command("lerobot-eval", dest, out, args, repeat, result["n_episodes"],
+                                                  result["first_seed"]), REPO),
+            "expected": {k: result[k] for k in ("pc_success", "wilson95", "n_episodes", "first_seed", "successes",
+                                                "max_rewards")},
+        })
+        say(f"{arm}: shipped to {dest.relative_to(REPO)}")
 
 
 # ----------------------------------------------------------------------------- report
@@ -394,6 +434,8 @@ def main() -> None:
     parser.add_argument("--smoke", action="store_true",
                         help="tiny: 2 demos, k 5 and 10, pilot budgets 5 and 10 steps, 2 eval episodes of 1 s")
     parser.add_argument("--report", action="store_true")
+    parser.add_argument("--ship", action="store_true",
+                        help="export the arms' final checkpoints to benchmarks/checkpoints/ with their commands")
     args = parser.parse_args()
     if args.smoke:
         args.episodes, args.repeats, args.pilot_budgets, args.pilot_episodes = 2, [5, 10], [5, 10], 2
@@ -405,6 +447,8 @@ def main() -> None:
     args.results = args.results or REPO / "benchmarks" / "results" / f"aloha_state_{suffix}.json"
     if args.report:
         return report(args.results)
+    if args.ship:
+        return ship(args)
     arms = args.arms.split(",")
     unknown = [arm for arm in arms if arm not in ARMS]
     if unknown:

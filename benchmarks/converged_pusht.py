@@ -58,7 +58,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # _common, also when imported by file path (tests)
-from _common import make_parser, markdown_table, run_logged, write_json  # noqa: E402
+from _common import as_typed, make_parser, markdown_table, run_logged, write_json  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -474,15 +474,8 @@ PACKAGED = ("pam", 0)  # the run whose checkpoint ships inside the package (lero
 REPRODUCE_FILE = "reproduce.json"
 
 
-def relative(text: str) -> str:
-    """A command as a user types it from the repository root: repo-relative paths, CLIs by name."""
-    return text.replace(f"{BIN}/", "").replace(f"{REPO}/", "")
-
-
 def ship_run(job: Job, args, results: dict) -> Path | None:
     """Export `job`'s final checkpoint to SHIP_DIR/<arm>_seed<s> with reproduce.json; None if not evaluated yet."""
-    import shlex
-
     from lerobot_pam.export import export
 
     record = results.get("runs", {}).get(job.arm, {}).get(str(job.seed), {})
@@ -499,11 +492,11 @@ def ship_run(job: Job, args, results: dict) -> Path | None:
     shown = dest.relative_to(REPO)
     reproduce = {
         "run": f"runs/{job.arm}/seed {job.seed}", "step": job.steps, "recipe": asdict(job.recipe),
-        "train_command": relative(shlex.join(read_json(job.timing_path)["command"])),
+        "train_command": as_typed(read_json(job.timing_path)["command"], REPO),
         "rows": {
             sampler: {
-                "eval_command": relative(shlex.join(eval_command(
-                    "lerobot-eval", shown, f"outputs/eval/{dest.name}_{sampler}", eval_spec(job, args, sampler)[1], args))),
+                "eval_command": as_typed(eval_command(
+                    "lerobot-eval", shown, f"outputs/eval/{dest.name}_{sampler}", eval_spec(job, args, sampler)[1], args), REPO),
                 "expected": {k: row[k] for k in ("avg_max_reward", "pc_success", "n", "first_env_seed", "max_rewards",
                                                  "successes")},
             }
