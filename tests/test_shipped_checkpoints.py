@@ -73,3 +73,10 @@ def test_lerobot_eval_on_the_packaged_checkpoint_replays_the_rows_first_batch(tm
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     (task,) = info["per_task"]
     assert task["metrics"]["max_rewards"] == pytest.approx(row["expected"]["max_rewards"][:FIRST_BATCH], abs=1e-9)
+
+
+def test_the_demo_films_the_best_evaluated_episode():
+    from lerobot_pam.demo import best_episode_seed
+
+    info = {"per_task": [{"metrics": {"max_rewards": [0.2, 0.97, 0.5]}}]}
+    assert best_episode_seed(info, 100000) == (100001, 0.97)
