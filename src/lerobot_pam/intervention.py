@@ -587,8 +587,17 @@ def write_outputs(result: dict, dataset, args) -> None:
                  f"{args.donor_same_offset:+d} / {args.donor_different}\nmedian, 25-75 % band, thin lines: single frames")
         plot_frames(per_frame, summary, args.output_dir / "intervention.png", title, units)
         print_aggregate(summary, units)
+        save_positions(per_frame, args.output_dir / "positions.npz")  # the bulk; the JSON stays readable
     (args.output_dir / "intervention.json").write_text(json.dumps(result, indent=2))
     print(f"\nwrote {args.output_dir / 'intervention.json'} and {args.output_dir / 'intervention.png'}")
+
+
+def save_positions(per_frame: list[dict], path: Path) -> None:
+    """Move each frame's predicted positions out of its JSON record into one float32 npz,
+    keyed '<frame index>/<set>' with shape (sketches, action noises, steps, dims)."""
+    arrays = {f"{frame['index']}/{name}": np.asarray(value, dtype=np.float32)
+              for frame in per_frame for name, value in frame.pop("positions").items()}
+    np.savez_compressed(path, **arrays)
 
 
 def main(argv: list[str] | None = None) -> int:
