@@ -18,6 +18,8 @@ and every training run shares the machine with exactly one other single-threaded
     python benchmarks/converged_pusht.py                         # the four main runs (nohup ... &): 150 epochs
     python benchmarks/converged_pusht.py --arms auxiliary_only,bidirectional,zero_lead --seeds 0   # Table 5
     python benchmarks/converged_pusht.py --arms sketch_weight_1 --seeds 0   # lambda_Z = 1 instead of 0.2
+    python benchmarks/converged_pusht.py --jobs pam:1,action_only:1,auxiliary_only:0,bidirectional:0,zero_lead:0
+                                  # an explicit ARM:SEED queue: a worker freed by a short run takes the next job
     python benchmarks/converged_pusht.py --report                # tables + plots from the results
     python benchmarks/converged_pusht.py --ship                  # final checkpoints -> benchmarks/checkpoints/
 
@@ -463,7 +465,10 @@ def run_job(job: Job, args, split: dict) -> dict:
         update_results(args.results, [*keys, "ddpm100"], {"step": step, **record})
     if args.sketch_error and ARMS.get(job.arm) is not None and "--policy.use_sketch=false" not in ARMS[job.arm] \
             and not args.pilot:
-        update_results(args.results, [*keys, "sketch_error"], sketch_errors(job, args))
+        previous = read_json(args.results, {})
+        for key in [*keys, "sketch_error"]:
+            previous = (previous or {}).get(key)
+        update_results(args.results, [*keys, "sketch_error"], sketch_errors(job, args, previous))
     return curve
 
 
@@ -592,20 +597,31 @@ def sketch_error_main(args, split: dict) -> None:
     for ckpt in sorted((args.sketch_error_run / "checkpoints").glob("[0-9]*")):
         target = out / f"{ckpt.name}.json"
         if not target.exists():
+            start = time.time()
             result = sketch_error_of_checkpoint(ckpt / "pretrained_model", args.data_root, split,
                                                 args.sketch_stride, args.sketch_samples, args.eval_lead)
-            write_json(target, {"step": int(ckpt.name), **result})
+            write_json(target, {"step": int(ckpt.name), **result, "wall_s": time.time() - start})
 
 
-def sketch_errors(job: Job, args) -> dict:
+def sketch_errors(job: Job, args, previous: dict | None = None) -> dict:
+    """Sketch error of every checkpoint (cached per checkpoint). Its wall time is the sum of the checkpoints' own
+    times, so a rerun that finds them all cached keeps the time they took; files written before per-checkpoint
+    times were kept fall back to the previously recorded total, or this run's time when it computed any."""
     out = job.run_dir.parent / "sketch_error" / f"{job.trained_arm}_seed{job.seed}_lead{args.eval_lead:g}"
+    cached = {p.name for p in out.glob("*.json")}
     cmd = [sys.executable, str(Path(__file__).resolve()), "--sketch-error-run", str(job.run_dir),
            "--sketch-error-out", str(out), f"--data-root={args.data_root}", f"--sketch-stride={args.sketch_stride}",
            f"--sketch-samples={args.sketch_samples}", f"--eval-lead={args.eval_lead}",
            f"--split-seed={args.split_seed}", f"--val-ratio={args.val_ratio}",
            f"--max-train-episodes={args.max_train_episodes}"]
     wall = run_logged(cmd, job.run_dir.parent / f"{job.trained_arm}_seed{job.seed}.sketch.log", args.threads)
-    return {"wall_s": wall, "checkpoints": {str(int(p.stem)): read_json(p) for p in sorted(out.glob("*.json"))}}
+    files = sorted(out.glob("*.json"))
+    checkpoints = {str(int(p.stem)): read_json(p) for p in files}
+    if all("wall_s" in c for c in checkpoints.values()):
+        wall = sum(c["wall_s"] for c in checkpoints.values())
+    elif {p.name for p in files} <= cached and (previous or {}).get("wall_s"):
+        wall = previous["wall_s"]
+    return {"wall_s": wall, "checkpoints": checkpoints}
 
 
 # ── Report ───────────────────────────────────────────────────────────────────────────────
@@ -658,6 +674,73 @@ def paired_rows(runs: dict) -> dict:
         rows["pooled"] = {kind: {**paired_difference(np.mean(diffs, axis=0), 0.0), "seeds": len(diffs)}
                           for kind, diffs in pooled.items()}
     return rows
+
+
+PAPER_TABLE5 = {"zero_lead": "0.79 ± 0.02", "action_only": "0.69 ± 0.07", "auxiliary_only": "0.75 ± 0.04",
+                "bidirectional": "0.72 ± 0.06"}  # image Push-T, DDPM-100 at zero lead, last ten checkpoints
+VARIANT_NAMES = {"pam": "PAM, lead 1/8", "zero_lead": "PAM, zero lead", "action_only": "action-only backbone",
+                 "auxiliary_only": "auxiliary sketch only", "bidirectional": "bidirectional attention",
+                 "sketch_weight_1": "sketch-loss weight 1.0"}
+
+
+def ablation_rows(runs: dict, seed: int = 0) -> dict:
+    """Table 5 at one training seed: each variant's last-5 coverage (mean ± std over those checkpoints, the
+    paper's convention) and its paired difference from PAM over the initial conditions (same checkpoints' steps)."""
+    pam = (runs.get("pam", {}).get(str(seed)) or {}).get("ddim16")
+    rows = {}
+    for arm in VARIANT_NAMES:
+        curve = (runs.get(arm, {}).get(str(seed)) or {}).get("ddim16")
+        if not curve:
+            continue
+        steps = sorted(map(int, curve))[-LAST_K:]
+        cover = [curve[str(s)]["avg_max_reward"] for s in steps]
+        row = {"steps": steps, "last5_mean": float(np.mean(cover)), "last5_std": float(np.std(cover)),
+               "success_last5": float(np.mean([curve[str(s)]["pc_success"] for s in steps])),
+               "ddpm100_last": (runs[arm][str(seed)].get("ddpm100") or {}).get("avg_max_reward")}
+        if pam and arm != "pam" and all(str(s) in pam for s in steps):
+            row["vs_pam"] = paired_difference(per_episode(curve, steps).mean(0), per_episode(pam, steps).mean(0))
+        rows[arm] = row
+    return rows
+
+
+def print_ablations(rows: dict, seed: int = 0) -> None:
+    print(f"\n### Ablations (Table 5), training seed {seed}: coverage over the last {LAST_K} checkpoints\n")
+    header = ["variant", f"coverage, last {LAST_K} (mean ± std)", f"success, last {LAST_K}",
+              "paired Δ vs PAM lead 1/8 [95%]", "DDPM-100, last", "paper (image Push-T)"]
+    cells = []
+    for arm, row in rows.items():
+        delta = row.get("vs_pam")
+        cells.append([VARIANT_NAMES[arm], f"{row['last5_mean']:.3f} ± {row['last5_std']:.3f}",
+                      f"{row['success_last5']:.1f}%",
+                      "-" if delta is None else f"{delta['mean']:+.3f} [{delta['ci95'][0]:+.3f}, {delta['ci95'][1]:+.3f}]",
+                      fmt(row["ddpm100_last"]), PAPER_TABLE5.get(arm, "-")])
+    print("\n".join(markdown_table(header, "lrrrrr", cells)))
+
+
+def plot_ablations(runs: dict, anchors: int, path: Path, seed: int = 0) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for arm, name in VARIANT_NAMES.items():
+        run = runs.get(arm, {}).get(str(seed))
+        if not (run and run.get("ddim16")):
+            continue
+        curve, batch = run["ddim16"], run["meta"]["recipe"]["batch"]
+        steps = sorted(int(s) for s in curve)
+        ax.plot([s * batch / anchors for s in steps], [curve[str(s)]["avg_max_reward"] for s in steps],
+                ":" if arm == "zero_lead" else "-", marker=".", color=MAIN_ARMS.get(arm), label=name)
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("coverage, 50 episodes, DDIM-16")
+    ax.set_title(f"Push-T keypoints, ablations at training seed {seed}")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    print(f"\nplot: {path}")
 
 
 def fmt(value, spec=".3f") -> str:
@@ -807,6 +890,10 @@ def report(args) -> None:
                   f"{row['pam_step']}, coverage {row['pam']:.3f} vs action-only's final {fmt(row['action_only'])}")
         plot_curves(runs, anchors, args.results.with_name(args.results.stem + "_curve.png"),
                     "Push-T keypoints, DP split (90 episodes), converged CPU protocol")
+        summary["ablations"] = ablation_rows(runs)
+        if set(summary["ablations"]) - set(MAIN_ARMS):
+            print_ablations(summary["ablations"])
+            plot_ablations(runs, anchors, args.results.with_name(args.results.stem + "_ablations.png"))
     print_sketch_errors(runs)
     print_stage_times(results)
     update_results(args.results, ["summary"], summary)
@@ -849,9 +936,25 @@ def parse_list(spec: str, what: str, cast=str) -> list:
     return items
 
 
+def parse_job_list(spec: str) -> list[tuple[str, int]]:
+    """'pam:1,auxiliary_only:0' -> [("pam", 1), ("auxiliary_only", 0)], in the order given."""
+    pairs = []
+    for item in parse_list(spec, "jobs"):
+        arm, sep, seed = item.partition(":")
+        if not sep or not seed.strip().lstrip("-").isdigit():
+            raise SystemExit(f"Bad --jobs item {item!r}: write ARM:SEED, e.g. pam:1.")
+        pairs.append((arm.strip(), int(seed)))
+    return pairs
+
+
 def parse_arms_and_seeds(args) -> tuple[list[str], list[int]]:
     seeds = parse_list(args.seeds, "seeds", int)
     arms = parse_list(args.arms, "arms")
+    if getattr(args, "jobs", None):
+        if args.pilot:
+            raise SystemExit("--jobs is for the main runs and ablations; --pilot takes --arms.")
+        pairs = parse_job_list(args.jobs)
+        arms, seeds = list(dict.fromkeys(a for a, _ in pairs)), list(dict.fromkeys(s for _, s in pairs))
     unknown = [a for a in arms if a not in ARMS and a not in EVAL_ONLY_ARMS]
     if unknown:
         raise SystemExit(f"Unknown arms {unknown}; choose from {list(ARMS) + list(EVAL_ONLY_ARMS)}.")
@@ -878,11 +981,11 @@ def make_jobs(args, split: dict) -> list[Job]:
             count = len(checkpoint_steps(steps, save_freq))
             print(f"warning: {count} checkpoints per run; the protocol asks for >= 10.")
         ordered = sorted(arms, key=lambda a: (a in EVAL_ONLY_ARMS, a != "pam"))  # trainers first, PAM leading
-        for seed in seeds:
-            for arm in ordered:
-                trained = EVAL_ONLY_ARMS.get(arm, (arm, None))[0]
-                jobs.append(Job(arm, seed, recipe, group, root / f"{trained}_seed{seed}", steps, save_freq,
-                                ddpm=args.ddpm and not args.pilot))
+        pairs = parse_job_list(args.jobs) if args.jobs else [(arm, seed) for seed in seeds for arm in ordered]
+        for arm, seed in pairs:
+            trained = EVAL_ONLY_ARMS.get(arm, (arm, None))[0]
+            jobs.append(Job(arm, seed, recipe, group, root / f"{trained}_seed{seed}", steps, save_freq,
+                            ddpm=args.ddpm and not args.pilot))
     return sorted(jobs, key=lambda j: j.arm in EVAL_ONLY_ARMS)  # eval-only jobs wait for their trainer: last
 
 
@@ -902,6 +1005,9 @@ def main(argv: list[str] | None = None) -> None:
     parser = make_parser(__doc__)
     parser.add_argument("--arms", default="pam,action_only", help=f"of {list(ARMS) + list(EVAL_ONLY_ARMS)}")
     parser.add_argument("--seeds", default="0,1", help="training seeds")
+    parser.add_argument("--jobs", default=None,
+                        help="explicit ARM:SEED list, run in this order (instead of --arms x --seeds), e.g. "
+                             "pam:1,action_only:1,auxiliary_only:0: a free worker picks up the next one")
     parser.add_argument("--layers", type=int, default=4)
     parser.add_argument("--dim", type=int, default=128)
     parser.add_argument("--heads", type=int, default=4)

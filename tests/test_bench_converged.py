@@ -67,6 +67,28 @@ def test_parse_grid_overrides_base_and_rejects_unknown_keys():
         bench.parse_grid("width=256", base)
 
 
+def _job_args(**overrides):
+    values = dict(layers=4, dim=128, heads=4, batch_size=256, lr=3e-4, warmup=500, epochs=150.0,
+                  arms="pam,action_only", seeds="0,1", jobs=None, pilot=False, checkpoints=15, save_freq=None,
+                  ddpm=True, out=Path("/runs"))
+    return argparse.Namespace(**{**values, **overrides})
+
+
+def test_jobs_follow_an_explicit_list_in_order_with_eval_only_arms_last():
+    split = {"anchors": 10726}
+    default = [(j.arm, j.seed) for j in bench.make_jobs(_job_args(), split)]
+    assert default == [("pam", 0), ("action_only", 0), ("pam", 1), ("action_only", 1)]
+    jobs = bench.make_jobs(_job_args(jobs="zero_lead:0,pam:1,auxiliary_only:0"), split)
+    assert [(j.arm, j.seed, j.run_dir.name) for j in jobs] == [
+        ("pam", 1, "pam_seed1"), ("auxiliary_only", 0, "auxiliary_only_seed0"), ("zero_lead", 0, "pam_seed0")]
+    for bad, message in [("pam", "ARM:SEED"), ("pam:x", "ARM:SEED"), ("nope:0", "Unknown arms"),
+                         ("pam:1,pam:1", "without repeats")]:
+        with pytest.raises(SystemExit, match=message):
+            bench.parse_arms_and_seeds(_job_args(jobs=bad))
+    with pytest.raises(SystemExit, match="--pilot"):
+        bench.parse_arms_and_seeds(_job_args(jobs="pam:0", pilot=True))
+
+
 def test_train_wall_times_across_an_interrupted_segment():
     # segment 1 starts at t=100, writes step 10 at 130 and step 20 at 160, then dies at 190;
     # segment 2 resumes from step 20 at t=1000 and writes step 30 at 1025.
@@ -100,6 +122,49 @@ def test_paired_rows_pairs_episodes_and_pools_seeds():
     assert rows["0"]["success_last5"]["mean"] == 0.0 and rows["1"]["success_last5"]["mean"] == 0.0
     runs["pam"]["1"] = run({s: [0.4, 0.9] for s in steps})  # PAM now succeeds on episode 2 of seed 1
     assert bench.paired_rows(runs)["1"]["success_last5"]["mean"] == pytest.approx(0.5)
+
+
+def test_ablation_rows_take_the_last_five_checkpoints_and_pair_each_variant_with_pam():
+    def run(rewards_by_step, ddpm=None):
+        curve = {str(s): {"max_rewards": r, "avg_max_reward": sum(r) / len(r), "pc_success": 50.0 * (s % 2)}
+                 for s, r in rewards_by_step.items()}
+        return {"ddim16": curve, **({"ddpm100": {"avg_max_reward": ddpm}} if ddpm is not None else {})}
+
+    steps = range(1, 8)
+    runs = {"pam": {"0": run({s: [0.6, 0.8] for s in steps}, ddpm=0.75)},
+            "auxiliary_only": {"0": run({s: [0.5, 0.5 + 0.1 * (s % 2)] for s in steps})},
+            "bidirectional": {"1": run({s: [0.1, 0.1] for s in steps})}}  # another seed: not in seed 0's table
+    rows = bench.ablation_rows(runs, seed=0)
+    assert list(rows) == ["pam", "auxiliary_only"]
+    aux = rows["auxiliary_only"]
+    assert aux["steps"] == [3, 4, 5, 6, 7] and aux["last5_mean"] == pytest.approx(0.53)
+    assert aux["last5_std"] == pytest.approx(np.std([0.55, 0.5, 0.55, 0.5, 0.55]))
+    assert aux["success_last5"] == pytest.approx(30.0) and aux["ddpm100_last"] is None
+    assert aux["vs_pam"]["mean"] == pytest.approx(0.53 - 0.7) and "vs_pam" not in rows["pam"]
+    assert rows["pam"]["ddpm100_last"] == 0.75
+
+
+def test_sketch_error_wall_time_survives_a_rerun_that_finds_everything_cached(tmp_path, monkeypatch):
+    run_dir = tmp_path / "pam_seed0"
+    job = bench.Job("pam", 0, bench.Recipe(), ("runs",), run_dir, 10, 5, ddpm=False)
+    args = argparse.Namespace(eval_lead=0.125, data_root=tmp_path, sketch_stride=4, sketch_samples=8, split_seed=42,
+                              val_ratio=0.02, max_train_episodes=90, threads=1)
+    out = tmp_path / "sketch_error" / "pam_seed0_lead0.125"
+    out.mkdir(parents=True)
+    bench.write_json(out / "000005.json", {"step": 5, "single_median": 50.0})  # legacy: no per-checkpoint time
+    monkeypatch.setattr(bench, "run_logged", lambda cmd, log, threads: 2.0)  # every checkpoint already cached
+    assert bench.sketch_errors(job, args, previous={"wall_s": 300.0})["wall_s"] == 300.0
+
+    def compute(cmd, log, threads):  # a new checkpoint gets computed, with its own time
+        bench.write_json(out / "000010.json", {"step": 10, "single_median": 40.0, "wall_s": 120.0})
+        return 125.0
+
+    monkeypatch.setattr(bench, "run_logged", compute)
+    result = bench.sketch_errors(job, args, previous={"wall_s": 300.0})
+    assert result["wall_s"] == 125.0 and sorted(result["checkpoints"]) == ["10", "5"]
+    bench.write_json(out / "000005.json", {"step": 5, "single_median": 50.0, "wall_s": 200.0})
+    monkeypatch.setattr(bench, "run_logged", lambda cmd, log, threads: 1.0)
+    assert bench.sketch_errors(job, args, previous={"wall_s": 999.0})["wall_s"] == 320.0
 
 
 def test_eval_record_reads_lerobot_eval_per_episode_values():
