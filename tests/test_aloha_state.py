@@ -11,6 +11,7 @@ import contextlib
 import io
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -377,11 +378,16 @@ def test_train_then_eval_and_visualize_in_the_state_env(recorded, tmp_path):
         str(BIN / "lerobot-pam-visualize"), f"--policy.path={checkpoint}", "--env.type=aloha_state",
         "--env.task=AlohaTransferCube-v0", "--max-steps=3", f"--output={video}",
     ])
-    assert "3 steps, 1 replans" in result.stdout
+    # 3 steps, or fewer when the episode ends first (an untrained policy's wild joint targets can fling the
+    # cube into the left gripper: gym_aloha then reports success, and the visualizer stops there)
+    wrote = re.search(r"(\d+) steps, 1 replans, max reward [\d.]+, success (True|False)", result.stdout)
+    assert wrote, result.stdout
+    steps, success = int(wrote[1]), wrote[2] == "True"
+    assert steps == 3 or (1 <= steps < 3 and success), result.stdout
     import cv2
 
     capture = cv2.VideoCapture(str(video))
     frames = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
     fps = capture.get(cv2.CAP_PROP_FPS)
     capture.release()
-    assert frames == 4 and round(fps) == 50 // REPEAT  # action repeat read from the training data's fps
+    assert frames == steps + 1 and round(fps) == 50 // REPEAT  # action repeat read from the training data's fps
