@@ -724,14 +724,16 @@ def plot_ablations(runs: dict, anchors: int, path: Path, seed: int = 0) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4))
+    others = iter(["tab:green", "tab:red", "tab:purple", "tab:brown"])  # main arms keep their colours
     for arm, name in VARIANT_NAMES.items():
+        color = MAIN_ARMS.get("pam" if arm == "zero_lead" else arm) or next(others)
         run = runs.get(arm, {}).get(str(seed))
         if not (run and run.get("ddim16")):
             continue
         curve, batch = run["ddim16"], run["meta"]["recipe"]["batch"]
         steps = sorted(int(s) for s in curve)
         ax.plot([s * batch / anchors for s in steps], [curve[str(s)]["avg_max_reward"] for s in steps],
-                ":" if arm == "zero_lead" else "-", marker=".", color=MAIN_ARMS.get(arm), label=name)
+                ":" if arm == "zero_lead" else "-", marker=".", color=color, label=name)
     ax.set_xlabel("epoch")
     ax.set_ylabel("coverage, 50 episodes, DDIM-16")
     ax.set_title(f"Push-T keypoints, ablations at training seed {seed}")
