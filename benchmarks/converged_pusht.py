@@ -734,11 +734,18 @@ def plot_ablations(runs: dict, anchors: int, path: Path, seed: int = 0) -> None:
         steps = sorted(int(s) for s in curve)
         ax.plot([s * batch / anchors for s in steps], [curve[str(s)]["avg_max_reward"] for s in steps],
                 ":" if arm == "zero_lead" else "-", marker=".", color=color, label=name)
+    save_epoch_plot(fig, ax, path, "coverage, 50 episodes, DDIM-16", f"Push-T keypoints, ablations at training seed {seed}", 8)
+
+
+def save_epoch_plot(fig, ax, path: Path, ylabel: str, title: str, legend_size: int) -> None:
+    """Label a coverage-vs-epoch axis, save the figure at `path` and close it."""
+    import matplotlib.pyplot as plt
+
     ax.set_xlabel("epoch")
-    ax.set_ylabel("coverage, 50 episodes, DDIM-16")
-    ax.set_title(f"Push-T keypoints, ablations at training seed {seed}")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=legend_size)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -914,15 +921,7 @@ def plot_pilot(runs: dict, anchors: int, path: Path) -> None:
             steps = sorted(int(s) for s in curve)
             ax.plot([s * batch / anchors for s in steps], [curve[str(s)]["avg_max_reward"] for s in steps],
                     "-" if label.startswith("pam") else "--", marker=".", label=f"{label} seed {seed}")
-    ax.set_xlabel("epoch")
-    ax.set_ylabel("coverage (avg max reward, DDIM-16)")
-    ax.set_title("Recipe pilot")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    print(f"\nplot: {path}")
+    save_epoch_plot(fig, ax, path, "coverage (avg max reward, DDIM-16)", "Recipe pilot", 6)
 
 
 # ── Main ─────────────────────────────────────────────────────────────────────────────────
