@@ -17,6 +17,9 @@ and every training run shares the machine with exactly one other single-threaded
     python benchmarks/converged_pusht.py --pilot --seeds 0      # recipe pilot: 40 epochs, lr 1e-4 / 3e-4 / 3e-4 at 4x256
     python benchmarks/converged_pusht.py                         # the four main runs (nohup ... &): 150 epochs
     python benchmarks/converged_pusht.py --arms auxiliary_only,bidirectional,zero_lead --seeds 0   # Table 5
+    python benchmarks/converged_pusht.py --jobs bidirectional:0,zero_lead:0 --eval-during-training --from-shipped --no-amp
+                                  # each checkpoint evaluated as it lands; zero_lead on the shipped final PAM; fp32
+    python benchmarks/converged_pusht.py --jobs pam_rerun:0 --from-shipped --no-ddpm   # zero_lead's reference
     python benchmarks/converged_pusht.py --arms sketch_weight_1 --seeds 0   # lambda_Z = 1 instead of 0.2
     python benchmarks/converged_pusht.py --jobs pam:1,action_only:1,auxiliary_only:0,bidirectional:0,zero_lead:0
                                   # an explicit ARM:SEED queue: a worker freed by a short run takes the next job
@@ -30,6 +33,17 @@ with the same flags (e.g. --lr 3e-4 --dim 256). Outputs: <out>/<arm>_seed<s>/ (l
 runs), <out>/evals/, <out>/sketch_error/, logs beside them; results in
 benchmarks/results/converged_pusht.json (runs, pilot, split, stages, summary) and
 converged_pusht_curve.png / converged_pusht_pilot.png.
+
+bf16 autocast is fast only where the CPU has AMX (the Intel Xeon the main runs used). On a CPU
+without it (AVX2 only) a step took 10 s against 1.0 s in fp32: pass --no-amp there, and the run's
+meta records its precision and CPU. --eval-during-training evaluates each checkpoint as soon as
+lerobot-train moves checkpoints/last onto it, beside the trainer (two processes per run, so use it
+with one run at a time on two cores): only the last checkpoint's evaluations are left when training
+ends. --from-shipped lets an eval-only arm (zero_lead, pam_rerun) evaluate the shipped final
+checkpoint of its source run when that run's directory is gone: one checkpoint, not five.
+pam_rerun evaluates PAM's checkpoints again, unchanged: run on the machine that ran zero_lead, it
+is zero_lead's same-machine reference (a 1-ulp difference in bf16 or fp32 rounding grows, through
+Push-T's contacts, into a different trajectory, so another CPU gives other per-episode values).
 
 Sketch error (sketch arms, not in --pilot): per checkpoint, the decoded DDIM-16 sketch against
 the true remaining path resampled by arc length onto the same 64 phases, RMSE over phases and
@@ -53,7 +67,7 @@ import shutil
 import sys
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -76,7 +90,9 @@ ARMS: dict[str, list[str]] = {
     "bidirectional": ["--policy.attention=bidirectional"],
     "sketch_weight_1": ["--policy.sketch_loss_weight=1.0"],  # lambda_Z = lambda_A: is 0.2 too little sketch?
 }
-EVAL_ONLY_ARMS: dict[str, tuple[str, float]] = {"zero_lead": ("pam", 0.0)}  # arm -> (trained arm, eval lead)
+# arm -> (trained arm, eval lead; None: --eval-lead). pam_rerun evaluates PAM's checkpoints again unchanged: run on
+# another machine than PAM's own evaluations, it is the same-machine reference for zero_lead (see ablation_rows).
+EVAL_ONLY_ARMS: dict[str, tuple[str, float | None]] = {"zero_lead": ("pam", 0.0), "pam_rerun": ("pam", None)}
 MAIN_ARMS = {"pam": "tab:orange", "action_only": "tab:blue"}
 SAMPLERS = {"ddim16": ("ddim", 16), "ddpm100": ("ddpm", 100)}
 LAST_K = 5
@@ -226,6 +242,7 @@ def train_wall_times(segments: list[dict], checkpoint_mtimes: dict) -> dict[int,
 
 
 RESULTS_LOCK = threading.Lock()  # jobs finish in parallel threads; one read-modify-write at a time
+TIMING_LOCK = threading.RLock()  # a run's timing file: its trainer and, with --eval-during-training, its evaluator
 RUN_LOCKS: dict[str, threading.Lock] = {}  # one trainer per run dir (zero_lead waits for the pam run)
 
 
@@ -342,9 +359,18 @@ def check_resumable(job: Job, args, split: dict) -> None:
                          "Rerun with the original flags, or pass a new --out.")
 
 
+def last_complete_step(run_dir: Path) -> int:
+    """The newest checkpoint lerobot-train has finished: it moves `checkpoints/last` only after writing all of
+    one (model, processors, training state); -1 before the first."""
+    last = run_dir / "checkpoints" / "last"
+    return int(last.resolve().name) if last.exists() else -1
+
+
 def checkpoint_mtimes(run_dir: Path) -> dict[str, float]:
-    found = {}
+    found, complete = {}, last_complete_step(run_dir)
     for ckpt in (run_dir / "checkpoints").glob("[0-9]*"):
+        if int(ckpt.name) > complete:
+            continue  # still being written, or cut short by a kill
         files = [p.stat().st_mtime for p in ckpt.rglob("*") if p.is_file()]
         if files:
             found[str(int(ckpt.name))] = max(files)
@@ -362,12 +388,13 @@ def fresh_checkpoint_times(recorded: dict, on_disk: dict, segment_start: float) 
 
 
 def record_checkpoints(job: Job) -> dict:
-    timing = read_json(job.timing_path)
-    if timing["segments"]:
-        timing["checkpoints"] = fresh_checkpoint_times(timing["checkpoints"], checkpoint_mtimes(job.run_dir),
-                                                       timing["segments"][-1]["start"])
-    write_json(job.timing_path, timing)
-    return timing
+    with TIMING_LOCK:
+        timing = read_json(job.timing_path)
+        if timing["segments"]:
+            timing["checkpoints"] = fresh_checkpoint_times(timing["checkpoints"], checkpoint_mtimes(job.run_dir),
+                                                           timing["segments"][-1]["start"])
+        write_json(job.timing_path, timing)
+        return timing
 
 
 def train(job: Job, args, split: dict) -> None:
@@ -395,9 +422,10 @@ def train(job: Job, args, split: dict) -> None:
         try:
             run_logged(cmd, job.run_dir.parent / f"{job.run_dir.name}.log", args.threads)
         finally:
-            timing = record_checkpoints(job)
-            timing["segments"][-1]["end"] = time.time()
-            write_json(job.timing_path, timing)
+            with TIMING_LOCK:
+                timing = record_checkpoints(job)
+                timing["segments"][-1]["end"] = time.time()
+                write_json(job.timing_path, timing)
 
 
 def eval_spec(job: Job, args, sampler: str) -> tuple[str, list[str]]:
@@ -442,33 +470,102 @@ def eval_record(info: dict, wall_s: float | None, first_seed: int) -> dict:
     }
 
 
-def run_job(job: Job, args, split: dict) -> dict:
-    train(job, args, split)
+POLL_S = 10.0  # how often an evaluator waiting beside its trainer looks for the next checkpoint
+
+
+def wait_for_checkpoint(run_dir: Path, step: int, trainer: Future | None) -> Path:
+    """The step's pretrained_model once lerobot-train has finished that checkpoint, waiting while `trainer`
+    runs. No trainer: it must be on disk already."""
+    checkpoint = run_dir / "checkpoints" / f"{step:06d}"
+    while last_complete_step(run_dir) < step or not checkpoint.exists():
+        if trainer is None or trainer.done():
+            if trainer is not None:
+                trainer.result()  # the trainer's own error, if it failed
+            raise SystemExit(f"{checkpoint} was never written: its run ended before step {step}. Rerun the same "
+                             "command to resume it.")
+        time.sleep(POLL_S)
+    return checkpoint / "pretrained_model"
+
+
+def shipped_source(job: Job) -> Path:
+    """The shipped final checkpoint an eval-only job evaluates in place of its lost source run (--from-shipped)."""
+    shipped = SHIP_DIR / f"{job.trained_arm}_seed{job.seed}"
+    reproduce = read_json(shipped / REPRODUCE_FILE)
+    if reproduce is None:
+        raise SystemExit(f"--from-shipped: {shipped} is not shipped; train {job.trained_arm} seed {job.seed} instead "
+                         "(drop --from-shipped).")
+    if reproduce["step"] != job.steps or reproduce["recipe"] != asdict(job.recipe):
+        raise SystemExit(f"--from-shipped: {shipped} is step {reproduce['step']} of {reproduce['recipe']}, not step "
+                         f"{job.steps} of {asdict(job.recipe)}; pass the recipe it was trained with.")
+    return shipped
+
+
+def record_meta(job: Job, args, keys: list[str]) -> None:
+    """The run's recipe and its training wall time at each checkpoint written so far."""
     timing = read_json(job.timing_path)
     walls = train_wall_times(timing["segments"], timing["checkpoints"])
+    update_results(args.results, [*keys, "meta"],
+                   {"recipe": asdict(job.recipe), "steps": job.steps, "save_freq": job.save_freq,
+                    "amp_bf16": args.amp, "cpu": cpu_name(),
+                    "train_segments": timing["segments"], "train_wall_s": {str(s): w for s, w in walls.items()}})
+
+
+def cpu_name() -> str:
+    """The CPU model and core count: runs of one table may come from different machines (bf16 needs AMX)."""
+    lines = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []
+    model = next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "unknown CPU")
+    return f"{model}, {os.cpu_count()} cores"
+
+
+def run_job(job: Job, args, split: dict) -> dict:
+    """Train (or resume) the job's run, then evaluate every checkpoint; with --eval-during-training each
+    checkpoint is evaluated as soon as it is written, beside the trainer."""
     keys = [*job.group, job.arm, str(job.seed)]
-    run_name = f"{job.arm}_seed{job.seed}"
-    log = job.run_dir.parent / f"{run_name}.eval.log"
-    meta = {"recipe": asdict(job.recipe), "steps": job.steps, "save_freq": job.save_freq,
-            "train_segments": timing["segments"], "train_wall_s": {str(s): w for s, w in walls.items()}}
-    update_results(args.results, [*keys, "meta"], meta)
-    tag, flags = eval_spec(job, args, "ddim16")
-    curve = {}
-    for step in checkpoint_steps(job.steps, job.save_freq):
-        checkpoint = job.run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
-        curve[str(step)] = evaluate(checkpoint, job.run_dir.parent / "evals" / run_name / tag / f"{step:06d}", flags,
-                                    args, log)
-        update_results(args.results, [*keys, "ddim16"], curve)
-    if job.ddpm:
-        tag, flags = eval_spec(job, args, "ddpm100")
-        record = evaluate(checkpoint, job.run_dir.parent / "evals" / run_name / tag / f"{step:06d}", flags, args, log)
-        update_results(args.results, [*keys, "ddpm100"], {"step": step, **record})
+    steps = checkpoint_steps(job.steps, job.save_freq)
+    if args.from_shipped and job.arm in EVAL_ONLY_ARMS and not (job.run_dir / "checkpoints").exists():
+        shipped = shipped_source(job)  # the source run is gone: its final checkpoint, evaluated, nothing trained
+        source = read_json(args.results, {}).get("runs", {}).get(job.trained_arm, {}).get(str(job.seed), {})
+        update_results(args.results, [*keys, "meta"], {**source.get("meta", {}), "eval_cpu": cpu_name(),
+                                                        "source": str(shipped.relative_to(REPO))})
+        return evaluate_checkpoints(job, args, keys, steps[-1:], lambda step: shipped)
+    with ThreadPoolExecutor(max_workers=1) as trainer_pool:
+        trainer = trainer_pool.submit(train, job, args, split) if args.eval_during_training else None
+        if trainer is None:
+            train(job, args, split)
+
+        def written(step: int) -> Path:
+            checkpoint = wait_for_checkpoint(job.run_dir, step, trainer)
+            record_checkpoints(job) if trainer is not None else None  # the trainer records them only at its end
+            record_meta(job, args, keys)
+            return checkpoint
+
+        curve = evaluate_checkpoints(job, args, keys, steps, written)
+        if trainer is not None:
+            trainer.result()  # raises if training failed after its last checkpoint
+    record_meta(job, args, keys)
     if args.sketch_error and ARMS.get(job.arm) is not None and "--policy.use_sketch=false" not in ARMS[job.arm] \
             and not args.pilot:
         previous = read_json(args.results, {})
         for key in [*keys, "sketch_error"]:
             previous = (previous or {}).get(key)
         update_results(args.results, [*keys, "sketch_error"], sketch_errors(job, args, previous))
+    return curve
+
+
+def evaluate_checkpoints(job: Job, args, keys: list[str], steps: list[int], locate) -> dict:
+    """DDIM-16 at each step's checkpoint (`locate(step)` -> its pretrained_model dir), then DDPM-100 on the last."""
+    run_name = f"{job.arm}_seed{job.seed}"
+    log, evals = job.run_dir.parent / f"{run_name}.eval.log", job.run_dir.parent / "evals" / run_name
+    tag, flags = eval_spec(job, args, "ddim16")
+    curve = {}
+    for step in steps:
+        checkpoint = locate(step)
+        curve[str(step)] = evaluate(checkpoint, evals / tag / f"{step:06d}", flags, args, log)
+        update_results(args.results, [*keys, "ddim16"], curve)
+    if job.ddpm:
+        tag, flags = eval_spec(job, args, "ddpm100")
+        record = evaluate(checkpoint, evals / tag / f"{step:06d}", flags, args, log)
+        update_results(args.results, [*keys, "ddpm100"], {"step": step, **record})
     return curve
 
 
@@ -497,6 +594,7 @@ def ship_run(job: Job, args, results: dict) -> Path | None:
     shown = dest.relative_to(REPO)
     reproduce = {
         "run": f"runs/{job.arm}/seed {job.seed}", "step": job.steps, "recipe": asdict(job.recipe),
+        "measured_on": record.get("meta", {}).get("cpu"),  # the expected values replay exactly on this CPU kind
         "train_command": as_typed(read_json(job.timing_path)["command"], REPO),
         "rows": {
             sampler: {
@@ -678,27 +776,33 @@ def paired_rows(runs: dict) -> dict:
 
 PAPER_TABLE5 = {"zero_lead": "0.79 ± 0.02", "action_only": "0.69 ± 0.07", "auxiliary_only": "0.75 ± 0.04",
                 "bidirectional": "0.72 ± 0.06"}  # image Push-T, DDPM-100 at zero lead, last ten checkpoints
-VARIANT_NAMES = {"pam": "PAM, lead 1/8", "zero_lead": "PAM, zero lead", "action_only": "action-only backbone",
+VARIANT_NAMES = {"pam": "PAM, lead 1/8", "pam_rerun": "PAM, lead 1/8, evaluated again", "zero_lead": "PAM, zero lead", "action_only": "action-only backbone",
                  "auxiliary_only": "auxiliary sketch only", "bidirectional": "bidirectional attention",
                  "sketch_weight_1": "sketch-loss weight 1.0"}
 
 
 def ablation_rows(runs: dict, seed: int = 0) -> dict:
     """Table 5 at one training seed: each variant's last-5 coverage (mean ± std over those checkpoints, the
-    paper's convention) and its paired difference from PAM over the initial conditions (same checkpoints' steps)."""
-    pam = (runs.get("pam", {}).get(str(seed)) or {}).get("ddim16")
+    paper's convention) and its paired difference from PAM over the initial conditions (same checkpoints' steps).
+    zero_lead pairs with pam_rerun where there is one: the same checkpoints evaluated on zero_lead's machine."""
+    def curve_of(arm: str) -> dict | None:
+        return (runs.get(arm, {}).get(str(seed)) or {}).get("ddim16")
+
     rows = {}
     for arm in VARIANT_NAMES:
-        curve = (runs.get(arm, {}).get(str(seed)) or {}).get("ddim16")
+        curve = curve_of(arm)
         if not curve:
             continue
+        reference = "pam_rerun" if arm == "zero_lead" and curve_of("pam_rerun") else "pam"
+        pam = curve_of(reference)
         steps = sorted(map(int, curve))[-LAST_K:]
         cover = [curve[str(s)]["avg_max_reward"] for s in steps]
         row = {"steps": steps, "last5_mean": float(np.mean(cover)), "last5_std": float(np.std(cover)),
                "success_last5": float(np.mean([curve[str(s)]["pc_success"] for s in steps])),
                "ddpm100_last": (runs[arm][str(seed)].get("ddpm100") or {}).get("avg_max_reward")}
-        if pam and arm != "pam" and all(str(s) in pam for s in steps):
+        if pam and arm != reference and all(str(s) in pam for s in steps):
             row["vs_pam"] = paired_difference(per_episode(curve, steps).mean(0), per_episode(pam, steps).mean(0))
+            row["reference"] = reference
         rows[arm] = row
     return rows
 
@@ -710,9 +814,13 @@ def print_ablations(rows: dict, seed: int = 0) -> None:
     cells = []
     for arm, row in rows.items():
         delta = row.get("vs_pam")
-        cells.append([VARIANT_NAMES[arm], f"{row['last5_mean']:.3f} ± {row['last5_std']:.3f}",
-                      f"{row['success_last5']:.1f}%",
-                      "-" if delta is None else f"{delta['mean']:+.3f} [{delta['ci95'][0]:+.3f}, {delta['ci95'][1]:+.3f}]",
+        cover = f"{row['last5_mean']:.3f} ± {row['last5_std']:.3f}"
+        if len(row["steps"]) < LAST_K:  # e.g. zero_lead --from-shipped: the final checkpoint alone
+            cover = f"{row['last5_mean']:.3f} (step {row['steps'][-1]} only)" if len(row["steps"]) == 1 else \
+                f"{cover} ({len(row['steps'])} checkpoints)"
+        cells.append([VARIANT_NAMES[arm], cover, f"{row['success_last5']:.1f}%",
+                      "-" if delta is None else f"{delta['mean']:+.3f} [{delta['ci95'][0]:+.3f}, {delta['ci95'][1]:+.3f}]"
+                      + (f" (vs {VARIANT_NAMES[row['reference']]})" if row.get("reference", "pam") != "pam" else ""),
                       fmt(row["ddpm100_last"]), PAPER_TABLE5.get(arm, "-")])
     print("\n".join(markdown_table(header, "lrrrrr", cells)))
 
@@ -726,14 +834,14 @@ def plot_ablations(runs: dict, anchors: int, path: Path, seed: int = 0) -> None:
     fig, ax = plt.subplots(figsize=(7, 4))
     others = iter(["tab:green", "tab:red", "tab:purple", "tab:brown"])  # main arms keep their colours
     for arm, name in VARIANT_NAMES.items():
-        color = MAIN_ARMS.get("pam" if arm == "zero_lead" else arm) or next(others)
+        color = MAIN_ARMS.get("pam" if arm in EVAL_ONLY_ARMS else arm) or next(others)
         run = runs.get(arm, {}).get(str(seed))
         if not (run and run.get("ddim16")):
             continue
         curve, batch = run["ddim16"], run["meta"]["recipe"]["batch"]
         steps = sorted(int(s) for s in curve)
         ax.plot([s * batch / anchors for s in steps], [curve[str(s)]["avg_max_reward"] for s in steps],
-                ":" if arm == "zero_lead" else "-", marker=".", color=color, label=name)
+                ":" if arm in EVAL_ONLY_ARMS else "-", marker="x" if arm == "pam_rerun" else ".", color=color, label=name)
     save_epoch_plot(fig, ax, path, "coverage, 50 episodes, DDIM-16", f"Push-T keypoints, ablations at training seed {seed}", 8)
 
 
@@ -994,12 +1102,11 @@ def protocol(args, split: dict) -> dict:
     return {
         "data": f"Push-T keypoints ({OBS_TYPE}), Diffusion Policy split: {len(split['train'])} training episodes, "
                 f"{split['frames']} frames, {split['anchors']} anchors (drop_n_last_frames {DROP_N_LAST_FRAMES})",
-        "train_cli": Path(args.train_cli_path).name, "amp_bf16": args.amp, "threads_per_run": args.threads,
+        "train_cli": Path(args.train_cli_path).name, "threads_per_run": args.threads,
         "parallel_runs": args.parallel, "eval": f"{args.eval_episodes} episodes, env seeds {args.eval_seed}.."
         f"{args.eval_seed + args.eval_episodes - 1}, DDIM K=16 lead {args.eval_lead:g} (zero_lead: 0); last "
         "checkpoint also DDPM K=100; eval precision follows the checkpoint's use_amp",
-        "machine": f"{os.cpu_count()}-core CPU", "date": time.strftime("%Y-%m-%d"),
-    }
+    }  # precision and machine are per run: runs/<arm>/<seed>/meta
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -1037,6 +1144,12 @@ def main(argv: list[str] | None = None) -> None:
                         help="also evaluate the last checkpoint with 100-step DDPM (not in --pilot)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
     parser.add_argument("--parallel", type=int, default=2, help="runs at a time")
+    parser.add_argument("--eval-during-training", action="store_true",
+                        help="evaluate each checkpoint as soon as it is written, beside its trainer (two processes "
+                             "per run: use with --parallel 1 on 2 cores)")
+    parser.add_argument("--from-shipped", action="store_true",
+                        help="an eval-only arm (zero_lead) whose source run is not on disk evaluates that run's shipped "
+                             "final checkpoint (benchmarks/checkpoints/) instead of retraining it: one checkpoint")
     parser.add_argument("--data-root", type=Path, default=REPO / "bench_runs" / "data" / "pusht_keypoints")
     parser.add_argument("--out", type=Path, default=REPO / "bench_runs" / "converged_pusht")
     parser.add_argument("--results", type=Path, default=REPO / "benchmarks" / "results" / "converged_pusht.json")

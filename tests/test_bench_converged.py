@@ -142,6 +142,12 @@ def test_ablation_rows_take_the_last_five_checkpoints_and_pair_each_variant_with
     assert aux["success_last5"] == pytest.approx(30.0) and aux["ddpm100_last"] is None
     assert aux["vs_pam"]["mean"] == pytest.approx(0.53 - 0.7) and "vs_pam" not in rows["pam"]
     assert rows["pam"]["ddpm100_last"] == 0.75
+    # zero_lead on the final checkpoint only, evaluated on another machine: paired with pam_rerun (same machine)
+    runs["zero_lead"] = {"0": run({7: [0.9, 0.7]})}
+    assert bench.ablation_rows(runs)["zero_lead"]["vs_pam"]["mean"] == pytest.approx(0.8 - 0.7)  # no rerun: vs pam
+    runs["pam_rerun"] = {"0": run({7: [0.7, 0.5]})}
+    zero = bench.ablation_rows(runs)["zero_lead"]
+    assert zero["steps"] == [7] and zero["reference"] == "pam_rerun" and zero["vs_pam"]["mean"] == pytest.approx(0.2)
 
 
 def test_sketch_error_wall_time_survives_a_rerun_that_finds_everything_cached(tmp_path, monkeypatch):
@@ -233,3 +239,88 @@ def test_ship_run_exports_the_final_checkpoint_with_its_commands_and_expected_nu
     assert "--policy.num_inference_steps=16" in ddim["eval_command"] and "--seed=7" in ddim["eval_command"]
     assert ddim["expected"]["max_rewards"] == [0.2, 0.8] and "eval_s" not in ddim["expected"]
     assert "--policy.sampler=ddpm --policy.num_inference_steps=100" in reproduce["rows"]["ddpm100"]["eval_command"]
+
+
+def _checkpoint(run_dir: Path, step: int, link: bool = True) -> Path:
+    """A checkpoint dir as lerobot-train leaves it; `link`: it finished, so `last` points at it."""
+    pretrained = run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
+    pretrained.mkdir(parents=True)
+    (pretrained / "model.safetensors").write_bytes(b"")
+    if link:
+        last = run_dir / "checkpoints" / "last"
+        last.unlink(missing_ok=True)
+        last.symlink_to(f"{step:06d}")
+    return pretrained
+
+
+def test_a_checkpoint_counts_once_lerobot_train_moves_last_onto_it(tmp_path):
+    from concurrent.futures import Future
+
+    assert bench.last_complete_step(tmp_path) == -1
+    done = _checkpoint(tmp_path, 2)
+    _checkpoint(tmp_path, 4, link=False)  # still being written
+    assert bench.last_complete_step(tmp_path) == 2 and sorted(bench.checkpoint_mtimes(tmp_path)) == ["2"]
+    assert bench.wait_for_checkpoint(tmp_path, 2, None) == done
+    with pytest.raises(SystemExit, match="never written.*Rerun the same command"):
+        bench.wait_for_checkpoint(tmp_path, 4, None)  # no trainer to wait for
+    failed = Future()
+    failed.set_exception(RuntimeError("lerobot-train exited with 1"))
+    with pytest.raises(RuntimeError, match="exited with 1"):
+        bench.wait_for_checkpoint(tmp_path, 4, failed)  # the trainer's own error, not a timeout
+
+
+def test_eval_during_training_evaluates_each_checkpoint_as_the_trainer_writes_it(tmp_path, monkeypatch):
+    import threading
+
+    run_dir = tmp_path / "bidirectional_seed0"
+    job = bench.Job("bidirectional", 0, bench.Recipe(), ("runs",), run_dir, steps=4, save_freq=2, ddpm=True)
+    release = {step: threading.Event() for step in (2, 4)}
+    seen = []
+
+    def train(job, args, split):  # writes checkpoint 2, waits until it was evaluated, then writes 4
+        bench.write_json(job.timing_path, {"command": [], "segments": [{"start": 0.0, "resume_step": 0, "end": None}],
+                                           "checkpoints": {}})
+        for step in (2, 4):
+            _checkpoint(run_dir, step)
+            assert release[step].wait(10), f"checkpoint {step} was not evaluated while training ran"
+
+    def evaluate(checkpoint, out, flags, args, log):
+        seen.append((checkpoint.parent.name, out.parent.name))
+        release.get(int(checkpoint.parent.name), threading.Event()).set()
+        return {"avg_max_reward": 0.5, "pc_success": 0.0, "max_rewards": [0.5], "successes": [False]}
+
+    monkeypatch.setattr(bench, "train", train)
+    monkeypatch.setattr(bench, "evaluate", evaluate)
+    monkeypatch.setattr(bench, "POLL_S", 0.01)
+    args = argparse.Namespace(eval_lead=0.125, eval_episodes=50, eval_seed=100000, eval_episode_length=None,
+                              from_shipped=False, eval_during_training=True, amp=False,
+                              results=tmp_path / "results.json", sketch_error=False, pilot=False)
+    curve = bench.run_job(job, args, {})
+    assert sorted(curve) == ["2", "4"]
+    assert [s for s, _ in seen] == ["000002", "000004", "000004"]  # DDIM-16 at each, then DDPM-100 on the last
+    assert seen[-1][1].startswith("ddpm100") and seen[0][1].startswith("ddim16_lead0.125")
+    meta = bench.read_json(args.results)["runs"]["bidirectional"]["0"]["meta"]
+    assert meta["steps"] == 4 and set(meta["train_wall_s"]) == {"2", "4"} and meta["amp_bf16"] is False
+    assert meta["cpu"].endswith(" cores")
+
+
+def test_from_shipped_evaluates_the_shipped_final_checkpoint_and_trains_nothing(tmp_path, monkeypatch):
+    shipped = ROOT / "benchmarks" / "checkpoints" / "pusht_keypoints" / "pam_seed0"
+    recipe = bench.Recipe(4, 128, 4, 256, 3e-4, 500, 150.0)
+    job = bench.Job("zero_lead", 0, recipe, ("runs",), tmp_path / "pam_seed0", steps=6285, save_freq=419, ddpm=True)
+    seen = []
+    monkeypatch.setattr(bench, "train", lambda *a: pytest.fail("--from-shipped must not train"))
+    monkeypatch.setattr(bench, "evaluate", lambda checkpoint, out, flags, args, log: seen.append(
+        (checkpoint, out.parent.name, flags)) or {"avg_max_reward": 0.9})
+    args = argparse.Namespace(eval_lead=0.125, eval_episodes=50, eval_seed=100000, eval_episode_length=None,
+                              from_shipped=True, eval_during_training=False,
+                              results=tmp_path / "results.json", sketch_error=True, pilot=False)
+    bench.write_json(args.results, {"runs": {"pam": {"0": {"meta": {"steps": 6285, "train_wall_s": {"6285": 9.0}}}}}})
+    assert list(bench.run_job(job, args, {})) == ["6285"]
+    assert [(c, o) for c, o, _ in seen] == [(shipped, "ddim16_lead0_ep50_seed100000"),
+                                            (shipped, "ddpm100_lead0_ep50_seed100000")]
+    assert all("--policy.sketch_lead=0.0" in f for _, _, f in seen)
+    meta = bench.read_json(args.results)["runs"]["zero_lead"]["0"]["meta"]
+    assert meta["source"] == "benchmarks/checkpoints/pusht_keypoints/pam_seed0" and meta["train_wall_s"] == {"6285": 9.0}
+    with pytest.raises(SystemExit, match="not step 100"):
+        bench.run_job(bench.Job("zero_lead", 0, recipe, ("runs",), tmp_path / "pam_seed0", 100, 50, True), args, {})
