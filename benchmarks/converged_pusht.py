@@ -535,7 +535,8 @@ def run_job(job: Job, args, split: dict) -> dict:
 
         def written(step: int) -> Path:
             checkpoint = wait_for_checkpoint(job.run_dir, step, trainer)
-            record_checkpoints(job) if trainer is not None else None  # the trainer records them only at its end
+            if trainer is not None:  # the trainer itself records its checkpoints only when it ends
+                record_checkpoints(job)
             record_meta(job, args, keys)
             return checkpoint
 
