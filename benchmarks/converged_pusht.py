@@ -35,7 +35,7 @@ benchmarks/results/converged_pusht.json (runs, pilot, split, stages, summary) an
 converged_pusht_curve.png / converged_pusht_pilot.png.
 
 bf16 autocast is fast only where the CPU has AMX (the Intel Xeon the main runs used). On a CPU
-without it (AVX2 only) a step took 10 s against 1.0 s in fp32: pass --no-amp there, and the run's
+without it (AVX2 only) a step took 10 s against 1.1-1.4 s in fp32: pass --no-amp there, and the run's
 meta records its precision and CPU. --eval-during-training evaluates each checkpoint as soon as
 lerobot-train moves checkpoints/last onto it, beside the trainer (two processes per run, so use it
 with one run at a time on two cores): only the last checkpoint's evaluations are left when training
