@@ -38,12 +38,15 @@ stage) and writes the stage histogram and learning curves next to the results.
 
 from __future__ import annotations
 
+import argparse
 import json
 import shutil
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+from lerobot_pam.precision import cpu_name, native_bf16
 
 from _common import as_typed, make_parser, markdown_table, write_json
 from bench_aloha import load_results, run_logged, say, update_results  # shared stage plumbing
@@ -120,7 +123,7 @@ def policy_flags(args, num_control_points: int) -> list[str]:
         "--policy.type=pam", "--policy.device=cpu", f"--policy.num_control_points={num_control_points}",
         f"--policy.n_layers={args.layers}", f"--policy.dim_model={args.dim}", f"--policy.n_heads={args.heads}",
         f"--policy.num_inference_steps={args.inference_steps}", f"--policy.scheduler_warmup_steps={args.warmup}",
-        f"--policy.optimizer_lr={args.lr}",
+        f"--policy.optimizer_lr={args.lr}", f"--policy.use_amp={str(args.amp).lower()}",
     ]
 
 
@@ -137,13 +140,13 @@ def train(run_dir: Path, arm: str, args, repeat: int, steps: int, num_control_po
     last = run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     if last.exists():
         say(f"{run_dir.name}: resuming training from step {last.parent.parent.resolve().name}")
-        cmd = [str(BIN / "lerobot-train"), f"--config_path={last}", "--resume=true", "--policy.device=cpu"]
+        cmd = [str(BIN / args.train_cli), f"--config_path={last}", "--resume=true", "--policy.device=cpu"]
     else:
         if run_dir.exists():  # interrupted before its first checkpoint: lerobot-train refuses an existing output dir
             shutil.rmtree(run_dir)
         say(f"{run_dir.name}: training {steps} steps")
         cmd = [
-            str(BIN / "lerobot-train"), f"--dataset.repo_id={repo_id(args, repeat)}",
+            str(BIN / args.train_cli), f"--dataset.repo_id={repo_id(args, repeat)}",
             f"--dataset.root={data_root(args, repeat)}", *policy_flags(args, num_control_points), *ARMS[arm],
             f"--steps={steps}", f"--batch_size={args.batch_size}", f"--save_freq={max(1, steps // args.checkpoints)}",
             "--env_eval_freq=0", f"--log_freq={max(1, min(200, steps // 10))}", "--num_workers=0",
@@ -386,6 +389,8 @@ def protocol(args, repeat: int, steps: int, num_control_points: int, data: dict,
                  f"{args.checkpoints} checkpoints",
         "pilot": pilot_choice or "skipped (--repeat and --steps given)",
         "cpu_budget": f"{args.threads} torch thread(s) per run, arms side by side, on a 2-core shared CPU VM",
+        "cpu": cpu_name(), "trainer": args.train_cli,
+        "precision": "bf16 autocast" if args.amp else "fp32",
         "eval": f"final: {args.eval_episodes} episodes, env seeds {args.eval_seed}..{args.eval_seed + args.eval_episodes - 1}; "
                 f"earlier checkpoints: the first {args.curve_episodes}; {args.episode_seconds} s per episode; success = "
                 "the env's reward 4 at any step; 95% Wilson intervals",
@@ -429,6 +434,9 @@ def main() -> None:
     parser.add_argument("--eval-seed", type=int, default=100000)
     parser.add_argument("--episode-seconds", type=int, default=8)
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
+    parser.add_argument("--amp", action=argparse.BooleanOptionalAction, default=None,
+                        help="bf16 autocast in training; default: on only where the CPU has native bf16 (AMX, AVX512-BF16)")
+    parser.add_argument("--train-cli", default="lerobot-pam-train", help="lerobot-pam-train, or lerobot-train")
     parser.add_argument("--parallel", type=int, default=2, help="pilot runs side by side")
     parser.add_argument("--arms", default="pam,action_only")
     parser.add_argument("--smoke", action="store_true",
@@ -437,6 +445,8 @@ def main() -> None:
     parser.add_argument("--ship", action="store_true",
                         help="export the arms' final checkpoints to benchmarks/checkpoints/ with their commands")
     args = parser.parse_args()
+    if args.amp is None:
+        args.amp = native_bf16()
     if args.smoke:
         args.episodes, args.repeats, args.pilot_budgets, args.pilot_episodes = 2, [5, 10], [5, 10], 2
         args.warmup, args.checkpoints, args.layers, args.dim, args.heads = 1, 5, 2, 64, 2

@@ -35,8 +35,8 @@ benchmarks/results/converged_pusht.json (runs, pilot, split, stages, summary) an
 converged_pusht_curve.png / converged_pusht_pilot.png.
 
 bf16 autocast is fast only where the CPU has AMX (the Intel Xeon the main runs used). On a CPU
-without it (AVX2 only) a step took 10 s against 1.1-1.4 s in fp32: pass --no-amp there, and the run's
-meta records its precision and CPU. --eval-during-training evaluates each checkpoint as soon as
+without it (AVX2 only) a step took 10 s against 1.1-1.4 s in fp32, so --amp defaults to on only where
+the CPU has native bf16 (lerobot_pam.precision.native_bf16); each run's meta records its precision and CPU. --eval-during-training evaluates each checkpoint as soon as
 lerobot-train moves checkpoints/last onto it, beside the trainer (two processes per run, so use it
 with one run at a time on two cores): only the last checkpoint's evaluations are left when training
 ends. --from-shipped lets an eval-only arm (zero_lead, pam_rerun) evaluate the shipped final
@@ -75,6 +75,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # _common, also when imported by file path (tests)
 from _common import as_typed, make_parser, markdown_table, run_logged, write_json  # noqa: E402
+
+from lerobot_pam.precision import native_bf16  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -1126,7 +1128,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--epochs", type=float, default=150.0, help="budget in epochs of training anchors")
     parser.add_argument("--checkpoints", type=int, default=15, help="evenly spaced checkpoints per run")
     parser.add_argument("--save-freq", type=int, default=None, help="overrides --checkpoints")
-    parser.add_argument("--amp", action=argparse.BooleanOptionalAction, default=True, help="bf16 autocast")
+    parser.add_argument("--amp", action=argparse.BooleanOptionalAction, default=None,
+                        help="bf16 autocast; default: on only where the CPU has native bf16 (AMX, AVX512-BF16)")
     parser.add_argument("--train-cli", default="lerobot-pam-train")
     parser.add_argument("--pilot", action="store_true", help="short runs over --pilot-grid, results under 'pilot'")
     parser.add_argument("--pilot-grid", default="lr=1e-4;lr=3e-4;lr=3e-4,dim=256",
@@ -1165,6 +1168,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="export every evaluated run's final checkpoint to benchmarks/checkpoints/ (EMA only) with "
                              "its commands and expected numbers; seed-0 PAM also into the package")
     args = parser.parse_args(argv)
+    if args.amp is None:
+        args.amp = native_bf16()
     if args.report:
         return report(args)
     if args.eval_batch > args.eval_episodes or args.eval_episodes < 1:

@@ -18,10 +18,11 @@ KEYPOINTS, PIXELS = "environment_state_agent_pos", "pixels_agent_pos"
 SMALL_POLICY = ["--policy.n_layers=2", "--policy.dim_model=64", "--policy.n_heads=2", "--policy.num_inference_steps=4"]
 
 
-def run(cmd: list[str], timeout: int = 600) -> subprocess.CompletedProcess:
+def run(cmd: list[str], timeout: int = 600, check: bool = True) -> subprocess.CompletedProcess:
     env = {**os.environ, "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
-    assert result.returncode == 0, f"{' '.join(cmd)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
+    if check:
+        assert result.returncode == 0, f"{' '.join(cmd)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
     return result
 
 

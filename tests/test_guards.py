@@ -149,6 +149,35 @@ def test_a_diverging_optimizer_stops_at_the_first_bad_step():
     assert step == int(policy.ema_step) + 1 >= 2
 
 
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_a_non_finite_gradient_stops_the_optimizer_step_and_keeps_the_weights(bad):
+    """A finite loss with a non-finite gradient (an overflow in backward): the optimizer step refuses it,
+    whatever optimizer LeRobot built, and no weight changes."""
+    policy = PamPolicy(tiny_config(use_ema=False))
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-3)
+    batch = fake_batch(policy.config)
+    loss, _ = policy.forward(batch)
+    loss.backward()
+    assert torch.isfinite(loss)
+    weight = policy.model.denoiser.action_out.weight
+    weight.grad[0, 0] = bad
+    before = {name: tensor.clone() for name, tensor in policy.state_dict().items()}
+    with pytest.raises(FloatingPointError, match=r"gradients went non-finite at training step 1: the loss was finite"):
+        optimizer.step()
+    assert all(torch.equal(before[name], tensor) for name, tensor in policy.state_dict().items())
+    torch.nn.utils.clip_grad_norm_(policy.parameters(), 10.0)  # what LeRobot does first: every gradient NaN now
+    with pytest.raises(FloatingPointError, match=r"in (1|68) of 68 parameter gradients \(e\.g\. \['model\.denoiser"):
+        optimizer.step()
+
+
+def test_an_optimizer_without_pam_parameters_is_left_alone():
+    PamPolicy(tiny_config())  # installs the hook
+    layer = torch.nn.Linear(2, 2)
+    layer(torch.ones(1, 2)).sum().backward()
+    layer.weight.grad[0, 0] = float("nan")
+    torch.optim.SGD(layer.parameters(), lr=0.1).step()  # not PAM's: no error
+
+
 # ---------------------------------------------------------------------- 3. checkpoint loading
 
 
@@ -212,6 +241,23 @@ def test_non_finite_actions_never_leave_the_policy():
     poison(policy.inference_model.denoiser.action_out)
     with pytest.raises(FloatingPointError, match="observation is finite, so check the checkpoint's weights"):
         policy.predict_action_chunk(obs)
+
+
+@pytest.mark.parametrize("objective,sampler", [("diffusion", "ddim"), ("diffusion", "ddpm"), ("flow", "euler")])
+@pytest.mark.parametrize("bad", [float("inf"), -float("inf"), float("nan")])
+def test_infinite_actions_are_caught_before_the_clamp(monkeypatch, objective, sampler, bad):
+    """The clamp to clip_sample_range would turn +-inf into a saturated, finite action: check before it."""
+    policy = PamPolicy(tiny_config(objective=objective, sampler=sampler)).eval()
+    obs = inference_obs(policy.config, fake_batch(policy.config))
+    update = policy.objective.update
+
+    def diverging(x, u, level, next_level, generator=None):
+        out = update(x, u, level, next_level, generator=generator)
+        return out.index_fill(-1, torch.tensor([0]), bad) if x.shape[-2] == policy.config.horizon else out
+
+    monkeypatch.setattr(policy.objective, "update", diverging)
+    with pytest.raises(FloatingPointError, match="PAM sampled non-finite actions; none was returned"):
+        policy.select_action(obs)
 
 
 # ---------------------------------------------------------------------- 6. missing observation features

@@ -250,3 +250,40 @@ def test_compile_training_gives_the_eager_loss_and_gradients_and_keeps_the_state
         if p_eager.grad is not None:
             torch.testing.assert_close(p_compiled.grad, p_eager.grad, rtol=1e-4, atol=1e-6, msg=name)
     assert list(compiled.state_dict()) == list(eager.state_dict())
+
+
+@pytest.mark.parametrize("use_sketch", [False, True])
+def test_padding_mask_divides_the_action_loss_by_the_valid_steps(monkeypatch, use_sketch):
+    """do_mask_loss_for_padding: padded steps count for nothing and the mean is over the valid ones
+    (x d_a), as in LeRobot's diffusion policy, so frames near an episode end keep their full weight."""
+    config = tiny_config(do_mask_loss_for_padding=True, use_sketch=use_sketch, sketch_loss_weight=0.5)
+    policy = PamPolicy(config)
+    batch = fake_batch(config)
+    pad = torch.zeros(4, config.horizon, dtype=torch.bool)
+    pad[0, -5:], pad[1, -2:] = True, True  # (B, H)
+    batch["action_is_pad"] = pad
+    errors = []
+    mse = torch.nn.functional.mse_loss
+    monkeypatch.setattr(torch.nn.functional, "mse_loss", lambda *a, **k: errors.append(mse(*a, **k)) or errors[-1])
+    loss, info = policy.forward(batch)
+    action_error = errors[0]  # (B, H, d_a), the first call is the action stream's
+    valid = ~pad
+    action_loss = action_error[valid].sum() / (valid.sum() * action_error.shape[-1])
+    expected = config.action_loss_weight * action_loss
+    if use_sketch:
+        expected = expected + config.sketch_loss_weight * errors[1].mean()
+    torch.testing.assert_close(loss, expected)
+    assert info["action_loss"] == pytest.approx(action_loss.item())
+    # per example: each example's valid steps
+    errors.clear()
+    per_example, _ = policy.forward(batch, reduction="none")
+    hand = torch.stack([errors[0][b][valid[b]].sum() / (valid[b].sum() * 2) for b in range(4)])
+    if use_sketch:
+        hand = hand + config.sketch_loss_weight * errors[1].mean(dim=(1, 2))
+    torch.testing.assert_close(per_example, hand)
+
+
+def test_padding_mask_without_the_pad_flags_names_the_fix():
+    policy = PamPolicy(tiny_config(do_mask_loss_for_padding=True))
+    with pytest.raises(ValueError, match="needs 'action_is_pad'.*do_mask_loss_for_padding=false"):
+        policy.forward(fake_batch(policy.config))

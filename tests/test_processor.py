@@ -164,12 +164,28 @@ def test_unknown_training_episodes_name_the_problem():
         make_pam_pre_post_processors(pam_config(meta), dataset_stats=meta.stats, dataset_meta=meta)
 
 
-@pytest.mark.parametrize("flag", ["--dataset.episodes=[0,1]", "--dataset.eval_split=0.25"])
-def test_plain_lerobot_train_on_an_episode_subset_is_refused(monkeypatch, flag):
-    """lerobot-train hands plugins no episode split: a subset there would leak held-out stats."""
+@pytest.mark.parametrize("subset", [{"episodes": [0, 1]}, {"eval_split": 0.25}])
+def test_plain_lerobot_train_on_an_episode_subset_is_refused(monkeypatch, subset):
+    """lerobot-train hands plugins no episode split: a subset there would leak held-out stats. The run's
+    parsed config is what counts (a flag or a --config_path file alike), not sys.argv."""
+    from types import SimpleNamespace
+
     meta = LeRobotDatasetMetadata(EMBEDDED_REPO_IDS[KEYPOINTS], root=ROOT)  # no training_episodes
-    monkeypatch.setattr("sys.argv", ["lerobot-train", "--policy.type=pam", flag])
+    parsed = SimpleNamespace(dataset=SimpleNamespace(**{"episodes": None, "eval_split": 0.0, **subset}))
+    monkeypatch.setattr("lerobot_pam.training_checks.training_config", lambda: parsed)
+    monkeypatch.setattr("sys.argv", ["lerobot-train", "--config_path=cfg.json"])  # nothing on the command line
     with pytest.raises(ValueError, match=r"Run lerobot-pam-train with the same flags"):
         make_pam_pre_post_processors(pam_config(meta), dataset_stats=meta.stats, dataset_meta=meta)
     meta.training_episodes = [0, 1]  # what lerobot-pam-train records
     make_pam_pre_post_processors(pam_config(meta), dataset_stats=meta.stats, dataset_meta=meta)
+
+
+def test_a_streaming_training_run_is_refused_once_with_the_reason(monkeypatch):
+    from types import SimpleNamespace
+
+    meta = LeRobotDatasetMetadata(EMBEDDED_REPO_IDS[KEYPOINTS], root=ROOT)
+    meta.training_episodes = None
+    parsed = SimpleNamespace(dataset=SimpleNamespace(episodes=None, eval_split=0.0, streaming=True))
+    monkeypatch.setattr("lerobot_pam.processor_pam.training_config", lambda: parsed)
+    with pytest.raises(ValueError, match=r"PAM does not train from a streaming dataset.*without --dataset.streaming"):
+        make_pam_pre_post_processors(pam_config(meta), dataset_stats=meta.stats, dataset_meta=meta)

@@ -29,6 +29,8 @@ class PamConfig(PreTrainedConfig):
         horizon: predicted action steps H (the chunk starts at the first observation step).
         n_action_steps: actions executed per replan (from the current step).
         drop_n_last_frames: frames at each episode end the training sampler never draws.
+        training_fps: the control rate of the training data, recorded when training (None: unknown).
+        allow_rate_mismatch: run at another rate than training_fps with a warning instead of an error.
 
     Sketch (Section 3.2, Appendix A):
         use_sketch: False gives the action-only backbone (no sketch tokens, no sketch loss).
@@ -69,6 +71,11 @@ class PamConfig(PreTrainedConfig):
         }
     )
     drop_n_last_frames: int = 7
+    # The training data's fps, recorded at training time (from the dataset); running the checkpoint
+    # at another rate (env fps in lerobot-eval, --fps in lerobot-rollout) is an error unless
+    # allow_rate_mismatch, which only warns.
+    training_fps: float | None = None
+    allow_rate_mismatch: bool = False
 
     # Sketch.
     use_sketch: bool = True

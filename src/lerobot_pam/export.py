@@ -29,6 +29,16 @@ def processor_files(checkpoint: Path) -> list[Path]:
     return sorted(path for path in checkpoint.iterdir() if path.name.startswith(PROCESSOR_PREFIXES))
 
 
+def without_paths(pipeline: dict) -> dict:
+    """A saved pipeline config without the dataset folder older PAM sketch steps recorded (`dataset_root`)."""
+    steps = [
+        {**step, "config": {k: v for k, v in step.get("config", {}).items() if k != "dataset_root"}}
+        if "config" in step else step
+        for step in pipeline.get("steps", [])
+    ]
+    return {**pipeline, "steps": steps}
+
+
 def inference_only(policy: PamPolicy) -> PamPolicy:
     """A policy with use_ema=false whose weights are `policy`'s inference (EMA) weights."""
     config = copy.deepcopy(policy.config)
@@ -53,12 +63,17 @@ def export(checkpoint: str | Path, output_dir: str | Path) -> Path:
     policy = PamPolicy.from_pretrained(str(checkpoint))
     had_ema = policy.average is not None
     exported = inference_only(policy)
+    exported.config.pretrained_path = None  # no folder of this machine travels with the export
     output_dir.mkdir(parents=True, exist_ok=True)
     exported.save_pretrained(output_dir)
     for path in processors:
-        shutil.copy2(path, output_dir / path.name)
+        pipeline = json.loads(path.read_text()) if path.suffix == ".json" else None
+        if pipeline is not None and without_paths(pipeline) != pipeline:  # an older step's dataset folder: drop it
+            (output_dir / path.name).write_text(json.dumps(without_paths(pipeline), indent=2) + "\n")
+        else:
+            shutil.copy2(path, output_dir / path.name)
     provenance = {
-        "source": str(checkpoint.resolve()), "optimizer_steps": int(exported.ema_step),
+        "source": "/".join(checkpoint.resolve().parts[-4:]), "optimizer_steps": int(exported.ema_step),
         "weights": "EMA" if had_ema else "trained (the source had no EMA)",
         "source_weights_sha256": _checksum(checkpoint / "model.safetensors"),
     }

@@ -6,19 +6,21 @@ query deep-copies the dataset's ``Features``: ~3.8 ms a sample on keypoint Push-
 reader, not the model, set the pace of training.
 
 ``FastLeRobotDataset`` is a drop-in subclass (same constructor, same ``meta``, ``episodes``,
-``num_frames``, ``absolute_to_relative_idx``, ``hf_dataset``, ... as ``LeRobotDataset``). After
-LeRobot has loaded the dataset it reads the numeric columns once (``with_format("numpy")``) and
-keeps them as tensors; a batch of samples is then gathered with one indexing step per key, and
-delta-timestamp windows are clamped to the episode bounds and padded exactly as
-``DatasetReader._get_query_indices`` does (an out-of-episode step repeats the edge frame and is
-flagged in ``<key>_is_pad``). Everything it does not hold as a tensor goes through LeRobot's own
-code: video frames are decoded by ``DatasetReader._query_videos``, parquet images and language
-columns are read from ``hf_dataset``, then image transforms, depth units and ``task`` follow
-``DatasetReader.get_item``. Items equal ``LeRobotDataset``'s key by key (same keys, order, dtypes,
-shapes and values); ``tests/test_fast_dataset.py`` checks it.
+``num_frames``, ``absolute_to_relative_idx``, ``hf_dataset``, ... as ``LeRobotDataset``). On the
+first item or batch it reads the numeric columns once (``with_format("numpy")``) and keeps them as
+tensors (a dataset constructed and never read holds none); a batch of samples is then gathered
+with one indexing step per key, and delta-timestamp windows are clamped to the episode bounds and
+padded exactly as ``DatasetReader._get_query_indices`` does (an out-of-episode step repeats the
+edge frame and is flagged in ``<key>_is_pad``). Everything it does not hold as a tensor goes
+through LeRobot's own code: video frames are decoded by ``DatasetReader._query_videos``, parquet
+images and language columns are read from ``hf_dataset``, then image transforms, depth units and
+``task`` follow ``DatasetReader.get_item``. Items equal ``LeRobotDataset``'s key by key (same
+keys, order, dtypes, shapes and values); ``tests/test_fast_dataset.py`` checks it.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -53,29 +55,72 @@ def torch_dtype_like_lerobot(dtype: np.dtype) -> torch.dtype:
     raise TypeError(f"column dtype {dtype} is not numeric")
 
 
+@dataclass(frozen=True)
+class ColumnTensors:
+    """What ``FastLeRobotDataset`` serves items from, built from ``hf_dataset`` and ``meta``."""
+
+    column_names: list[str]  # hf_dataset's columns, in order (an item's key order)
+    columns: dict[str, torch.Tensor]  # numeric key -> (N, ...), one row per loaded frame
+    hf_only_keys: list[str]  # columns not held as tensors (parquet images, text): read via hf_dataset
+    episode_from: torch.Tensor  # (E,) first absolute index of each episode
+    episode_to: torch.Tensor  # (E,) exclusive end absolute index of each episode
+    row_of_index: torch.Tensor | None  # (max index + 1,) absolute index -> row, -1: not loaded; None: same
+    offsets: dict[str, torch.Tensor]  # delta-timestamp key -> (n,) frame offsets
+    task_names: list[str]  # task_index -> task
+
+
 class FastLeRobotDataset(LeRobotDataset):
-    """``LeRobotDataset`` serving the same items from numeric columns held as tensors."""
+    """``LeRobotDataset`` serving the same items from numeric columns held as tensors.
+
+    The tensors are built on first use (the first item or batch, or :meth:`load_tensors`), so a
+    dataset that is constructed and dropped, as LeRobot's ``make_train_eval_datasets`` drops its
+    full dataset under ``--dataset.eval_split``, costs what a ``LeRobotDataset`` costs.
+    """
 
     def __init__(self, *args, **kwargs):
+        self._tensors: ColumnTensors | None = None
         super().__init__(*args, **kwargs)
-        if self.writer is None:  # read mode (the deprecated write-mode arguments keep LeRobot's reader)
-            self._build_tensors()
 
-    def _build_tensors(self) -> None:
+    @property
+    def tensors_loaded(self) -> bool:
+        """Whether the in-memory tensors have been built."""
+        return getattr(self, "_tensors", None) is not None
+
+    def load_tensors(self) -> ColumnTensors:
+        """The in-memory tensors, read from ``hf_dataset`` now if not yet built.
+
+        Calling it before a ``DataLoader`` forks its workers (``--dataloader_multiprocessing_context=fork``)
+        lets them share one copy instead of each building its own on its first batch.
+        """
+        if not self.tensors_loaded:
+            self._tensors = self._build_tensors()
+        return self._tensors
+
+    @property
+    def _columns(self) -> dict[str, torch.Tensor]:
+        """Numeric key -> (N, ...) column tensor (builds the tensors if needed)."""
+        return self.load_tensors().columns
+
+    def _build_tensors(self) -> ColumnTensors:
         hf_dataset = self.hf_dataset
-        self._column_names: list[str] = list(hf_dataset.column_names)
-        self._columns: dict[str, torch.Tensor] = self._numeric_columns(hf_dataset)  # key -> (N, ...)
-        self._hf_only_keys = [key for key in self._column_names if key not in self._columns]
+        column_names = list(hf_dataset.column_names)
+        columns = self._numeric_columns(hf_dataset)  # key -> (N, ...)
         for key in ("index", "episode_index", "timestamp", "task_index"):
-            if key not in self._columns:
+            if key not in columns:
                 raise ValueError(f"{self.repo_id}: column {key!r} is missing or not numeric; it is required.")
         episodes = self.meta.episodes
-        self._episode_from = torch.as_tensor(np.asarray(episodes["dataset_from_index"]), dtype=torch.long)
-        self._episode_to = torch.as_tensor(np.asarray(episodes["dataset_to_index"]), dtype=torch.long)
-        self._row_of_index = self._row_lookup()  # None: absolute index == row
+        episode_to = torch.as_tensor(np.asarray(episodes["dataset_to_index"]), dtype=torch.long)  # (E,)
         delta_indices = self.reader.delta_indices or {}
-        self._offsets = {key: torch.tensor(deltas, dtype=torch.long) for key, deltas in delta_indices.items()}
-        self._task_names: list[str] = list(self.meta.tasks.index) if self.meta.tasks is not None else []
+        return ColumnTensors(
+            column_names=column_names,
+            columns=columns,
+            hf_only_keys=[key for key in column_names if key not in columns],
+            episode_from=torch.as_tensor(np.asarray(episodes["dataset_from_index"]), dtype=torch.long),
+            episode_to=episode_to,
+            row_of_index=self._row_lookup(columns["index"], episode_to),
+            offsets={key: torch.tensor(deltas, dtype=torch.long) for key, deltas in delta_indices.items()},
+            task_names=list(self.meta.tasks.index) if self.meta.tasks is not None else [],
+        )
 
     def _numeric_columns(self, hf_dataset) -> dict[str, torch.Tensor]:
         candidates = numeric_keys(self)
@@ -84,15 +129,18 @@ class FastLeRobotDataset(LeRobotDataset):
         for key in candidates:
             array = arrays[key]
             if isinstance(array, np.ndarray) and array.dtype.kind in "biuf" and len(array) == len(hf_dataset):
-                columns[key] = torch.from_numpy(np.ascontiguousarray(array)).to(torch_dtype_like_lerobot(array.dtype))
+                tensor = torch.from_numpy(np.ascontiguousarray(array))  # (N, ...)
+                columns[key] = tensor.to(torch_dtype_like_lerobot(array.dtype))
         return columns
 
-    def _row_lookup(self) -> torch.Tensor | None:
-        """Dense absolute-index -> row table mirroring ``absolute_to_relative_idx`` (-1: not loaded)."""
+    def _row_lookup(self, index: torch.Tensor, episode_to: torch.Tensor) -> torch.Tensor | None:
+        """Dense absolute-index -> row table mirroring ``absolute_to_relative_idx`` (-1: not loaded).
+
+        ``index``: (N,) absolute index of each row; ``episode_to``: (E,) episode ends.
+        """
         if self.absolute_to_relative_idx is None:
             return None
-        index = self._columns["index"]
-        size = int(max(index.max().item() + 1, self._episode_to.max().item())) if len(index) else 0
+        size = int(max(index.max().item() + 1, episode_to.max().item())) if len(index) else 0
         lookup = torch.full((size,), -1, dtype=torch.long)
         lookup[index] = torch.arange(len(index))
         return lookup
@@ -100,7 +148,7 @@ class FastLeRobotDataset(LeRobotDataset):
     # ── reading ───────────────────────────────────────────────────────────────────────────────
 
     def __getitem__(self, idx):
-        if not hasattr(self, "_columns") or self.writer is not None:
+        if self.writer is not None:  # recording or write-mode arguments: LeRobot's reader
             return super().__getitem__(idx)
         if isinstance(idx, slice):
             return self.__getitems__(list(range(*idx.indices(len(self)))))
@@ -111,15 +159,18 @@ class FastLeRobotDataset(LeRobotDataset):
 
         ``torch.utils.data.DataLoader`` calls this with each batch's indices.
         """
-        if not hasattr(self, "_columns") or self.writer is not None:
+        if self.writer is not None:
             return [LeRobotDataset.__getitem__(self, i) for i in indices]
+        tensors = self.load_tensors()
         rows = self._rows(indices)  # (B,)
-        batch = {key: column[rows] for key, column in self._columns.items()}  # key -> (B, ...)
-        query_rows, padding, windows = self._delta_windows(batch["index"], batch["episode_index"])
+        batch = {key: column[rows] for key, column in tensors.columns.items()}  # key -> (B, ...)
+        query_rows, padding, windows = self._delta_windows(tensors, batch["index"], batch["episode_index"])
         batch.update(windows)  # key -> (B, n, ...)
         per_item = {key: value.unbind(0) for key, value in {**batch, **padding}.items()}
         return [
-            self._finish_item(int(rows[b]), {key: values[b] for key, values in per_item.items()}, query_rows, b)
+            self._finish_item(
+                tensors, int(rows[b]), {key: values[b] for key, values in per_item.items()}, query_rows, b
+            )
             for b in range(len(rows))
         ]
 
@@ -131,57 +182,61 @@ class FastLeRobotDataset(LeRobotDataset):
             raise IndexError(f"index {bad} is out of range for a dataset of {n} frames")
         return torch.where(rows < 0, rows + n, rows)
 
-    def _delta_windows(self, abs_index: torch.Tensor, episode: torch.Tensor):
+    def _delta_windows(self, tensors: ColumnTensors, abs_index: torch.Tensor, episode: torch.Tensor):
         """Clamped window rows, ``<key>_is_pad`` masks and gathered windows, as LeRobot's reader.
 
         Returns (query_rows: key -> (B, n) rows, padding: key_is_pad -> (B, n), windows: key -> (B, n, ...)).
         """
-        start = self._episode_from[episode][:, None]  # (B, 1)
-        end = self._episode_to[episode][:, None]  # (B, 1), exclusive
+        start = tensors.episode_from[episode][:, None]  # (B, 1)
+        end = tensors.episode_to[episode][:, None]  # (B, 1), exclusive
         query_rows, padding, windows = {}, {}, {}
-        for key, offsets in self._offsets.items():
+        for key, offsets in tensors.offsets.items():
             wanted = abs_index[:, None] + offsets  # (B, n) absolute indices
             padding[f"{key}_is_pad"] = (wanted < start) | (wanted >= end)
             clamped = torch.maximum(start, torch.minimum(end - 1, wanted))
-            query_rows[key] = self._relative(clamped)
-            if key in self._columns:
-                windows[key] = self._columns[key][query_rows[key]]
+            query_rows[key] = self._relative(tensors.row_of_index, clamped)
+            if key in tensors.columns:
+                windows[key] = tensors.columns[key][query_rows[key]]
         return query_rows, padding, windows
 
-    def _relative(self, abs_index: torch.Tensor) -> torch.Tensor:
-        if self._row_of_index is None:
+    def _relative(self, row_of_index: torch.Tensor | None, abs_index: torch.Tensor) -> torch.Tensor:
+        """Rows of absolute indices ``abs_index`` (B, n) through ``row_of_index`` (None: the same)."""
+        if row_of_index is None:
             return abs_index
-        inside = abs_index < len(self._row_of_index)
-        rows = torch.where(inside, self._row_of_index[abs_index.clamp(max=len(self._row_of_index) - 1)], -1)
+        inside = abs_index < len(row_of_index)
+        rows = torch.where(inside, row_of_index[abs_index.clamp(max=len(row_of_index) - 1)], -1)
         if (rows < 0).any():
             missing = abs_index[rows < 0][0].item()
             raise KeyError(f"frame {missing} is not in the loaded episodes {self.episodes}")
         return rows
 
-    def _finish_item(self, row: int, values: dict, query_rows: dict, b: int) -> dict:
+    def _finish_item(self, tensors: ColumnTensors, row: int, values: dict, query_rows: dict, b: int) -> dict:
         """One item in ``DatasetReader.get_item``'s key order, with LeRobot's own decoding of the rest."""
-        hf_row = self.hf_dataset[row] if self._hf_only_keys else {}
-        item = {key: values[key] if key in values else hf_row[key] for key in self._column_names}
+        hf_row = self.hf_dataset[row] if tensors.hf_only_keys else {}
+        item = {key: values[key] if key in values else hf_row[key] for key in tensors.column_names}
         item.update({key: value for key, value in values.items() if key not in item})  # <key>_is_pad
-        for key in self._hf_only_keys:
+        for key in tensors.hf_only_keys:
             if key in query_rows:
                 item[key] = torch.stack(self.hf_dataset[query_rows[key][b].tolist()][key])
         if self.meta.video_keys:
-            item = {**self._decode_videos(item, query_rows, b), **item}
+            item = {**self._decode_videos(tensors, item, query_rows, b), **item}
         if self.image_transforms is not None:
             for cam in self.meta.camera_keys:
                 if cam not in self.meta.depth_keys:
                     item[cam] = self.image_transforms(item[cam])
         for key, stored_unit in self.reader._image_depth_units.items():
             if key in item and stored_unit is not None and stored_unit != self.depth_output_unit:
-                item[key] = item[key] * MM_PER_METRE if stored_unit == DEPTH_METER_UNIT else item[key] / MM_PER_METRE
-        item["task"] = self._task_names[item["task_index"].item()]
+                to_mm = stored_unit == DEPTH_METER_UNIT
+                item[key] = item[key] * MM_PER_METRE if to_mm else item[key] / MM_PER_METRE
+        item["task"] = tensors.task_names[item["task_index"].item()]
         return item
 
-    def _decode_videos(self, item: dict, query_rows: dict, b: int) -> dict[str, torch.Tensor]:
+    def _decode_videos(
+        self, tensors: ColumnTensors, item: dict, query_rows: dict, b: int
+    ) -> dict[str, torch.Tensor]:
         """Frames decoded by LeRobot's ``DatasetReader._query_videos`` at the same timestamps."""
         timestamps = {
-            key: self._columns["timestamp"][query_rows[key][b]].tolist()
+            key: tensors.columns["timestamp"][query_rows[key][b]].tolist()
             if key in query_rows
             else [item["timestamp"].item()]
             for key in self.meta.video_keys

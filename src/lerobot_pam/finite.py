@@ -1,4 +1,5 @@
-"""Finiteness guards: NaN / inf in training data is an error at set-up, naming where it is.
+"""Finiteness guards: NaN / inf in training data is an error at set-up, naming where it is, and a
+non-finite gradient stops training before the optimizer step (:func:`guard_optimizer_steps`).
 
 `check_dataset_finite(meta, columns, episodes)` reads the dataset's parquet files with pyarrow
 (images and videos are not parquet numbers and are never read) and raises one `ValueError`
@@ -13,11 +14,14 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+import weakref
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
+import torch
+from torch.optim.optimizer import register_optimizer_step_pre_hook
 
 NON_NUMERIC_DTYPES = ("image", "video", "string")
 
@@ -75,7 +79,8 @@ def check_dataset_finite(root: str | Path, columns: Sequence[str], episodes: Ite
         raise ValueError(
             f"The dataset at {root} holds NaN/inf in data the policy trains on:\n  {listing}\n"
             "Training on it gives a NaN loss and a useless checkpoint. Repair those frames, or leave the "
-            "affected episodes out (--dataset.episodes=[...])."
+            "affected episodes out: lerobot-pam-train --dataset.episodes=[...] (plain lerobot-train refuses an "
+            "episode subset for PAM)."
         )
 
 
@@ -114,3 +119,49 @@ def _merge(found: dict[str, NonFinite], column: str, bad: NonFinite | None) -> N
         return
     found[column].values += bad.values
     found[column].frames += bad.frames
+
+
+# ----------------------------------------------------------------------------- gradients
+
+GUARD_ATTRIBUTE = "_pam_gradient_guard"  # on each guarded parameter: (weakref to its policy, its name)
+_HOOK: list = []  # the one global optimizer step pre-hook, once installed
+
+
+def guard_optimizer_steps(policy: torch.nn.Module) -> None:
+    """Make any optimizer step over `policy.model`'s parameters refuse non-finite gradients.
+
+    A finite loss can still give NaN/inf gradients (an overflow in backward); gradient clipping
+    then turns every gradient NaN and the optimizer writes NaN weights, caught only when the
+    checkpoint is loaded. LeRobot's trainer owns the optimizer, so the check is a global
+    optimizer step pre-hook (installed once per process, on the first training forward) that
+    acts only on optimizers holding parameters tagged here. It raises before the step, so the
+    weights, the EMA and every checkpoint keep their last finite values.
+    """
+    reference = weakref.ref(policy)
+    for name, parameter in policy.model.named_parameters():
+        if getattr(parameter, GUARD_ATTRIBUTE, None) is None:
+            setattr(parameter, GUARD_ATTRIBUTE, (reference, f"model.{name}"))  # its state-dict name
+    if not _HOOK:
+        _HOOK.append(register_optimizer_step_pre_hook(_refuse_non_finite_gradients))
+
+
+def _refuse_non_finite_gradients(optimizer: torch.optim.Optimizer, args, kwargs) -> None:
+    guarded = [
+        (getattr(p, GUARD_ATTRIBUTE), p.grad)
+        for group in optimizer.param_groups for p in group["params"]
+        if p.grad is not None and getattr(p, GUARD_ATTRIBUTE, None) is not None
+    ]
+    if not guarded:
+        return
+    finite = torch.stack([grad.isfinite().all() for _, grad in guarded])  # (P,)
+    if bool(finite.all()):
+        return
+    bad = [name for ((_, name), _), ok in zip(guarded, finite.tolist(), strict=True) if not ok]
+    policy = guarded[0][0][0]()
+    step = int(policy.ema_step) + 1 if policy is not None and hasattr(policy, "ema_step") else "?"
+    raise FloatingPointError(
+        f"PAM's gradients went non-finite at training step {step}: the loss was finite, but NaN/inf in "
+        f"{len(bad)} of {len(guarded)} parameter gradients (e.g. {bad[:3]}). Training stopped before the "
+        "optimizer step, so the weights and every checkpoint stay finite. Lower --policy.optimizer_lr, train "
+        "with --policy.use_amp=false if it was on, or resume from the last good checkpoint."
+    )

@@ -25,11 +25,14 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
+from lerobot_pam.compatibility import require_matching_features, require_matching_rate
 from lerobot_pam.configuration_pam import PamConfig
 from lerobot_pam.denoiser import JointDenoiser
 from lerobot_pam.ema import ema_decay, make_average, update_average
+from lerobot_pam.finite import guard_optimizer_steps
 from lerobot_pam.noise import make_objective
 from lerobot_pam.observation import ObservationEncoder
+from lerobot_pam.precision import warn_if_slow_bf16
 from lerobot_pam.processor_pam import CONFIGURATION, SKETCH_MAX, SKETCH_MIN, SKETCH_TARGET
 from lerobot_pam.rtc import make_action_guide, push_new_observation
 from lerobot_pam.sampler import continuous_schedule, discrete_schedule, staggered_sample
@@ -80,12 +83,17 @@ class PamPolicy(PreTrainedPolicy):
     config_class = PamConfig
     name = "pam"
 
-    def __init__(self, config: PamConfig, **kwargs):
+    def __init__(self, config: PamConfig, dataset_meta=None, **kwargs):
         super().__init__(config)
         config.validate_features()
+        meta = dataset_meta if dataset_meta is not None else getattr(config, "_runtime_dataset_meta", None)
+        if meta is not None and getattr(meta, "fps", None):
+            config.training_fps = float(meta.fps)  # the checkpoint knows its control rate
+        warn_if_slow_bf16(config.use_amp, config.device)
         self.config = config
         self.model = PamModel(config)
         self.average = make_average(self.model) if config.use_ema else None
+        guard_optimizer_steps(self)  # a non-finite gradient stops training like a non-finite loss
         self.register_buffer("ema_step", torch.zeros((), dtype=torch.long))
         self.objective = make_objective(config)
         self.schedule = self._build_schedule()
@@ -161,18 +169,38 @@ class PamPolicy(PreTrainedPolicy):
             noisy_sketch, noisy_action, sketch_network_level, self.objective.network_level(action_level), memory
         )
         action_error = F.mse_loss(u_action, self.objective.target(clean_action, action_noise), reduction="none")
-        if self.config.do_mask_loss_for_padding and "action_is_pad" in batch:
-            action_error = action_error * (~batch["action_is_pad"])[..., None]
-        per_example = self.config.action_loss_weight * action_error.mean(dim=(1, 2))  # (B,)
-        info = {"action_loss": action_error.mean().item()}
+        action_per_example, action_loss = self._action_loss(action_error, batch)  # (B,), ()
+        per_example = self.config.action_loss_weight * action_per_example  # (B,)
+        loss = self.config.action_loss_weight * action_loss
+        info = {"action_loss": action_loss.item()}
         if self.config.use_sketch:
             sketch_error = F.mse_loss(u_sketch, self.objective.target(clean_sketch, sketch_noise), reduction="none")
             per_example = per_example + self.config.sketch_loss_weight * sketch_error.mean(dim=(1, 2))
+            loss = loss + self.config.sketch_loss_weight * sketch_error.mean()
             info["sketch_loss"] = sketch_error.mean().item()
         self._require_finite_loss(info)
         if reduction == "none":
             return per_example, info
-        return per_example.mean(), info
+        return loss, info
+
+    def _action_loss(self, action_error: Tensor, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """Per-example (B,) and batch () mean of the action error (B, H, d_a).
+
+        With do_mask_loss_for_padding, steps past the episode end (`action_is_pad`) count for
+        nothing and the means divide by the valid steps (x d_a), as LeRobot's diffusion policy does.
+        """
+        if not self.config.do_mask_loss_for_padding:
+            return action_error.mean(dim=(1, 2)), action_error.mean()
+        if "action_is_pad" not in batch:
+            raise ValueError(
+                "--policy.do_mask_loss_for_padding=true needs 'action_is_pad' in the batch (LeRobot's datasets add "
+                "it for delta windows); train through lerobot-train or set --policy.do_mask_loss_for_padding=false."
+            )
+        valid = (~batch["action_is_pad"])[..., None].to(action_error.dtype)  # (B, H, 1)
+        masked = action_error * valid  # (B, H, d_a)
+        dim = action_error.shape[-1]
+        per_example = masked.sum(dim=(1, 2)) / (valid.sum(dim=(1, 2)) * dim).clamp_min(1)  # (B,)
+        return per_example, masked.sum() / (valid.sum() * dim).clamp_min(1)
 
     def _training_denoiser(self):
         """The denoiser's forward for training steps: torch.compiled once with compile_training.
@@ -250,7 +278,6 @@ class PamPolicy(PreTrainedPolicy):
         else:
             observation = self._with_stacked_images(dict(batch), add_time_dim=True)
         normalized_sketch, actions = self._sample(observation, noise, sketch_noise, generator, guide, sketch_hook)
-        self._require_finite_actions(actions, observation)
         start = self.config.n_obs_steps - 1
         actions = actions[:, start:] if rtc_call else actions[:, start : start + self.config.n_action_steps]
         if not return_sketch:
@@ -292,6 +319,7 @@ class PamPolicy(PreTrainedPolicy):
             return self.objective.update(x, u, level, next_level, generator=generator)
 
         sketch, action = staggered_sample(denoise, update, sketch, action, self.schedule, sketch_hook)
+        self._require_finite_actions(action, observation)  # before the clamp, which would hide +-inf
         limit = self.config.clip_sample_range
         return (sketch.clamp(-limit, limit) if sketch is not None else None), action.clamp(-limit, limit)
 
@@ -349,8 +377,17 @@ class PamPolicy(PreTrainedPolicy):
         save_file(tensors, model_file, metadata={**metadata, CHECKSUM_KEY: weights_checksum(tensors)})
 
     @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, *args, **kwargs) -> PamPolicy:
+        """LeRobot's loading, plus: running the checkpoint at another control rate than its data's is an error."""
+        policy = super().from_pretrained(pretrained_name_or_path, *args, **kwargs)
+        require_matching_rate(policy.config)
+        return policy
+
+    @classmethod
     def _load_as_safetensor(cls, model: PamPolicy, model_file: str, map_location: str, strict: bool) -> PamPolicy:
-        """LeRobot's loading, plus: an unreadable, altered or non-finite file is an error naming it."""
+        """LeRobot's loading, plus: an unreadable, altered or non-finite file, or a checkpoint of another
+        robot's features, is an error naming it."""
+        require_matching_features(Path(model_file).parent, model.config)
         fix = "Re-save it, re-download it, or pick another checkpoint."
         try:
             with safe_open(model_file, "pt") as handle:

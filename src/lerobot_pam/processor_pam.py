@@ -14,8 +14,14 @@ of each sample's remaining configuration path to the end of its episode, compute
 Without `index` (inference) no target is computed. The normalization statistics (and the
 tolerance eps the fits use) come from the training episodes only (`training_episodes`, set from
 `dataset_meta.training_episodes`; None: every episode): `fit_statistics()` fits them over the
-training anchors (make_pam_pre_post_processors calls it), the pipeline saves them, and loading
-restores them without reading the dataset.
+training anchors (make_pam_pre_post_processors calls it), the pipeline saves them with the
+tolerance, and loading restores them without reading the dataset.
+
+A saved step holds no path: only `fitted_on`, the fitted dataset's size and fps. A step loaded
+from a checkpoint is bound to the dataset of the training run that uses it, at its first training
+batch (:meth:`PamSketchTargetStep.bind_dataset`): fine-tuning (`--policy.path` without `--resume`)
+refits the statistics and the tolerance on the new training episodes, as LeRobot refits its
+normalizer; resuming keeps the saved ones and checks that the dataset is the one they came from.
 """
 
 from __future__ import annotations
@@ -23,6 +29,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import json
+import logging
 
 import numpy as np
 import torch
@@ -39,14 +48,27 @@ from lerobot.processor.factory import make_default_policy_processor_steps, make_
 from lerobot_pam.configuration_pam import PamConfig
 from lerobot_pam.configuration_table import ConfigurationTable, resolve_excluded_dims, training_anchors
 from lerobot_pam.finite import check_training_data_finite
+from lerobot_pam.run_context import training_config
 from lerobot_pam.sketch import BatchedSketchFitter, SketchNormalizer
-from lerobot_pam.training_stats import require_known_training_episodes
+from lerobot_pam.training_checks import refuse_streaming, require_known_training_episodes
 
 SKETCH_TARGET = "pam.sketch_target"
 CONFIGURATION = "pam.configuration"
 SKETCH_MIN = "pam.sketch_min"
 SKETCH_MAX = "pam.sketch_max"
 STATS_BATCH = 4096  # anchors fitted at once when computing the normalization statistics
+FINGERPRINT_KEYS = ("total_episodes", "total_frames", "fps")  # meta/info.json entries naming a dataset's content
+
+
+def dataset_fingerprint(root: str | Path | None = None, meta: Any | None = None) -> dict[str, Any] | None:
+    """What identifies a dataset without its path: episodes, frames and fps (from `meta` or root's info.json)."""
+    if meta is not None and all(hasattr(meta, key) for key in FINGERPRINT_KEYS):
+        return {key: getattr(meta, key) for key in FINGERPRINT_KEYS}
+    info = Path(root) / "meta" / "info.json" if root is not None else None
+    if info is None or not info.is_file():
+        return None
+    loaded = json.loads(info.read_text())
+    return {key: loaded.get(key) for key in FINGERPRINT_KEYS}
 
 
 @ProcessorStepRegistry.register("pam_sketch_targets")
@@ -60,12 +82,15 @@ class PamSketchTargetStep(ProcessorStep):
     state_key: str = "observation.state"
     exclude_dims: list[str] | None = None
     state_names: list[str] | None = None
-    dataset_root: str | None = None
+    dataset_root: str | None = None  # where targets are read in this process; never saved
     drop_n_last_frames: int = 0
     training_episodes: list[int] | None = None  # episodes the statistics are fitted on; None: all
+    fitted_on: dict[str, Any] | None = None  # dataset_fingerprint of the data the statistics come from
 
     _table: ConfigurationTable | None = field(default=None, init=False, repr=False)
     _normalizer: SketchNormalizer | None = field(default=None, init=False, repr=False)
+    _eps: float | None = field(default=None, init=False, repr=False)  # the fits' tolerance, saved with the stats
+    _bound: bool = field(default=False, init=False, repr=False)  # dataset fitted on / bound to in this process
 
     def __post_init__(self):
         self._fitter = BatchedSketchFitter(self.num_control_points, self.num_phase_samples, self.parameterization)
@@ -88,15 +113,63 @@ class PamSketchTargetStep(ProcessorStep):
         return self._table
 
     def fit_statistics(self) -> SketchNormalizer:
-        """Fit the normalizer's min/max over the training anchors' sketches (reads the dataset)."""
-        anchors = training_anchors(self.configuration_table(), self.drop_n_last_frames)
+        """Fit the tolerance and the normalizer's min/max over the training anchors' sketches (reads the dataset)."""
+        table = self.configuration_table()
+        self._eps = table.eps
+        anchors = training_anchors(table, self.drop_n_last_frames)
         if len(anchors) == 0:
             raise ValueError(
                 f"No training anchors: every training episode has at most drop_n_last_frames={self.drop_n_last_frames} "
                 "frames. Lower --policy.drop_n_last_frames or train on longer episodes."
             )
         self._normalizer = SketchNormalizer.from_targets(self.fit_anchors(anchors))
+        self.fitted_on = dataset_fingerprint(self.dataset_root)
+        self._bound = True
         return self._normalizer
+
+    def bind_dataset(self, meta: Any, config: PamConfig | None = None, refit: bool = True) -> None:
+        """Read targets from the dataset of `meta` (its `training_episodes`, None: all) from now on.
+
+        `refit` (fine-tuning): fit the tolerance and statistics on its training episodes, after the
+        set-up checks a fresh run makes (episode subset, NaN/inf). Otherwise (resuming) keep the
+        loaded ones, which must come from this dataset.
+        """
+        root = (config.sketch_dataset_root if config is not None else None) or str(meta.root)
+        fingerprint = dataset_fingerprint(root, meta if root == str(meta.root) else None)
+        if refit:
+            require_known_training_episodes(meta)
+            if config is not None:
+                check_training_data_finite(config, meta)
+        elif self.fitted_on is not None and fingerprint is not None and fingerprint != self.fitted_on:
+            raise ValueError(
+                f"Resuming PAM on a dataset ({fingerprint}) other than the one its sketch statistics were fitted "
+                f"on ({self.fitted_on}). Resume with that dataset's --dataset.root, or fine-tune on this one "
+                "(--policy.path=<checkpoint> without --resume), which refits them."
+            )
+        self.dataset_root, self._table = root, None
+        self.training_episodes = _episode_list(getattr(meta, "training_episodes", None))
+        if refit:
+            self.fit_statistics()
+            logging.info(
+                f"PAM sketch step: statistics and tolerance refitted on {root} "
+                f"({'all' if self.training_episodes is None else len(self.training_episodes)} training episodes)."
+            )
+        self._bound = True
+
+    def _bind_to_training_run(self) -> None:
+        """A step loaded from a checkpoint meets its first training batch: bind it to the run's dataset."""
+        cfg = training_config()
+        meta = getattr(getattr(cfg, "policy", None), "_runtime_dataset_meta", None)
+        if meta is not None:
+            return self.bind_dataset(meta, cfg.policy, refit=not cfg.resume)
+        if self.dataset_root is None:
+            raise ValueError(
+                "The PAM sketch step got a training batch (with `index`) but knows no dataset to read "
+                "configurations from: a step loaded from a checkpoint is bound to the dataset of the "
+                "lerobot-train / lerobot-pam-train run that uses it. Outside those, call "
+                "step.bind_dataset(dataset.meta, refit=True) or set --policy.sketch_dataset_root=<LeRobotDataset root>."
+            )
+        self._bound = True  # built by hand with an explicit dataset_root
 
     @property
     def normalizer(self) -> SketchNormalizer:
@@ -118,10 +191,11 @@ class PamSketchTargetStep(ProcessorStep):
         """Un-normalized predicted coefficients z_1..z_{M-1} (B, M-1, d_q) float32."""
         frame_index = np.asarray(torch.as_tensor(frame_index).reshape(-1).cpu())
         table = self.configuration_table()
+        eps = self._eps if self._eps is not None else table.eps
         chunks = []
         for start in range(0, len(frame_index), STATS_BATCH):
             paths, lengths = table.remaining_paths(frame_index[start : start + STATS_BATCH])
-            chunks.append(self._fitter(paths, lengths, eps=table.eps)[:, 1:].float())
+            chunks.append(self._fitter(paths, lengths, eps=eps)[:, 1:].float())
         return torch.cat(chunks)
 
     # ------------------------------------------------------------------ pipeline step
@@ -135,6 +209,8 @@ class PamSketchTargetStep(ProcessorStep):
             current = state[:, -1] if state.ndim == 3 else state  # (B, d_s) the current step
             complementary[CONFIGURATION] = current[..., self.sketch_dims(current.shape[-1])].float()
         if complementary.get("index") is not None:
+            if not self._bound:
+                self._bind_to_training_run()
             targets = self.fit_anchors(complementary["index"])
             complementary[SKETCH_TARGET] = self.normalizer.normalize(targets)
         if self._normalizer is not None:
@@ -151,9 +227,9 @@ class PamSketchTargetStep(ProcessorStep):
             "state_key": self.state_key,
             "exclude_dims": self.exclude_dims,
             "state_names": self.state_names,
-            "dataset_root": self.dataset_root,
             "drop_n_last_frames": self.drop_n_last_frames,
             "training_episodes": self.training_episodes,
+            "fitted_on": self.fitted_on,
         }
 
     def state_dict(self) -> dict[str, torch.Tensor]:
@@ -161,11 +237,16 @@ class PamSketchTargetStep(ProcessorStep):
             self.fit_statistics()
         if self._normalizer is None:
             return {}
-        return {"sketch_min": self._normalizer.minimum.clone(), "sketch_max": self._normalizer.maximum.clone()}
+        state = {"sketch_min": self._normalizer.minimum.clone(), "sketch_max": self._normalizer.maximum.clone()}
+        if self._eps is not None:
+            state["eps"] = torch.tensor(self._eps, dtype=torch.float64)
+        return state
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
         if "sketch_min" in state:
             self._normalizer = SketchNormalizer(state["sketch_min"].float(), state["sketch_max"].float())
+        if "eps" in state:
+            self._eps = float(state["eps"])
 
     def transform_features(
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
@@ -220,6 +301,7 @@ def make_pam_pre_post_processors(
     """LeRobot's default policy steps with the PAM sketch step before the device move."""
     meta = dataset_meta if dataset_meta is not None else getattr(config, "_runtime_dataset_meta", None)
     if meta is not None:
+        refuse_streaming(training_config())  # once, with the reason and the fix
         require_known_training_episodes(meta)  # plain lerobot-train on a subset: an error, not leaked stats
         check_training_data_finite(config, meta)  # NaN/inf in the trained columns: an error at set-up
     steps = make_default_policy_processor_steps(config, dataset_stats)

@@ -17,8 +17,10 @@ is the module-level name ``train()`` looks up at call time. Swapping that name (
 LeRobot's; and constructing the dataset through LeRobot's factory (rather than re-implementing it)
 keeps its delta-timestamp resolution, eval split, ImageNet stats and constructor arguments
 (``return_uint8``, ``tolerance_s``, video backend, ...) exactly LeRobot's too. Both bindings are
-scoped with ``unittest.mock.patch.object`` and restored on exit. Streaming datasets
-(``--dataset.streaming=true``) are not map-style and keep LeRobot's streaming reader.
+scoped with ``unittest.mock.patch.object`` and restored on exit. A streaming dataset
+(``--dataset.streaming=true``) is refused before anything is read, with the reason
+(:data:`lerobot_pam.training_checks.STREAMING_REFUSAL`); plain ``lerobot-train`` refuses it the same way.
+The LeRobot version is checked first: the reader uses internals of the supported versions.
 
 Run it like ``lerobot-train``: ``lerobot-pam-train --policy.type=pam --dataset.repo_id=... ...``,
 or under accelerate: ``accelerate launch -m lerobot_pam.train ...``.
@@ -33,25 +35,25 @@ from lerobot.configs.train import TrainPipelineConfig
 from lerobot.datasets import factory
 from lerobot.scripts import lerobot_train
 
+from lerobot_pam.compatibility import require_supported_lerobot
 from lerobot_pam.fast_dataset import FastLeRobotDataset
+from lerobot_pam.training_checks import refuse_streaming
 from lerobot_pam.training_stats import use_training_episode_stats
 
 
 def make_train_eval_datasets(cfg: TrainPipelineConfig):
     """LeRobot's ``make_train_eval_datasets`` building :class:`FastLeRobotDataset` s, with training stats."""
-    if cfg.dataset.streaming:
-        logging.info("lerobot-pam-train: streaming dataset, falling back to LeRobot's streaming reader.")
-        if cfg.dataset.episodes is not None:
-            logging.warning("lerobot-pam-train: streaming keeps the whole dataset's normalization stats.")
-        return factory.make_train_eval_datasets(cfg)
+    refuse_streaming(cfg)
     with patch.object(factory, "LeRobotDataset", FastLeRobotDataset):
         train_dataset, eval_dataset = factory.make_train_eval_datasets(cfg)
+    train_dataset.load_tensors()  # once here, not per DataLoader worker (the eval split's datasets stay lazy)
     use_training_episode_stats(train_dataset)
     logging.info(f"lerobot-pam-train: reading {train_dataset.num_frames} frames with FastLeRobotDataset.")
     return train_dataset, eval_dataset
 
 
 def main() -> None:
+    require_supported_lerobot()
     with patch.object(lerobot_train, "make_train_eval_datasets", make_train_eval_datasets):
         lerobot_train.main()
 

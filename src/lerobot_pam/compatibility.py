@@ -1,0 +1,80 @@
+"""Is this checkpoint being run where it belongs? Its robot's features, its control rate, LeRobot.
+
+- :func:`require_matching_features`: a checkpoint loaded for an env or robot with other action or
+  state shapes names both sides, instead of failing deep inside ``load_state_dict``.
+- :func:`require_matching_rate`: a checkpoint records the fps of its training data
+  (``PamConfig.training_fps``); running it at another rate is an error naming both rates and the
+  flag, or with ``--policy.allow_rate_mismatch=true`` a loud warning.
+- :func:`require_supported_lerobot`: the fast reader and :mod:`lerobot_pam.run_context` use
+  LeRobot internals of the versions in ``SUPPORTED_LEROBOT``; another version is refused at start-up.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+from lerobot_pam.run_context import control_rate
+
+SUPPORTED_LEROBOT = ("0.6.1",)  # versions whose private API (reader, CLI frames) lerobot-pam is tested on
+
+
+def require_supported_lerobot(version: str | None = None) -> None:
+    """Raise if the installed LeRobot is not one lerobot-pam's use of its internals was tested on."""
+    if version is None:
+        import lerobot
+
+        version = getattr(lerobot, "__version__", "unknown")
+    if version not in SUPPORTED_LEROBOT:
+        raise RuntimeError(
+            f"lerobot-pam needs LeRobot {' or '.join(SUPPORTED_LEROBOT)} (it uses that version's dataset reader "
+            f"and CLI internals); found lerobot {version}. Install a supported one: "
+            f"pip install 'lerobot=={SUPPORTED_LEROBOT[-1]}'."
+        )
+
+
+def saved_features(pretrained_dir: str | Path) -> dict[str, tuple[int, ...]] | None:
+    """Feature name -> shape, from a checkpoint folder's config.json (None where there is none)."""
+    path = Path(pretrained_dir) / "config.json"
+    if not path.is_file():
+        return None
+    saved = json.loads(path.read_text())
+    features = {**saved.get("input_features", {}), **saved.get("output_features", {})}
+    return {name: tuple(feature.get("shape", ())) for name, feature in features.items()}
+
+
+def require_matching_features(pretrained_dir: str | Path, config: Any) -> None:
+    """Raise if `config`'s features (set from the env or robot) differ in shape from the checkpoint's."""
+    saved = saved_features(pretrained_dir)
+    if saved is None:
+        return
+    current = {name: tuple(f.shape) for name, f in {**config.input_features, **config.output_features}.items()}
+    differ = {name: (saved[name], current[name]) for name in saved.keys() & current.keys() if saved[name] != current[name]}
+    if not differ:
+        return
+    listing = "; ".join(f"{name}: checkpoint {want}, here {got}" for name, (want, got) in sorted(differ.items()))
+    raise ValueError(
+        f"The PAM checkpoint {pretrained_dir} was trained for another robot or env: {listing}. Run it on the "
+        "robot or env whose features it was trained on (its config.json lists them), e.g. --env.type/--env.task "
+        "for lerobot-eval or --robot.type for lerobot-rollout."
+    )
+
+
+def require_matching_rate(config: Any) -> None:
+    """Raise (or warn, with allow_rate_mismatch) if the caller runs the policy at another fps than it trained at."""
+    trained = getattr(config, "training_fps", None)
+    rate = control_rate(trained)
+    if trained is None or rate is None or abs(rate.fps - trained) < 1e-6:
+        return
+    message = (
+        f"This PAM checkpoint was trained on data recorded at {trained:g} fps, and {rate.where} runs it at "
+        f"{rate.fps:g} fps: every action would span a different time than it was trained for (measured: the "
+        f"shipped 5 fps TransferCube PAM succeeds in 94% at 5 fps and 5% at 50 fps). Run it at {trained:g} fps "
+        f"({rate.flag})"
+    )
+    if getattr(config, "allow_rate_mismatch", False):
+        logging.getLogger("lerobot_pam").warning(f"{message}. Running anyway: --policy.allow_rate_mismatch=true.")
+        return
+    raise ValueError(f"{message}, or pass --policy.allow_rate_mismatch=true to run it anyway.")

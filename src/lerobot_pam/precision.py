@@ -1,0 +1,59 @@
+"""Which training precision suits this CPU: bf16 autocast pays only with native bf16 units.
+
+Measured on this project's 2-vCPU machines (BENCHMARKS.md, "Precision and the CPU"): with AMX a
+bf16 autocast training step is 1.3-1.4x faster than fp32; on an AVX2-only CPU (no AMX, no
+avx512_bf16) it is about 10x *slower*, and a bf16 evaluation about 4x slower. So
+`--policy.use_amp=true` warns on such a CPU, and the benchmark drivers default to fp32 there.
+"""
+
+from __future__ import annotations
+
+import logging
+import platform
+from pathlib import Path
+
+import torch
+
+BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of native bf16 arithmetic
+SLOWDOWN_WITHOUT_NATIVE_BF16 = "about 10x slower per training step, 4x slower to evaluate"
+
+
+def cpu_flags() -> set[str]:
+    """The first processor's flags from /proc/cpuinfo (empty where there is none)."""
+    path = Path("/proc/cpuinfo")
+    if not path.exists():
+        return set()
+    for line in path.read_text().splitlines():
+        if line.startswith("flags"):
+            return set(line.split(":", 1)[1].split())
+    return set()
+
+
+def cpu_name() -> str:
+    """The CPU's model name (/proc/cpuinfo), else what `platform` knows."""
+    path = Path("/proc/cpuinfo")
+    if path.exists():
+        for line in path.read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    return platform.processor() or platform.machine()
+
+
+def native_bf16() -> bool:
+    """True where the CPU computes bf16 natively (AMX or AVX512-BF16): bf16 autocast pays there."""
+    if cpu_flags() & set(BF16_CPU_FLAGS):
+        return True
+    probes = (getattr(torch.cpu, "_is_amx_tile_supported", None), getattr(torch.cpu, "_is_avx512_bf16_supported", None))
+    return any(probe is not None and bool(probe()) for probe in probes)
+
+
+def warn_if_slow_bf16(use_amp: bool, device: str | None) -> bool:
+    """Warn (and return True) when bf16 autocast is asked for on a CPU without native bf16."""
+    if not use_amp or (device or "cpu") != "cpu" or native_bf16():
+        return False
+    logging.getLogger("lerobot_pam").warning(
+        f"--policy.use_amp=true on a CPU without native bf16 ({cpu_name()}: no {' or '.join(BF16_CPU_FLAGS)}): "
+        f"bf16 autocast is emulated there, {SLOWDOWN_WITHOUT_NATIVE_BF16} than fp32 (measured). "
+        "Train with --policy.use_amp=false on this CPU."
+    )
+    return True

@@ -1,0 +1,119 @@
+"""A checkpoint runs only where it belongs: its control rate, its robot's features, the LeRobot it was
+built for, a precision that suits the CPU; and discovering the plugin changes nothing else."""
+
+from __future__ import annotations
+
+import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.envs.configs import PushtEnv
+from lerobot.policies.factory import make_policy
+
+import lerobot_policy_pam  # noqa: F401  (registers "pam", as plugin discovery does)
+from lerobot_pam import compatibility, precision
+from lerobot_pam.checkpoints import shipped_checkpoint
+from lerobot_pam.run_context import control_rate
+
+REPO = Path(__file__).resolve().parents[1]
+TRANSFER_CUBE = REPO / "benchmarks" / "checkpoints" / "aloha_state_transfer_cube" / "pam_k10"  # trained at 5 fps
+
+
+def aloha_state(**overrides):
+    from lerobot_env_aloha_state.configuration import AlohaStateEnvConfig
+
+    return AlohaStateEnvConfig(task="AlohaTransferCube-v0", **overrides)
+
+
+def load_for_env(checkpoint: Path, env_cfg, **config_overrides):
+    """What lerobot-eval does: the checkpoint's config, then make_policy(cfg, env_cfg=...)."""
+    config = PreTrainedConfig.from_pretrained(checkpoint)
+    config.pretrained_path = checkpoint
+    config.device = "cpu"
+    for name, value in config_overrides.items():
+        setattr(config, name, value)
+    return make_policy(cfg=config, env_cfg=env_cfg)
+
+
+def test_a_checkpoint_run_at_another_rate_is_an_error_naming_both_rates_and_the_flag():
+    with pytest.raises(ValueError, match=r"recorded at 5 fps, and lerobot-eval --env.type=aloha_state runs it at "
+                                         r"50 fps.*\(--env.action_repeat=10\).*--policy.allow_rate_mismatch=true"):
+        load_for_env(TRANSFER_CUBE, aloha_state())  # the env's default: 50 Hz
+    policy = load_for_env(TRANSFER_CUBE, aloha_state(action_repeat=10))
+    assert policy.config.training_fps == 5
+
+
+def test_allow_rate_mismatch_runs_it_with_a_loud_warning(caplog):
+    with caplog.at_level(logging.WARNING, logger="lerobot_pam"):
+        load_for_env(TRANSFER_CUBE, aloha_state(action_repeat=5), allow_rate_mismatch=True)
+    assert "runs it at 10 fps" in caplog.text and "Running anyway" in caplog.text
+
+
+def test_the_rollout_loop_rate_is_read_from_lerobot_rollout():
+    """lerobot-rollout's --fps, as build_rollout_context holds it (its frame, reproduced here)."""
+    namespace = {"__name__": "lerobot.rollout.context", "control_rate": control_rate}
+    exec("def build_rollout_context(cfg):\n    return control_rate(5.0)\n", namespace)
+    rate = namespace["build_rollout_context"](SimpleNamespace(fps=30))
+    assert (rate.fps, rate.where, rate.flag) == (30.0, "lerobot-rollout", "--fps=5")
+    assert control_rate(5.0) is None  # nobody is running a policy here
+
+
+def test_a_checkpoint_of_another_robot_names_the_features_instead_of_a_state_dict_error():
+    with pytest.raises(ValueError, match=r"trained for another robot or env: action: checkpoint \(14,\), here \(2,\)"):
+        load_for_env(TRANSFER_CUBE, PushtEnv(obs_type="environment_state_agent_pos"))
+    with pytest.raises(ValueError, match=r"action: checkpoint \(2,\), here \(14,\)"):
+        load_for_env(shipped_checkpoint(), aloha_state(action_repeat=5))
+
+
+def test_an_unsupported_lerobot_is_refused_with_the_supported_range(monkeypatch):
+    compatibility.require_supported_lerobot()  # the installed one is supported
+    with pytest.raises(RuntimeError, match=r"needs LeRobot 0\.6\.1.*found lerobot 0\.7\.0.*pip install 'lerobot==0\.6\.1'"):
+        compatibility.require_supported_lerobot("0.7.0")
+    import lerobot
+
+    from lerobot_pam import train
+
+    monkeypatch.setattr(lerobot, "__version__", "0.6.9")
+    monkeypatch.setattr("sys.argv", ["lerobot-pam-train", "--policy.type=pam"])
+    with pytest.raises(RuntimeError, match="found lerobot 0.6.9"):
+        train.main()
+
+
+def test_bf16_on_a_cpu_without_native_bf16_warns_with_the_measured_slowdown(monkeypatch, caplog):
+    monkeypatch.setattr(precision, "native_bf16", lambda: False)
+    with caplog.at_level(logging.WARNING, logger="lerobot_pam"):
+        assert precision.warn_if_slow_bf16(True, "cpu")
+    assert "about 10x slower per training step" in caplog.text and "--policy.use_amp=false" in caplog.text
+    assert not precision.warn_if_slow_bf16(False, "cpu") and not precision.warn_if_slow_bf16(True, "cuda")
+    monkeypatch.setattr(precision, "native_bf16", lambda: True)
+    assert not precision.warn_if_slow_bf16(True, "cpu")
+
+
+def test_native_bf16_follows_the_cpu_flags(monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False, raising=False)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False, raising=False)
+    monkeypatch.setattr(precision, "cpu_flags", lambda: {"avx2", "fma"})
+    assert not precision.native_bf16()
+    monkeypatch.setattr(precision, "cpu_flags", lambda: {"avx2", "amx_bf16"})
+    assert precision.native_bf16()
+
+
+def test_discovering_the_plugin_sets_no_environment_and_imports_no_mujoco():
+    code = (
+        "import os, sys\n"
+        "from lerobot.utils.import_utils import register_third_party_plugins\n"
+        "register_third_party_plugins()\n"
+        "import lerobot_policy_pam\n"
+        "print(os.environ.get('MUJOCO_GL'), 'lerobot_pam.aloha' in sys.modules, 'mujoco' in sys.modules)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY")}
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.strip().splitlines()[-1] == "None False False"

@@ -1,0 +1,108 @@
+"""A checkpoint travels: it holds no machine path, fine-tunes on the data it is given (sketch
+statistics and tolerance refitted, as LeRobot refits its normalizer), resumes only on its own data,
+and knows the control rate it was trained at."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.processor import PolicyProcessorPipeline
+
+from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, embedded_dataset_root
+from lerobot_pam.processor_pam import SKETCH_TARGET, PamSketchTargetStep, make_pam_pre_post_processors
+
+from test_e2e import SMALL_POLICY, run
+from test_processor import pam_config
+
+BIN = Path(sys.executable).parent
+ROOT_A = embedded_dataset_root(KEYPOINTS)
+REPO_A, REPO_B = EMBEDDED_REPO_IDS[KEYPOINTS], "local/pusht_keypoints_last_two"
+COMMON = ["--policy.device=cpu", "--batch_size=4", "--steps=2", "--save_freq=2", "--env_eval_freq=0",
+          "--log_freq=1", "--num_workers=0", "--wandb.enable=false"]
+
+
+@pytest.fixture(scope="module")
+def root_b(tmp_path_factory) -> Path:
+    """Dataset B: the embedded keypoint dataset without its first two episodes (LeRobot's own tool)."""
+    from lerobot.datasets.dataset_tools import delete_episodes
+
+    root = tmp_path_factory.mktemp("b") / "pusht_keypoints_last_two"
+    delete_episodes(LeRobotDataset(REPO_A, root=ROOT_A), [0, 1], output_dir=root, repo_id=REPO_B)
+    return root
+
+
+def sketch_step(pretrained: Path) -> PamSketchTargetStep:
+    pre = PolicyProcessorPipeline.from_pretrained(pretrained, config_filename="policy_preprocessor.json")
+    return next(step for step in pre.steps if isinstance(step, PamSketchTargetStep))
+
+
+def fresh_step(repo_id: str, root: Path) -> tuple[PamSketchTargetStep, LeRobotDatasetMetadata]:
+    """What a fresh training run on (repo_id, root) builds."""
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    meta.training_episodes = None
+    pre, _ = make_pam_pre_post_processors(pam_config(meta), dataset_stats=meta.stats, dataset_meta=meta)
+    return next(step for step in pre.steps if isinstance(step, PamSketchTargetStep)), meta
+
+
+def train_a(cli: str, output_dir: Path) -> Path:
+    run([str(BIN / cli), "--policy.type=pam", *SMALL_POLICY, f"--dataset.repo_id={REPO_A}",
+         f"--dataset.root={ROOT_A}", f"--output_dir={output_dir}", *COMMON])
+    return output_dir / "checkpoints" / "000002" / "pretrained_model"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("cli", ["lerobot-pam-train", "lerobot-train"])
+def test_fine_tuning_on_another_dataset_refits_the_sketch_statistics(tmp_path, root_b, cli):
+    checkpoint_a = train_a(cli, tmp_path / "a")
+    run([str(BIN / cli), f"--policy.path={checkpoint_a}", f"--dataset.repo_id={REPO_B}", f"--dataset.root={root_b}",
+         f"--output_dir={tmp_path / 'b'}", *COMMON])
+    checkpoint_b = tmp_path / "b" / "checkpoints" / "000002" / "pretrained_model"
+    tuned, original = sketch_step(checkpoint_b), sketch_step(checkpoint_a)
+    fresh, meta_b = fresh_step(REPO_B, root_b)
+    assert torch.equal(tuned.normalizer.minimum, fresh.normalizer.minimum)
+    assert torch.equal(tuned.normalizer.maximum, fresh.normalizer.maximum)
+    assert not torch.equal(tuned.normalizer.minimum, original.normalizer.minimum)
+    assert tuned._eps == fresh.configuration_table().eps != original._eps
+    assert tuned.fitted_on == {"total_episodes": 2, "total_frames": meta_b.total_frames, "fps": 10}
+    # the sketch targets B's frames get are those of a fresh run on B
+    tuned.bind_dataset(meta_b, refit=False)
+    frames = {"observation": {}, "complementary_data": {"index": torch.arange(meta_b.total_frames)}}
+    assert torch.equal(tuned(frames)["complementary_data"][SKETCH_TARGET], fresh(frames)["complementary_data"][SKETCH_TARGET])
+    # nothing in either checkpoint names a dataset folder of this machine (config.json's pretrained_path is
+    # LeRobot's record of the checkpoint fine-tuned from; lerobot-pam-export drops it)
+    for checkpoint in (checkpoint_a, checkpoint_b):
+        config = json.loads((checkpoint / "config.json").read_text())
+        config.pop("pretrained_path")
+        texts = [(checkpoint / name).read_text() for name in ("policy_preprocessor.json", "policy_postprocessor.json")]
+        for text in [*texts, json.dumps(config)]:
+            assert str(tmp_path) not in text and str(ROOT_A) not in text and '"dataset_root"' not in text
+        assert config["training_fps"] == 10
+
+
+@pytest.mark.slow
+def test_resuming_on_another_dataset_is_refused_naming_both(tmp_path, root_b):
+    train_a("lerobot-pam-train", tmp_path / "a")
+    resume = tmp_path / "a" / "checkpoints" / "000002" / "pretrained_model" / "train_config.json"
+    result = run([str(BIN / "lerobot-pam-train"), f"--config_path={resume}", "--resume=true", "--steps=4",
+                  f"--dataset.root={root_b}", f"--dataset.repo_id={REPO_B}"], check=False)
+    assert result.returncode != 0
+    assert "Resuming PAM on a dataset" in result.stderr and "fine-tune on this one" in result.stderr, result.stderr[-3000:]
+
+
+@pytest.mark.slow
+def test_plain_lerobot_train_reads_the_subset_from_a_config_file(tmp_path):
+    """The subset refusal sees the parsed config: episodes inside a --config_path file count like a flag."""
+    checkpoint_a = train_a("lerobot-train", tmp_path / "a")
+    config = json.loads((checkpoint_a / "train_config.json").read_text())
+    config["dataset"]["episodes"] = [0, 1]
+    config["output_dir"], config["resume"] = str(tmp_path / "subset"), False
+    path = tmp_path / "subset.json"
+    path.write_text(json.dumps(config))
+    result = run([str(BIN / "lerobot-train"), f"--config_path={path}"], check=False)
+    assert result.returncode != 0
+    assert "--dataset.episodes=[0,1]: plain lerobot-train does not tell the policy" in result.stderr, result.stderr[-3000:]
