@@ -37,6 +37,8 @@ from pathlib import Path
 
 from _common import make_parser, parse_ints, parse_list, write_json
 
+from lerobot_pam.precision import native_bf16
+
 REPO = Path(__file__).resolve().parents[1]
 ZARR = REPO.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
 REPO_ID = "local/pusht_keypoints"
@@ -420,6 +422,7 @@ def environment(args) -> dict:
     return {
         "torch": torch.__version__, "cpu": cpu, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
         "amx_bf16": "amx_bf16" in Path("/proc/cpuinfo").read_text(), "python": platform.python_version(),
+        "onednn_max_cpu_isa": os.environ.get("ONEDNN_MAX_CPU_ISA"), "native_bf16": native_bf16(),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "backbone": f"{args.layers} layers x {args.dim}, {args.heads} heads", "data": "Push-T keypoints, all 206 episodes",
     }

@@ -205,10 +205,10 @@ def test_train_then_eval_in_the_standard_aloha_env(recorded, tmp_path):
     assert config.sketch_dims == [0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 12]  # grippers left to the action stream
     assert config.output_features["action"].shape == (14,) and config.num_control_points == 10
 
-    # the env renders 480x640; the policy resizes to the dataset's 96x128. MUJOCO_GL is left unset
-    # when this session picked it, so the eval process has to pick a backend on its own.
-    picked_here = bool(rendering._CHOSEN) and rendering._CHOSEN[0] is not None
-    env = {k: v for k, v in os.environ.items() if not (k == "MUJOCO_GL" and picked_here)}
+    # the env renders 480x640; the policy resizes to the dataset's 96x128. LeRobot's own `aloha` env is
+    # made by LeRobot, before any PAM code runs, and the plugin sets nothing at import: on a headless
+    # machine the user names the backend (README), as here.
+    env = {**os.environ, "MUJOCO_GL": rendering.ensure_mujoco_gl() or "egl"}
     run([
         str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=aloha", "--env.task=AlohaTransferCube-v0",
         "--env.episode_length=10", "--eval.n_episodes=1", "--eval.batch_size=1", "--eval.use_async_envs=false",

@@ -117,3 +117,11 @@ def test_discovering_the_plugin_sets_no_environment_and_imports_no_mujoco():
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert result.returncode == 0, result.stderr[-3000:]
     assert result.stdout.strip().splitlines()[-1] == "None False False"
+
+
+def test_a_onednn_isa_cap_below_bf16_counts_as_no_native_bf16(monkeypatch):
+    monkeypatch.setattr(precision, "cpu_flags", lambda: {"amx_bf16"})
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
+    assert not precision.native_bf16()
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX512_CORE_AMX")
+    assert precision.native_bf16()

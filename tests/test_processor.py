@@ -189,3 +189,15 @@ def test_a_streaming_training_run_is_refused_once_with_the_reason(monkeypatch):
     monkeypatch.setattr("lerobot_pam.processor_pam.training_config", lambda: parsed)
     with pytest.raises(ValueError, match=r"PAM does not train from a streaming dataset.*without --dataset.streaming"):
         make_pam_pre_post_processors(pam_config(meta), dataset_stats=meta.stats, dataset_meta=meta)
+
+
+def test_lerobot_pam_train_refuses_streaming_before_reading_anything():
+    from lerobot.configs.default import DatasetConfig
+    from lerobot.configs.train import TrainPipelineConfig
+
+    from lerobot_pam.train import make_train_eval_datasets
+
+    dataset = DatasetConfig(repo_id=EMBEDDED_REPO_IDS[KEYPOINTS], root=str(ROOT), streaming=True)
+    config = TrainPipelineConfig(dataset=dataset, policy=PamConfig(device="cpu"))
+    with pytest.raises(ValueError, match=r"PAM does not train from a streaming dataset"):
+        make_train_eval_datasets(config)

@@ -218,6 +218,19 @@ def test_lerobot_rollout_with_real_time_chunking(pixel_checkpoint, tmp_path):
     assert summary["actions"] >= 5  # the background thread kept the queue fed
 
 
+@pytest.mark.slow
+def test_lerobot_rollout_at_another_rate_than_the_training_data_is_refused(pixel_checkpoint, tmp_path):
+    """The checkpoint was trained on 10 fps data: --fps=30 is an error naming both rates and the flag,
+    raised while the policy loads, before the robot connects."""
+    flags = [flag for flag in ROLLOUT_FLAGS if not flag.startswith("--fps")]
+    command = [str(BIN / "lerobot-rollout"), "--strategy.type=base", "--inference.type=sync",
+               f"--policy.path={pixel_checkpoint}", *flags, "--fps=30", "--duration=2"]
+    result = run(command, check=False)
+    assert result.returncode != 0
+    assert "trained on data recorded at 10 fps, and lerobot-rollout runs it at 30 fps" in result.stderr
+    assert "(--fps=10)" in result.stderr and "Connecting robot" not in result.stderr
+
+
 # ---------------------------------------------------------------------------------- sketch videos
 
 

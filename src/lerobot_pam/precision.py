@@ -9,6 +9,7 @@ avx512_bf16) it is about 10x *slower*, and a bf16 evaluation about 4x slower. So
 from __future__ import annotations
 
 import logging
+import os
 import platform
 from pathlib import Path
 
@@ -39,8 +40,16 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
+def onednn_isa_allows_bf16() -> bool:
+    """False where ``ONEDNN_MAX_CPU_ISA`` caps oneDNN below its bf16 kernels (e.g. ``AVX2``): bf16 is emulated."""
+    isa = os.environ.get("ONEDNN_MAX_CPU_ISA", "").upper()
+    return not isa or isa in ("ALL", "DEFAULT") or any(level in isa for level in ("AMX", "BF16", "FP16"))
+
+
 def native_bf16() -> bool:
     """True where the CPU computes bf16 natively (AMX or AVX512-BF16): bf16 autocast pays there."""
+    if not onednn_isa_allows_bf16():
+        return False
     if cpu_flags() & set(BF16_CPU_FLAGS):
         return True
     probes = (getattr(torch.cpu, "_is_amx_tile_supported", None), getattr(torch.cpu, "_is_avx512_bf16_supported", None))
