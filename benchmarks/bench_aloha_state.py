@@ -244,6 +244,10 @@ def run_arm(arm: str, args, repeat: int, steps: int, num_control_points: int) ->
         curve[str(step)] = summary_row(evaluate(checkpoint, args.work_dir / "eval" / arm / f"{step:06d}", args, repeat,
                                                 args.curve_episodes, args.eval_seed, args.work_dir / f"{arm}.eval.log"))
     curve[str(steps)] = summary_row(result)
+    if args.extra_eval_episodes:  # the final checkpoint on further initial conditions, paired between arms
+        extra = evaluate(final, args.work_dir / "eval" / arm / f"final_seed{args.extra_eval_seed}", args, repeat,
+                         args.extra_eval_episodes, args.extra_eval_seed, args.work_dir / f"{arm}.eval.log")
+        result["extra_eval"] = extra
     if time.time() - start > 5:
         wall["eval"] = wall.get("eval", 0) + round(time.time() - start)
     result.update(curve=curve, wall_s=wall, checkpoint=str(final.relative_to(REPO) if final.is_relative_to(REPO) else final))
@@ -430,6 +434,9 @@ def main() -> None:
     parser.add_argument("--checkpoints", type=int, default=5, help="evenly spaced checkpoints per run (learning curve)")
     parser.add_argument("--eval-episodes", type=int, default=50)
     parser.add_argument("--curve-episodes", type=int, default=20)
+    parser.add_argument("--extra-eval-episodes", type=int, default=0,
+                        help="also evaluate the final checkpoint on this many further episodes (the verdict's)")
+    parser.add_argument("--extra-eval-seed", type=int, default=300000)
     parser.add_argument("--eval-batch", type=int, default=10)
     parser.add_argument("--eval-seed", type=int, default=100000)
     parser.add_argument("--episode-seconds", type=int, default=8)

@@ -68,6 +68,12 @@ def test_a_checkpoint_of_another_robot_names_the_features_instead_of_a_state_dic
         load_for_env(TRANSFER_CUBE, PushtEnv(obs_type="environment_state_agent_pos"))
     with pytest.raises(ValueError, match=r"action: checkpoint \(2,\), here \(14,\)"):
         load_for_env(shipped_checkpoint(), aloha_state(action_repeat=5))
+    # same robot, another task: the object state has other dimensions (TransferCube's cube vs Insertion's peg and socket)
+    insertion = aloha_state(action_repeat=10)
+    insertion.task = "AlohaInsertion-v0"
+    insertion.__post_init__()
+    with pytest.raises(ValueError, match=r"observation.environment_state: checkpoint \(7,\), here \(14,\)"):
+        load_for_env(TRANSFER_CUBE, insertion)
 
 
 def test_an_unsupported_lerobot_is_refused_with_the_supported_range(monkeypatch):

@@ -16,7 +16,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from lerobot_pam.run_context import control_rate
+from lerobot_pam.run_context import MAKE_POLICY_FRAME, caller_local, control_rate
 
 SUPPORTED_LEROBOT = ("0.6.1",)  # versions whose private API (reader, CLI frames) lerobot-pam is tested on
 
@@ -45,12 +45,25 @@ def saved_features(pretrained_dir: str | Path) -> dict[str, tuple[int, ...]] | N
     return {name: tuple(feature.get("shape", ())) for name, feature in features.items()}
 
 
+def env_features() -> dict[str, tuple[int, ...]]:
+    """Feature name -> shape of the env lerobot-eval is loading the policy for (after --rename_map), or {}."""
+    env_cfg = caller_local(*MAKE_POLICY_FRAME)
+    if env_cfg is None:
+        return {}
+    from lerobot.envs import env_to_policy_features
+
+    rename = caller_local(MAKE_POLICY_FRAME[0], MAKE_POLICY_FRAME[1], "rename_map") or {}
+    return {rename.get(name, name): tuple(f.shape) for name, f in env_to_policy_features(env_cfg).items()}
+
+
 def require_matching_features(pretrained_dir: str | Path, config: Any) -> None:
-    """Raise if `config`'s features (set from the env or robot) differ in shape from the checkpoint's."""
+    """Raise if `config`'s features (set from the env or robot) or the env's own differ in shape from the
+    checkpoint's."""
     saved = saved_features(pretrained_dir)
     if saved is None:
         return
     current = {name: tuple(f.shape) for name, f in {**config.input_features, **config.output_features}.items()}
+    current.update(env_features())
     differ = {name: (saved[name], current[name]) for name in saved.keys() & current.keys() if saved[name] != current[name]}
     if not differ:
         return
