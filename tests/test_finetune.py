@@ -5,6 +5,7 @@ and knows the control rate it was trained at."""
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -49,16 +50,18 @@ def fresh_step(repo_id: str, root: Path) -> tuple[PamSketchTargetStep, LeRobotDa
     return next(step for step in pre.steps if isinstance(step, PamSketchTargetStep)), meta
 
 
-def train_a(cli: str, output_dir: Path) -> Path:
-    run([str(BIN / cli), "--policy.type=pam", *SMALL_POLICY, f"--dataset.repo_id={REPO_A}",
+@pytest.fixture(scope="module")
+def checkpoint_a(tmp_path_factory) -> Path:
+    """A tiny PAM trained 2 steps on dataset A (the embedded keypoint Push-T data)."""
+    output_dir = tmp_path_factory.mktemp("a") / "train"
+    run([str(BIN / "lerobot-pam-train"), "--policy.type=pam", *SMALL_POLICY, f"--dataset.repo_id={REPO_A}",
          f"--dataset.root={ROOT_A}", f"--output_dir={output_dir}", *COMMON])
     return output_dir / "checkpoints" / "000002" / "pretrained_model"
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("cli", ["lerobot-pam-train", "lerobot-train"])
-def test_fine_tuning_on_another_dataset_refits_the_sketch_statistics(tmp_path, root_b, cli):
-    checkpoint_a = train_a(cli, tmp_path / "a")
+def test_fine_tuning_on_another_dataset_refits_the_sketch_statistics(tmp_path, checkpoint_a, root_b, cli):
     run([str(BIN / cli), f"--policy.path={checkpoint_a}", f"--dataset.repo_id={REPO_B}", f"--dataset.root={root_b}",
          f"--output_dir={tmp_path / 'b'}", *COMMON])
     checkpoint_b = tmp_path / "b" / "checkpoints" / "000002" / "pretrained_model"
@@ -80,24 +83,24 @@ def test_fine_tuning_on_another_dataset_refits_the_sketch_statistics(tmp_path, r
         config.pop("pretrained_path")
         texts = [(checkpoint / name).read_text() for name in ("policy_preprocessor.json", "policy_postprocessor.json")]
         for text in [*texts, json.dumps(config)]:
-            assert str(tmp_path) not in text and str(ROOT_A) not in text and '"dataset_root"' not in text
+            assert str(tmp_path.parent) not in text and str(ROOT_A) not in text and '"dataset_root"' not in text
         assert config["training_fps"] == 10
 
 
 @pytest.mark.slow
-def test_resuming_on_another_dataset_is_refused_naming_both(tmp_path, root_b):
-    train_a("lerobot-pam-train", tmp_path / "a")
-    resume = tmp_path / "a" / "checkpoints" / "000002" / "pretrained_model" / "train_config.json"
-    result = run([str(BIN / "lerobot-pam-train"), f"--config_path={resume}", "--resume=true", "--steps=4",
-                  f"--dataset.root={root_b}", f"--dataset.repo_id={REPO_B}"], check=False)
+def test_resuming_on_another_dataset_is_refused_naming_both(tmp_path, checkpoint_a, root_b):
+    resume = tmp_path / "train"  # a copy: resuming writes into the run folder
+    shutil.copytree(checkpoint_a.parents[2], resume)
+    config = resume / "checkpoints" / "000002" / "pretrained_model" / "train_config.json"
+    result = run([str(BIN / "lerobot-pam-train"), f"--config_path={config}", "--resume=true", "--steps=4",
+                  f"--dataset.root={root_b}", f"--dataset.repo_id={REPO_B}", f"--output_dir={resume}"], check=False)
     assert result.returncode != 0
     assert "Resuming PAM on a dataset" in result.stderr and "fine-tune on this one" in result.stderr, result.stderr[-3000:]
 
 
 @pytest.mark.slow
-def test_plain_lerobot_train_reads_the_subset_from_a_config_file(tmp_path):
+def test_plain_lerobot_train_reads_the_subset_from_a_config_file(tmp_path, checkpoint_a):
     """The subset refusal sees the parsed config: episodes inside a --config_path file count like a flag."""
-    checkpoint_a = train_a("lerobot-train", tmp_path / "a")
     config = json.loads((checkpoint_a / "train_config.json").read_text())
     config["dataset"]["episodes"] = [0, 1]
     config["output_dir"], config["resume"] = str(tmp_path / "subset"), False
