@@ -49,7 +49,10 @@ DEFAULT_BATCH_SIZE = 512
 
 
 def delta_step(table: ConfigurationTable) -> float:
-    """RMS of configuration increments over adjacent frame pairs within episodes and all dims."""
+    """RMS of configuration increments over adjacent frame pairs within episodes and all dims.
+
+    Paper: App. A.3 (per-step motion reference delta_step).
+    """
     increments = [np.diff(path, axis=0) for path in table.episode_paths() if len(path) > 1]  # (T_e - 1, d)
     if not increments:
         raise ValueError("Every episode has a single frame; the per-step motion reference is undefined.")
@@ -69,6 +72,7 @@ def reconstruction_errors(
 
     The phase resampling does not depend on M, so each batch is resampled once and fitted for
     every candidate.
+    Paper: App. A.3 (E_rec(M)).
     """
     fitters = {m: BatchedSketchFitter(m, num_phase_samples, parameterization) for m in num_control_points}
     bases = {m: torch.from_numpy(fit_operator(m, num_phase_samples).basis.copy()) for m in num_control_points}  # (N, M)
@@ -88,7 +92,10 @@ def reconstruction_errors(
 
 
 def recommend(errors: dict[int, float], reference: float) -> int | None:
-    """Smallest M with E_rec(M) < delta_step, or None when no candidate qualifies."""
+    """Smallest M with E_rec(M) < delta_step, or None when no candidate qualifies.
+
+    Paper: App. A.3 criterion (the paper checks it for the adopted M; it does not pick the smallest).
+    """
     passing = [m for m, error in sorted(errors.items()) if error < reference]
     return passing[0] if passing else None
 

@@ -126,7 +126,10 @@ class ConfigurationTable:
         index: np.ndarray | None = None,
         training_episodes: Sequence[int] | None = None,
     ) -> ConfigurationTable:
-        """states (F, d) in frame order with their episode ids (F,); eps over `training_episodes`."""
+        """states (F, d) in frame order with their episode ids (F,); eps over `training_episodes`.
+
+        Paper: App. A.1 (tolerance eps), App. C.2 (training episodes only).
+        """
         states = np.asarray(states, dtype=np.float64).reshape(len(states), -1)
         episode_index = np.asarray(episode_index)
         if index is not None and not np.array_equal(index, first_index + np.arange(len(index))):
@@ -194,6 +197,7 @@ def training_anchors(table: ConfigurationTable, drop_n_last_frames: int) -> np.n
     Every frame of every training episode except its last `drop_n_last_frames`; episodes no
     longer than that contribute no anchor (the sampler skips them too). The sketch normalizer
     (processor_pam) and the capacity audit (audit) both fit over exactly these frames.
+    Paper: App. A.3 (training-sampler anchors).
     """
     if drop_n_last_frames < 0:
         raise ValueError(f"drop_n_last_frames must be >= 0, got {drop_n_last_frames}.")

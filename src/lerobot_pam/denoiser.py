@@ -31,7 +31,10 @@ from torch import Tensor, nn
 
 
 def target_masks(num_sketch: int, horizon: int, num_obs: int, attention: str) -> tuple[Tensor, Tensor]:
-    """Self-attention mask (T, T) and memory mask (T, num_obs) for T = num_sketch + horizon tokens."""
+    """Self-attention mask (T, T) and memory mask (T, num_obs) for T = num_sketch + horizon tokens.
+
+    Paper: Sec. 3.3 / App. B.1 (block-causal mask, observation memory mask); Table 5 (the other two).
+    """
     total = num_sketch + horizon
     position = torch.arange(total)
     is_sketch = position < num_sketch
@@ -76,6 +79,8 @@ def level_embedding(levels: Tensor, dim: int, max_period: float = 10_000.0) -> T
 
 
 class LevelEmbedder(nn.Module):
+    """Sinusoid + MLP embedding of one stream's noise levels. Paper: App. B.1 (each stream's timestep embedded separately)."""
+
     def __init__(self, dim: int, frequency_dim: int = 256):
         super().__init__()
         self.frequency_dim = frequency_dim
@@ -110,6 +115,8 @@ class Attention(nn.Module):
 
 
 class AdaLNZeroBlock(nn.Module):
+    """Decoder block: self-attention, observation cross-attention, feed-forward. Paper: App. B.1 (adaLN-zero)."""
+
     def __init__(self, dim: int, n_heads: int, ff_multiplier: int, dropout: float):
         super().__init__()
         self.norm_self = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
@@ -145,7 +152,7 @@ class AdaLNZeroBlock(nn.Module):
 
 
 class FinalLayer(nn.Module):
-    """Level-conditioned final norm."""
+    """Level-conditioned final norm. Paper: App. B.1 (time-conditioned final normalization)."""
 
     def __init__(self, dim: int):
         super().__init__()
@@ -161,7 +168,10 @@ class FinalLayer(nn.Module):
 
 
 class ObservationMemory(nn.Module):
-    """Per-step observation features -> cross-attention memory: project, + position, position-wise MLP."""
+    """Per-step observation features -> cross-attention memory: project, + position, position-wise MLP.
+
+    Paper: App. B.1 (observation memory, no temporal mixing).
+    """
 
     def __init__(self, feature_dim: int, dim: int, num_obs: int):
         super().__init__()
@@ -175,7 +185,10 @@ class ObservationMemory(nn.Module):
 
 
 class JointDenoiser(nn.Module):
-    """f_theta(Z^gamma_Z, A^gamma_A, gamma_Z, gamma_A, memory) -> (u_Z, u_A)."""
+    """f_theta(Z^gamma_Z, A^gamma_A, gamma_Z, gamma_A, memory) -> (u_Z, u_A).
+
+    Paper: Sec. 3.3, App. B.1 (two token streams, shared decoder, separate zero-initialized heads).
+    """
 
     def __init__(
         self,

@@ -13,6 +13,7 @@ from torch import nn
 
 
 def ema_decay(step: int, power: float, max_decay: float) -> float:
+    """min(max_decay, 1 - (1 + step) ** -power), 0 before the first step. Paper: Table 7 (EMA)."""
     if step <= 0:
         return 0.0
     return min(max_decay, 1.0 - (1.0 + step) ** -power)

@@ -18,7 +18,8 @@ import json
 import shutil
 from pathlib import Path
 
-from lerobot_pam.modeling_pam import CHECKSUM_KEY, PamPolicy
+from lerobot_pam.modeling_pam import PamPolicy
+from lerobot_pam.policy_guards import CHECKSUM_KEY
 
 PROCESSOR_PREFIXES = ("policy_preprocessor", "policy_postprocessor")
 PROVENANCE_FILE = "export.json"

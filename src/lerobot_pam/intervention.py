@@ -82,7 +82,7 @@ class SketchRecorder:
 
 
 class SketchReplay:
-    """Overwrites the sketch stream with a recorded trajectory, call by call."""
+    """Overwrites the sketch stream with a recorded trajectory, call by call. Paper: App. C.3 (donor replay)."""
 
     def __init__(self, trajectory: Tensor):
         self.trajectory = trajectory
@@ -308,6 +308,7 @@ def run_intervention(
 
     `frames` maps 'native' (the target), 'same_route' and 'diff_route' to raw observation windows.
     Returns the per-step RMS displacements and the predicted actions, all in the action's units.
+    Paper: App. C.3, Fig. 7 (sketch intervention).
     """
     config = policy.config
     if not config.use_sketch:

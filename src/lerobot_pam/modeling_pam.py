@@ -4,14 +4,13 @@ forward                 -> training loss (Eq. 5, Diffusion Forcing: one level pe
 predict_action_chunk    -> sample (Algorithm 1), optionally with the decoded sketch path
 select_action / reset   -> observation and action queues, like LeRobot's diffusion policy
 update                  -> step count and EMA of the weights (LeRobot's trainer calls it after each step)
-guards                  -> NaN/inf losses, actions and weights, corrupt files and missing observation
-                           features are errors that name the cause and the fix, never silent
+guards                  -> policy_guards (NaN/inf losses, actions and weights, corrupt files, missing
+                           observation features), compatibility (robot features, control rate), finite
+                           (non-finite gradients): errors that name the cause and the fix, never silent
 """
 
 from __future__ import annotations
 
-import hashlib
-import math
 from collections import deque
 from pathlib import Path
 
@@ -21,8 +20,6 @@ from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
-from safetensors import SafetensorError, safe_open
-from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
 from lerobot_pam.compatibility import require_matching_features, require_matching_rate
@@ -32,6 +29,16 @@ from lerobot_pam.ema import ema_decay, make_average, update_average
 from lerobot_pam.finite import guard_optimizer_steps
 from lerobot_pam.noise import make_objective
 from lerobot_pam.observation import ObservationEncoder
+from lerobot_pam.policy_guards import (
+    UNREADABLE,
+    require_finite_actions,
+    require_finite_loss,
+    require_finite_weights,
+    require_intact_file,
+    require_observation_features,
+    unreadable_file,
+    write_weights_checksum,
+)
 from lerobot_pam.precision import warn_if_slow_bf16
 from lerobot_pam.processor_pam import CONFIGURATION, SKETCH_MAX, SKETCH_MIN, SKETCH_TARGET
 from lerobot_pam.rtc import make_action_guide, push_new_observation
@@ -39,17 +46,6 @@ from lerobot_pam.sampler import continuous_schedule, discrete_schedule, staggere
 from lerobot_pam.sketch import SketchNormalizer, basis_matrix, phase_grid
 
 SKETCH_DECODE_PHASES = 64  # points of the decoded sketch path handed to callers
-CHECKSUM_KEY = "pam_weights_sha256"  # model.safetensors metadata: detects bytes altered after saving
-
-
-def weights_checksum(tensors: dict[str, Tensor]) -> str:
-    """SHA-256 over every tensor's name, dtype, shape and bytes, in name order."""
-    digest = hashlib.sha256()
-    for name in sorted(tensors):
-        tensor = tensors[name].detach().cpu().contiguous()
-        digest.update(f"{name}|{tensor.dtype}|{tuple(tensor.shape)}|".encode())
-        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes())
-    return digest.hexdigest()
 
 
 class PamModel(nn.Module):
@@ -178,7 +174,7 @@ class PamPolicy(PreTrainedPolicy):
             per_example = per_example + self.config.sketch_loss_weight * sketch_error.mean(dim=(1, 2))
             loss = loss + self.config.sketch_loss_weight * sketch_error.mean()
             info["sketch_loss"] = sketch_error.mean().item()
-        self._require_finite_loss(info)
+        require_finite_loss(info, int(self.ema_step) + 1, self.config)  # + 1: this step (survives resume)
         if reduction == "none":
             return per_example, info
         return loss, info
@@ -266,7 +262,7 @@ class PamPolicy(PreTrainedPolicy):
         stream is guided toward the previous chunk's leftover, and the chunk runs from the current
         step to the end of the horizon (B, horizon - n_obs_steps + 1, d_a). See rtc.py.
         """
-        self._require_observation_features(batch)
+        require_observation_features(self.config, batch)
         rtc_call = inference_delay is not None or prev_chunk_left_over is not None
         guide = None
         if rtc_call:
@@ -319,7 +315,7 @@ class PamPolicy(PreTrainedPolicy):
             return self.objective.update(x, u, level, next_level, generator=generator)
 
         sketch, action = staggered_sample(denoise, update, sketch, action, self.schedule, sketch_hook)
-        self._require_finite_actions(action, observation)  # before the clamp, which would hide +-inf
+        require_finite_actions(action, observation)  # before the clamp, which would hide +-inf
         limit = self.config.clip_sample_range
         return (sketch.clamp(-limit, limit) if sketch is not None else None), action.clamp(-limit, limit)
 
@@ -342,7 +338,7 @@ class PamPolicy(PreTrainedPolicy):
         """One action per call; replans every n_action_steps from the last n_obs_steps observations."""
         batch = dict(batch)
         batch.pop(ACTION, None)
-        self._require_observation_features(batch)
+        require_observation_features(self.config, batch)
         batch = self._with_stacked_images(batch)
         self._queues = populate_queues(self._queues, batch)
         if len(self._queues[ACTION]) == 0:
@@ -365,16 +361,12 @@ class PamPolicy(PreTrainedPolicy):
             batch[OBS_IMAGES] = torch.stack([batch[key] for key in self.config.image_features], dim=-4)
         return batch
 
-    # ------------------------------------------------------------------ guards: fail loudly, never silently
+    # ------------------------------------------------------------------ checkpoint files (policy_guards)
 
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
         """LeRobot's saving, plus a checksum of the weights in the file's metadata (checked at load)."""
         super()._save_pretrained(save_directory, state_dict)
-        model_file = Path(save_directory) / SAFETENSORS_SINGLE_FILE
-        tensors = load_file(model_file)
-        with safe_open(model_file, "pt") as handle:
-            metadata = handle.metadata() or {}
-        save_file(tensors, model_file, metadata={**metadata, CHECKSUM_KEY: weights_checksum(tensors)})
+        write_weights_checksum(Path(save_directory) / SAFETENSORS_SINGLE_FILE)
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *args, **kwargs) -> PamPolicy:
@@ -388,78 +380,10 @@ class PamPolicy(PreTrainedPolicy):
         """LeRobot's loading, plus: an unreadable, altered or non-finite file, or a checkpoint of another
         robot's features, is an error naming it."""
         require_matching_features(Path(model_file).parent, model.config)
-        fix = "Re-save it, re-download it, or pick another checkpoint."
         try:
-            with safe_open(model_file, "pt") as handle:
-                expected = (handle.metadata() or {}).get(CHECKSUM_KEY)  # absent in older checkpoints
-            if expected is not None and weights_checksum(load_file(model_file)) != expected:
-                raise ValueError(f"The PAM checkpoint {model_file} is corrupt: its weights fail their checksum. {fix}")
+            require_intact_file(model_file)
             model = super()._load_as_safetensor(model, model_file, map_location, strict)
-        except (SafetensorError, OSError) as error:
-            raise ValueError(
-                f"Cannot read the PAM checkpoint {model_file}: it is corrupt or truncated ({error}). {fix}"
-            ) from error
-        weights = model.state_dict().items()
-        bad = [name for name, tensor in weights if tensor.is_floating_point() and not tensor.isfinite().all()]
-        if bad:
-            raise ValueError(
-                f"The PAM checkpoint {model_file} holds NaN/inf weights in {len(bad)} tensor(s) (e.g. {bad[:3]}): "
-                "it was saved after training diverged or the file is corrupt. Pick an earlier checkpoint, "
-                "re-download it, or retrain."
-            )
+        except UNREADABLE as error:
+            raise unreadable_file(model_file, error) from error
+        require_finite_weights(model, model_file)
         return model
-
-    def _require_finite_loss(self, info: dict[str, float]) -> None:
-        """A NaN/inf loss stops training before its optimizer step, so no checkpoint saves it."""
-        bad = {name: value for name, value in info.items() if isinstance(value, float) and not math.isfinite(value)}
-        if bad:
-            step = int(self.ema_step) + 1  # optimizer steps taken so far, + this one (survives resume)
-            raise FloatingPointError(
-                f"PAM's training loss went non-finite at training step {step}: {bad} "
-                f"({' and '.join(name.removesuffix('_loss') + ' stream' for name in bad)}). Training stopped "
-                "before the optimizer step. Check the data for NaN/inf, lower --policy.optimizer_lr "
-                f"(now {self.config.optimizer_lr}), keep --policy.optimizer_grad_clip_norm finite, or resume "
-                "from the last good checkpoint."
-            )
-
-    def _require_observation_features(self, batch: dict[str, Tensor]) -> None:
-        """Every input feature the policy was trained on must be in the observation."""
-        missing = [key for key in self.config.input_features if key not in batch]
-        if not missing:
-            return
-        given = sorted(key for key in batch if key.startswith("observation."))
-        fixes = []
-        if OBS_ENV_STATE in missing:
-            fixes.append(
-                f"this policy was trained on {OBS_ENV_STATE} (keypoints): evaluate it with "
-                "--env.obs_type=environment_state_agent_pos, or on a robot or env that provides it"
-            )
-        if any(key in self.config.image_features for key in missing):
-            fixes.append(
-                "this policy was trained on camera images: evaluate it with --env.obs_type=pixels_agent_pos, "
-                "or on a robot whose cameras give those keys"
-            )
-        fixes.append(
-            "or map the observation's names onto the policy's with --rename_map='{\"<given>\": \"<expected>\"}'"
-        )
-        raise ValueError(
-            f"The observation lacks {missing}, which this PAM policy was trained on (it has {given}); "
-            + "; ".join(fixes) + "."
-        )
-
-    def _require_finite_actions(self, actions: Tensor, observation: dict[str, Tensor]) -> None:
-        """NaN/inf actions never leave the policy (nothing reaches an env or a robot)."""
-        if actions.isfinite().all():
-            return
-        bad_inputs = [
-            key for key, value in observation.items()
-            if isinstance(value, Tensor) and value.is_floating_point() and not value.isfinite().all()
-        ]
-        cause = (
-            f"the observation holds NaN/inf in {bad_inputs} (check the sensors / env and the normalization "
-            "statistics: a zero-range min/max divides by zero)"
-            if bad_inputs else
-            "the observation is finite, so check the checkpoint's weights and its normalization statistics "
-            "(policy_preprocessor/postprocessor *.safetensors)"
-        )
-        raise FloatingPointError(f"PAM sampled non-finite actions; none was returned: {cause}.")

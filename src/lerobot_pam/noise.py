@@ -43,6 +43,8 @@ Level = int | float  # a diffusion timestep or a flow gamma
 
 
 class DiffusionObjective:
+    """Cosine diffusion with epsilon prediction, DDPM / DDIM updates. Paper: App. B.2 (diffusion training)."""
+
     discrete = True
 
     def __init__(
@@ -68,14 +70,15 @@ class DiffusionObjective:
         self.sample_scheduler = DDIMScheduler(**kwargs) if sampler == "ddim" else DDPMScheduler(**kwargs)
 
     def sample_levels(self, batch_size: int, device: torch.device, generator=None) -> Tensor:
-        """(B,) integer timesteps, uniform over the training schedule."""
+        """(B,) integer timesteps, uniform over the training schedule. Paper: Sec. 3.3, App. B.2."""
         return torch.randint(0, self.num_train_timesteps, (batch_size,), device=device, generator=generator)
 
     def corrupt(self, clean: Tensor, noise: Tensor, timesteps: Tensor) -> Tensor:
-        """sqrt(abar_k) x0 + sqrt(1 - abar_k) eps for per-example timesteps k (B,)."""
+        """sqrt(abar_k) x0 + sqrt(1 - abar_k) eps for per-example timesteps k (B,). Paper: Eq. 2, App. B.2."""
         return self.train_scheduler.add_noise(clean, noise, timesteps)
 
     def target(self, clean: Tensor, noise: Tensor) -> Tensor:
+        """The noise eps (epsilon prediction). Paper: App. B.2 (the U_s of Eq. 5)."""
         return noise
 
     def network_level(self, timesteps: Tensor) -> Tensor:
@@ -98,6 +101,7 @@ class DiffusionObjective:
           DDPM: x_k' = the posterior mean of q(x_k' | x_k, x_0) plus sigma z, z ~ N(0, I) drawn
             with `generator` while k > 0, sigma^2 = (1 - abar_k') / (1 - abar_k) (1 - abar_k / abar_k').
         The arithmetic is diffusers' DDIMScheduler.step / DDPMScheduler.step, term for term.
+        Paper: Alg. 1 UPDATE, DDPM / DDIM (App. B.2).
         """
         abar = self.sample_scheduler.alphas_cumprod
         if next_timestep is not CLEAN and not 0 <= next_timestep < timestep:
@@ -128,14 +132,16 @@ class FlowObjective:
         self.level_scale = float(num_train_timesteps)  # network level = N * gamma, the timesteps' scale
 
     def sample_levels(self, batch_size: int, device: torch.device, generator=None) -> Tensor:
-        """(B,) gamma ~ U(0, 1)."""
+        """(B,) gamma ~ U(0, 1). Paper: Sec. 3.3, App. B.2 (rectified-flow training)."""
         return torch.rand((batch_size,), device=device, generator=generator)
 
     def corrupt(self, clean: Tensor, noise: Tensor, gammas: Tensor) -> Tensor:
+        """(1 - gamma) x0 + gamma eps. Paper: Eq. 2 with alpha = 1 - gamma, sigma = gamma (App. B.2)."""
         gamma = gammas.view(-1, *([1] * (clean.ndim - 1))).to(clean.dtype)
         return (1.0 - gamma) * clean + gamma * noise
 
     def target(self, clean: Tensor, noise: Tensor) -> Tensor:
+        """Velocity eps - x0. Paper: App. B.2 (rectified-flow target)."""
         return noise - clean
 
     def network_level(self, gammas: Tensor) -> Tensor:
@@ -143,7 +149,7 @@ class FlowObjective:
         return gammas.float() * self.level_scale
 
     def update(self, sample: Tensor, velocity: Tensor, gamma: float, next_gamma: float, generator=None) -> Tensor:
-        """Explicit Euler step x <- x - (gamma - next_gamma) u."""
+        """Explicit Euler step x <- x - (gamma - next_gamma) u. Paper: Alg. 1 UPDATE, Euler (App. B.2)."""
         return sample - (gamma - next_gamma) * velocity
 
 

@@ -16,6 +16,8 @@ from torch import Tensor, nn
 
 
 class ObservationEncoder(nn.Module):
+    """Each observation step encoded on its own (images + low-dim). Paper: App. B.1 (observation encoder)."""
+
     def __init__(self, config):
         super().__init__()
         self.camera_keys = list(config.image_features)

@@ -38,12 +38,18 @@ class Call:
 
 
 def lead_offset(lead: float, num_steps: int) -> int:
-    """k_lead = floor(eta K + 0.5) in {0..K}: half-integer offsets round up."""
+    """k_lead = floor(eta K + 0.5) in {0..K}: half-integer offsets round up.
+
+    Paper: App. B.2 (discrete sketch lead; NFE = K + k_lead).
+    """
     return min(num_steps, int(math.floor(lead * num_steps + 0.5)))
 
 
 def discrete_schedule(timesteps: Sequence[int], lead: float) -> list[Call]:
-    """Schedule over K scheduler timesteps (noisiest first) with the discrete lead offset."""
+    """Schedule over K scheduler timesteps (noisiest first) with the discrete lead offset.
+
+    Paper: Alg. 1 with k_lead / K in place of eta (App. B.2, discrete sketch lead).
+    """
     num_steps = len(timesteps)
     k_lead = lead_offset(lead, num_steps)
     calls = []
@@ -58,7 +64,10 @@ def discrete_schedule(timesteps: Sequence[int], lead: float) -> list[Call]:
 
 
 def continuous_schedule(num_steps: int, lead: float) -> list[Call]:
-    """Eq. 6 directly: K + ceil(eta K) Euler calls, identity where a level is unchanged."""
+    """Eq. 6 directly: K + ceil(eta K) Euler calls, identity where a level is unchanged.
+
+    Paper: Eq. 6, Alg. 1 (lines 2-3), App. B.2 (rectified-flow sampling).
+    """
     num_calls = num_steps + math.ceil(lead * num_steps - 1e-9)
 
     def levels(k: int) -> tuple[float, float]:
@@ -89,6 +98,7 @@ def staggered_sample(
     sketch_hook(k, call, sketch) -> sketch: optional, sees the sketch state the network reads at
         call k (at call.sketch_level) and returns the one it reads instead; used to record a
         sketch denoising trajectory and to replay a donor's (the intervention of Figure 7).
+    Paper: Alg. 1 (the loop, lines 2-7); the hook serves App. C.3.
     """
     for k, call in enumerate(schedule):
         if sketch_hook is not None and sketch is not None:

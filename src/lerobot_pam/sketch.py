@@ -60,14 +60,20 @@ def _check_parameterization(parameterization: str) -> None:
 
 
 def knot_vector(num_control_points: int) -> np.ndarray:
-    """Clamped cubic knots: 0,0,0,0, 1/(M-3), ..., (M-4)/(M-3), 1,1,1,1 -> (M + 4,)."""
+    """Clamped cubic knots: 0,0,0,0, 1/(M-3), ..., (M-4)/(M-3), 1,1,1,1 -> (M + 4,).
+
+    Paper: App. A.2 (knot vector).
+    """
     _check_num_control_points(num_control_points)
     interior = np.arange(1, num_control_points - 3) / (num_control_points - 3)
     return np.concatenate([np.zeros(4), interior, np.ones(4)])
 
 
 def basis_matrix(num_control_points: int, phase: np.ndarray) -> np.ndarray:
-    """Cox-de Boor cubic basis B_{m,3}(phase) as a dense (P, M) matrix (scipy's design matrix)."""
+    """Cox-de Boor cubic basis B_{m,3}(phase) as a dense (P, M) matrix (scipy's design matrix).
+
+    Paper: Eq. 4, App. A.2 (basis B_{m,3}).
+    """
     phase = np.clip(np.asarray(phase, dtype=np.float64), 0.0, 1.0)
     knots = knot_vector(num_control_points)
     basis = BSpline.design_matrix(phase, knots, SPLINE_DEGREE).toarray()
@@ -80,7 +86,10 @@ def basis_matrix(num_control_points: int, phase: np.ndarray) -> np.ndarray:
 
 
 def phase_grid(num_phase_samples: int = DEFAULT_NUM_PHASE_SAMPLES) -> np.ndarray:
-    """Uniform phase samples n / (N - 1), n = 0..N-1, both ends included -> (N,)."""
+    """Uniform phase samples n / (N - 1), n = 0..N-1, both ends included -> (N,).
+
+    Paper: App. A.1 / A.2 (N = 64 phase samples phi_n = n/(N-1)).
+    """
     if num_phase_samples < 2:
         raise ValueError(f"num_phase_samples must be >= 2 (the paper uses 64), got {num_phase_samples}.")
     return np.linspace(0.0, 1.0, num_phase_samples)
@@ -91,6 +100,7 @@ class FitOperator:
     """Precomputed endpoint-constrained least-squares operator for one (M, N).
 
     z_interior = interior_pinv @ y - endpoint_gain[:, None] * z_end, with z_0 = 0 fixed.
+    Paper: Eq. 7 (endpoint contribution subtracted, interior solved by pseudoinverse).
     """
 
     basis: np.ndarray  # (N, M) basis at the phase grid
@@ -100,6 +110,7 @@ class FitOperator:
 
 @lru_cache(maxsize=32)
 def fit_operator(num_control_points: int, num_phase_samples: int = DEFAULT_NUM_PHASE_SAMPLES) -> FitOperator:
+    """The FitOperator of (M, N), computed once and cached. Paper: App. A.2 (precomputed per M and N)."""
     basis = basis_matrix(num_control_points, phase_grid(num_phase_samples))  # (N, M)
     interior_pinv = np.linalg.pinv(basis[:, 1:-1])  # (M-2, N)
     endpoint_gain = interior_pinv @ basis[:, -1]  # (M-2,)
@@ -112,7 +123,10 @@ def fit_operator(num_control_points: int, num_phase_samples: int = DEFAULT_NUM_P
 
 
 def default_eps(configurations: np.ndarray | torch.Tensor) -> float:
-    """eps = max(1e-8 * R, machine eps), R the largest per-coordinate range of `configurations` (T, d)."""
+    """eps = max(1e-8 * R, machine eps), R the largest per-coordinate range of `configurations` (T, d).
+
+    Paper: App. A.1 (retention tolerance eps).
+    """
     array = np.asarray(configurations.detach().cpu() if torch.is_tensor(configurations) else configurations)
     array = array.reshape(-1, array.shape[-1]).astype(np.float64)
     if array.shape[0] == 0:
@@ -132,7 +146,10 @@ def resample_path(
     eps: float | None = None,
     parameterization: Parameterization = "arc_length",
 ) -> np.ndarray | None:
-    """Relative path q_u - q_t resampled onto the phase grid -> (N, d), or None if degenerate."""
+    """Relative path q_u - q_t resampled onto the phase grid -> (N, d), or None if degenerate.
+
+    Paper: Eq. 3 (arc-length phase), App. A.1 (retention, interpolation, endpoints, L < eps); "time": Table 5.
+    """
     _check_parameterization(parameterization)
     path = _as_path(path)
     eps = default_eps(path) if eps is None else float(eps)
@@ -167,6 +184,7 @@ def fit_sketch(
 
     `eps` defaults to the tolerance computed from `path` itself; pass the dataset-wide value to
     reproduce training targets. Torch input returns a torch tensor (via BatchedSketchFitter).
+    Paper: Eq. 7 (endpoint-constrained least squares), Sec. 3.2 (z_0 = 0, z_{M-1} = q_T - q_t).
     """
     _check_num_control_points(num_control_points)
     if torch.is_tensor(path):
@@ -191,6 +209,7 @@ def decode_sketch(coeffs: np.ndarray | torch.Tensor, phase: np.ndarray | int) ->
     """Evaluate the relative path sum_m B_m(phase) z_m.  coeffs (..., M, d) -> (..., P, d).
 
     `phase` is an array of phases in [0, 1] or an int P for P uniform phases.
+    Paper: Eq. 4 (relative path Delta q_hat(phi)).
     """
     num_control_points = coeffs.shape[-2]
     phase = phase_grid(phase) if isinstance(phase, int) else np.asarray(phase, dtype=np.float64)
@@ -220,6 +239,7 @@ class BatchedSketchFitter:
     ignored. Identical numbers to `fit_sketch` (same retention rule, interpolation and operator);
     interpolation over the *retained* samples is done by forward-filling dropped samples with the
     last retained one, which leaves piecewise-linear interpolation unchanged.
+    Paper: Eq. 3, App. A.1 and Eq. 7, batched (the training targets).
     """
 
     def __init__(
@@ -307,6 +327,7 @@ class SketchNormalizer:
 
     Non-constant entries map [min, max] -> [-1, 1]; nearly constant entries keep unit scale and
     only subtract the minimum (Appendix A.3). min/max are the only state; the rest is derived.
+    Paper: App. A.3 (training-set min/max normalization of the sketch).
     """
 
     minimum: torch.Tensor  # (M-1, d)

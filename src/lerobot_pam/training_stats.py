@@ -74,7 +74,10 @@ def episode_rows(
 
 
 def use_training_episode_stats(dataset: LeRobotDataset) -> None:
-    """Set ``dataset.meta.training_episodes`` and, for a subset, its numeric ``meta.stats``."""
+    """Set ``dataset.meta.training_episodes`` and, for a subset, its numeric ``meta.stats``.
+
+    Paper: App. C.2 (validation episodes excluded from training-normalizer statistics).
+    """
     if dataset.episodes is None:
         dataset.meta.training_episodes = None
         return
