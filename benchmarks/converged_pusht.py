@@ -588,7 +588,9 @@ def ship_run(job: Job, args, results: dict) -> Path | None:
     if final is None:
         return None
     dest = SHIP_DIR / f"{job.arm}_seed{job.seed}"
-    if dest.exists():
+    if dest.is_symlink():  # the packaged run: its files live inside the package (see ship)
+        dest.unlink()
+    elif dest.exists():
         shutil.rmtree(dest)
     export(job.run_dir / "checkpoints" / f"{job.steps:06d}" / "pretrained_model", dest)
     rows = {"ddim16": final}
@@ -623,12 +625,14 @@ def ship(args, split: dict) -> None:
         dest = ship_run(job, args, read_json(args.results, {}))
         print(f"{job.arm} seed {job.seed}: " + (f"shipped to {dest.relative_to(REPO)}" if dest else "not evaluated yet"))
         shipped[(job.arm, job.seed)] = dest
-    if shipped.get(PACKAGED):
+    if shipped.get(PACKAGED):  # one copy in the tree: the package's, and a link to it where the commands look
         inside = packaged.HERE / packaged.CONVERGED_PUSHT
         if inside.exists():
             shutil.rmtree(inside)
-        shutil.copytree(shipped[PACKAGED], inside)
-        print(f"{PACKAGED[0]} seed {PACKAGED[1]} also ships inside the package: {inside.relative_to(REPO)}")
+        shutil.move(shipped[PACKAGED], inside)
+        shipped[PACKAGED].symlink_to(os.path.relpath(inside, shipped[PACKAGED].parent), target_is_directory=True)
+        print(f"{PACKAGED[0]} seed {PACKAGED[1]} ships inside the package: {inside.relative_to(REPO)}, linked from "
+              f"{shipped[PACKAGED].relative_to(REPO)}")
 
 
 # ── Sketch error against the true remaining path (validation episodes) ──────────────────
