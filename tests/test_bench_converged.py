@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
 import sys
 from pathlib import Path
 
@@ -324,3 +325,34 @@ def test_from_shipped_evaluates_the_shipped_final_checkpoint_and_trains_nothing(
     assert meta["source"] == "benchmarks/checkpoints/pusht_keypoints/pam_seed0" and meta["train_wall_s"] == {"6285": 9.0}
     with pytest.raises(SystemExit, match="not step 100"):
         bench.run_job(bench.Job("zero_lead", 0, recipe, ("runs",), tmp_path / "pam_seed0", 100, 50, True), args, {})
+
+
+def test_ship_keeps_one_copy_of_the_packaged_run_and_links_to_it(tmp_path, monkeypatch):
+    """The packaged run's files live inside the package; SHIP_DIR/<arm>_seed<s> is a relative link to them,
+    so the reproduce commands keep their path. Shipping again replaces both."""
+    import lerobot_pam.checkpoints as packaged
+
+    monkeypatch.setattr(bench, "SHIP_DIR", tmp_path / "shipped")
+    monkeypatch.setattr(bench, "REPO", tmp_path)
+    monkeypatch.setattr(packaged, "HERE", tmp_path / "package")
+    job = bench.Job("pam", 0, bench.Recipe(), ("runs",), tmp_path / "runs" / "pam_seed0", steps=4, save_freq=2, ddpm=False)
+    monkeypatch.setattr(bench, "make_jobs", lambda args, split: [job])
+
+    def fake_ship_run(job, args, results, version=[0]):
+        dest = bench.SHIP_DIR / f"{job.arm}_seed{job.seed}"
+        if dest.is_symlink():
+            dest.unlink()
+        dest.mkdir(parents=True)
+        version[0] += 1
+        (dest / "model.safetensors").write_text(f"weights {version[0]}")
+        return dest
+
+    monkeypatch.setattr(bench, "ship_run", fake_ship_run)
+    args = argparse.Namespace(results=tmp_path / "results.json")
+    for version in (1, 2):
+        bench.ship(args, {})
+        link = tmp_path / "shipped" / "pam_seed0"
+        inside = tmp_path / "package" / packaged.CONVERGED_PUSHT
+        assert link.is_symlink() and not inside.is_symlink() and link.resolve() == inside.resolve()
+        assert not Path(os.readlink(link)).is_absolute()
+        assert (link / "model.safetensors").read_text() == f"weights {version}"
