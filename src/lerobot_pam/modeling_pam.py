@@ -129,7 +129,9 @@ class PamPolicy(PreTrainedPolicy):
 
     def update(self) -> None:
         """Called by lerobot-train after every optimizer step: count it (`ema_step`, saved with the
-        weights, counts optimizer steps with or without EMA) and take the EMA step."""
+        weights, counts optimizer steps with or without EMA) and take the EMA step.
+
+        Paper: Table 7 (EMA weights are evaluated)."""
         self.ema_step += 1
         if self.average is None:
             return
@@ -144,7 +146,10 @@ class PamPolicy(PreTrainedPolicy):
     # ------------------------------------------------------------------ training
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
-        """Eq. 5: lambda_Z * MSE_sketch + lambda_A * MSE_action, one level per stream per example."""
+        """Eq. 5: lambda_Z * MSE_sketch + lambda_A * MSE_action, one level per stream per example.
+
+        Paper: Eq. 5; Sec. 3.3 (one level per stream per example); App. B.2 (each stream's MSE averaged
+        before weighting)."""
         batch = self._with_stacked_images(batch, add_time_dim=True)
         memory = self.model.encode(batch)  # (B, S, D)
         clean_action = batch[ACTION]  # (B, H, d_a)
@@ -233,7 +238,7 @@ class PamPolicy(PreTrainedPolicy):
 
     @property
     def num_function_evaluations(self) -> int:
-        """NFE per action chunk: K + k_lead (discrete) or K + ceil(eta K) (Euler)."""
+        """NFE per action chunk: K + k_lead (discrete) or K + ceil(eta K) (Euler). Paper: Sec. 3.3, App. B.2."""
         return len(self.schedule)
 
     @torch.no_grad()
@@ -261,6 +266,8 @@ class PamPolicy(PreTrainedPolicy):
         optionally `execution_horizon`): the observation joins the history queues, the action
         stream is guided toward the previous chunk's leftover, and the chunk runs from the current
         step to the end of the horizon (B, horizon - n_obs_steps + 1, d_a). See rtc.py.
+
+        Paper: Eq. 1 and Alg. 1 (A is executed; Z is returned for inspection only).
         """
         require_observation_features(self.config, batch)
         rtc_call = inference_delay is not None or prev_chunk_left_over is not None
@@ -285,6 +292,8 @@ class PamPolicy(PreTrainedPolicy):
     def _sample(
         self, observation, noise, sketch_noise, generator, guide=None, sketch_hook=None
     ) -> tuple[Tensor | None, Tensor]:
+        """Alg. 1 from independent Gaussian noise; actions checked finite, then both outputs clipped to
+        [-1, 1]. Paper: Alg. 1, App. B.2."""
         model = self.inference_model
         encoded = model.encode(observation)  # (B, S, D), once per chunk
         num, device = encoded.shape[0], encoded.device
@@ -320,7 +329,9 @@ class PamPolicy(PreTrainedPolicy):
         return (sketch.clamp(-limit, limit) if sketch is not None else None), action.clamp(-limit, limit)
 
     def decode_sketch(self, normalized_sketch: Tensor, batch: dict[str, Tensor]) -> Tensor:
-        """Normalized coefficients (B, M-1, d_q) -> absolute path q_t + sum_m B_m(phi) z_m (B, P, d_q)."""
+        """Normalized coefficients (B, M-1, d_q) -> absolute path q_t + sum_m B_m(phi) z_m (B, P, d_q).
+
+        Paper: Eq. 4 with z_0 = 0 restored and the sketch normalizer inverted (App. B.2)."""
         missing = [key for key in (SKETCH_MIN, SKETCH_MAX, CONFIGURATION) if key not in batch]
         if missing:
             raise KeyError(
@@ -335,7 +346,9 @@ class PamPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
-        """One action per call; replans every n_action_steps from the last n_obs_steps observations."""
+        """One action per call; replans every n_action_steps from the last n_obs_steps observations.
+
+        Paper: App. B.2 (2 observation steps, 16 predicted, 8 executed)."""
         batch = dict(batch)
         batch.pop(ACTION, None)
         require_observation_features(self.config, batch)

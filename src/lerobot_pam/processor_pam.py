@@ -74,7 +74,10 @@ def dataset_fingerprint(root: str | Path | None = None, meta: Any | None = None)
 @ProcessorStepRegistry.register("pam_sketch_targets")
 @dataclass
 class PamSketchTargetStep(ProcessorStep):
-    """Fits normalized sketch targets on the fly from each sample's dataset `index`."""
+    """Fits normalized sketch targets on the fly from each sample's dataset `index`.
+
+    Paper: Sec. 3.2 (training targets), App. A.1-A.3.
+    """
 
     num_control_points: int = 12
     num_phase_samples: int = 64
@@ -113,7 +116,10 @@ class PamSketchTargetStep(ProcessorStep):
         return self._table
 
     def fit_statistics(self) -> SketchNormalizer:
-        """Fit the tolerance and the normalizer's min/max over the training anchors' sketches (reads the dataset)."""
+        """Fit the tolerance and the normalizer's min/max over the training anchors' sketches (reads the dataset).
+
+        Paper: App. A.3 (normalization over the training-sampler anchors), App. C.2 (validation episodes excluded).
+        """
         table = self.configuration_table()
         self._eps = table.eps
         anchors = training_anchors(table, self.drop_n_last_frames)
@@ -188,7 +194,10 @@ class PamSketchTargetStep(ProcessorStep):
         return self._sketch_dims
 
     def fit_anchors(self, frame_index: np.ndarray | torch.Tensor) -> torch.Tensor:
-        """Un-normalized predicted coefficients z_1..z_{M-1} (B, M-1, d_q) float32."""
+        """Un-normalized predicted coefficients z_1..z_{M-1} (B, M-1, d_q) float32.
+
+        Paper: Sec. 3.2 (the M - 1 predicted coefficients; z_0 = 0 dropped).
+        """
         frame_index = np.asarray(torch.as_tensor(frame_index).reshape(-1).cpu())
         table = self.configuration_table()
         eps = self._eps if self._eps is not None else table.eps
