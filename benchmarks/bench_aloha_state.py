@@ -46,10 +46,10 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from lerobot_pam.precision import cpu_name, native_bf16
-
 from _common import as_typed, make_parser, markdown_table, write_json
 from bench_aloha import load_results, run_logged, say, update_results  # shared stage plumbing
+
+from lerobot_pam.precision import cpu_name, native_bf16
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -130,7 +130,7 @@ def policy_flags(args, num_control_points: int) -> list[str]:
 def checkpoint_steps(steps: int, count: int) -> list[int]:
     """`count` evenly spaced checkpoint steps ending at `steps` (lerobot-train saves every save_freq)."""
     save_freq = max(1, steps // count)
-    return [s for s in range(save_freq, steps + 1, save_freq)] + ([] if steps % save_freq == 0 else [steps])
+    return list(range(save_freq, steps + 1, save_freq)) + ([] if steps % save_freq == 0 else [steps])
 
 
 def train(run_dir: Path, arm: str, args, repeat: int, steps: int, num_control_points: int, log: Path) -> Path:

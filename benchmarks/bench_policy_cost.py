@@ -19,11 +19,10 @@ import time
 from pathlib import Path
 
 import torch
+from _common import make_parser, markdown_table, write_json
+from lerobot.configs.types import FeatureType
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.utils.feature_utils import dataset_to_policy_features
-from lerobot.configs.types import FeatureType
-
-from _common import make_parser, markdown_table, write_json
 
 from lerobot_pam.configuration_pam import PamConfig
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, PIXELS, embedded_dataset_root

@@ -21,10 +21,10 @@ import time
 from pathlib import Path
 
 import torch
+from _common import make_parser, write_json
 from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from _common import make_parser, write_json
 
 from lerobot_pam.configuration_pam import PamConfig
 from lerobot_pam.datasets import KEYPOINTS, port_pusht
@@ -111,7 +111,7 @@ def main() -> None:
             "samples_per_s_median": medians,
             "ms_per_sample_median": {name: 1e3 / rate for name, rate in medians.items()},
             "ratio_fast_over_lerobot": medians["fast"] / medians["lerobot"],
-            "ratio_per_repeat": [f / l for f, l in zip(by_reader["fast"], by_reader["lerobot"], strict=True)],
+            "ratio_per_repeat": [fast / slow for fast, slow in zip(by_reader["fast"], by_reader["lerobot"], strict=True)],
             "samples_per_s_all": by_reader,
         }
     result = {

@@ -247,8 +247,8 @@ def parse_sizes(text: str | None) -> list[tuple[int | None, int | None]]:
         return [(None, None)]
     try:
         return [tuple(int(v) for v in size.lower().split("x")) for size in text.split(",")]
-    except ValueError:
-        raise SystemExit(f"--sizes wants LAYERSxWIDTH items separated by commas (e.g. 8x256,4x128), got {text!r}.")
+    except ValueError as error:
+        raise SystemExit(f"--sizes wants LAYERSxWIDTH items separated by commas (e.g. 8x256,4x128), got {text!r}.") from error
 
 
 def machine() -> dict:

@@ -23,9 +23,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from _common import make_parser, write_json
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot.datasets.video_utils import decode_video_frames
-from _common import make_parser, write_json
 
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, PIXELS, embedded_dataset_root
 

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import json
 import sys
-import time
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 

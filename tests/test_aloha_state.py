@@ -114,7 +114,6 @@ def test_observations_are_the_simulators_joints_and_object_poses_and_nothing_is_
     import gymnasium as gym
     from gym_aloha.tasks.sim import BimanualViperXTask
     from gym_aloha.utils import sample_box_pose, sample_insertion_pose
-
     from lerobot_env_aloha_state import AlohaStateEnvConfig
 
     config = AlohaStateEnvConfig(task=task)

@@ -338,13 +338,15 @@ def test_ship_keeps_one_copy_of_the_packaged_run_and_links_to_it(tmp_path, monke
     job = bench.Job("pam", 0, bench.Recipe(), ("runs",), tmp_path / "runs" / "pam_seed0", steps=4, save_freq=2, ddpm=False)
     monkeypatch.setattr(bench, "make_jobs", lambda args, split: [job])
 
-    def fake_ship_run(job, args, results, version=[0]):
+    exports = [0]
+
+    def fake_ship_run(job, args, results):
         dest = bench.SHIP_DIR / f"{job.arm}_seed{job.seed}"
         if dest.is_symlink():
             dest.unlink()
         dest.mkdir(parents=True)
-        version[0] += 1
-        (dest / "model.safetensors").write_text(f"weights {version[0]}")
+        exports[0] += 1
+        (dest / "model.safetensors").write_text(f"weights {exports[0]}")
         return dest
 
     monkeypatch.setattr(bench, "ship_run", fake_ship_run)

@@ -13,12 +13,11 @@ import pytest
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.processor import PolicyProcessorPipeline
+from test_e2e import SMALL_POLICY, run
+from test_processor import pam_config
 
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, embedded_dataset_root
 from lerobot_pam.processor_pam import SKETCH_TARGET, PamSketchTargetStep, make_pam_pre_post_processors
-
-from test_e2e import SMALL_POLICY, run
-from test_processor import pam_config
 
 BIN = Path(sys.executable).parent
 ROOT_A = embedded_dataset_root(KEYPOINTS)

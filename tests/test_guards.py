@@ -19,14 +19,13 @@ import torch
 from lerobot.configs.types import FeatureType
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot.utils.feature_utils import dataset_to_policy_features
+from test_policy import fake_batch, inference_obs, tiny_config
 
 from lerobot_pam.configuration_pam import PamConfig
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, PIXELS, embedded_dataset_root
 from lerobot_pam.finite import check_dataset_finite
 from lerobot_pam.modeling_pam import PamPolicy
 from lerobot_pam.processor_pam import make_pam_pre_post_processors
-
-from test_policy import fake_batch, inference_obs, tiny_config
 
 BIN = Path(sys.executable).parent
 SMALL_POLICY = ["--policy.n_layers=2", "--policy.dim_model=64", "--policy.n_heads=2", "--policy.num_inference_steps=4"]

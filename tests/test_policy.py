@@ -125,9 +125,9 @@ def test_shared_time_training_ties_levels():
         seen = {}
         original = policy.model.denoiser.forward
 
-        def spy(sketch, action, sketch_level, action_level, memory):
-            seen["levels"] = (sketch_level.clone(), action_level.clone())
-            return original(sketch, action, sketch_level, action_level, memory)
+        def spy(sketch, action, sketch_level, action_level, memory):  # called within this iteration
+            seen["levels"] = (sketch_level.clone(), action_level.clone())  # noqa: B023
+            return original(sketch, action, sketch_level, action_level, memory)  # noqa: B023
 
         policy.model.denoiser.forward = spy
         policy.forward(fake_batch(policy.config, num=16))

@@ -3,16 +3,21 @@
 import numpy as np
 import pytest
 import torch
+from lerobot.configs.types import FeatureType
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot.processor import PolicyProcessorPipeline
 from lerobot.utils.feature_utils import dataset_to_policy_features
-from lerobot.configs.types import FeatureType
 
 from lerobot_pam.configuration_pam import PamConfig
 from lerobot_pam.configuration_table import ConfigurationTable, training_anchors
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, embedded_dataset_root
 from lerobot_pam.processor_pam import (
-    CONFIGURATION, SKETCH_MAX, SKETCH_MIN, SKETCH_TARGET, PamSketchTargetStep, make_pam_pre_post_processors,
+    CONFIGURATION,
+    SKETCH_MAX,
+    SKETCH_MIN,
+    SKETCH_TARGET,
+    PamSketchTargetStep,
+    make_pam_pre_post_processors,
 )
 from lerobot_pam.sketch import SketchNormalizer, fit_sketch
 

@@ -277,7 +277,12 @@ def test_visualize_writes_a_playable_video_with_the_sketch_drawn(pixel_checkpoin
 
 @pytest.mark.slow
 def test_aloha_sketch_is_projected_through_forward_kinematics(tmp_path):
-    from lerobot_pam.viz_aloha import GripperProjector, draw_aloha_prediction, make_aloha_env, record_aloha_rollout
+    from lerobot_pam.viz_aloha import (
+        GripperProjector,
+        draw_aloha_prediction,
+        make_aloha_env,
+        record_aloha_rollout,
+    )
 
     try:
         env = make_aloha_env("insertion")

@@ -10,11 +10,11 @@ policy trains on (its input features and `action`) and the episodes it trains on
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-import weakref
 
 import numpy as np
 import pyarrow as pa

@@ -64,7 +64,7 @@ def record_pusht_rollout(
     observation, _ = env.reset(seed=seed)
     policy.reset()
     frames, sketch, chunk, replans, max_reward, success = [], None, None, 0, 0.0, False
-    for step in trange(max_steps, desc="PAM rollout", leave=False):
+    for step in trange(max_steps, desc="PAM rollout", leave=False):  # noqa: B007  (step is reported after the loop)
         batch = pre(preprocess_observation({k: np.asarray(v)[None] for k, v in observation.items()}))
         replanning = len(policy._queues["action"]) == 0
         with torch.inference_mode():

@@ -194,7 +194,7 @@ def record_aloha_rollout(
     policy.reset()
     frames, sketch, chunk, replans, max_reward, success = [], None, None, 0, 0.0, False
     step = 0
-    for step in trange(max_steps, desc="PAM ALOHA rollout", leave=False):
+    for step in trange(max_steps, desc="PAM ALOHA rollout", leave=False):  # noqa: B007  (step is reported after the loop)
         batch = pre(preprocess_observation({k: _batched(v) for k, v in observation.items()}))
         replanning = len(policy._queues["action"]) == 0
         with torch.inference_mode():

@@ -28,8 +28,8 @@ HEIGHT, WIDTH = 480, 640
 def make_env(task: str = "transfer_cube", cameras: Sequence[str] = ("top",), max_episode_steps: int = 1000):
     """``gym.make("gym_aloha/<task id>", obs_type="pixels_agent_pos")`` rendering only `cameras`."""
     ensure_mujoco_gl()
-    import gymnasium as gym
     import gym_aloha  # noqa: F401  (registers the envs)
+    import gymnasium as gym
 
     if task not in TASKS:
         raise ValueError(f"Unknown task {task!r}; choose one of {sorted(TASKS)}.")
