@@ -74,15 +74,22 @@ def as_typed(cmd: list[str], root: Path = REPO) -> str:
 def run_logged(cmd: list[str], log: Path, threads: int) -> float:
     """Run `cmd` from the repository root with `threads` torch threads, offline, appending its output to
     `log`; returns its wall time in seconds. A failure raises, naming the program and the log."""
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads), "WANDB_MODE": "disabled",
-           "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": str(threads),
+        "MKL_NUM_THREADS": str(threads),
+        "WANDB_MODE": "disabled",
+        "HF_HUB_OFFLINE": "1",
+        "PYTHONWARNINGS": "ignore",
+    }
     log.parent.mkdir(parents=True, exist_ok=True)
     start = time.time()
     with log.open("a") as handle:
         handle.write(f"\n$ {' '.join(map(str, cmd))}\n")
         handle.flush()
-        result = subprocess.run(cmd, stdout=handle, stderr=subprocess.STDOUT, env=env, cwd=REPO,
-                                preexec_fn=_die_with_parent)
+        result = subprocess.run(
+            cmd, stdout=handle, stderr=subprocess.STDOUT, env=env, cwd=REPO, preexec_fn=_die_with_parent
+        )
     if result.returncode != 0:
         program = Path(cmd[1] if Path(cmd[0]).name.startswith("python") else cmd[0]).name
         raise RuntimeError(f"{program} failed (exit {result.returncode}); see {log}")

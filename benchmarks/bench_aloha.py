@@ -79,9 +79,15 @@ def ensure_data(args) -> dict:
         raise SystemExit(f"{root} holds a different recording ({summary}); choose another --work-dir.")
     say(f"recording {args.episodes} TransferCube demonstrations to {root}")
     cmd = [
-        str(BIN / "lerobot-pam-record-aloha"), f"--repo-id={REPO_ID}", f"--root={root}",
-        f"--num-episodes={args.episodes}", "--task=transfer_cube", "--seed=0", "--cameras=top",
-        f"--image-size={args.image_size[0]}x{args.image_size[1]}", "--overwrite",
+        str(BIN / "lerobot-pam-record-aloha"),
+        f"--repo-id={REPO_ID}",
+        f"--root={root}",
+        f"--num-episodes={args.episodes}",
+        "--task=transfer_cube",
+        "--seed=0",
+        "--cameras=top",
+        f"--image-size={args.image_size[0]}x{args.image_size[1]}",
+        "--overwrite",
     ]
     run_logged(cmd, args.work_dir / "record.log", threads=2)
     return json.loads(summary_path.read_text())
@@ -91,8 +97,12 @@ def ensure_audit(args) -> dict:
     path = args.work_dir / "audit" / "audit.json"
     if not path.exists():
         say("sketch capacity audit")
-        cmd = [str(BIN / "lerobot-pam-audit"), f"--dataset.root={args.work_dir / 'data'}",
-               "--num-control-points=4,6,8,10,12,16,20,24", f"--output-dir={path.parent}"]
+        cmd = [
+            str(BIN / "lerobot-pam-audit"),
+            f"--dataset.root={args.work_dir / 'data'}",
+            "--num-control-points=4,6,8,10,12,16,20,24",
+            f"--output-dir={path.parent}",
+        ]
         run_logged(cmd, args.work_dir / "audit.log", threads=2)
     return json.loads(path.read_text())
 
@@ -100,10 +110,16 @@ def ensure_audit(args) -> dict:
 def policy_flags(args, num_control_points: int) -> list[str]:
     h, w = args.image_size
     return [
-        "--policy.type=pam", "--policy.device=cpu", f"--policy.resize_shape=[{h},{w}]",
-        f"--policy.crop_shape=[{args.crop[0]},{args.crop[1]}]", f"--policy.num_control_points={num_control_points}",
-        f"--policy.n_layers={args.layers}", f"--policy.dim_model={args.dim}", f"--policy.n_heads={args.heads}",
-        f"--policy.num_inference_steps={args.inference_steps}", f"--policy.scheduler_warmup_steps={args.warmup}",
+        "--policy.type=pam",
+        "--policy.device=cpu",
+        f"--policy.resize_shape=[{h},{w}]",
+        f"--policy.crop_shape=[{args.crop[0]},{args.crop[1]}]",
+        f"--policy.num_control_points={num_control_points}",
+        f"--policy.n_layers={args.layers}",
+        f"--policy.dim_model={args.dim}",
+        f"--policy.n_heads={args.heads}",
+        f"--policy.num_inference_steps={args.inference_steps}",
+        f"--policy.scheduler_warmup_steps={args.warmup}",
     ]
 
 
@@ -119,11 +135,20 @@ def train(arm: str, args, num_control_points: int) -> Path:
     else:
         say(f"{arm}: training {args.steps} steps")
         cmd = [
-            str(BIN / "lerobot-train"), f"--dataset.repo_id={REPO_ID}", f"--dataset.root={args.work_dir / 'data'}",
-            *policy_flags(args, num_control_points), *ARMS[arm], f"--steps={args.steps}",
-            f"--batch_size={args.batch_size}", f"--save_freq={args.save_freq}", "--env_eval_freq=0",
-            f"--log_freq={max(1, min(100, args.steps // 10))}", "--num_workers=0", f"--seed={args.seed}",
-            f"--output_dir={run_dir}", "--wandb.enable=false",
+            str(BIN / "lerobot-train"),
+            f"--dataset.repo_id={REPO_ID}",
+            f"--dataset.root={args.work_dir / 'data'}",
+            *policy_flags(args, num_control_points),
+            *ARMS[arm],
+            f"--steps={args.steps}",
+            f"--batch_size={args.batch_size}",
+            f"--save_freq={args.save_freq}",
+            "--env_eval_freq=0",
+            f"--log_freq={max(1, min(100, args.steps // 10))}",
+            "--num_workers=0",
+            f"--seed={args.seed}",
+            f"--output_dir={run_dir}",
+            "--wandb.enable=false",
         ]
     run_logged(cmd, args.work_dir / f"{arm}.train.log", args.threads)
     return final
@@ -135,19 +160,31 @@ def evaluate(arm: str, checkpoint: Path, args) -> dict:
     if not info_path.exists():
         say(f"{arm}: evaluating {args.eval_episodes} episodes")
         cmd = [
-            sys.executable, "-m", "lerobot_pam.aloha.eval", f"--policy.path={checkpoint}", "--policy.device=cpu",
-            "--env.type=aloha", "--env.task=AlohaTransferCube-v0", f"--env.episode_length={args.episode_length}",
-            f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={args.eval_batch}",
-            "--eval.use_async_envs=false", f"--seed={args.eval_seed}", f"--output_dir={out}",
+            sys.executable,
+            "-m",
+            "lerobot_pam.aloha.eval",
+            f"--policy.path={checkpoint}",
+            "--policy.device=cpu",
+            "--env.type=aloha",
+            "--env.task=AlohaTransferCube-v0",
+            f"--env.episode_length={args.episode_length}",
+            f"--eval.n_episodes={args.eval_episodes}",
+            f"--eval.batch_size={args.eval_batch}",
+            "--eval.use_async_envs=false",
+            f"--seed={args.eval_seed}",
+            f"--output_dir={out}",
         ]
         run_logged(cmd, args.work_dir / f"{arm}.eval.log", args.threads)
     info = json.loads(info_path.read_text())
     overall = info["overall"]
     metrics = info["per_task"][0]["metrics"]
     return {
-        "pc_success": overall["pc_success"], "avg_max_reward": overall["avg_max_reward"],
-        "n_episodes": overall["n_episodes"], "successes": [bool(s) for s in metrics["successes"]],
-        "max_rewards": metrics["max_rewards"], "eval_s": round(overall.get("eval_s", 0.0), 1),
+        "pc_success": overall["pc_success"],
+        "avg_max_reward": overall["avg_max_reward"],
+        "n_episodes": overall["n_episodes"],
+        "successes": [bool(s) for s in metrics["successes"]],
+        "max_rewards": metrics["max_rewards"],
+        "eval_s": round(overall.get("eval_s", 0.0), 1),
     }
 
 
@@ -164,15 +201,23 @@ def run_arm(arm: str, args, num_control_points: int) -> dict:
         wall["eval"] = wall.get("eval", 0) + round(time.time() - trained)
     result["wall_s"] = wall
     update_results(args.results, arms={arm: result})
-    say(f"{arm}: {result['pc_success']:.1f}% success ({sum(result['successes'])}/{result['n_episodes']}), "
-        f"avg max reward {result['avg_max_reward']:.2f}")
+    say(
+        f"{arm}: {result['pc_success']:.1f}% success ({sum(result['successes'])}/{result['n_episodes']}), "
+        f"avg max reward {result['avg_max_reward']:.2f}"
+    )
     return result
 
 
 # ----------------------------------------------------------------------------- report
 
 
-STAGES = ("none", "touched (1)", "lifted (2)", "transfer tried (3)", "transferred (4)")  # TransferCube's reward
+STAGES = (
+    "none",
+    "touched (1)",
+    "lifted (2)",
+    "transfer tried (3)",
+    "transferred (4)",
+)  # TransferCube's reward
 
 
 def stage_counts(max_rewards: list[float]) -> list[int]:
@@ -213,15 +258,36 @@ def report(path: Path) -> None:
     protocol = results.get("protocol", {})
     print(json.dumps(protocol, indent=2))
     arms = results.get("arms", {})
-    header = ["arm", "success", "episodes", "avg max reward (0-4)", "episodes per furthest stage 0/1/2/3/4", "train wall",
-              "eval wall"]
+    header = [
+        "arm",
+        "success",
+        "episodes",
+        "avg max reward (0-4)",
+        "episodes per furthest stage 0/1/2/3/4",
+        "train wall",
+        "eval wall",
+    ]
     print()
-    print("\n".join(markdown_table(header, "lrrrlrr", [
-        [arm, f"{result['pc_success']:.1f}%", result["n_episodes"], f"{result['avg_max_reward']:.2f}",
-         "/".join(map(str, stage_counts(result["max_rewards"]))), f"{result.get('wall_s', {}).get('train', 0) / 60:.0f} min",
-         f"{result.get('wall_s', {}).get('eval', 0) / 60:.0f} min"]
-        for arm, result in arms.items()
-    ])))
+    print(
+        "\n".join(
+            markdown_table(
+                header,
+                "lrrrlrr",
+                [
+                    [
+                        arm,
+                        f"{result['pc_success']:.1f}%",
+                        result["n_episodes"],
+                        f"{result['avg_max_reward']:.2f}",
+                        "/".join(map(str, stage_counts(result["max_rewards"]))),
+                        f"{result.get('wall_s', {}).get('train', 0) / 60:.0f} min",
+                        f"{result.get('wall_s', {}).get('eval', 0) / 60:.0f} min",
+                    ]
+                    for arm, result in arms.items()
+                ],
+            )
+        )
+    )
     if arms:
         figure = path.with_name(path.stem + "_stages.png")
         plot_stages(arms, figure)
@@ -233,14 +299,14 @@ def protocol(args, num_control_points: int, data: dict) -> dict:
     return {
         "task": "gym_aloha AlohaTransferCube-v0 (standard env, 50 Hz, top camera 480x640 -> resize)",
         "data": f"{data['episodes']} scripted IK-expert episodes (seeds {data['seeds'][0]}..{data['seeds'][-1]}, "
-                f"{data['tried']} tried), 50 fps, top camera stored at {h}x{w}",
+        f"{data['tried']} tried), 50 fps, top camera stored at {h}x{w}",
         "policy": f"PAM-DP {args.layers} layers x {args.dim}, {args.heads} heads; resize {h}x{w}, crop "
-                  f"{args.crop[0]}x{args.crop[1]}; M = {num_control_points}; DDIM K={args.inference_steps}",
+        f"{args.crop[0]}x{args.crop[1]}; M = {num_control_points}; DDIM K={args.inference_steps}",
         "train": f"{args.steps} steps, batch {args.batch_size}, lr 1e-4 cosine, warmup {args.warmup}, seed {args.seed}",
         "cpu_budget": f"{args.threads} torch thread(s) per arm, arms side by side, on a 2-core shared CPU VM",
         "eval": f"{args.eval_episodes} episodes, env seeds {args.eval_seed}..{args.eval_seed + args.eval_episodes - 1}, "
-                f"episode_length {args.episode_length}; success = the env's reward 4 (left gripper holds the cube "
-                "off the table) at any step",
+        f"episode_length {args.episode_length}; success = the env's reward 4 (left gripper holds the cube "
+        "off the table) at any step",
         "date": time.strftime("%Y-%m-%d"),
     }
 
@@ -253,19 +319,30 @@ def parse_size(text: str) -> tuple[int, int]:
 def main() -> None:
     parser = make_parser(__doc__)
     parser.add_argument("--work-dir", type=Path, default=REPO / "bench_runs" / "aloha")
-    parser.add_argument("--results", type=Path, default=None, help="default benchmarks/results/aloha.json "
-                        "(aloha_smoke.json with --smoke)")
+    parser.add_argument(
+        "--results",
+        type=Path,
+        default=None,
+        help="default benchmarks/results/aloha.json (aloha_smoke.json with --smoke)",
+    )
     parser.add_argument("--episodes", type=int, default=40)
     parser.add_argument("--image-size", type=parse_size, default=(96, 128))
     parser.add_argument("--crop", type=parse_size, default=(88, 116))
-    parser.add_argument("--num-control-points", type=int, default=None, help="default: the audit's recommendation")
+    parser.add_argument(
+        "--num-control-points", type=int, default=None, help="default: the audit's recommendation"
+    )
     parser.add_argument("--layers", type=int, default=4)
     parser.add_argument("--dim", type=int, default=128)
     parser.add_argument("--heads", type=int, default=4)
     parser.add_argument("--inference-steps", type=int, default=16)
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--steps", type=int, default=3000)
-    parser.add_argument("--save-freq", type=int, default=1000, help="checkpoint every N steps (~175 MB each); resume granularity")
+    parser.add_argument(
+        "--save-freq",
+        type=int,
+        default=1000,
+        help="checkpoint every N steps (~175 MB each); resume granularity",
+    )
     parser.add_argument("--warmup", type=int, default=300)
     parser.add_argument("--seed", type=int, default=1000)
     parser.add_argument("--eval-episodes", type=int, default=20)
@@ -274,8 +351,11 @@ def main() -> None:
     parser.add_argument("--episode-length", type=int, default=400)
     parser.add_argument("--threads", type=int, default=1, help="torch threads per arm")
     parser.add_argument("--arms", default="pam,action_only")
-    parser.add_argument("--smoke", action="store_true",
-                        help="tiny budget: 2 episodes, 4 steps, 2 eval episodes of 20 steps, in bench_runs/aloha_smoke")
+    parser.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny budget: 2 episodes, 4 steps, 2 eval episodes of 20 steps, in bench_runs/aloha_smoke",
+    )
     parser.add_argument("--report", action="store_true")
     args = parser.parse_args()
     if args.smoke:
@@ -297,9 +377,15 @@ def main() -> None:
     audit = ensure_audit(args)
     num_control_points = args.num_control_points or audit["recommended_num_control_points"] or 12
     update_results(
-        args.results, protocol=protocol(args, num_control_points, data),
-        audit={"delta_step": audit["delta_step"], "recommended": audit["recommended_num_control_points"],
-               "rows": {str(r["num_control_points"]): round(r["normalized_error"], 4) for r in audit["candidates"]}},
+        args.results,
+        protocol=protocol(args, num_control_points, data),
+        audit={
+            "delta_step": audit["delta_step"],
+            "recommended": audit["recommended_num_control_points"],
+            "rows": {
+                str(r["num_control_points"]): round(r["normalized_error"], 4) for r in audit["candidates"]
+            },
+        },
     )
     with ThreadPoolExecutor(max_workers=len(arms)) as pool:
         futures = {arm: pool.submit(run_arm, arm, args, num_control_points) for arm in arms}

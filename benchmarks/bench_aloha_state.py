@@ -86,16 +86,28 @@ def ensure_data(args, repeat: int) -> dict:
     summary_path = root / "pam_recording.json"
     if summary_path.exists():
         summary = json.loads(summary_path.read_text())
-        wanted = {"episodes": args.episodes, "subsample": repeat, "obs_type": "state", "task": args.task,
-                  "action_interpolation": args.interpolation}
+        wanted = {
+            "episodes": args.episodes,
+            "subsample": repeat,
+            "obs_type": "state",
+            "task": args.task,
+            "action_interpolation": args.interpolation,
+        }
         if all(summary.get(k) == v for k, v in wanted.items()):
             return summary
         raise SystemExit(f"{root} holds a different recording ({summary}); choose another --work-dir.")
     say(f"recording {args.episodes} {args.task} demonstrations at {50 // repeat} Hz (k={repeat}) to {root}")
     cmd = [
-        str(BIN / "lerobot-pam-record-aloha"), "--obs-type=state", f"--repo-id={repo_id(args, repeat)}", f"--root={root}",
-        f"--num-episodes={args.episodes}", f"--task={args.task}", "--seed=0", f"--subsample={repeat}",
-        f"--action-interpolation={args.interpolation}", "--overwrite",
+        str(BIN / "lerobot-pam-record-aloha"),
+        "--obs-type=state",
+        f"--repo-id={repo_id(args, repeat)}",
+        f"--root={root}",
+        f"--num-episodes={args.episodes}",
+        f"--task={args.task}",
+        "--seed=0",
+        f"--subsample={repeat}",
+        f"--action-interpolation={args.interpolation}",
+        "--overwrite",
     ]
     run_logged(cmd, args.work_dir / f"record_k{repeat}.log", threads=1)
     return json.loads(summary_path.read_text())
@@ -105,8 +117,12 @@ def ensure_audit(args, repeat: int) -> dict:
     path = args.work_dir / f"audit_k{repeat}" / "audit.json"
     if not path.exists():
         say(f"sketch capacity audit (k={repeat})")
-        cmd = [str(BIN / "lerobot-pam-audit"), f"--dataset.root={data_root(args, repeat)}",
-               "--num-control-points=4,6,8,10,12,16,20,24", f"--output-dir={path.parent}"]
+        cmd = [
+            str(BIN / "lerobot-pam-audit"),
+            f"--dataset.root={data_root(args, repeat)}",
+            "--num-control-points=4,6,8,10,12,16,20,24",
+            f"--output-dir={path.parent}",
+        ]
         run_logged(cmd, args.work_dir / f"audit_k{repeat}.log", threads=1)
     return json.loads(path.read_text())
 
@@ -120,10 +136,16 @@ def control_points(args, audit: dict) -> int:
 
 def policy_flags(args, num_control_points: int) -> list[str]:
     return [
-        "--policy.type=pam", "--policy.device=cpu", f"--policy.num_control_points={num_control_points}",
-        f"--policy.n_layers={args.layers}", f"--policy.dim_model={args.dim}", f"--policy.n_heads={args.heads}",
-        f"--policy.num_inference_steps={args.inference_steps}", f"--policy.scheduler_warmup_steps={args.warmup}",
-        f"--policy.optimizer_lr={args.lr}", f"--policy.use_amp={str(args.amp).lower()}",
+        "--policy.type=pam",
+        "--policy.device=cpu",
+        f"--policy.num_control_points={num_control_points}",
+        f"--policy.n_layers={args.layers}",
+        f"--policy.dim_model={args.dim}",
+        f"--policy.n_heads={args.heads}",
+        f"--policy.num_inference_steps={args.inference_steps}",
+        f"--policy.scheduler_warmup_steps={args.warmup}",
+        f"--policy.optimizer_lr={args.lr}",
+        f"--policy.use_amp={str(args.amp).lower()}",
     ]
 
 
@@ -142,29 +164,50 @@ def train(run_dir: Path, arm: str, args, repeat: int, steps: int, num_control_po
         say(f"{run_dir.name}: resuming training from step {last.parent.parent.resolve().name}")
         cmd = [str(BIN / args.train_cli), f"--config_path={last}", "--resume=true", "--policy.device=cpu"]
     else:
-        if run_dir.exists():  # interrupted before its first checkpoint: lerobot-train refuses an existing output dir
+        if (
+            run_dir.exists()
+        ):  # interrupted before its first checkpoint: lerobot-train refuses an existing output dir
             shutil.rmtree(run_dir)
         say(f"{run_dir.name}: training {steps} steps")
         cmd = [
-            str(BIN / args.train_cli), f"--dataset.repo_id={repo_id(args, repeat)}",
-            f"--dataset.root={data_root(args, repeat)}", *policy_flags(args, num_control_points), *ARMS[arm],
-            f"--steps={steps}", f"--batch_size={args.batch_size}", f"--save_freq={max(1, steps // args.checkpoints)}",
-            "--env_eval_freq=0", f"--log_freq={max(1, min(200, steps // 10))}", "--num_workers=0",
-            f"--seed={args.seed}", f"--output_dir={run_dir}", "--wandb.enable=false",
+            str(BIN / args.train_cli),
+            f"--dataset.repo_id={repo_id(args, repeat)}",
+            f"--dataset.root={data_root(args, repeat)}",
+            *policy_flags(args, num_control_points),
+            *ARMS[arm],
+            f"--steps={steps}",
+            f"--batch_size={args.batch_size}",
+            f"--save_freq={max(1, steps // args.checkpoints)}",
+            "--env_eval_freq=0",
+            f"--log_freq={max(1, min(200, steps // 10))}",
+            "--num_workers=0",
+            f"--seed={args.seed}",
+            f"--output_dir={run_dir}",
+            "--wandb.enable=false",
         ]
     run_logged(cmd, log, args.threads)
     return final
 
 
-def eval_command(cli: str, checkpoint: Path | str, out: Path | str, args, repeat: int, episodes: int,
-                 seed: int) -> list[str]:
+def eval_command(
+    cli: str, checkpoint: Path | str, out: Path | str, args, repeat: int, episodes: int, seed: int
+) -> list[str]:
     return [
-        cli, f"--policy.path={checkpoint}", "--policy.device=cpu", "--env.type=aloha_state",
-        f"--env.task={GYM_TASKS[args.task]}", f"--env.action_repeat={repeat}",
-        f"--env.action_interpolation={args.interpolation}", "--env.render_shadows=false",
-        "--env.visualization_width=320", "--env.visualization_height=240",
-        f"--env.episode_length={args.episode_seconds * 50 // repeat}", f"--eval.n_episodes={episodes}",
-        f"--eval.batch_size={min(args.eval_batch, episodes)}", "--eval.use_async_envs=false", f"--seed={seed}",
+        cli,
+        f"--policy.path={checkpoint}",
+        "--policy.device=cpu",
+        "--env.type=aloha_state",
+        f"--env.task={GYM_TASKS[args.task]}",
+        f"--env.action_repeat={repeat}",
+        f"--env.action_interpolation={args.interpolation}",
+        "--env.render_shadows=false",
+        "--env.visualization_width=320",
+        "--env.visualization_height=240",
+        f"--env.episode_length={args.episode_seconds * 50 // repeat}",
+        f"--eval.n_episodes={episodes}",
+        f"--eval.batch_size={min(args.eval_batch, episodes)}",
+        "--eval.use_async_envs=false",
+        f"--seed={seed}",
         f"--output_dir={out}",
     ]
 
@@ -172,17 +215,26 @@ def eval_command(cli: str, checkpoint: Path | str, out: Path | str, args, repeat
 def evaluate(checkpoint: Path, out: Path, args, repeat: int, episodes: int, seed: int, log: Path) -> dict:
     info_path = out / "eval_info.json"
     if not info_path.exists():
-        say(f"evaluating {out.relative_to(args.work_dir / 'eval')} on {episodes} episodes (env seeds {seed}..{seed + episodes - 1})")
-        run_logged(eval_command(str(BIN / "lerobot-eval"), checkpoint, out, args, repeat, episodes, seed), log,
-                   args.threads)
+        say(
+            f"evaluating {out.relative_to(args.work_dir / 'eval')} on {episodes} episodes (env seeds {seed}..{seed + episodes - 1})"
+        )
+        run_logged(
+            eval_command(str(BIN / "lerobot-eval"), checkpoint, out, args, repeat, episodes, seed),
+            log,
+            args.threads,
+        )
     info = json.loads(info_path.read_text())
     metrics = info["per_task"][0]["metrics"]
     successes = [bool(s) for s in metrics["successes"]]
     low, high = wilson(sum(successes), len(successes))
     return {
-        "successes": successes, "max_rewards": metrics["max_rewards"], "n_episodes": len(successes),
-        "pc_success": 100.0 * sum(successes) / len(successes), "wilson95": [round(low, 4), round(high, 4)],
-        "avg_max_reward": sum(metrics["max_rewards"]) / len(successes), "first_seed": seed,
+        "successes": successes,
+        "max_rewards": metrics["max_rewards"],
+        "n_episodes": len(successes),
+        "pc_success": 100.0 * sum(successes) / len(successes),
+        "wilson95": [round(low, 4), round(high, 4)],
+        "avg_max_reward": sum(metrics["max_rewards"]) / len(successes),
+        "first_seed": seed,
     }
 
 
@@ -198,19 +250,36 @@ def pilot(args, audits: dict[int, dict]) -> dict:
     runs: dict[str, dict] = load_results(args.results).get("pilot", {}).get("runs", {})
     chosen = None
     for budget in args.pilot_budgets:
+
         def one(repeat: int, budget: int = budget) -> tuple[int, dict]:
             name = f"pilot_k{repeat}_s{budget}"
-            checkpoint = train(args.work_dir / name, "action_only", args, repeat, budget,
-                               control_points(args, audits[repeat]), args.work_dir / f"{name}.train.log")
-            result = evaluate(checkpoint, args.work_dir / "eval" / name, args, repeat, args.pilot_episodes,
-                              args.pilot_seed, args.work_dir / f"{name}.eval.log")
+            checkpoint = train(
+                args.work_dir / name,
+                "action_only",
+                args,
+                repeat,
+                budget,
+                control_points(args, audits[repeat]),
+                args.work_dir / f"{name}.train.log",
+            )
+            result = evaluate(
+                checkpoint,
+                args.work_dir / "eval" / name,
+                args,
+                repeat,
+                args.pilot_episodes,
+                args.pilot_seed,
+                args.work_dir / f"{name}.eval.log",
+            )
             return repeat, result
 
         with ThreadPoolExecutor(max_workers=min(args.parallel, len(args.repeats))) as pool:
             scored = dict(pool.map(one, args.repeats))
         for repeat, result in scored.items():
             runs[f"k{repeat}_s{budget}"] = {"repeat": repeat, "steps": budget, **summary_row(result)}
-            say(f"pilot k={repeat} ({50 // repeat} Hz), {budget} steps: action-only {result['pc_success']:.0f}% success")
+            say(
+                f"pilot k={repeat} ({50 // repeat} Hz), {budget} steps: action-only {result['pc_success']:.0f}% success"
+            )
         update_results(args.results, pilot={"runs": runs})
         best = max(args.repeats, key=lambda k: (scored[k]["pc_success"], -k))
         chosen = {"repeat": best, "steps": budget, "pc_success": scored[best]["pc_success"]}
@@ -218,8 +287,10 @@ def pilot(args, audits: dict[int, dict]) -> dict:
             chosen["reached_target"] = True
             break
         chosen["reached_target"] = False
-    chosen["rule"] = (f"first budget of {args.pilot_budgets} at which action-only reaches {100 * args.target:.0f}% on "
-                      f"{args.pilot_episodes} pilot episodes (env seeds {args.pilot_seed}..), at the best k of {args.repeats}")
+    chosen["rule"] = (
+        f"first budget of {args.pilot_budgets} at which action-only reaches {100 * args.target:.0f}% on "
+        f"{args.pilot_episodes} pilot episodes (env seeds {args.pilot_seed}..), at the best k of {args.repeats}"
+    )
     update_results(args.results, pilot={"runs": runs, "chosen": chosen})
     return chosen
 
@@ -236,24 +307,53 @@ def run_arm(arm: str, args, repeat: int, steps: int, num_control_points: int) ->
     if time.time() - start > 5:
         wall["train"] = wall.get("train", 0) + round(time.time() - start)
     start = time.time()
-    result = evaluate(final, args.work_dir / "eval" / arm / "final", args, repeat, args.eval_episodes, args.eval_seed,
-                      args.work_dir / f"{arm}.eval.log")
+    result = evaluate(
+        final,
+        args.work_dir / "eval" / arm / "final",
+        args,
+        repeat,
+        args.eval_episodes,
+        args.eval_seed,
+        args.work_dir / f"{arm}.eval.log",
+    )
     curve = {}
     for step in checkpoint_steps(steps, args.checkpoints)[:-1]:
         checkpoint = run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
-        curve[str(step)] = summary_row(evaluate(checkpoint, args.work_dir / "eval" / arm / f"{step:06d}", args, repeat,
-                                                args.curve_episodes, args.eval_seed, args.work_dir / f"{arm}.eval.log"))
+        curve[str(step)] = summary_row(
+            evaluate(
+                checkpoint,
+                args.work_dir / "eval" / arm / f"{step:06d}",
+                args,
+                repeat,
+                args.curve_episodes,
+                args.eval_seed,
+                args.work_dir / f"{arm}.eval.log",
+            )
+        )
     curve[str(steps)] = summary_row(result)
     if args.extra_eval_episodes:  # the final checkpoint on further initial conditions, paired between arms
-        extra = evaluate(final, args.work_dir / "eval" / arm / f"final_seed{args.extra_eval_seed}", args, repeat,
-                         args.extra_eval_episodes, args.extra_eval_seed, args.work_dir / f"{arm}.eval.log")
+        extra = evaluate(
+            final,
+            args.work_dir / "eval" / arm / f"final_seed{args.extra_eval_seed}",
+            args,
+            repeat,
+            args.extra_eval_episodes,
+            args.extra_eval_seed,
+            args.work_dir / f"{arm}.eval.log",
+        )
         result["extra_eval"] = extra
     if time.time() - start > 5:
         wall["eval"] = wall.get("eval", 0) + round(time.time() - start)
-    result.update(curve=curve, wall_s=wall, checkpoint=str(final.relative_to(REPO) if final.is_relative_to(REPO) else final))
+    result.update(
+        curve=curve,
+        wall_s=wall,
+        checkpoint=str(final.relative_to(REPO) if final.is_relative_to(REPO) else final),
+    )
     update_results(args.results, arms={arm: result})
-    say(f"{arm}: {result['pc_success']:.1f}% success ({sum(result['successes'])}/{result['n_episodes']}, 95% "
-        f"{100 * result['wilson95'][0]:.0f}-{100 * result['wilson95'][1]:.0f}%), avg max reward {result['avg_max_reward']:.2f}")
+    say(
+        f"{arm}: {result['pc_success']:.1f}% success ({sum(result['successes'])}/{result['n_episodes']}, 95% "
+        f"{100 * result['wilson95'][0]:.0f}-{100 * result['wilson95'][1]:.0f}%), avg max reward {result['avg_max_reward']:.2f}"
+    )
     return result
 
 
@@ -281,13 +381,29 @@ def ship(args) -> None:
             shutil.rmtree(dest)
         export(REPO / result["checkpoint"], dest)
         out = f"outputs/eval/aloha_state_{args.task}_{arm}"
-        write_json(dest / "reproduce.json", {
-            "train_command": as_typed(first_command(args.work_dir / f"{arm}.train.log"), REPO),
-            "eval_command": as_typed(eval_command("lerobot-eval", dest, out, args, repeat, result["n_episodes"],
-                                                  result["first_seed"]), REPO),
-            "expected": {k: result[k] for k in ("pc_success", "wilson95", "n_episodes", "first_seed", "successes",
-                                                "max_rewards")},
-        })
+        write_json(
+            dest / "reproduce.json",
+            {
+                "train_command": as_typed(first_command(args.work_dir / f"{arm}.train.log"), REPO),
+                "eval_command": as_typed(
+                    eval_command(
+                        "lerobot-eval", dest, out, args, repeat, result["n_episodes"], result["first_seed"]
+                    ),
+                    REPO,
+                ),
+                "expected": {
+                    k: result[k]
+                    for k in (
+                        "pc_success",
+                        "wilson95",
+                        "n_episodes",
+                        "first_seed",
+                        "successes",
+                        "max_rewards",
+                    )
+                },
+            },
+        )
         say(f"{arm}: shipped to {dest.relative_to(REPO)}")
 
 
@@ -313,7 +429,12 @@ def plot_report(results: dict, stem: Path) -> list[Path]:
     width = 0.8 / max(1, len(arms))
     for i, (arm, result) in enumerate(arms.items()):
         xs = [stage + (i - (len(arms) - 1) / 2) * width for stage in range(len(stages))]
-        ax.bar(xs, stage_counts(result["max_rewards"]), width, label=f"{arm} ({result['pc_success']:.0f}% success)")
+        ax.bar(
+            xs,
+            stage_counts(result["max_rewards"]),
+            width,
+            label=f"{arm} ({result['pc_success']:.0f}% success)",
+        )
     ax.set_xticks(range(len(stages)), [label.replace(" (", "\n(") for label in stages])
     ax.yaxis.get_major_locator().set_params(integer=True)
     ax.set_ylabel("episodes")
@@ -357,47 +478,87 @@ def report(path: Path) -> None:
     if not arms:
         return
     task = results["protocol"]["task_key"]
-    header = ["arm", "success", "95% CI (Wilson)", "episodes", "avg max reward (0-4)",
-              "episodes per furthest stage 0/1/2/3/4", "train wall", "eval wall"]
+    header = [
+        "arm",
+        "success",
+        "95% CI (Wilson)",
+        "episodes",
+        "avg max reward (0-4)",
+        "episodes per furthest stage 0/1/2/3/4",
+        "train wall",
+        "eval wall",
+    ]
     print()
-    print("\n".join(markdown_table(header, "lrrrrlrr", [
-        [arm, f"{r['pc_success']:.1f}% ({sum(r['successes'])}/{r['n_episodes']})",
-         f"{100 * r['wilson95'][0]:.1f}-{100 * r['wilson95'][1]:.1f}%", r["n_episodes"], f"{r['avg_max_reward']:.2f}",
-         "/".join(map(str, stage_counts(r["max_rewards"]))), f"{r.get('wall_s', {}).get('train', 0) / 60:.0f} min",
-         f"{r.get('wall_s', {}).get('eval', 0) / 60:.0f} min"]
-        for arm, r in arms.items()
-    ])))
+    print(
+        "\n".join(
+            markdown_table(
+                header,
+                "lrrrrlrr",
+                [
+                    [
+                        arm,
+                        f"{r['pc_success']:.1f}% ({sum(r['successes'])}/{r['n_episodes']})",
+                        f"{100 * r['wilson95'][0]:.1f}-{100 * r['wilson95'][1]:.1f}%",
+                        r["n_episodes"],
+                        f"{r['avg_max_reward']:.2f}",
+                        "/".join(map(str, stage_counts(r["max_rewards"]))),
+                        f"{r.get('wall_s', {}).get('train', 0) / 60:.0f} min",
+                        f"{r.get('wall_s', {}).get('eval', 0) / 60:.0f} min",
+                    ]
+                    for arm, r in arms.items()
+                ],
+            )
+        )
+    )
     print(f"\nstages: {', '.join(f'{i} = {s}' for i, s in enumerate(STAGES[task]))}; paper: {PAPER}")
     steps = sorted({int(s) for r in arms.values() for s in r["curve"]})
     print("\nlearning curves (success %):")
-    print("\n".join(markdown_table(["arm", *(f"step {s}" for s in steps)], "l" + "r" * len(steps), [
-        [arm, *(f"{r['curve'][str(s)]['pc_success']:.0f}% of {r['curve'][str(s)]['n_episodes']}" if str(s) in r["curve"]
-                else "-" for s in steps)]
-        for arm, r in arms.items()
-    ])))
+    print(
+        "\n".join(
+            markdown_table(
+                ["arm", *(f"step {s}" for s in steps)],
+                "l" + "r" * len(steps),
+                [
+                    [
+                        arm,
+                        *(
+                            f"{r['curve'][str(s)]['pc_success']:.0f}% of {r['curve'][str(s)]['n_episodes']}"
+                            if str(s) in r["curve"]
+                            else "-"
+                            for s in steps
+                        ),
+                    ]
+                    for arm, r in arms.items()
+                ],
+            )
+        )
+    )
     for figure in plot_report(results, path.with_suffix("")):
         print(f"figure: {figure.relative_to(REPO) if figure.is_relative_to(REPO) else figure}")
 
 
-def protocol(args, repeat: int, steps: int, num_control_points: int, data: dict, pilot_choice: dict | None) -> dict:
+def protocol(
+    args, repeat: int, steps: int, num_control_points: int, data: dict, pilot_choice: dict | None
+) -> dict:
     return {
         "task": f"gym_aloha {GYM_TASKS[args.task]} through --env.type=aloha_state (agent_pos 14 + object poses, no camera)",
         "task_key": args.task,
         "control": f"action_repeat k={repeat} ({50 // repeat} Hz), action_interpolation={args.interpolation}: each "
-                   f"action spans {repeat} physics steps; reward = max over them, success = any of them",
+        f"action spans {repeat} physics steps; reward = max over them, success = any of them",
         "data": f"{data['episodes']} scripted IK-expert episodes (seeds {data['seeds'][0]}..{data['seeds'][-1]}, "
-                f"{data['tried']} tried), recorded through the same env (rate and interpolation)",
+        f"{data['tried']} tried), recorded through the same env (rate and interpolation)",
         "policy": f"PAM-DP {args.layers} layers x {args.dim}, {args.heads} heads; M = {num_control_points}; DDIM "
-                  f"K={args.inference_steps}; sketch over the 12 arm joints (grippers excluded)",
+        f"K={args.inference_steps}; sketch over the 12 arm joints (grippers excluded)",
         "train": f"{steps} steps, batch {args.batch_size}, lr {args.lr} cosine, warmup {args.warmup}, seed {args.seed}; "
-                 f"{args.checkpoints} checkpoints",
+        f"{args.checkpoints} checkpoints",
         "pilot": pilot_choice or "skipped (--repeat and --steps given)",
         "cpu_budget": f"{args.threads} torch thread(s) per run, arms side by side, on a 2-core shared CPU VM",
-        "cpu": cpu_name(), "trainer": args.train_cli,
+        "cpu": cpu_name(),
+        "trainer": args.train_cli,
         "precision": "bf16 autocast" if args.amp else "fp32",
         "eval": f"final: {args.eval_episodes} episodes, env seeds {args.eval_seed}..{args.eval_seed + args.eval_episodes - 1}; "
-                f"earlier checkpoints: the first {args.curve_episodes}; {args.episode_seconds} s per episode; success = "
-                "the env's reward 4 at any step; 95% Wilson intervals",
+        f"earlier checkpoints: the first {args.curve_episodes}; {args.episode_seconds} s per episode; success = "
+        "the env's reward 4 at any step; 95% Wilson intervals",
         "date": time.strftime("%Y-%m-%d"),
     }
 
@@ -410,19 +571,31 @@ def main() -> None:
     parser = make_parser(__doc__)
     parser.add_argument("--task", choices=sorted(GYM_TASKS), default="transfer_cube")
     parser.add_argument("--work-dir", type=Path, default=None, help="default bench_runs/aloha_state_<task>")
-    parser.add_argument("--results", type=Path, default=None, help="default benchmarks/results/aloha_state_<task>.json")
+    parser.add_argument(
+        "--results", type=Path, default=None, help="default benchmarks/results/aloha_state_<task>.json"
+    )
     parser.add_argument("--episodes", type=int, default=50)
-    parser.add_argument("--repeats", type=parse_ints, default=[5, 10], help="pilot: candidate action repeats k")
-    parser.add_argument("--pilot-budgets", type=parse_ints, default=[4000, 8000, 16000], help="pilot: steps, tried in order")
+    parser.add_argument(
+        "--repeats", type=parse_ints, default=[5, 10], help="pilot: candidate action repeats k"
+    )
+    parser.add_argument(
+        "--pilot-budgets", type=parse_ints, default=[4000, 8000, 16000], help="pilot: steps, tried in order"
+    )
     parser.add_argument("--pilot-episodes", type=int, default=20)
     parser.add_argument("--pilot-seed", type=int, default=200000)
     parser.add_argument("--target", type=float, default=0.5, help="pilot: action-only success to reach")
-    parser.add_argument("--interpolation", choices=["linear", "hold"], default="linear",
-                        help="--env.action_interpolation, and the recorder's (linear: the expert succeeds on both "
-                             "tasks at k=5 and 10; hold: 0/8 on Insertion)")
+    parser.add_argument(
+        "--interpolation",
+        choices=["linear", "hold"],
+        default="linear",
+        help="--env.action_interpolation, and the recorder's (linear: the expert succeeds on both "
+        "tasks at k=5 and 10; hold: 0/8 on Insertion)",
+    )
     parser.add_argument("--repeat", type=int, default=None, help="skip the pilot: this k (with --steps)")
     parser.add_argument("--steps", type=int, default=None, help="skip the pilot: this budget (with --repeat)")
-    parser.add_argument("--num-control-points", type=int, default=None, help="default: the audit's recommendation")
+    parser.add_argument(
+        "--num-control-points", type=int, default=None, help="default: the audit's recommendation"
+    )
     parser.add_argument("--layers", type=int, default=4)
     parser.add_argument("--dim", type=int, default=128)
     parser.add_argument("--heads", type=int, default=4)
@@ -431,26 +604,44 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=1e-4)
     parser.add_argument("--warmup", type=int, default=500)
     parser.add_argument("--seed", type=int, default=1000)
-    parser.add_argument("--checkpoints", type=int, default=5, help="evenly spaced checkpoints per run (learning curve)")
+    parser.add_argument(
+        "--checkpoints", type=int, default=5, help="evenly spaced checkpoints per run (learning curve)"
+    )
     parser.add_argument("--eval-episodes", type=int, default=50)
     parser.add_argument("--curve-episodes", type=int, default=20)
-    parser.add_argument("--extra-eval-episodes", type=int, default=0,
-                        help="also evaluate the final checkpoint on this many further episodes (the verdict's)")
+    parser.add_argument(
+        "--extra-eval-episodes",
+        type=int,
+        default=0,
+        help="also evaluate the final checkpoint on this many further episodes (the verdict's)",
+    )
     parser.add_argument("--extra-eval-seed", type=int, default=300000)
     parser.add_argument("--eval-batch", type=int, default=10)
     parser.add_argument("--eval-seed", type=int, default=100000)
     parser.add_argument("--episode-seconds", type=int, default=8)
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
-    parser.add_argument("--amp", action=argparse.BooleanOptionalAction, default=None,
-                        help="bf16 autocast in training; default: on only where the CPU has native bf16 (AMX, AVX512-BF16)")
-    parser.add_argument("--train-cli", default="lerobot-pam-train", help="lerobot-pam-train, or lerobot-train")
+    parser.add_argument(
+        "--amp",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="bf16 autocast in training; default: on only where the CPU has native bf16 (AMX, AVX512-BF16)",
+    )
+    parser.add_argument(
+        "--train-cli", default="lerobot-pam-train", help="lerobot-pam-train, or lerobot-train"
+    )
     parser.add_argument("--parallel", type=int, default=2, help="pilot runs side by side")
     parser.add_argument("--arms", default="pam,action_only")
-    parser.add_argument("--smoke", action="store_true",
-                        help="tiny: 2 demos, k 5 and 10, pilot budgets 5 and 10 steps, 2 eval episodes of 1 s")
+    parser.add_argument(
+        "--smoke",
+        action="store_true",
+        help="tiny: 2 demos, k 5 and 10, pilot budgets 5 and 10 steps, 2 eval episodes of 1 s",
+    )
     parser.add_argument("--report", action="store_true")
-    parser.add_argument("--ship", action="store_true",
-                        help="export the arms' final checkpoints to benchmarks/checkpoints/ with their commands")
+    parser.add_argument(
+        "--ship",
+        action="store_true",
+        help="export the arms' final checkpoints to benchmarks/checkpoints/ with their commands",
+    )
     args = parser.parse_args()
     if args.amp is None:
         args.amp = native_bf16()
@@ -479,11 +670,19 @@ def main() -> None:
     repeats = [args.repeat] if args.repeat is not None else args.repeats
     datas = {k: ensure_data(args, k) for k in repeats}
     audits = {k: ensure_audit(args, k) for k in repeats}
-    update_results(args.results, audit={
-        f"k{k}": {"delta_step": a["delta_step"], "recommended": a["recommended_num_control_points"],
-                  "rows": {str(r["num_control_points"]): round(r["normalized_error"], 4) for r in a["candidates"]}}
-        for k, a in audits.items()
-    })
+    update_results(
+        args.results,
+        audit={
+            f"k{k}": {
+                "delta_step": a["delta_step"],
+                "recommended": a["recommended_num_control_points"],
+                "rows": {
+                    str(r["num_control_points"]): round(r["normalized_error"], 4) for r in a["candidates"]
+                },
+            }
+            for k, a in audits.items()
+        },
+    )
     choice = None
     if args.repeat is None:
         choice = pilot(args, audits)
@@ -491,7 +690,9 @@ def main() -> None:
     else:
         repeat, steps = args.repeat, args.steps
     num_control_points = control_points(args, audits[repeat])
-    update_results(args.results, protocol=protocol(args, repeat, steps, num_control_points, datas[repeat], choice))
+    update_results(
+        args.results, protocol=protocol(args, repeat, steps, num_control_points, datas[repeat], choice)
+    )
     with ThreadPoolExecutor(max_workers=len(arms)) as pool:
         futures = [pool.submit(run_arm, arm, args, repeat, steps, num_control_points) for arm in arms]
         for future in futures:

@@ -42,10 +42,17 @@ def build_diffusion(pam_config):
     from lerobot.policies.factory import make_pre_post_processors
 
     config = DiffusionConfig(
-        input_features=dict(pam_config.input_features), output_features=dict(pam_config.output_features),
-        device="cpu", n_obs_steps=pam_config.n_obs_steps, horizon=HORIZON, n_action_steps=N_ACTION_STEPS,
-        pretrained_backbone_weights=None, use_group_norm=True, crop_shape=pam_config.crop_shape,
-        noise_scheduler_type="DDIM", num_inference_steps=INFERENCE_STEPS,
+        input_features=dict(pam_config.input_features),
+        output_features=dict(pam_config.output_features),
+        device="cpu",
+        n_obs_steps=pam_config.n_obs_steps,
+        horizon=HORIZON,
+        n_action_steps=N_ACTION_STEPS,
+        pretrained_backbone_weights=None,
+        use_group_norm=True,
+        crop_shape=pam_config.crop_shape,
+        noise_scheduler_type="DDIM",
+        num_inference_steps=INFERENCE_STEPS,
     )
     meta = LeRobotDatasetMetadata(EMBEDDED_REPO_IDS[PIXELS], root=embedded_dataset_root(PIXELS))
     policy = DiffusionPolicy(config)
@@ -67,25 +74,52 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    pam = build(PIXELS, True, horizon=HORIZON, n_action_steps=N_ACTION_STEPS, num_inference_steps=INFERENCE_STEPS)
-    arms = {"pam": pam, "action_only": build(PIXELS, False, horizon=HORIZON, n_action_steps=N_ACTION_STEPS,
-                                             num_inference_steps=INFERENCE_STEPS), "diffusion": build_diffusion(pam[0])}
+    pam = build(
+        PIXELS, True, horizon=HORIZON, n_action_steps=N_ACTION_STEPS, num_inference_steps=INFERENCE_STEPS
+    )
+    arms = {
+        "pam": pam,
+        "action_only": build(
+            PIXELS, False, horizon=HORIZON, n_action_steps=N_ACTION_STEPS, num_inference_steps=INFERENCE_STEPS
+        ),
+        "diffusion": build_diffusion(pam[0]),
+    }
     batch = real_batch(PIXELS, pam[0], args.batch_size)
     frame = {k: v[:1, -1] for k, v in batch.items() if k.startswith("observation.")}  # one current frame
     began = time.perf_counter()
-    train = alternate({n: train_step_timer(p, pre, batch) for n, (_, p, pre) in arms.items()}, args.train_repeats, args.warmup)
+    train = alternate(
+        {n: train_step_timer(p, pre, batch) for n, (_, p, pre) in arms.items()},
+        args.train_repeats,
+        args.warmup,
+    )
     print("train steps: done", flush=True)
-    replan = alternate({n: replan_timer(p, pre, frame) for n, (_, p, pre) in arms.items()}, args.replan_repeats, args.warmup)
-    nfe = {"pam": arms["pam"][1].num_function_evaluations, "action_only": arms["action_only"][1].num_function_evaluations,
-           "diffusion": INFERENCE_STEPS}
+    replan = alternate(
+        {n: replan_timer(p, pre, frame) for n, (_, p, pre) in arms.items()}, args.replan_repeats, args.warmup
+    )
+    nfe = {
+        "pam": arms["pam"][1].num_function_evaluations,
+        "action_only": arms["action_only"][1].num_function_evaluations,
+        "diffusion": INFERENCE_STEPS,
+    }
     results = {
-        "machine": {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
-                    "torch": torch.__version__},
-        "date": time.strftime("%Y-%m-%d"), "data": "embedded image Push-T (4 demonstrations), real batches",
-        "batch_size": args.batch_size, "train_repeats": args.train_repeats, "replan_repeats": args.replan_repeats,
-        "seconds": time.perf_counter() - began, "nfe": nfe,
-        "params": {n: sum(p.numel() for p in policy.parameters() if p.requires_grad) for n, (_, policy, _) in arms.items()},
-        "train_step_s": train, "replan_ms": {k: v * 1e3 for k, v in replan.items()},
+        "machine": {
+            "cpu": platform.processor() or platform.machine(),
+            "threads": torch.get_num_threads(),
+            "torch": torch.__version__,
+        },
+        "date": time.strftime("%Y-%m-%d"),
+        "data": "embedded image Push-T (4 demonstrations), real batches",
+        "batch_size": args.batch_size,
+        "train_repeats": args.train_repeats,
+        "replan_repeats": args.replan_repeats,
+        "seconds": time.perf_counter() - began,
+        "nfe": nfe,
+        "params": {
+            n: sum(p.numel() for p in policy.parameters() if p.requires_grad)
+            for n, (_, policy, _) in arms.items()
+        },
+        "train_step_s": train,
+        "replan_ms": {k: v * 1e3 for k, v in replan.items()},
         "ratios": {
             "train_pam_over_action_only": train["pam"] / train["action_only"],
             "train_pam_over_diffusion": train["pam"] / train["diffusion"],
@@ -107,14 +141,27 @@ def markdown(r: dict) -> str:
         "",
     ]
     lines += markdown_table(
-        ["arm", "trainable params", "NFE", "train s/step", "replan ms", "train / PAM", "replan / PAM"], "lrrrrrr",
-        [[arm, f"{r['params'][arm] / 1e6:.1f} M", r["nfe"][arm], f"{r['train_step_s'][arm]:.3f}", f"{r['replan_ms'][arm]:.1f}",
-          f"{r['train_step_s'][arm] / r['train_step_s']['pam']:.2f}", f"{r['replan_ms'][arm] / r['replan_ms']['pam']:.2f}"]
-         for arm in ("pam", "action_only", "diffusion")],
+        ["arm", "trainable params", "NFE", "train s/step", "replan ms", "train / PAM", "replan / PAM"],
+        "lrrrrrr",
+        [
+            [
+                arm,
+                f"{r['params'][arm] / 1e6:.1f} M",
+                r["nfe"][arm],
+                f"{r['train_step_s'][arm]:.3f}",
+                f"{r['replan_ms'][arm]:.1f}",
+                f"{r['train_step_s'][arm] / r['train_step_s']['pam']:.2f}",
+                f"{r['replan_ms'][arm] / r['replan_ms']['pam']:.2f}",
+            ]
+            for arm in ("pam", "action_only", "diffusion")
+        ],
     )
     q = r["ratios"]
-    lines += ["", f"PAM / action-only: train {q['train_pam_over_action_only']:.3f}, replan {q['replan_pam_over_action_only']:.3f}; "
-              f"PAM / diffusion: train {q['train_pam_over_diffusion']:.3f}, replan {q['replan_pam_over_diffusion']:.3f}"]
+    lines += [
+        "",
+        f"PAM / action-only: train {q['train_pam_over_action_only']:.3f}, replan {q['replan_pam_over_action_only']:.3f}; "
+        f"PAM / diffusion: train {q['train_pam_over_diffusion']:.3f}, replan {q['replan_pam_over_diffusion']:.3f}",
+    ]
     return "\n".join(lines)
 
 

@@ -36,7 +36,9 @@ def build(obs_type: str, use_sketch: bool, **overrides):
     config = PamConfig(
         input_features={k: f for k, f in features.items() if f.type is not FeatureType.ACTION},
         output_features={k: f for k, f in features.items() if f.type is FeatureType.ACTION},
-        device="cpu", use_sketch=use_sketch, **overrides,
+        device="cpu",
+        use_sketch=use_sketch,
+        **overrides,
     )
     config.set_dataset_feature_metadata(meta.features)
     policy = PamPolicy(config)
@@ -48,8 +50,12 @@ def real_batch(obs_type: str, config: PamConfig, batch_size: int) -> dict:
     fps = 10
     delta = {k: [i / fps for i in config.observation_delta_indices] for k in config.input_features}
     delta["action"] = [i / fps for i in config.action_delta_indices]
-    dataset = LeRobotDataset(EMBEDDED_REPO_IDS[obs_type], root=embedded_dataset_root(obs_type), delta_timestamps=delta)
-    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=True, generator=torch.Generator().manual_seed(0))
+    dataset = LeRobotDataset(
+        EMBEDDED_REPO_IDS[obs_type], root=embedded_dataset_root(obs_type), delta_timestamps=delta
+    )
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=batch_size, shuffle=True, generator=torch.Generator().manual_seed(0)
+    )
     return next(iter(loader))
 
 
@@ -108,8 +114,12 @@ def breakdown(policy, pre, frame, repeats: int) -> dict:
     call = statistics.median(timings["denoiser_call"]) * 1e3
     total = statistics.median(totals) * 1e3
     return {
-        "nfe": nfe, "replan_ms": total, "encoder_ms": encoder, "denoiser_call_ms": call,
-        "denoiser_total_ms": call * nfe, "other_ms": total - encoder - call * nfe,
+        "nfe": nfe,
+        "replan_ms": total,
+        "encoder_ms": encoder,
+        "denoiser_call_ms": call,
+        "denoiser_total_ms": call * nfe,
+        "other_ms": total - encoder - call * nfe,
         "other_per_call_ms": (total - encoder - call * nfe) / nfe,
     }
 
@@ -151,18 +161,57 @@ def markdown(results: dict) -> str:
 
     runs = results["runs"].items()
     lines = markdown_table(
-        ["obs", "train s/step PAM", "action-only", "ratio", "replan ms PAM (NFE 18)", "action-only (NFE 16)", "ratio", "target"],
+        [
+            "obs",
+            "train s/step PAM",
+            "action-only",
+            "ratio",
+            "replan ms PAM (NFE 18)",
+            "action-only (NFE 16)",
+            "ratio",
+            "target",
+        ],
         "lrrrrrrl",
-        [[obs, f"{r['train_step_s']['pam']:.3f}", f"{r['train_step_s']['action_only']:.3f}", f"{r['train_ratio']:.3f}",
-          f"{r['replan_ms']['pam']:.1f}", f"{r['replan_ms']['action_only']:.1f}", f"{r['replan_ratio']:.3f}", target(obs, r)]
-         for obs, r in runs],
+        [
+            [
+                obs,
+                f"{r['train_step_s']['pam']:.3f}",
+                f"{r['train_step_s']['action_only']:.3f}",
+                f"{r['train_ratio']:.3f}",
+                f"{r['replan_ms']['pam']:.1f}",
+                f"{r['replan_ms']['action_only']:.1f}",
+                f"{r['replan_ratio']:.3f}",
+                target(obs, r),
+            ]
+            for obs, r in runs
+        ],
     )
     lines += [""] + markdown_table(
-        ["obs", "arm", "NFE", "replan ms", "encoder ms", "denoiser ms/call", "denoiser total", "other (sampler, Python) per call"],
+        [
+            "obs",
+            "arm",
+            "NFE",
+            "replan ms",
+            "encoder ms",
+            "denoiser ms/call",
+            "denoiser total",
+            "other (sampler, Python) per call",
+        ],
         "llrrrrrr",
-        [[obs, arm, d["nfe"], f"{d['replan_ms']:.1f}", f"{d['encoder_ms']:.1f}", f"{d['denoiser_call_ms']:.2f}",
-          f"{d['denoiser_total_ms']:.1f}", f"{d['other_per_call_ms']:.2f}"]
-         for obs, r in runs for arm, d in r["breakdown"].items()],
+        [
+            [
+                obs,
+                arm,
+                d["nfe"],
+                f"{d['replan_ms']:.1f}",
+                f"{d['encoder_ms']:.1f}",
+                f"{d['denoiser_call_ms']:.2f}",
+                f"{d['denoiser_total_ms']:.1f}",
+                f"{d['other_per_call_ms']:.2f}",
+            ]
+            for obs, r in runs
+            for arm, d in r["breakdown"].items()
+        ],
     )
     return "\n".join(lines)
 
@@ -182,9 +231,14 @@ def main() -> None:
         runs[obs] = bench_obs_type(names[obs], args.train_repeats, args.replan_repeats, args.batch_size)
         print(f"{obs}: done", flush=True)
     results = {
-        "machine": {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
-                    "torch": torch.__version__},
-        "date": time.strftime("%Y-%m-%d"), "batch_size": args.batch_size, "runs": runs,
+        "machine": {
+            "cpu": platform.processor() or platform.machine(),
+            "threads": torch.get_num_threads(),
+            "torch": torch.__version__,
+        },
+        "date": time.strftime("%Y-%m-%d"),
+        "batch_size": args.batch_size,
+        "runs": runs,
     }
     write_json(args.output, results)
     print(markdown(results))

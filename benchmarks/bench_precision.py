@@ -80,7 +80,12 @@ def make_policy(meta, layers: int, dim: int, heads: int, warmup: int, seed: int)
     config = PamConfig(
         input_features={k: f for k, f in features.items() if f.type is not FeatureType.ACTION},
         output_features={k: f for k, f in features.items() if f.type is FeatureType.ACTION},
-        device="cpu", n_layers=layers, dim_model=dim, n_heads=heads, num_inference_steps=16, sampler="ddim",
+        device="cpu",
+        n_layers=layers,
+        dim_model=dim,
+        n_heads=heads,
+        num_inference_steps=16,
+        sampler="ddim",
         scheduler_warmup_steps=warmup,
     )
     config.set_dataset_feature_metadata(meta.features)
@@ -95,16 +100,24 @@ def make_preprocessor(policy, meta):
     return pre
 
 
-def load_batches(root: Path, meta, policy, pre, batch_size: int, count: int, seed: int, desc: str) -> list[dict]:
+def load_batches(
+    root: Path, meta, policy, pre, batch_size: int, count: int, seed: int, desc: str
+) -> list[dict]:
     """`count` shuffled training batches, collated and preprocessed once, kept in memory."""
     import torch
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from tqdm import tqdm
 
-    dataset = LeRobotDataset(REPO_ID, root=root, delta_timestamps=resolve_delta_timestamps(policy.config, meta))
+    dataset = LeRobotDataset(
+        REPO_ID, root=root, delta_timestamps=resolve_delta_timestamps(policy.config, meta)
+    )
     loader = torch.utils.data.DataLoader(
-        dataset, batch_size=batch_size, shuffle=True, drop_last=True, generator=torch.Generator().manual_seed(seed)
+        dataset,
+        batch_size=batch_size,
+        shuffle=True,
+        drop_last=True,
+        generator=torch.Generator().manual_seed(seed),
     )
     batches = []
     for batch in tqdm(loader, total=count, desc=desc, leave=False):
@@ -187,13 +200,17 @@ def compile_policy(policy, target: str, training: bool) -> None:
     elif target == "forward" and training:
         policy.forward = torch.compile(policy.forward)
     else:
-        raise ValueError(f"Unknown compile target {target!r}: use denoiser, model or forward (training only).")
+        raise ValueError(
+            f"Unknown compile target {target!r}: use denoiser, model or forward (training only)."
+        )
 
 
 # ------------------------------------------------------------------------------------ measures
 
 
-def interleaved(arms: dict, batches: list[dict], warmup: int, repeats: int, desc: str) -> dict[str, list[float]]:
+def interleaved(
+    arms: dict, batches: list[dict], warmup: int, repeats: int, desc: str
+) -> dict[str, list[float]]:
     """Step every arm on the same batches in alternating order (ABBA...); per-step seconds after warm-up."""
     from tqdm import tqdm
 
@@ -216,7 +233,9 @@ def model_step_times(meta, root: Path, args, batch_size: int, precisions: list[s
     """(a): model-only step seconds per precision at one batch size, interleaved."""
     reference = make_policy(meta, args.layers, args.dim, args.heads, args.warmup, args.seed)
     pre = make_preprocessor(reference, meta)
-    batches = load_batches(root, meta, reference, pre, batch_size, args.time_batches, args.seed, f"batches b{batch_size}")
+    batches = load_batches(
+        root, meta, reference, pre, batch_size, args.time_batches, args.seed, f"batches b{batch_size}"
+    )
     arms = {p: fresh_step(meta, args, p) for p in precisions}
     times = interleaved(arms, batches, args.time_warmup, steps, f"step time b{batch_size}")
     return {p: summary(t) for p, t in times.items()}
@@ -230,7 +249,9 @@ def loss_curves(meta, root: Path, args) -> dict:
     arms = {p: fresh_step(meta, args, p) for p in ("fp32", "bf16")}
     pre = make_preprocessor(arms["fp32"].policy, meta)
     count = args.curve_steps + args.heldout_batches
-    batches = load_batches(root, meta, arms["fp32"].policy, pre, args.curve_batch, count, args.seed + 1, "curve batches")
+    batches = load_batches(
+        root, meta, arms["fp32"].policy, pre, args.curve_batch, count, args.seed + 1, "curve batches"
+    )
     train, heldout = batches[: args.curve_steps], batches[args.curve_steps :]
     losses = {p: [] for p in arms}
     for step, batch in enumerate(tqdm(train, desc="loss curves", leave=False)):
@@ -261,8 +282,10 @@ def curve_report(curves: dict, window: int) -> dict:
         "final_window_steps": window,
         "final_window_mean_loss": {"fp32": mean32, "bf16": mean16},
         "relative_gap": (mean16 - mean32) / mean32,
-        "paired_diff_mean": statistics.fmean(diffs), "paired_diff_sem": sem,
-        "heldout_fp32_loss": held, "heldout_relative_gap": (held["bf16"] - held["fp32"]) / held["fp32"],
+        "paired_diff_mean": statistics.fmean(diffs),
+        "paired_diff_sem": sem,
+        "heldout_fp32_loss": held,
+        "heldout_relative_gap": (held["bf16"] - held["fp32"]) / held["fp32"],
     }
 
 
@@ -282,15 +305,26 @@ def plot_curves(curves: dict, report: dict, window: int, path: Path, batch_size:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 6), sharex=True, gridspec_kw={"height_ratios": [3, 1.3]})
-    styles = {"fp32": ("tab:blue", 4.0, "-"), "bf16": ("tab:orange", 1.5, "--")}  # bf16 drawn over a wide fp32 line
+    fig, (top, bottom) = plt.subplots(
+        2, 1, figsize=(7, 6), sharex=True, gridspec_kw={"height_ratios": [3, 1.3]}
+    )
+    styles = {
+        "fp32": ("tab:blue", 4.0, "-"),
+        "bf16": ("tab:orange", 1.5, "--"),
+    }  # bf16 drawn over a wide fp32 line
     for precision, losses in curves["losses"].items():
         steps = range(1, len(losses) + 1)
         color, width, dash = styles[precision]
         top.plot(steps, losses, color=color, alpha=0.2, lw=0.8)
-        top.plot(steps, smooth(losses, window), color=color, lw=width, ls=dash,
-                 label=f"{precision} (mean of last {report['final_window_steps']}: "
-                       f"{report['final_window_mean_loss'][precision]:.4f})")
+        top.plot(
+            steps,
+            smooth(losses, window),
+            color=color,
+            lw=width,
+            ls=dash,
+            label=f"{precision} (mean of last {report['final_window_steps']}: "
+            f"{report['final_window_mean_loss'][precision]:.4f})",
+        )
     top.set_yscale("log")
     top.set_ylabel("training loss (Eq. 5)")
     top.set_title(f"PAM 4x128, keypoint Push-T, batch {batch_size}: fp32 vs bf16 autocast")
@@ -312,19 +346,28 @@ def compile_training(meta, root: Path, args, precision: str) -> dict:
     eager = fresh_step(meta, args, precision)
     compiled = fresh_step(meta, args, precision, compile_target=args.compile_target)
     pre = make_preprocessor(eager.policy, meta)
-    batches = load_batches(root, meta, eager.policy, pre, args.compile_batch, args.time_batches, args.seed, "compile batches")
+    batches = load_batches(
+        root, meta, eager.policy, pre, args.compile_batch, args.time_batches, args.seed, "compile batches"
+    )
     first = []
     for i in range(args.compile_warmup):  # the compile (forward and backward graphs) happens here
         first.append(compiled(batches[i % len(batches)])[1])
     for i in range(args.compile_warmup):
         eager(batches[i % len(batches)])
-    times = interleaved({"eager": eager, "compiled": compiled}, batches, 0, args.compile_steps, f"compile train {precision}")
+    times = interleaved(
+        {"eager": eager, "compiled": compiled}, batches, 0, args.compile_steps, f"compile train {precision}"
+    )
     eager_s, compiled_s = statistics.median(times["eager"]), statistics.median(times["compiled"])
     compile_s = sum(first) - len(first) * compiled_s
     return {
-        "target": args.compile_target, "batch_size": args.compile_batch, "compile_s": compile_s,
-        "first_steps_s": first, "eager": summary(times["eager"]), "compiled": summary(times["compiled"]),
-        "speedup": eager_s / compiled_s, **payoff(compile_s, eager_s - compiled_s, args.payoff_train_steps, "steps"),
+        "target": args.compile_target,
+        "batch_size": args.compile_batch,
+        "compile_s": compile_s,
+        "first_steps_s": first,
+        "eager": summary(times["eager"]),
+        "compiled": summary(times["compiled"]),
+        "speedup": eager_s / compiled_s,
+        **payoff(compile_s, eager_s - compiled_s, args.payoff_train_steps, "steps"),
     }
 
 
@@ -354,14 +397,19 @@ def compile_inference(meta, root: Path, args) -> dict:
         for param in eager.parameters():
             param.add_(0.02 * torch.randn(param.shape, generator=generator))
     compiled = copy.deepcopy(eager)
-    compile_policy(compiled, "denoiser" if args.compile_target == "forward" else args.compile_target, training=False)
+    compile_policy(
+        compiled, "denoiser" if args.compile_target == "forward" else args.compile_target, training=False
+    )
     pre = make_preprocessor(eager, meta)
     sizes = args.infer_batches
     batch = load_batches(root, meta, eager, pre, max(sizes), 1, args.seed, "inference batch")[0]
     results = {}
     for size in sizes:
         observation = observation_batch(batch, size)
-        arms = {"eager": replan_timer(eager, observation, "fp32"), "compiled": replan_timer(compiled, observation, "fp32")}
+        arms = {
+            "eager": replan_timer(eager, observation, "fp32"),
+            "compiled": replan_timer(compiled, observation, "fp32"),
+        }
         if "bf16" in args.infer_precisions:
             arms["eager_bf16"] = replan_timer(eager, observation, "bf16")
         start = time.perf_counter()
@@ -372,13 +420,16 @@ def compile_inference(meta, root: Path, args) -> dict:
         from tqdm import tqdm
 
         for i in tqdm(range(args.infer_repeats), desc=f"compile infer b{size}", leave=False):
-            for name in (list(arms) if i % 2 == 0 else list(arms)[::-1]):
+            for name in list(arms) if i % 2 == 0 else list(arms)[::-1]:
                 times[name].append(arms[name]()[1])
         eager_s, compiled_s = statistics.median(times["eager"]), statistics.median(times["compiled"])
         compile_s -= compiled_s
-        replans = math.ceil(args.eval_episodes / size) * math.ceil(args.episode_length / eager.config.n_action_steps)
+        replans = math.ceil(args.eval_episodes / size) * math.ceil(
+            args.episode_length / eager.config.n_action_steps
+        )
         row = {
-            "compile_s": compile_s, "speedup": eager_s / compiled_s,
+            "compile_s": compile_s,
+            "speedup": eager_s / compiled_s,
             "max_abs_action_diff": float((compiled_actions - eager_actions).abs().max()),
             **{name: summary(t) for name, t in times.items()},
             **payoff(compile_s, eager_s - compiled_s, replans, "replans"),
@@ -387,15 +438,21 @@ def compile_inference(meta, root: Path, args) -> dict:
         if "eager_bf16" in times:
             row["bf16_eager_speedup"] = eager_s / statistics.median(times["eager_bf16"])
         results[f"batch_{size}"] = row
-    if args.warm_cache_check:  # what a second process (lerobot-eval per checkpoint) pays with the on-disk cache
+    if (
+        args.warm_cache_check
+    ):  # what a second process (lerobot-eval per checkpoint) pays with the on-disk cache
         torch._dynamo.reset()
         again = copy.deepcopy(eager)
-        compile_policy(again, "denoiser" if args.compile_target == "forward" else args.compile_target, training=False)
+        compile_policy(
+            again, "denoiser" if args.compile_target == "forward" else args.compile_target, training=False
+        )
         observation = observation_batch(batch, sizes[0])
         timer = replan_timer(again, observation, "fp32")
         start = time.perf_counter()
         timer()
-        results["warm_cache_compile_s"] = time.perf_counter() - start - results[f"batch_{sizes[0]}"]["compiled"]["median_s"]
+        results["warm_cache_compile_s"] = (
+            time.perf_counter() - start - results[f"batch_{sizes[0]}"]["compiled"]["median_s"]
+        )
     return results
 
 
@@ -417,14 +474,26 @@ def payoff(compile_s: float, saving_s: float, count: int, unit: str) -> dict:
 def environment(args) -> dict:
     import torch
 
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), platform.processor())
+    cpu = next(
+        (
+            line.split(":", 1)[1].strip()
+            for line in Path("/proc/cpuinfo").read_text().splitlines()
+            if line.startswith("model name")
+        ),
+        platform.processor(),
+    )
     return {
-        "torch": torch.__version__, "cpu": cpu, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-        "amx_bf16": "amx_bf16" in Path("/proc/cpuinfo").read_text(), "python": platform.python_version(),
-        "onednn_max_cpu_isa": os.environ.get("ONEDNN_MAX_CPU_ISA"), "native_bf16": native_bf16(),
+        "torch": torch.__version__,
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "amx_bf16": "amx_bf16" in Path("/proc/cpuinfo").read_text(),
+        "python": platform.python_version(),
+        "onednn_max_cpu_isa": os.environ.get("ONEDNN_MAX_CPU_ISA"),
+        "native_bf16": native_bf16(),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-        "backbone": f"{args.layers} layers x {args.dim}, {args.heads} heads", "data": "Push-T keypoints, all 206 episodes",
+        "backbone": f"{args.layers} layers x {args.dim}, {args.heads} heads",
+        "data": "Push-T keypoints, all 206 episodes",
     }
 
 
@@ -440,7 +509,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--total-steps", type=int, default=2000, help="nominal run length for the cosine schedule")
     g = p.add_argument_group("(a) step time")
     g.add_argument("--batch-sizes", type=parse_ints, default=[64, 256])
-    g.add_argument("--time-steps", type=parse_ints, default=[30, 12], help="timed steps per arm, one per batch size")
+    g.add_argument(
+        "--time-steps", type=parse_ints, default=[30, 12], help="timed steps per arm, one per batch size"
+    )
     g.add_argument("--time-warmup", type=int, default=3)
     g.add_argument("--time-batches", type=int, default=4, help="distinct batches cycled while timing")
     g = p.add_argument_group("(b) loss curve")
@@ -457,13 +528,19 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--compile-warmup", type=int, default=3, help="compiled steps counted as compile time")
     g.add_argument("--compile-steps", type=int, default=20)
     g.add_argument("--infer-batches", type=parse_ints, default=[1, 10])
-    g.add_argument("--infer-precisions", type=parse_list, default=["fp32", "bf16"],
-                   help="bf16 adds an eager bf16-autocast arm (lerobot-eval's use_amp) for comparison")
+    g.add_argument(
+        "--infer-precisions",
+        type=parse_list,
+        default=["fp32", "bf16"],
+        help="bf16 adds an eager bf16-autocast arm (lerobot-eval's use_amp) for comparison",
+    )
     g.add_argument("--infer-repeats", type=int, default=10)
     g.add_argument("--warm-cache-check", action=argparse.BooleanOptionalAction, default=True)
     g.add_argument("--payoff-train-steps", type=int, default=20_000)
     g.add_argument("--eval-episodes", type=int, default=50)
-    g.add_argument("--episode-length", type=int, default=300, help="Push-T's max episode steps in lerobot-eval")
+    g.add_argument(
+        "--episode-length", type=int, default=300, help="Push-T's max episode steps in lerobot-eval"
+    )
     p.add_argument("--output", type=Path, default=RESULTS / "precision.json")
     p.add_argument("--plot", type=Path, default=RESULTS / "precision_loss.png")
     p.add_argument("--replot", action="store_true", help="only redraw --plot from the curves in --output")
@@ -482,7 +559,9 @@ def main(argv: list[str] | None = None) -> int:
     if len(args.time_steps) != len(args.batch_sizes):
         raise SystemExit("--time-steps needs one count, or one per --batch-sizes entry.")
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
-    os.environ.setdefault("TORCHINDUCTOR_CACHE_DIR", tempfile.mkdtemp(prefix="pam_inductor_"))  # cold compiles
+    os.environ.setdefault(
+        "TORCHINDUCTOR_CACHE_DIR", tempfile.mkdtemp(prefix="pam_inductor_")
+    )  # cold compiles
     import torch
 
     torch.set_num_threads(args.threads)
@@ -496,36 +575,52 @@ def main(argv: list[str] | None = None) -> int:
         row = model_step_times(meta, args.data_root, args, size, ["fp32", "bf16"], steps)
         row["bf16_speedup"] = row["fp32"]["median_s"] / row["bf16"]["median_s"]
         out["step_time"][f"batch_{size}"] = row
-        print(f"(a) batch {size}: fp32 {row['fp32']['median_s'] * 1e3:.0f} ms, bf16 {row['bf16']['median_s'] * 1e3:.0f} ms,"
-              f" speedup {row['bf16_speedup']:.2f}x", flush=True)
+        print(
+            f"(a) batch {size}: fp32 {row['fp32']['median_s'] * 1e3:.0f} ms, bf16 {row['bf16']['median_s'] * 1e3:.0f} ms,"
+            f" speedup {row['bf16_speedup']:.2f}x",
+            flush=True,
+        )
 
     if args.curve_steps > 0:
         curves = loss_curves(meta, args.data_root, args)
         report = curve_report(curves, args.final_window)
-        out["loss_curve"] = {"batch_size": args.curve_batch, "steps": args.curve_steps, **report,
-                             "smoothing_window": args.smooth, "losses": curves["losses"],
-                             "smoothed": {p: smooth(v, args.smooth) for p, v in curves["losses"].items()}}
+        out["loss_curve"] = {
+            "batch_size": args.curve_batch,
+            "steps": args.curve_steps,
+            **report,
+            "smoothing_window": args.smooth,
+            "losses": curves["losses"],
+            "smoothed": {p: smooth(v, args.smooth) for p, v in curves["losses"].items()},
+        }
         args.plot.parent.mkdir(parents=True, exist_ok=True)
         plot_curves(curves, report, args.smooth, args.plot, args.curve_batch)
-        print(f"(b) final {report['final_window_steps']} steps: fp32 {report['final_window_mean_loss']['fp32']:.4f},"
-              f" bf16 {report['final_window_mean_loss']['bf16']:.4f}, gap {report['relative_gap'] * 100:+.2f}%;"
-              f" held-out fp32 score gap {report['heldout_relative_gap'] * 100:+.2f}%  plot: {args.plot}", flush=True)
+        print(
+            f"(b) final {report['final_window_steps']} steps: fp32 {report['final_window_mean_loss']['fp32']:.4f},"
+            f" bf16 {report['final_window_mean_loss']['bf16']:.4f}, gap {report['relative_gap'] * 100:+.2f}%;"
+            f" held-out fp32 score gap {report['heldout_relative_gap'] * 100:+.2f}%  plot: {args.plot}",
+            flush=True,
+        )
 
     if not args.skip_compile:
         out["compile_training"] = {}
         for precision in args.compile_precisions:
             row = compile_training(meta, args.data_root, args, precision)
             out["compile_training"][precision] = row
-            print(f"(c) train {precision} b{args.compile_batch}: compile {row['compile_s']:.0f} s, eager "
-                  f"{row['eager']['median_s'] * 1e3:.0f} ms, compiled {row['compiled']['median_s'] * 1e3:.0f} ms "
-                  f"({row['speedup']:.2f}x), break-even {fmt_count(row['break_even_steps'])} steps", flush=True)
+            print(
+                f"(c) train {precision} b{args.compile_batch}: compile {row['compile_s']:.0f} s, eager "
+                f"{row['eager']['median_s'] * 1e3:.0f} ms, compiled {row['compiled']['median_s'] * 1e3:.0f} ms "
+                f"({row['speedup']:.2f}x), break-even {fmt_count(row['break_even_steps'])} steps",
+                flush=True,
+            )
         out["compile_inference"] = compile_inference(meta, args.data_root, args)
         for name, row in out["compile_inference"].items():
             if isinstance(row, dict):
-                print(f"(c) infer {name}: compile {row['compile_s']:.0f} s, eager {row['eager']['median_s'] * 1e3:.1f} ms,"
-                      f" compiled {row['compiled']['median_s'] * 1e3:.1f} ms ({row['speedup']:.2f}x),"
-                      f" net over a {args.eval_episodes}-episode eval {row[f'net_saving_s_over_{row['replans_in_eval']}_replans']:.0f} s",
-                      flush=True)
+                print(
+                    f"(c) infer {name}: compile {row['compile_s']:.0f} s, eager {row['eager']['median_s'] * 1e3:.1f} ms,"
+                    f" compiled {row['compiled']['median_s'] * 1e3:.1f} ms ({row['speedup']:.2f}x),"
+                    f" net over a {args.eval_episodes}-episode eval {row[f'net_saving_s_over_{row["replans_in_eval"]}_replans']:.0f} s",
+                    flush=True,
+                )
     out["wall_s"] = time.perf_counter() - wall
     write_json(args.output, out)
     print(f"wrote {args.output} ({out['wall_s']:.0f} s)")

@@ -43,7 +43,9 @@ def ensure_dataset(root: Path, repo_id: str) -> None:
 
 
 def build_readers(root: Path, repo_id: str) -> dict[str, LeRobotDataset]:
-    delta_timestamps = resolve_delta_timestamps(PamConfig(device="cpu"), LeRobotDatasetMetadata(repo_id, root=root))
+    delta_timestamps = resolve_delta_timestamps(
+        PamConfig(device="cpu"), LeRobotDatasetMetadata(repo_id, root=root)
+    )
     kwargs = {"root": root, "delta_timestamps": delta_timestamps, "return_uint8": True}
     return {"lerobot": LeRobotDataset(repo_id, **kwargs), "fast": FastLeRobotDataset(repo_id, **kwargs)}
 
@@ -93,7 +95,9 @@ def main() -> None:
     readers = build_readers(args.root, args.repo_id)
     rng = random.Random(args.seed)
     n = len(readers["fast"])
-    rates: dict[str, dict[str, list[float]]] = {mode: {name: [] for name in readers} for mode in ("batch", "item")}
+    rates: dict[str, dict[str, list[float]]] = {
+        mode: {name: [] for name in readers} for mode in ("batch", "item")
+    }
     for repeat in range(args.repeats):
         batch_indices = rng.sample(range(n), args.batch_size * args.batches)
         item_indices = rng.sample(range(n), args.items)
@@ -101,7 +105,9 @@ def main() -> None:
         for name in order:
             rates["batch"][name].append(time_batches(readers[name], batch_indices, args.batch_size))
             rates["item"][name].append(time_items(readers[name], item_indices))
-        latest = [f"{mode}/{name} {values[-1]:.0f}/s" for mode, r in rates.items() for name, values in r.items()]
+        latest = [
+            f"{mode}/{name} {values[-1]:.0f}/s" for mode, r in rates.items() for name, values in r.items()
+        ]
         print(f"repeat {repeat}: " + ", ".join(latest))
 
     summary = {}
@@ -111,7 +117,9 @@ def main() -> None:
             "samples_per_s_median": medians,
             "ms_per_sample_median": {name: 1e3 / rate for name, rate in medians.items()},
             "ratio_fast_over_lerobot": medians["fast"] / medians["lerobot"],
-            "ratio_per_repeat": [fast / slow for fast, slow in zip(by_reader["fast"], by_reader["lerobot"], strict=True)],
+            "ratio_per_repeat": [
+                fast / slow for fast, slow in zip(by_reader["fast"], by_reader["lerobot"], strict=True)
+            ],
             "samples_per_s_all": by_reader,
         }
     result = {

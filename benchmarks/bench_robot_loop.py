@@ -89,7 +89,9 @@ def policy_summary(policy) -> dict:
     }
 
 
-def loop_summary(replan_s: list[float], replan_cpu_s: list[float], work: list[float], ticks_wall: float, args) -> dict:
+def loop_summary(
+    replan_s: list[float], replan_cpu_s: list[float], work: list[float], ticks_wall: float, args
+) -> dict:
     ms = lambda values, q: float(np.percentile(values, q) * 1e3) if values else float("nan")  # noqa: E731
     interval = 1.0 / args.fps
     achieved = len(work) / ticks_wall
@@ -125,7 +127,9 @@ def run_sync(obs_name: str, args) -> dict:
     obs_type = OBS_TYPES[obs_name]
     policy, pre, post = make_policy(obs_type, policy_overrides(args))
     dataset_features = {"action": {"dtype": "float32", "shape": (2,), "names": ["x.pos", "y.pos"]}}
-    engine = SyncInferenceEngine(policy, pre, post, dataset_features, ["x.pos", "y.pos"], task="", device="cpu", robot_type="pusht_sim")
+    engine = SyncInferenceEngine(
+        policy, pre, post, dataset_features, ["x.pos", "y.pos"], task="", device="cpu", robot_type="pusht_sim"
+    )
     robot = make_robot(args)
     engine.reset()
     interval = 1.0 / args.fps
@@ -152,7 +156,12 @@ def run_sync(obs_name: str, args) -> dict:
         end = time.perf_counter()
     finally:
         robot.disconnect()
-    return {"obs": obs_name, "mode": "sync", **policy_summary(policy), **loop_summary(replan, replan_cpu, work, end - tick_start[0], args)}
+    return {
+        "obs": obs_name,
+        "mode": "sync",
+        **policy_summary(policy),
+        **loop_summary(replan, replan_cpu, work, end - tick_start[0], args),
+    }
 
 
 def run_rtc(obs_name: str, args) -> dict:
@@ -180,13 +189,25 @@ def run_rtc(obs_name: str, args) -> dict:
     # policy's keys directly (what --rename_map does in lerobot-rollout).
     hw_features = {"observation.state": {"dtype": "float32", "shape": (2,), "names": ["x.pos", "y.pos"]}}
     if obs_type == OBS_TYPES["image"]:
-        hw_features["observation.image"] = {"dtype": "video", "shape": (96, 96, 3), "names": ["height", "width", "channels"]}
+        hw_features["observation.image"] = {
+            "dtype": "video",
+            "shape": (96, 96, 3),
+            "names": ["height", "width", "channels"],
+        }
     else:
         names = [f"keypoint_{i}" for i in range(16)]
         hw_features["observation.environment_state"] = {"dtype": "float32", "shape": (16,), "names": names}
     robot = make_robot(args)
     engine = RTCInferenceEngine(
-        policy, pre, post, ThreadSafeRobot(robot), rtc, hw_features, task="", fps=args.fps, device="cpu",
+        policy,
+        pre,
+        post,
+        ThreadSafeRobot(robot),
+        rtc,
+        hw_features,
+        task="",
+        fps=args.fps,
+        device="cpu",
         rtc_queue_threshold=args.rtc_queue_threshold,
     )
     interval = 1.0 / args.fps
@@ -223,12 +244,18 @@ def run_rtc(obs_name: str, args) -> dict:
         engine.stop()
         robot.disconnect()
     timed_calls = [c for c in calls if c[0] >= tick_start[0]]
-    summary = loop_summary([c[1] for c in timed_calls], [c[2] for c in timed_calls], work, end - tick_start[0], args)
+    summary = loop_summary(
+        [c[1] for c in timed_calls], [c[2] for c in timed_calls], work, end - tick_start[0], args
+    )
     summary["starved_ticks"] = starved  # ticks with an empty queue: no action sent
     summary["holds_rate"] = bool(summary["holds_rate"] and starved == 0)
     return {
-        "obs": obs_name, "mode": "rtc", "rtc_execution_horizon": args.rtc_execution_horizon,
-        "rtc_queue_threshold": args.rtc_queue_threshold, **policy_summary(policy), **summary,
+        "obs": obs_name,
+        "mode": "rtc",
+        "rtc_execution_horizon": args.rtc_execution_horizon,
+        "rtc_queue_threshold": args.rtc_queue_threshold,
+        **policy_summary(policy),
+        **summary,
     }
 
 
@@ -248,11 +275,15 @@ def parse_sizes(text: str | None) -> list[tuple[int | None, int | None]]:
     try:
         return [tuple(int(v) for v in size.lower().split("x")) for size in text.split(",")]
     except ValueError as error:
-        raise SystemExit(f"--sizes wants LAYERSxWIDTH items separated by commas (e.g. 8x256,4x128), got {text!r}.") from error
+        raise SystemExit(
+            f"--sizes wants LAYERSxWIDTH items separated by commas (e.g. 8x256,4x128), got {text!r}."
+        ) from error
 
 
 def machine() -> dict:
-    cpu = subprocess.run(["sh", "-c", "grep -m1 'model name' /proc/cpuinfo | cut -d: -f2"], capture_output=True, text=True)
+    cpu = subprocess.run(
+        ["sh", "-c", "grep -m1 'model name' /proc/cpuinfo | cut -d: -f2"], capture_output=True, text=True
+    )
     return {
         "nproc": os.cpu_count(),
         "cpu_model": cpu.stdout.strip(),
@@ -263,15 +294,39 @@ def machine() -> dict:
 
 
 def table(rows: list[dict]) -> str:
-    header = ["obs", "inference", "PAM", "NFE", "replan wall median / p90 / max (ms)", "replan CPU median (ms)",
-              "tick work p90 (ms)", "achieved rate (Hz)", "ticks over 100 ms", "ticks without action"]
-    return "\n".join(markdown_table(header, "l" * len(header), [
-        [r["obs"], r["mode"], f"{r['n_layers']} x {r['dim_model']}, K={r['num_inference_steps']}, lead {r['sketch_lead']:g}",
-         r["nfe"], f"{r['replan_ms_median']:.0f} / {r['replan_ms_p90']:.0f} / {r['replan_ms_max']:.0f}",
-         f"{r['replan_cpu_ms_median']:.0f}", f"{r['tick_work_ms_p90']:.0f}", f"{r['achieved_hz']:.2f} of {r['target_hz']:g}",
-         f"{r['ticks_over_budget']} of {r['ticks']}", r.get("starved_ticks", 0)]
-        for r in rows
-    ]))
+    header = [
+        "obs",
+        "inference",
+        "PAM",
+        "NFE",
+        "replan wall median / p90 / max (ms)",
+        "replan CPU median (ms)",
+        "tick work p90 (ms)",
+        "achieved rate (Hz)",
+        "ticks over 100 ms",
+        "ticks without action",
+    ]
+    return "\n".join(
+        markdown_table(
+            header,
+            "l" * len(header),
+            [
+                [
+                    r["obs"],
+                    r["mode"],
+                    f"{r['n_layers']} x {r['dim_model']}, K={r['num_inference_steps']}, lead {r['sketch_lead']:g}",
+                    r["nfe"],
+                    f"{r['replan_ms_median']:.0f} / {r['replan_ms_p90']:.0f} / {r['replan_ms_max']:.0f}",
+                    f"{r['replan_cpu_ms_median']:.0f}",
+                    f"{r['tick_work_ms_p90']:.0f}",
+                    f"{r['achieved_hz']:.2f} of {r['target_hz']:g}",
+                    f"{r['ticks_over_budget']} of {r['ticks']}",
+                    r.get("starved_ticks", 0),
+                ]
+                for r in rows
+            ],
+        )
+    )
 
 
 def main() -> None:
@@ -284,9 +339,13 @@ def main() -> None:
     parser.add_argument("--lead", type=float, default=0.125, help="sketch lead eta")
     parser.add_argument("--layers", type=int, default=None, help="override n_layers (default: PamConfig's)")
     parser.add_argument("--dim", type=int, default=None, help="override dim_model (default: PamConfig's)")
-    parser.add_argument("--sizes", default=None, help="backbone sweep LAYERSxWIDTH,... (overrides --layers/--dim)")
+    parser.add_argument(
+        "--sizes", default=None, help="backbone sweep LAYERSxWIDTH,... (overrides --layers/--dim)"
+    )
     parser.add_argument("--mode", nargs="+", choices=["sync", "rtc"], default=["sync", "rtc"])
-    parser.add_argument("--rtc-queue-threshold", type=int, default=12, help="RTC replans when this few actions are left")
+    parser.add_argument(
+        "--rtc-queue-threshold", type=int, default=12, help="RTC replans when this few actions are left"
+    )
     parser.add_argument("--rtc-execution-horizon", type=int, default=8)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--scratch", default="/tmp/pam_bench_robot_loop")
@@ -310,7 +369,9 @@ def main() -> None:
     }
     write_json(args.output, result)
     print(table(rows))
-    print(f"\nload average (1 min) {load:.2f} -> {result['load_average_1min_at_end']:.2f}; wrote {args.output}")
+    print(
+        f"\nload average (1 min) {load:.2f} -> {result['load_average_1min_at_end']:.2f}; wrote {args.output}"
+    )
 
 
 if __name__ == "__main__":

@@ -37,8 +37,14 @@ PIXELS_ROOT = REPO / "src" / "lerobot_pam" / "datasets" / "embedded" / "pusht_pi
 
 
 def run(cmd: list[str], log: Path, threads: int) -> None:
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads),
-           "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": str(threads),
+        "MKL_NUM_THREADS": str(threads),
+        "WANDB_MODE": "disabled",
+        "HF_HUB_OFFLINE": "1",
+        "PYTHONWARNINGS": "ignore",
+    }
     with log.open("a") as handle:
         handle.write(f"\n$ {' '.join(cmd)}\n")
         handle.flush()
@@ -52,31 +58,61 @@ def checkpoint(layers: int, width: int, work: Path, log: Path) -> Path:
     out = work / f"ckpt_{layers}x{width}"
     path = out / "checkpoints" / "000001" / "pretrained_model"
     if not path.exists():
-        run([
-            str(BIN / "lerobot-train"), "--dataset.repo_id=lerobot_pam/pusht_embedded_pixels",
-            f"--dataset.root={PIXELS_ROOT}", "--policy.type=pam", "--policy.device=cpu", "--policy.push_to_hub=false",
-            f"--policy.n_layers={layers}", f"--policy.dim_model={width}", "--steps=1", "--batch_size=2",
-            "--save_freq=1", "--env_eval_freq=0", "--num_workers=0", f"--output_dir={out}", "--wandb.enable=false",
-        ], log, threads=2)
+        run(
+            [
+                str(BIN / "lerobot-train"),
+                "--dataset.repo_id=lerobot_pam/pusht_embedded_pixels",
+                f"--dataset.root={PIXELS_ROOT}",
+                "--policy.type=pam",
+                "--policy.device=cpu",
+                "--policy.push_to_hub=false",
+                f"--policy.n_layers={layers}",
+                f"--policy.dim_model={width}",
+                "--steps=1",
+                "--batch_size=2",
+                "--save_freq=1",
+                "--env_eval_freq=0",
+                "--num_workers=0",
+                f"--output_dir={out}",
+                "--wandb.enable=false",
+            ],
+            log,
+            threads=2,
+        )
     return path
 
 
 def rollout(ckpt: Path, mode: str, steps: int, args, summary: Path, log: Path) -> dict:
     summary.unlink(missing_ok=True)
     cmd = [
-        str(BIN / "lerobot-rollout"), "--strategy.type=base", f"--inference.type={mode}", f"--policy.path={ckpt}",
-        "--policy.device=cpu", "--robot.type=pusht_sim", f"--fps={args.fps:g}", "--play_sounds=false",
-        '--rename_map={"observation.images.top": "observation.image"}', "--return_to_initial_position=false",
-        f"--duration={args.duration:g}", f"--robot.summary_path={summary}", f"--policy.num_inference_steps={steps}",
+        str(BIN / "lerobot-rollout"),
+        "--strategy.type=base",
+        f"--inference.type={mode}",
+        f"--policy.path={ckpt}",
+        "--policy.device=cpu",
+        "--robot.type=pusht_sim",
+        f"--fps={args.fps:g}",
+        "--play_sounds=false",
+        '--rename_map={"observation.images.top": "observation.image"}',
+        "--return_to_initial_position=false",
+        f"--duration={args.duration:g}",
+        f"--robot.summary_path={summary}",
+        f"--policy.num_inference_steps={steps}",
     ]
     if mode == "rtc":
-        cmd += [f"--inference.rtc.execution_horizon={args.rtc_execution_horizon}",
-                f"--inference.queue_threshold={args.rtc_queue_threshold}"]
+        cmd += [
+            f"--inference.rtc.execution_horizon={args.rtc_execution_horizon}",
+            f"--inference.queue_threshold={args.rtc_queue_threshold}",
+        ]
     start = time.perf_counter()
     run(cmd, log, threads=args.threads)
     data = json.loads(summary.read_text())
-    return {"achieved_hz": data["achieved_hz"], "actions": data["actions"], "wall_s": time.perf_counter() - start,
-            "command": " ".join(cmd)}
+    return {
+        "achieved_hz": data["achieved_hz"],
+        "actions": data["actions"],
+        "wall_s": time.perf_counter() - start,
+        "command": " ".join(cmd),
+    }
 
 
 def main() -> None:
@@ -89,7 +125,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="OMP_NUM_THREADS for lerobot-rollout")
     parser.add_argument("--rtc-queue-threshold", type=int, default=8)
     parser.add_argument("--rtc-execution-horizon", type=int, default=8)
-    parser.add_argument("--hold-fraction", type=float, default=0.98, help="'holds the rate' = achieved >= this x fps")
+    parser.add_argument(
+        "--hold-fraction", type=float, default=0.98, help="'holds the rate' = achieved >= this x fps"
+    )
     parser.add_argument("--work-dir", type=Path, default=REPO / "bench_runs" / "rollout_rate")
     parser.add_argument("--output", type=Path, default=RESULTS)
     args = parser.parse_args()
@@ -103,17 +141,30 @@ def main() -> None:
         for steps in (int(k) for k in args.inference_steps.split(",")):
             for mode in args.modes.split(","):
                 summary = args.work_dir / f"summary_{layers}x{width}_k{steps}_{mode}.json"
-                row = {"size": f"{layers}x{width}", "mode": mode, "num_inference_steps": steps,
-                       "nfe": steps + lead_offset(0.125, steps), **rollout(ckpt, mode, steps, args, summary, log)}
+                row = {
+                    "size": f"{layers}x{width}",
+                    "mode": mode,
+                    "num_inference_steps": steps,
+                    "nfe": steps + lead_offset(0.125, steps),
+                    **rollout(ckpt, mode, steps, args, summary, log),
+                }
                 row["holds_rate"] = row["achieved_hz"] >= args.hold_fraction * args.fps
                 rows.append(row)
-                print(f"{row['size']:>7} K={steps:<3} {mode:>4}: {row['achieved_hz']:.2f} Hz achieved of {args.fps:g} "
-                      f"({row['actions']} actions){'  holds' if row['holds_rate'] else ''}", flush=True)
+                print(
+                    f"{row['size']:>7} K={steps:<3} {mode:>4}: {row['achieved_hz']:.2f} Hz achieved of {args.fps:g} "
+                    f"({row['actions']} actions){'  holds' if row['holds_rate'] else ''}",
+                    flush=True,
+                )
     result = {
-        "command": "python benchmarks/bench_rollout_rate.py " + " ".join(sys.argv[1:]), "rows": rows,
-        "threads": args.threads, "duration_s": args.duration, "rtc_queue_threshold": args.rtc_queue_threshold,
-        "load_average_1min_at_start": load, "load_average_1min_at_end": os.getloadavg()[0],
-        "machine": f"{os.cpu_count()}-vCPU VM", "date": time.strftime("%Y-%m-%d"),
+        "command": "python benchmarks/bench_rollout_rate.py " + " ".join(sys.argv[1:]),
+        "rows": rows,
+        "threads": args.threads,
+        "duration_s": args.duration,
+        "rtc_queue_threshold": args.rtc_queue_threshold,
+        "load_average_1min_at_start": load,
+        "load_average_1min_at_end": os.getloadavg()[0],
+        "machine": f"{os.cpu_count()}-vCPU VM",
+        "date": time.strftime("%Y-%m-%d"),
     }
     write_json(args.output, result)
     print(f"wrote {args.output}")

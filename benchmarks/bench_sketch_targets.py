@@ -76,8 +76,13 @@ def machine_info() -> dict:
     except (OSError, StopIteration):
         model = platform.processor()
     nproc = subprocess.run(["nproc"], capture_output=True, text=True).stdout.strip()
-    return {"nproc": nproc, "cpu_model": model, "torch": torch.__version__, "python": platform.python_version(),
-            "torch_threads": torch.get_num_threads()}
+    return {
+        "nproc": nproc,
+        "cpu_model": model,
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "torch_threads": torch.get_num_threads(),
+    }
 
 
 def run(args) -> dict:
@@ -121,13 +126,36 @@ def run(args) -> dict:
 
 def markdown(result: dict) -> str:
     r = result
-    header = ["batch", "M", "N", "median ms / batch (wall)", "p90 ms / batch", "of which remaining_paths",
-              "targets / s (wall, 1 thread)", "targets / CPU-s", "target"]
-    return "\n".join(markdown_table(header, "r" * len(header), [[
-        r["batch_size"], r["num_control_points"], r["num_phase_samples"], f"{r['median_batch_ms']:.3f}",
-        f"{r['p90_batch_ms']:.3f}", f"{r['median_remaining_paths_ms']:.3f}", f"{r['targets_per_second']:,.0f}",
-        f"{r['targets_per_cpu_second']:,.0f}", f">= {r['target_per_second']:,} ({'met' if r['meets_target'] else 'NOT met'})",
-    ]]))
+    header = [
+        "batch",
+        "M",
+        "N",
+        "median ms / batch (wall)",
+        "p90 ms / batch",
+        "of which remaining_paths",
+        "targets / s (wall, 1 thread)",
+        "targets / CPU-s",
+        "target",
+    ]
+    return "\n".join(
+        markdown_table(
+            header,
+            "r" * len(header),
+            [
+                [
+                    r["batch_size"],
+                    r["num_control_points"],
+                    r["num_phase_samples"],
+                    f"{r['median_batch_ms']:.3f}",
+                    f"{r['p90_batch_ms']:.3f}",
+                    f"{r['median_remaining_paths_ms']:.3f}",
+                    f"{r['targets_per_second']:,.0f}",
+                    f"{r['targets_per_cpu_second']:,.0f}",
+                    f">= {r['target_per_second']:,} ({'met' if r['meets_target'] else 'NOT met'})",
+                ]
+            ],
+        )
+    )
 
 
 def main() -> None:
@@ -142,8 +170,10 @@ def main() -> None:
     parser.add_argument("--output", type=Path, default=Path("benchmarks/results/sketch_targets.json"))
     args = parser.parse_args()
     result = run(args)
-    print(f"{result['source']}: {result['num_anchors']} anchors; {result['machine']}; "
-          f"1-min load average {result['load_average_1min']:.2f}")
+    print(
+        f"{result['source']}: {result['num_anchors']} anchors; {result['machine']}; "
+        f"1-min load average {result['load_average_1min']:.2f}"
+    )
     print(markdown(result))
     write_json(args.output, result)
     print(f"wrote {args.output}")

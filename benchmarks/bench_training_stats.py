@@ -81,13 +81,15 @@ def frame_table(lengths: np.ndarray, rng: np.random.Generator) -> pa.Table:
         key: pa.FixedSizeListArray.from_arrays(rng.normal(size=num_frames * 6).astype(np.float32), 6)
         for key in VECTOR_FEATURES
     }  # key -> (N, 6)
-    columns.update({
-        "timestamp": (frame / FPS).astype(np.float32),
-        "frame_index": frame,
-        "episode_index": episode,
-        "index": np.arange(num_frames),
-        "task_index": episode % NUM_TASKS,
-    })
+    columns.update(
+        {
+            "timestamp": (frame / FPS).astype(np.float32),
+            "frame_index": frame,
+            "episode_index": episode,
+            "index": np.arange(num_frames),
+            "task_index": episode % NUM_TASKS,
+        }
+    )
     features = get_hf_features_from_features({**VECTOR_FEATURES, **DEFAULT_FEATURES})
     return pa.table(columns).cast(features.arrow_schema)
 
@@ -110,11 +112,13 @@ def build(num_episodes: int, num_frames: int, subset_size: int, seed: int):
     lengths = episode_lengths(num_episodes, num_frames, rng)  # (E,)
     table = frame_table(lengths, rng)
     ends = np.cumsum(lengths)  # (E,)
-    episodes = datasets.Dataset.from_dict({
-        "episode_index": np.arange(num_episodes),
-        "dataset_from_index": ends - lengths,
-        "dataset_to_index": ends,
-    })
+    episodes = datasets.Dataset.from_dict(
+        {
+            "episode_index": np.arange(num_episodes),
+            "dataset_from_index": ends - lengths,
+            "dataset_to_index": ends,
+        }
+    )
     meta = SimpleNamespace(features={**VECTOR_FEATURES, **DEFAULT_FEATURES}, episodes=episodes)
     subset = np.sort(rng.choice(num_episodes, size=subset_size, replace=False)).tolist()
     subset_table = table.filter(pc.is_in(table["episode_index"], value_set=pa.array(subset)))

@@ -40,7 +40,9 @@ from _common import make_parser, markdown_table, parse_ints, parse_list, write_j
 
 BIN = Path(sys.executable).parent
 CLIS = {"lerobot-train": "lerobot.scripts.lerobot_train", "lerobot-pam-train": "lerobot_pam.train"}
-LOG_LINE = re.compile(r"step:\s*(?P<step>[\d.]+[KMB]?)\s.*?updt_s:\s*(?P<updt>[\d.]+)\s+data_s:\s*(?P<data>[\d.]+)")
+LOG_LINE = re.compile(
+    r"step:\s*(?P<step>[\d.]+[KMB]?)\s.*?updt_s:\s*(?P<updt>[\d.]+)\s+data_s:\s*(?P<data>[\d.]+)"
+)
 
 
 def cli_command(name: str) -> tuple[list[str], str]:
@@ -53,13 +55,27 @@ def cli_command(name: str) -> tuple[list[str], str]:
 
 def train_flags(args, batch_size: int, precision: str, output_dir: Path) -> list[str]:
     return [
-        "--dataset.repo_id=local/pusht_keypoints", f"--dataset.root={args.data_root}", "--policy.type=pam",
-        f"--policy.n_layers={args.layers}", f"--policy.dim_model={args.dim}", f"--policy.n_heads={args.heads}",
-        "--policy.num_inference_steps=16", "--policy.sampler=ddim", "--policy.device=cpu",
-        f"--policy.scheduler_warmup_steps={args.warmup}", f"--policy.use_amp={'true' if precision == 'bf16' else 'false'}",
-        "--policy.push_to_hub=false", f"--steps={args.warmup_steps + args.steps}", f"--batch_size={batch_size}",
-        "--log_freq=1", "--save_checkpoint=false", "--env_eval_freq=0", f"--num_workers={args.num_workers}",
-        f"--seed={args.seed}", f"--output_dir={output_dir}", "--wandb.enable=false",
+        "--dataset.repo_id=local/pusht_keypoints",
+        f"--dataset.root={args.data_root}",
+        "--policy.type=pam",
+        f"--policy.n_layers={args.layers}",
+        f"--policy.dim_model={args.dim}",
+        f"--policy.n_heads={args.heads}",
+        "--policy.num_inference_steps=16",
+        "--policy.sampler=ddim",
+        "--policy.device=cpu",
+        f"--policy.scheduler_warmup_steps={args.warmup}",
+        f"--policy.use_amp={'true' if precision == 'bf16' else 'false'}",
+        "--policy.push_to_hub=false",
+        f"--steps={args.warmup_steps + args.steps}",
+        f"--batch_size={batch_size}",
+        "--log_freq=1",
+        "--save_checkpoint=false",
+        "--env_eval_freq=0",
+        f"--num_workers={args.num_workers}",
+        f"--seed={args.seed}",
+        f"--output_dir={output_dir}",
+        "--wandb.enable=false",
     ]
 
 
@@ -72,29 +88,47 @@ def run_cell(args, cli: str, batch_size: int, precision: str, workdir: Path) -> 
     command, how = cli_command(cli)
     output_dir = workdir / f"{cli}_b{batch_size}_{precision}"
     shutil.rmtree(output_dir, ignore_errors=True)
-    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "MKL_NUM_THREADS": str(args.threads),
-           "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": str(args.threads),
+        "MKL_NUM_THREADS": str(args.threads),
+        "WANDB_MODE": "disabled",
+        "HF_HUB_OFFLINE": "1",
+        "PYTHONWARNINGS": "ignore",
+    }
     start = time.perf_counter()
-    result = subprocess.run([*command, *train_flags(args, batch_size, precision, output_dir)],
-                            capture_output=True, text=True, env=env)
+    result = subprocess.run(
+        [*command, *train_flags(args, batch_size, precision, output_dir)],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     wall = time.perf_counter() - start
     log = result.stdout + result.stderr
     (workdir / f"{output_dir.name}.log").write_text(log)
     if result.returncode != 0:
-        raise SystemExit(f"{how} failed (batch {batch_size}, {precision}); log: {workdir / (output_dir.name + '.log')}\n"
-                         f"{log[-3000:]}")
+        raise SystemExit(
+            f"{how} failed (batch {batch_size}, {precision}); log: {workdir / (output_dir.name + '.log')}\n"
+            f"{log[-3000:]}"
+        )
     steps = parse_steps(log)
     if len(steps) != args.warmup_steps + args.steps:
-        raise SystemExit(f"Parsed {len(steps)} step log lines from {how}, expected {args.warmup_steps + args.steps}: "
-                         f"the log format may have changed (see {workdir / (output_dir.name + '.log')}).")
+        raise SystemExit(
+            f"Parsed {len(steps)} step log lines from {how}, expected {args.warmup_steps + args.steps}: "
+            f"the log format may have changed (see {workdir / (output_dir.name + '.log')})."
+        )
     timed = steps[args.warmup_steps :]
     data = [d for d, _ in timed]
     update = [u for _, u in timed]
     total = [d + u for d, u in timed]
     step_s = statistics.median(total)
     return {
-        "cli": how, "steps_timed": len(timed), "median_step_s": step_s, "steps_per_s": 1.0 / step_s,
-        "median_data_s": statistics.median(data), "median_updt_s": statistics.median(update),
+        "cli": how,
+        "steps_timed": len(timed),
+        "median_step_s": step_s,
+        "steps_per_s": 1.0 / step_s,
+        "median_data_s": statistics.median(data),
+        "median_updt_s": statistics.median(update),
         "process_wall_s": wall,
     }
 
@@ -116,8 +150,11 @@ def table(results: dict, args) -> str:
             row = [str(size), precision, f"{model_ms:.0f}"]
             for cli in args.clis:
                 e2e = cell[cli]
-                row += [f"{e2e['median_step_s'] * 1e3:.0f} ({e2e['median_data_s'] * 1e3:.0f} + {e2e['median_updt_s'] * 1e3:.0f})",
-                        f"{e2e['steps_per_s']:.2f}", f"{e2e['ratio_to_model_only']:.2f}x"]
+                row += [
+                    f"{e2e['median_step_s'] * 1e3:.0f} ({e2e['median_data_s'] * 1e3:.0f} + {e2e['median_updt_s'] * 1e3:.0f})",
+                    f"{e2e['steps_per_s']:.2f}",
+                    f"{e2e['ratio_to_model_only']:.2f}x",
+                ]
             rows.append(row)
     return "\n".join(markdown_table(header, "rlr" + "rrr" * len(args.clis), rows))
 
@@ -129,10 +166,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dim", type=int, default=128)
     p.add_argument("--heads", type=int, default=4)
     p.add_argument("--threads", type=int, default=1, help="OMP/torch threads of every run")
-    p.add_argument("--num-workers", type=int, default=0, help="lerobot-train --num_workers (its default is 4)")
+    p.add_argument(
+        "--num-workers", type=int, default=0, help="lerobot-train --num_workers (its default is 4)"
+    )
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--warmup", type=int, default=50, help="LR scheduler warm-up steps (--policy.scheduler_warmup_steps)")
-    p.add_argument("--total-steps", type=int, default=2000, help="cosine schedule length of the model-only step")
+    p.add_argument(
+        "--warmup", type=int, default=50, help="LR scheduler warm-up steps (--policy.scheduler_warmup_steps)"
+    )
+    p.add_argument(
+        "--total-steps", type=int, default=2000, help="cosine schedule length of the model-only step"
+    )
     p.add_argument("--batch-sizes", type=parse_ints, default=[64, 256])
     p.add_argument("--precisions", type=parse_list, default=["fp32", "bf16"])
     p.add_argument("--clis", type=parse_list, default=list(CLIS))
@@ -140,7 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup-steps", type=int, default=10, help="steps dropped at the start of each cell")
     p.add_argument("--model-steps", type=int, default=30, help="timed model-only steps per precision")
     p.add_argument("--time-warmup", type=int, default=3, help="model-only warm-up steps")
-    p.add_argument("--time-batches", type=int, default=4, help="distinct batches cycled by the model-only step")
+    p.add_argument(
+        "--time-batches", type=int, default=4, help="distinct batches cycled by the model-only step"
+    )
     p.add_argument("--workdir", type=Path, default=None, help="run folders and logs (default: a temp dir)")
     p.add_argument("--output", type=Path, default=bp.RESULTS / "training_throughput.json")
     return p
@@ -168,15 +213,22 @@ def main(argv: list[str] | None = None) -> int:
         cell = run_cell(args, cli, size, precision, workdir)
         model_s = results[f"batch_{size}"][precision]["model_only"]["median_s"]
         cell["ratio_to_model_only"] = cell["median_step_s"] / model_s
-        cell["updt_over_model_only"] = cell["median_updt_s"] / model_s  # same work: ~1.0 unless the machine's load moved
+        cell["updt_over_model_only"] = (
+            cell["median_updt_s"] / model_s
+        )  # same work: ~1.0 unless the machine's load moved
         results[f"batch_{size}"][precision][cli] = cell
-        tqdm.write(f"batch {size} {precision} {cli}: {cell['median_step_s'] * 1e3:.0f} ms/step "
-                   f"(data {cell['median_data_s'] * 1e3:.0f} + updt {cell['median_updt_s'] * 1e3:.0f}), "
-                   f"{cell['ratio_to_model_only']:.2f}x model-only")
+        tqdm.write(
+            f"batch {size} {precision} {cli}: {cell['median_step_s'] * 1e3:.0f} ms/step "
+            f"(data {cell['median_data_s'] * 1e3:.0f} + updt {cell['median_updt_s'] * 1e3:.0f}), "
+            f"{cell['ratio_to_model_only']:.2f}x model-only"
+        )
     out = {
-        "environment": bp.environment(args), "args": {k: str(v) for k, v in vars(args).items()},
+        "environment": bp.environment(args),
+        "args": {k: str(v) for k, v in vars(args).items()},
         "method": "median over timed steps of data_s + updt_s from lerobot-train's per-step log lines (--log_freq=1)",
-        "results": results, "wall_s": time.perf_counter() - start, "logs": str(workdir),
+        "results": results,
+        "wall_s": time.perf_counter() - start,
+        "logs": str(workdir),
     }
     write_json(args.output, out)
     print(table(results, args))

@@ -102,13 +102,23 @@ def main() -> None:
         )
     report = {
         "workload": f"{args.queries} random [t-1, t] frame pairs, {args.repeats} repeats, 1 thread",
-        "video": {"file": str(path.relative_to(root)), **{k: meta.features["observation.image"]["info"][k]
-                  for k in ("video.codec", "video.height", "video.width", "video.fps")}},
+        "video": {
+            "file": str(path.relative_to(root)),
+            **{
+                k: meta.features["observation.image"]["info"][k]
+                for k in ("video.codec", "video.height", "video.width", "video.fps")
+            },
+        },
         "ffmpeg_libraries": ffmpeg_libraries(),
         "results": results,
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "load_average_1min": os.getloadavg()[0],
-                    "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                                             text=True).stdout.strip()},
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "load_average_1min": os.getloadavg()[0],
+            "commit": subprocess.run(
+                ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+            ).stdout.strip(),
+        },
     }
     print(json.dumps(report, indent=2))
     if args.output is not None:

@@ -132,13 +132,18 @@ def dp_split(lengths: list[int], seed: int, val_ratio: float, max_train_episodes
         raise SystemExit(f"--val-ratio must lie in [0, 1), got {val_ratio}.")
     val_mask = dp_val_mask(n, val_ratio, seed)
     if max_train_episodes is not None and not 1 <= max_train_episodes <= n - val_mask.sum():
-        raise SystemExit(f"--max-train-episodes must lie in [1, {n - val_mask.sum()}] for {n} episodes with "
-                         f"val_ratio {val_ratio}, got {max_train_episodes}.")
+        raise SystemExit(
+            f"--max-train-episodes must lie in [1, {n - val_mask.sum()}] for {n} episodes with "
+            f"val_ratio {val_ratio}, got {max_train_episodes}."
+        )
     train = np.nonzero(dp_downsample_mask(~val_mask, max_train_episodes, seed))[0].tolist()
     lengths_arr = np.asarray(lengths)
     return {
-        "seed": seed, "val_ratio": val_ratio, "max_train_episodes": max_train_episodes,
-        "val": np.nonzero(val_mask)[0].tolist(), "train": train,
+        "seed": seed,
+        "val_ratio": val_ratio,
+        "max_train_episodes": max_train_episodes,
+        "val": np.nonzero(val_mask)[0].tolist(),
+        "train": train,
         "frames": int(lengths_arr[train].sum()),
         "anchors": int(np.maximum(lengths_arr[train] - DROP_N_LAST_FRAMES, 0).sum()),
     }
@@ -162,12 +167,21 @@ class Recipe:
         return f"{self.layers}x{self.dim}_b{self.batch}_lr{self.lr:g}_w{self.warmup}_e{self.epochs:g}"
 
     def validate(self) -> None:
-        problems = [msg for bad, msg in [
-            (self.layers < 1 or self.dim < 1 or self.heads < 1, "layers, dim and heads must be >= 1"),
-            (self.dim % max(self.heads, 1) != 0, f"dim {self.dim} must be divisible by heads {self.heads}"),
-            (self.batch < 1, "batch size must be >= 1"), (not self.lr > 0, "lr must be > 0"),
-            (self.warmup < 0, "warmup must be >= 0"), (not self.epochs > 0, "epochs must be > 0"),
-        ] if bad]
+        problems = [
+            msg
+            for bad, msg in [
+                (self.layers < 1 or self.dim < 1 or self.heads < 1, "layers, dim and heads must be >= 1"),
+                (
+                    self.dim % max(self.heads, 1) != 0,
+                    f"dim {self.dim} must be divisible by heads {self.heads}",
+                ),
+                (self.batch < 1, "batch size must be >= 1"),
+                (not self.lr > 0, "lr must be > 0"),
+                (self.warmup < 0, "warmup must be >= 0"),
+                (not self.epochs > 0, "epochs must be > 0"),
+            ]
+            if bad
+        ]
         if problems:
             raise SystemExit(f"Bad recipe {asdict(self)}: " + "; ".join(problems) + ".")
 
@@ -193,7 +207,9 @@ def parse_grid(spec: str, base: Recipe) -> list[Recipe]:
         for item in cell.split(","):
             key, sep, value = item.partition("=")
             if not sep or key.strip() not in GRID_KEYS:
-                raise SystemExit(f"Bad --pilot-grid cell {cell!r}: use key=value pairs with keys {list(GRID_KEYS)}.")
+                raise SystemExit(
+                    f"Bad --pilot-grid cell {cell!r}: use key=value pairs with keys {list(GRID_KEYS)}."
+                )
             overrides[key.strip()] = GRID_KEYS[key.strip()](value)
         recipes.append(replace(base, **overrides))
     if not recipes:
@@ -244,7 +260,9 @@ def train_wall_times(segments: list[dict], checkpoint_mtimes: dict) -> dict[int,
 
 
 RESULTS_LOCK = threading.Lock()  # jobs finish in parallel threads; one read-modify-write at a time
-TIMING_LOCK = threading.RLock()  # a run's timing file: its trainer and, with --eval-during-training, its evaluator
+TIMING_LOCK = (
+    threading.RLock()
+)  # a run's timing file: its trainer and, with --eval-during-training, its evaluator
 RUN_LOCKS: dict[str, threading.Lock] = {}  # one trainer per run dir (zero_lead waits for the pam run)
 
 
@@ -270,15 +288,20 @@ def lock_out_dir(out: Path):
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
-        raise SystemExit(f"Another converged_pusht.py is running on {out}; wait for it or pass another --out.") from None
+        raise SystemExit(
+            f"Another converged_pusht.py is running on {out}; wait for it or pass another --out."
+        ) from None
     return handle
 
 
 def resolve_cli(name: str) -> str:
     path = BIN / name if (BIN / name).exists() else shutil.which(name)
     if path is None:
-        hint = " (it lands with the training-throughput issue; until then pass --train-cli lerobot-train)" \
-            if name == "lerobot-pam-train" else ""
+        hint = (
+            " (it lands with the training-throughput issue; until then pass --train-cli lerobot-train)"
+            if name == "lerobot-pam-train"
+            else ""
+        )
         raise SystemExit(f"Training CLI {name!r} not found next to {sys.executable} or on PATH{hint}.")
     return str(path)
 
@@ -335,14 +358,31 @@ class Job:
 def train_command(job: Job, args, split: dict) -> list[str]:
     r = job.recipe
     return [
-        args.train_cli_path, f"--dataset.repo_id={REPO_ID}", f"--dataset.root={args.data_root}",
-        "--dataset.episodes=[" + ",".join(map(str, split["train"])) + "]", "--policy.type=pam", "--policy.device=cpu",
-        f"--policy.n_layers={r.layers}", f"--policy.dim_model={r.dim}", f"--policy.n_heads={r.heads}",
-        f"--policy.optimizer_lr={r.lr}", f"--policy.scheduler_warmup_steps={r.warmup}",
-        f"--policy.use_amp={str(args.amp).lower()}", "--policy.sampler=ddim", "--policy.num_inference_steps=16",
-        "--policy.push_to_hub=false", *ARMS[job.trained_arm], f"--steps={job.steps}", f"--batch_size={r.batch}",
-        f"--save_freq={job.save_freq}", "--env_eval_freq=0", "--log_freq=100", "--num_workers=0",
-        f"--seed={job.seed}", f"--output_dir={job.run_dir}", "--wandb.enable=false",
+        args.train_cli_path,
+        f"--dataset.repo_id={REPO_ID}",
+        f"--dataset.root={args.data_root}",
+        "--dataset.episodes=[" + ",".join(map(str, split["train"])) + "]",
+        "--policy.type=pam",
+        "--policy.device=cpu",
+        f"--policy.n_layers={r.layers}",
+        f"--policy.dim_model={r.dim}",
+        f"--policy.n_heads={r.heads}",
+        f"--policy.optimizer_lr={r.lr}",
+        f"--policy.scheduler_warmup_steps={r.warmup}",
+        f"--policy.use_amp={str(args.amp).lower()}",
+        "--policy.sampler=ddim",
+        "--policy.num_inference_steps=16",
+        "--policy.push_to_hub=false",
+        *ARMS[job.trained_arm],
+        f"--steps={job.steps}",
+        f"--batch_size={r.batch}",
+        f"--save_freq={job.save_freq}",
+        "--env_eval_freq=0",
+        "--log_freq=100",
+        "--num_workers=0",
+        f"--seed={job.seed}",
+        f"--output_dir={job.run_dir}",
+        "--wandb.enable=false",
     ]
 
 
@@ -351,14 +391,18 @@ def check_resumable(job: Job, args, split: dict) -> None:
     timing = read_json(job.timing_path)
     if timing is None:
         if (job.run_dir / "checkpoints").exists():
-            raise SystemExit(f"{job.run_dir} has checkpoints but no {job.timing_path.name} (not started by this "
-                             "script), so neither its command nor its wall times are known; pass a new --out.")
+            raise SystemExit(
+                f"{job.run_dir} has checkpoints but no {job.timing_path.name} (not started by this "
+                "script), so neither its command nor its wall times are known; pass a new --out."
+            )
         return
     wanted = train_command(job, args, split)
     if timing["command"] != wanted:
         changed = sorted(set(timing["command"]) ^ set(wanted))
-        raise SystemExit(f"{job.run_dir} was started with a different command (differs in {changed}). "
-                         "Rerun with the original flags, or pass a new --out.")
+        raise SystemExit(
+            f"{job.run_dir} was started with a different command (differs in {changed}). "
+            "Rerun with the original flags, or pass a new --out."
+        )
 
 
 def last_complete_step(run_dir: Path) -> int:
@@ -393,8 +437,9 @@ def record_checkpoints(job: Job) -> dict:
     with TIMING_LOCK:
         timing = read_json(job.timing_path)
         if timing["segments"]:
-            timing["checkpoints"] = fresh_checkpoint_times(timing["checkpoints"], checkpoint_mtimes(job.run_dir),
-                                                           timing["segments"][-1]["start"])
+            timing["checkpoints"] = fresh_checkpoint_times(
+                timing["checkpoints"], checkpoint_mtimes(job.run_dir), timing["segments"][-1]["start"]
+            )
         write_json(job.timing_path, timing)
         return timing
 
@@ -412,8 +457,12 @@ def train(job: Job, args, split: dict) -> None:
             cmd, resume_step = train_command(job, args, split), 0
             write_json(job.timing_path, {"command": cmd, "segments": [], "checkpoints": {}})
         else:
-            cmd = [args.train_cli_path, f"--config_path={last / 'pretrained_model' / 'train_config.json'}",
-                   "--resume=true", "--policy.device=cpu"]
+            cmd = [
+                args.train_cli_path,
+                f"--config_path={last / 'pretrained_model' / 'train_config.json'}",
+                "--resume=true",
+                "--policy.device=cpu",
+            ]
             resume_step = json.loads((last / "training_state" / "training_step.json").read_text())["step"]
         timing = record_checkpoints(job)  # those of a segment whose driver was killed
         # checkpoints past the resume point belong to a lost segment and will be written again
@@ -434,7 +483,11 @@ def eval_spec(job: Job, args, sampler: str) -> tuple[str, list[str]]:
     name, nfe = SAMPLERS[sampler]
     lead = args.eval_lead if job.lead is None else job.lead
     tag = f"{sampler}_lead{lead:g}_ep{args.eval_episodes}_seed{args.eval_seed}"
-    flags = [f"--policy.sampler={name}", f"--policy.num_inference_steps={nfe}", f"--policy.sketch_lead={lead}"]
+    flags = [
+        f"--policy.sampler={name}",
+        f"--policy.num_inference_steps={nfe}",
+        f"--policy.sketch_lead={lead}",
+    ]
     if args.eval_episode_length:
         tag += f"_len{args.eval_episode_length}"
         flags.append(f"--env.episode_length={args.eval_episode_length}")
@@ -443,9 +496,17 @@ def eval_spec(job: Job, args, sampler: str) -> tuple[str, list[str]]:
 
 def eval_command(cli: str, checkpoint: Path | str, out: Path | str, flags: list[str], args) -> list[str]:
     return [
-        cli, f"--policy.path={checkpoint}", "--policy.device=cpu", "--env.type=pusht", f"--env.obs_type={OBS_TYPE}",
-        f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={args.eval_batch}",
-        "--eval.use_async_envs=false", f"--seed={args.eval_seed}", f"--output_dir={out}", *flags,
+        cli,
+        f"--policy.path={checkpoint}",
+        "--policy.device=cpu",
+        "--env.type=pusht",
+        f"--env.obs_type={OBS_TYPE}",
+        f"--eval.n_episodes={args.eval_episodes}",
+        f"--eval.batch_size={args.eval_batch}",
+        "--eval.use_async_envs=false",
+        f"--seed={args.eval_seed}",
+        f"--output_dir={out}",
+        *flags,
     ]
 
 
@@ -454,7 +515,9 @@ def evaluate(checkpoint: Path, out: Path, flags: list[str], args, log: Path) -> 
     if not info_path.exists():
         if out.exists():
             shutil.rmtree(out)
-        wall = run_logged(eval_command(str(BIN / "lerobot-eval"), checkpoint, out, flags, args), log, args.threads)
+        wall = run_logged(
+            eval_command(str(BIN / "lerobot-eval"), checkpoint, out, flags, args), log, args.threads
+        )
         write_json(stage_path, {"wall_s": wall})
     info = json.loads(info_path.read_text())
     return eval_record(info, read_json(stage_path, {}).get("wall_s"), args.eval_seed)
@@ -465,9 +528,13 @@ def eval_record(info: dict, wall_s: float | None, first_seed: int) -> dict:
     (task,) = info["per_task"]  # Push-T has one task
     metrics, overall = task["metrics"], info["overall"]
     return {
-        "avg_max_reward": overall["avg_max_reward"], "pc_success": overall["pc_success"], "n": overall["n_episodes"],
-        "max_rewards": [float(v) for v in metrics["max_rewards"]], "successes": [bool(v) for v in metrics["successes"]],
-        "first_env_seed": first_seed, "eval_s": wall_s if wall_s is not None else overall.get("eval_s"),
+        "avg_max_reward": overall["avg_max_reward"],
+        "pc_success": overall["pc_success"],
+        "n": overall["n_episodes"],
+        "max_rewards": [float(v) for v in metrics["max_rewards"]],
+        "successes": [bool(v) for v in metrics["successes"]],
+        "first_env_seed": first_seed,
+        "eval_s": wall_s if wall_s is not None else overall.get("eval_s"),
         "rollout_s": overall.get("eval_s"),  # inside lerobot-eval, without its start-up
     }
 
@@ -483,8 +550,10 @@ def wait_for_checkpoint(run_dir: Path, step: int, trainer: Future | None) -> Pat
         if trainer is None or trainer.done():
             if trainer is not None:
                 trainer.result()  # the trainer's own error, if it failed
-            raise SystemExit(f"{checkpoint} was never written: its run ended before step {step}. Rerun the same "
-                             "command to resume it.")
+            raise SystemExit(
+                f"{checkpoint} was never written: its run ended before step {step}. Rerun the same "
+                "command to resume it."
+            )
         time.sleep(POLL_S)
     return checkpoint / "pretrained_model"
 
@@ -494,11 +563,15 @@ def shipped_source(job: Job) -> Path:
     shipped = SHIP_DIR / f"{job.trained_arm}_seed{job.seed}"
     reproduce = read_json(shipped / REPRODUCE_FILE)
     if reproduce is None:
-        raise SystemExit(f"--from-shipped: {shipped} is not shipped; train {job.trained_arm} seed {job.seed} instead "
-                         "(drop --from-shipped).")
+        raise SystemExit(
+            f"--from-shipped: {shipped} is not shipped; train {job.trained_arm} seed {job.seed} instead "
+            "(drop --from-shipped)."
+        )
     if reproduce["step"] != job.steps or reproduce["recipe"] != asdict(job.recipe):
-        raise SystemExit(f"--from-shipped: {shipped} is step {reproduce['step']} of {reproduce['recipe']}, not step "
-                         f"{job.steps} of {asdict(job.recipe)}; pass the recipe it was trained with.")
+        raise SystemExit(
+            f"--from-shipped: {shipped} is step {reproduce['step']} of {reproduce['recipe']}, not step "
+            f"{job.steps} of {asdict(job.recipe)}; pass the recipe it was trained with."
+        )
     return shipped
 
 
@@ -506,16 +579,27 @@ def record_meta(job: Job, args, keys: list[str]) -> None:
     """The run's recipe and its training wall time at each checkpoint written so far."""
     timing = read_json(job.timing_path)
     walls = train_wall_times(timing["segments"], timing["checkpoints"])
-    update_results(args.results, [*keys, "meta"],
-                   {"recipe": asdict(job.recipe), "steps": job.steps, "save_freq": job.save_freq,
-                    "amp_bf16": args.amp, "cpu": cpu_name(),
-                    "train_segments": timing["segments"], "train_wall_s": {str(s): w for s, w in walls.items()}})
+    update_results(
+        args.results,
+        [*keys, "meta"],
+        {
+            "recipe": asdict(job.recipe),
+            "steps": job.steps,
+            "save_freq": job.save_freq,
+            "amp_bf16": args.amp,
+            "cpu": cpu_name(),
+            "train_segments": timing["segments"],
+            "train_wall_s": {str(s): w for s, w in walls.items()},
+        },
+    )
 
 
 def cpu_name() -> str:
     """The CPU model and core count: runs of one table may come from different machines (bf16 needs AMX)."""
     lines = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []
-    model = next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "unknown CPU")
+    model = next(
+        (line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "unknown CPU"
+    )
     return f"{model}, {os.cpu_count()} cores"
 
 
@@ -525,10 +609,15 @@ def run_job(job: Job, args, split: dict) -> dict:
     keys = [*job.group, job.arm, str(job.seed)]
     steps = checkpoint_steps(job.steps, job.save_freq)
     if args.from_shipped and job.arm in EVAL_ONLY_ARMS and not (job.run_dir / "checkpoints").exists():
-        shipped = shipped_source(job)  # the source run is gone: its final checkpoint, evaluated, nothing trained
+        shipped = shipped_source(
+            job
+        )  # the source run is gone: its final checkpoint, evaluated, nothing trained
         source = read_json(args.results, {}).get("runs", {}).get(job.trained_arm, {}).get(str(job.seed), {})
-        update_results(args.results, [*keys, "meta"], {**source.get("meta", {}), "eval_cpu": cpu_name(),
-                                                        "source": str(shipped.relative_to(REPO))})
+        update_results(
+            args.results,
+            [*keys, "meta"],
+            {**source.get("meta", {}), "eval_cpu": cpu_name(), "source": str(shipped.relative_to(REPO))},
+        )
         return evaluate_checkpoints(job, args, keys, steps[-1:], lambda step: shipped)
     with ThreadPoolExecutor(max_workers=1) as trainer_pool:
         trainer = trainer_pool.submit(train, job, args, split) if args.eval_during_training else None
@@ -546,8 +635,12 @@ def run_job(job: Job, args, split: dict) -> dict:
         if trainer is not None:
             trainer.result()  # raises if training failed after its last checkpoint
     record_meta(job, args, keys)
-    if args.sketch_error and ARMS.get(job.arm) is not None and "--policy.use_sketch=false" not in ARMS[job.arm] \
-            and not args.pilot:
+    if (
+        args.sketch_error
+        and ARMS.get(job.arm) is not None
+        and "--policy.use_sketch=false" not in ARMS[job.arm]
+        and not args.pilot
+    ):
         previous = read_json(args.results, {})
         for key in [*keys, "sketch_error"]:
             previous = (previous or {}).get(key)
@@ -598,15 +691,36 @@ def ship_run(job: Job, args, results: dict) -> Path | None:
         rows["ddpm100"] = {k: v for k, v in record["ddpm100"].items() if k != "step"}
     shown = dest.relative_to(REPO)
     reproduce = {
-        "run": f"runs/{job.arm}/seed {job.seed}", "step": job.steps, "recipe": asdict(job.recipe),
-        "measured_on": record.get("meta", {}).get("cpu"),  # the expected values replay exactly on this CPU kind
+        "run": f"runs/{job.arm}/seed {job.seed}",
+        "step": job.steps,
+        "recipe": asdict(job.recipe),
+        "measured_on": record.get("meta", {}).get(
+            "cpu"
+        ),  # the expected values replay exactly on this CPU kind
         "train_command": as_typed(read_json(job.timing_path)["command"], REPO),
         "rows": {
             sampler: {
-                "eval_command": as_typed(eval_command(
-                    "lerobot-eval", shown, f"outputs/eval/{dest.name}_{sampler}", eval_spec(job, args, sampler)[1], args), REPO),
-                "expected": {k: row[k] for k in ("avg_max_reward", "pc_success", "n", "first_env_seed", "max_rewards",
-                                                 "successes")},
+                "eval_command": as_typed(
+                    eval_command(
+                        "lerobot-eval",
+                        shown,
+                        f"outputs/eval/{dest.name}_{sampler}",
+                        eval_spec(job, args, sampler)[1],
+                        args,
+                    ),
+                    REPO,
+                ),
+                "expected": {
+                    k: row[k]
+                    for k in (
+                        "avg_max_reward",
+                        "pc_success",
+                        "n",
+                        "first_env_seed",
+                        "max_rewards",
+                        "successes",
+                    )
+                },
             }
             for sampler, row in rows.items()
         },
@@ -623,16 +737,23 @@ def ship(args, split: dict) -> None:
         if job.arm in EVAL_ONLY_ARMS:
             continue
         dest = ship_run(job, args, read_json(args.results, {}))
-        print(f"{job.arm} seed {job.seed}: " + (f"shipped to {dest.relative_to(REPO)}" if dest else "not evaluated yet"))
+        print(
+            f"{job.arm} seed {job.seed}: "
+            + (f"shipped to {dest.relative_to(REPO)}" if dest else "not evaluated yet")
+        )
         shipped[(job.arm, job.seed)] = dest
     if shipped.get(PACKAGED):  # one copy in the tree: the package's, and a link to it where the commands look
         inside = packaged.HERE / packaged.CONVERGED_PUSHT
         if inside.exists():
             shutil.rmtree(inside)
         shutil.move(shipped[PACKAGED], inside)
-        shipped[PACKAGED].symlink_to(os.path.relpath(inside, shipped[PACKAGED].parent), target_is_directory=True)
-        print(f"{PACKAGED[0]} seed {PACKAGED[1]} ships inside the package: {inside.relative_to(REPO)}, linked from "
-              f"{shipped[PACKAGED].relative_to(REPO)}")
+        shipped[PACKAGED].symlink_to(
+            os.path.relpath(inside, shipped[PACKAGED].parent), target_is_directory=True
+        )
+        print(
+            f"{PACKAGED[0]} seed {PACKAGED[1]} ships inside the package: {inside.relative_to(REPO)}, linked from "
+            f"{shipped[PACKAGED].relative_to(REPO)}"
+        )
 
 
 # ── Sketch error against the true remaining path (validation episodes) ──────────────────
@@ -648,14 +769,17 @@ def true_sketch_paths(table, anchors: np.ndarray, num_phases: int) -> tuple[np.n
     from lerobot_pam.sketch import resample_path
 
     paths, lengths = table.remaining_paths(anchors)
-    resampled = [resample_path(p[:n].numpy(), num_phases, eps=table.eps) for p, n in zip(paths, lengths.tolist())]
+    resampled = [
+        resample_path(p[:n].numpy(), num_phases, eps=table.eps) for p, n in zip(paths, lengths.tolist())
+    ]
     kept = np.array([r is not None for r in resampled])
     true = np.stack([r + p[0].numpy() for r, p in zip(resampled, paths) if r is not None])
     return true, kept
 
 
-def sketch_error_of_checkpoint(checkpoint: Path, data_root: Path, split: dict, stride: int, samples: int,
-                               lead: float) -> dict:
+def sketch_error_of_checkpoint(
+    checkpoint: Path, data_root: Path, split: dict, stride: int, samples: int, lead: float
+) -> dict:
     """One and best-of-`samples` sketch error (pixels for Push-T) on every `stride`-th validation anchor."""
     import torch
 
@@ -670,12 +794,22 @@ def sketch_error_of_checkpoint(checkpoint: Path, data_root: Path, split: dict, s
     set_sampling(policy, "ddim", 16, lead)
     dataset, keys = open_dataset(REPO_ID, data_root, config)
     episodes = dataset.meta.episodes
-    bounds = {int(e): (int(a), int(b)) for e, a, b in zip(episodes["episode_index"], episodes["dataset_from_index"],
-                                                         episodes["dataset_to_index"])}
-    anchors = np.concatenate([np.arange(bounds[e][0], bounds[e][1] - config.drop_n_last_frames, stride)
-                              for e in split["val"]])
-    table = ConfigurationTable.from_dataset(data_root, config.sketch_state_key, config.sketch_exclude_dims,
-                                            config.sketch_state_names, training_episodes=split["train"])
+    bounds = {
+        int(e): (int(a), int(b))
+        for e, a, b in zip(
+            episodes["episode_index"], episodes["dataset_from_index"], episodes["dataset_to_index"]
+        )
+    }
+    anchors = np.concatenate(
+        [np.arange(bounds[e][0], bounds[e][1] - config.drop_n_last_frames, stride) for e in split["val"]]
+    )
+    table = ConfigurationTable.from_dataset(
+        data_root,
+        config.sketch_state_key,
+        config.sketch_exclude_dims,
+        config.sketch_state_names,
+        training_episodes=split["train"],
+    )
     true, kept = true_sketch_paths(table, anchors, 64)
     windows = [observation_window(dataset, int(i), keys) for i in anchors[kept]]
     batch = pre({k: torch.cat([w[k] for w in windows]) for k in keys})
@@ -689,10 +823,16 @@ def sketch_error_of_checkpoint(checkpoint: Path, data_root: Path, split: dict, s
     if predicted.shape[2] != true.shape[1]:
         raise RuntimeError(f"Decoded sketch has {predicted.shape[2]} phases, the reference {true.shape[1]}.")
     errors = path_rmse(predicted, true)  # (S, B)
-    return {"anchors": int(kept.sum()), "degenerate": int((~kept).sum()), "samples": samples, "stride": stride,
-            "single_median": float(np.median(errors[0])), "single_mean": float(errors[0].mean()),
-            f"best_of_{samples}_median": float(np.median(errors.min(0))),
-            f"best_of_{samples}_mean": float(errors.min(0).mean())}
+    return {
+        "anchors": int(kept.sum()),
+        "degenerate": int((~kept).sum()),
+        "samples": samples,
+        "stride": stride,
+        "single_median": float(np.median(errors[0])),
+        "single_mean": float(errors[0].mean()),
+        f"best_of_{samples}_median": float(np.median(errors.min(0))),
+        f"best_of_{samples}_mean": float(errors.min(0).mean()),
+    }
 
 
 def sketch_error_main(args, split: dict) -> None:
@@ -703,8 +843,14 @@ def sketch_error_main(args, split: dict) -> None:
         target = out / f"{ckpt.name}.json"
         if not target.exists():
             start = time.time()
-            result = sketch_error_of_checkpoint(ckpt / "pretrained_model", args.data_root, split,
-                                                args.sketch_stride, args.sketch_samples, args.eval_lead)
+            result = sketch_error_of_checkpoint(
+                ckpt / "pretrained_model",
+                args.data_root,
+                split,
+                args.sketch_stride,
+                args.sketch_samples,
+                args.eval_lead,
+            )
             write_json(target, {"step": int(ckpt.name), **result, "wall_s": time.time() - start})
 
 
@@ -714,11 +860,21 @@ def sketch_errors(job: Job, args, previous: dict | None = None) -> dict:
     times were kept fall back to the previously recorded total, or this run's time when it computed any."""
     out = job.run_dir.parent / "sketch_error" / f"{job.trained_arm}_seed{job.seed}_lead{args.eval_lead:g}"
     cached = {p.name for p in out.glob("*.json")}
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--sketch-error-run", str(job.run_dir),
-           "--sketch-error-out", str(out), f"--data-root={args.data_root}", f"--sketch-stride={args.sketch_stride}",
-           f"--sketch-samples={args.sketch_samples}", f"--eval-lead={args.eval_lead}",
-           f"--split-seed={args.split_seed}", f"--val-ratio={args.val_ratio}",
-           f"--max-train-episodes={args.max_train_episodes}"]
+    cmd = [
+        sys.executable,
+        str(Path(__file__).resolve()),
+        "--sketch-error-run",
+        str(job.run_dir),
+        "--sketch-error-out",
+        str(out),
+        f"--data-root={args.data_root}",
+        f"--sketch-stride={args.sketch_stride}",
+        f"--sketch-samples={args.sketch_samples}",
+        f"--eval-lead={args.eval_lead}",
+        f"--split-seed={args.split_seed}",
+        f"--val-ratio={args.val_ratio}",
+        f"--max-train-episodes={args.max_train_episodes}",
+    ]
     wall = run_logged(cmd, job.run_dir.parent / f"{job.trained_arm}_seed{job.seed}.sketch.log", args.threads)
     files = sorted(out.glob("*.json"))
     checkpoints = {str(int(p.stem)): read_json(p) for p in files}
@@ -748,12 +904,16 @@ def summarize(run: dict) -> dict:
     walls = run["meta"]["train_wall_s"]
     final = str(run["meta"]["steps"])
     return {
-        "max": curve[str(best)]["avg_max_reward"], "max_step": best,
+        "max": curve[str(best)]["avg_max_reward"],
+        "max_step": best,
         f"last{LAST_K}_mean": float(np.mean([curve[str(s)]["avg_max_reward"] for s in last])),
         f"last{LAST_K}_success": float(np.mean([curve[str(s)]["pc_success"] for s in last])),
-        "last": curve[str(steps[-1])]["avg_max_reward"], "last_step": steps[-1], "checkpoints": len(steps),
+        "last": curve[str(steps[-1])]["avg_max_reward"],
+        "last_step": steps[-1],
+        "checkpoints": len(steps),
         "complete": steps[-1] == run["meta"]["steps"],
-        "train_wall_s": walls.get(final), "s_per_step": steady_seconds_per_step(walls),
+        "train_wall_s": walls.get(final),
+        "s_per_step": steady_seconds_per_step(walls),
         "ddpm100": (run.get("ddpm100") or {}).get("avg_max_reward"),
     }
 
@@ -767,31 +927,50 @@ def paired_rows(runs: dict) -> dict:
         if not common:
             continue
         last5 = common[-LAST_K:]
-        per_arm = {"last5": (per_episode(pam, last5).mean(0), per_episode(base, last5).mean(0)),
-                   "last": (per_episode(pam, common[-1:])[0], per_episode(base, common[-1:])[0]),
-                   "success_last5": (per_episode(pam, last5, "successes").mean(0),
-                                     per_episode(base, last5, "successes").mean(0))}
-        rows[seed] = {kind: {**paired_difference(*values), "steps": common[-1:] if kind == "last" else last5}
-                      for kind, values in per_arm.items()}
+        per_arm = {
+            "last5": (per_episode(pam, last5).mean(0), per_episode(base, last5).mean(0)),
+            "last": (per_episode(pam, common[-1:])[0], per_episode(base, common[-1:])[0]),
+            "success_last5": (
+                per_episode(pam, last5, "successes").mean(0),
+                per_episode(base, last5, "successes").mean(0),
+            ),
+        }
+        rows[seed] = {
+            kind: {**paired_difference(*values), "steps": common[-1:] if kind == "last" else last5}
+            for kind, values in per_arm.items()
+        }
         for kind, (first, second) in per_arm.items():
             pooled[kind].append(first - second)
     if len(pooled["last5"]) > 1:
-        rows["pooled"] = {kind: {**paired_difference(np.mean(diffs, axis=0), 0.0), "seeds": len(diffs)}
-                          for kind, diffs in pooled.items()}
+        rows["pooled"] = {
+            kind: {**paired_difference(np.mean(diffs, axis=0), 0.0), "seeds": len(diffs)}
+            for kind, diffs in pooled.items()
+        }
     return rows
 
 
-PAPER_TABLE5 = {"zero_lead": "0.79 ± 0.02", "action_only": "0.69 ± 0.07", "auxiliary_only": "0.75 ± 0.04",
-                "bidirectional": "0.72 ± 0.06"}  # image Push-T, DDPM-100 at zero lead, last ten checkpoints
-VARIANT_NAMES = {"pam": "PAM, lead 1/8", "pam_rerun": "PAM, lead 1/8, evaluated again", "zero_lead": "PAM, zero lead", "action_only": "action-only backbone",
-                 "auxiliary_only": "auxiliary sketch only", "bidirectional": "bidirectional attention",
-                 "sketch_weight_1": "sketch-loss weight 1.0"}
+PAPER_TABLE5 = {
+    "zero_lead": "0.79 ± 0.02",
+    "action_only": "0.69 ± 0.07",
+    "auxiliary_only": "0.75 ± 0.04",
+    "bidirectional": "0.72 ± 0.06",
+}  # image Push-T, DDPM-100 at zero lead, last ten checkpoints
+VARIANT_NAMES = {
+    "pam": "PAM, lead 1/8",
+    "pam_rerun": "PAM, lead 1/8, evaluated again",
+    "zero_lead": "PAM, zero lead",
+    "action_only": "action-only backbone",
+    "auxiliary_only": "auxiliary sketch only",
+    "bidirectional": "bidirectional attention",
+    "sketch_weight_1": "sketch-loss weight 1.0",
+}
 
 
 def ablation_rows(runs: dict, seed: int = 0) -> dict:
     """Table 5 at one training seed: each variant's last-5 coverage (mean ± std over those checkpoints, the
     paper's convention) and its paired difference from PAM over the initial conditions (same checkpoints' steps).
     zero_lead pairs with pam_rerun where there is one: the same checkpoints evaluated on zero_lead's machine."""
+
     def curve_of(arm: str) -> dict | None:
         return (runs.get(arm, {}).get(str(seed)) or {}).get("ddim16")
 
@@ -804,11 +983,17 @@ def ablation_rows(runs: dict, seed: int = 0) -> dict:
         pam = curve_of(reference)
         steps = sorted(map(int, curve))[-LAST_K:]
         cover = [curve[str(s)]["avg_max_reward"] for s in steps]
-        row = {"steps": steps, "last5_mean": float(np.mean(cover)), "last5_std": float(np.std(cover)),
-               "success_last5": float(np.mean([curve[str(s)]["pc_success"] for s in steps])),
-               "ddpm100_last": (runs[arm][str(seed)].get("ddpm100") or {}).get("avg_max_reward")}
+        row = {
+            "steps": steps,
+            "last5_mean": float(np.mean(cover)),
+            "last5_std": float(np.std(cover)),
+            "success_last5": float(np.mean([curve[str(s)]["pc_success"] for s in steps])),
+            "ddpm100_last": (runs[arm][str(seed)].get("ddpm100") or {}).get("avg_max_reward"),
+        }
         if pam and arm != reference and all(str(s) in pam for s in steps):
-            row["vs_pam"] = paired_difference(per_episode(curve, steps).mean(0), per_episode(pam, steps).mean(0))
+            row["vs_pam"] = paired_difference(
+                per_episode(curve, steps).mean(0), per_episode(pam, steps).mean(0)
+            )
             row["reference"] = reference
         rows[arm] = row
     return rows
@@ -816,19 +1001,39 @@ def ablation_rows(runs: dict, seed: int = 0) -> dict:
 
 def print_ablations(rows: dict, seed: int = 0) -> None:
     print(f"\n### Ablations (Table 5), training seed {seed}: coverage over the last {LAST_K} checkpoints\n")
-    header = ["variant", f"coverage, last {LAST_K} (mean ± std)", f"success, last {LAST_K}",
-              "paired Δ vs PAM lead 1/8 [95%]", "DDPM-100, last", "paper (image Push-T)"]
+    header = [
+        "variant",
+        f"coverage, last {LAST_K} (mean ± std)",
+        f"success, last {LAST_K}",
+        "paired Δ vs PAM lead 1/8 [95%]",
+        "DDPM-100, last",
+        "paper (image Push-T)",
+    ]
     cells = []
     for arm, row in rows.items():
         delta = row.get("vs_pam")
         cover = f"{row['last5_mean']:.3f} ± {row['last5_std']:.3f}"
         if len(row["steps"]) < LAST_K:  # e.g. zero_lead --from-shipped: the final checkpoint alone
-            cover = f"{row['last5_mean']:.3f} (step {row['steps'][-1]} only)" if len(row["steps"]) == 1 else \
-                f"{cover} ({len(row['steps'])} checkpoints)"
-        cells.append([VARIANT_NAMES[arm], cover, f"{row['success_last5']:.1f}%",
-                      "-" if delta is None else f"{delta['mean']:+.3f} [{delta['ci95'][0]:+.3f}, {delta['ci95'][1]:+.3f}]"
-                      + (f" (vs {VARIANT_NAMES[row['reference']]})" if row.get("reference", "pam") != "pam" else ""),
-                      fmt(row["ddpm100_last"]), PAPER_TABLE5.get(arm, "-")])
+            cover = (
+                f"{row['last5_mean']:.3f} (step {row['steps'][-1]} only)"
+                if len(row["steps"]) == 1
+                else f"{cover} ({len(row['steps'])} checkpoints)"
+            )
+        cells.append(
+            [
+                VARIANT_NAMES[arm],
+                cover,
+                f"{row['success_last5']:.1f}%",
+                "-"
+                if delta is None
+                else f"{delta['mean']:+.3f} [{delta['ci95'][0]:+.3f}, {delta['ci95'][1]:+.3f}]"
+                + (
+                    f" (vs {VARIANT_NAMES[row['reference']]})" if row.get("reference", "pam") != "pam" else ""
+                ),
+                fmt(row["ddpm100_last"]),
+                PAPER_TABLE5.get(arm, "-"),
+            ]
+        )
     print("\n".join(markdown_table(header, "lrrrrr", cells)))
 
 
@@ -847,9 +1052,22 @@ def plot_ablations(runs: dict, anchors: int, path: Path, seed: int = 0) -> None:
             continue
         curve, batch = run["ddim16"], run["meta"]["recipe"]["batch"]
         steps = sorted(int(s) for s in curve)
-        ax.plot([s * batch / anchors for s in steps], [curve[str(s)]["avg_max_reward"] for s in steps],
-                ":" if arm in EVAL_ONLY_ARMS else "-", marker="x" if arm == "pam_rerun" else ".", color=color, label=name)
-    save_epoch_plot(fig, ax, path, "coverage, 50 episodes, DDIM-16", f"Push-T keypoints, ablations at training seed {seed}", 8)
+        ax.plot(
+            [s * batch / anchors for s in steps],
+            [curve[str(s)]["avg_max_reward"] for s in steps],
+            ":" if arm in EVAL_ONLY_ARMS else "-",
+            marker="x" if arm == "pam_rerun" else ".",
+            color=color,
+            label=name,
+        )
+    save_epoch_plot(
+        fig,
+        ax,
+        path,
+        "coverage, 50 episodes, DDIM-16",
+        f"Push-T keypoints, ablations at training seed {seed}",
+        8,
+    )
 
 
 def save_epoch_plot(fig, ax, path: Path, ylabel: str, title: str, legend_size: int) -> None:
@@ -873,8 +1091,18 @@ def fmt(value, spec=".3f") -> str:
 
 def print_run_table(title: str, runs: dict) -> dict:
     print(f"\n### {title}\n")
-    header = ["arm", "seed", "ckpts", "max (step)", f"mean last {LAST_K}", f"success last {LAST_K}", "last",
-              "DDPM-100 last", "train h", "s/step"]
+    header = [
+        "arm",
+        "seed",
+        "ckpts",
+        "max (step)",
+        f"mean last {LAST_K}",
+        f"success last {LAST_K}",
+        "last",
+        "DDPM-100 last",
+        "train h",
+        "s/step",
+    ]
     summary, rows = {}, []
     for arm, seeds in runs.items():
         for seed, run in sorted(seeds.items()):
@@ -882,25 +1110,48 @@ def print_run_table(title: str, runs: dict) -> dict:
                 continue
             s = summary.setdefault(arm, {})[seed] = summarize(run)
             hours = None if s["train_wall_s"] is None else s["train_wall_s"] / 3600
-            rows.append([arm, seed, f"{s['checkpoints']}{'' if s['complete'] else ' (running)'}",
-                         f"{s['max']:.3f} ({s['max_step']})", f"{s[f'last{LAST_K}_mean']:.3f}",
-                         f"{s[f'last{LAST_K}_success']:.0f}%", f"{s['last']:.3f}", fmt(s["ddpm100"]),
-                         fmt(hours, ".2f"), fmt(s["s_per_step"], ".2f")])
+            rows.append(
+                [
+                    arm,
+                    seed,
+                    f"{s['checkpoints']}{'' if s['complete'] else ' (running)'}",
+                    f"{s['max']:.3f} ({s['max_step']})",
+                    f"{s[f'last{LAST_K}_mean']:.3f}",
+                    f"{s[f'last{LAST_K}_success']:.0f}%",
+                    f"{s['last']:.3f}",
+                    fmt(s["ddpm100"]),
+                    fmt(hours, ".2f"),
+                    fmt(s["s_per_step"], ".2f"),
+                ]
+            )
     print("\n".join(markdown_table(header, "llrrrrrrrr", rows)))
     return summary
 
 
 def print_paired(rows: dict) -> None:
-    print(f"\n### Paired difference PAM - action-only over the initial conditions (bootstrap 95%, "
-          f"{BOOTSTRAP_RESAMPLES} resamples, seed {BOOTSTRAP_SEED})\n")
-    header = ["seed", f"coverage: mean of last {LAST_K} checkpoints", "coverage: last checkpoint",
-              f"success rate: mean of last {LAST_K}"]
-    cells = [[seed] + [f"{row[k]['mean']:+.3f} [{row[k]['ci95'][0]:+.3f}, {row[k]['ci95'][1]:+.3f}]"
-                       for k in ("last5", "last", "success_last5")]
-             for seed, row in rows.items()]
+    print(
+        f"\n### Paired difference PAM - action-only over the initial conditions (bootstrap 95%, "
+        f"{BOOTSTRAP_RESAMPLES} resamples, seed {BOOTSTRAP_SEED})\n"
+    )
+    header = [
+        "seed",
+        f"coverage: mean of last {LAST_K} checkpoints",
+        "coverage: last checkpoint",
+        f"success rate: mean of last {LAST_K}",
+    ]
+    cells = [
+        [seed]
+        + [
+            f"{row[k]['mean']:+.3f} [{row[k]['ci95'][0]:+.3f}, {row[k]['ci95'][1]:+.3f}]"
+            for k in ("last5", "last", "success_last5")
+        ]
+        for seed, row in rows.items()
+    ]
     print("\n".join(markdown_table(header, "lrrr", cells)))
-    print("\nThe interval resamples the initial conditions only (checkpoints and training seeds held fixed); "
-          "'pooled' averages each episode's difference over the seeds first.")
+    print(
+        "\nThe interval resamples the initial conditions only (checkpoints and training seeds held fixed); "
+        "'pooled' averages each episode's difference over the seeds first."
+    )
 
 
 def equal_time_rows(runs: dict) -> dict:
@@ -909,12 +1160,21 @@ def equal_time_rows(runs: dict) -> dict:
     for seed in sorted(set(runs.get("pam", {})) & set(runs.get("action_only", {}))):
         pam, base = runs["pam"][seed], runs["action_only"][seed]
         budget = base["meta"]["train_wall_s"].get(str(base["meta"]["steps"]))
-        within = [int(s) for s, w in pam["meta"]["train_wall_s"].items() if budget and w <= budget and s in pam["ddim16"]]
+        within = [
+            int(s)
+            for s, w in pam["meta"]["train_wall_s"].items()
+            if budget and w <= budget and s in pam["ddim16"]
+        ]
         if budget and within:
             step = max(within)
-            rows[seed] = {"wall_s": budget, "pam_step": step, "pam": pam["ddim16"][str(step)]["avg_max_reward"],
-                          "action_only": base["ddim16"][str(base["meta"]["steps"])]["avg_max_reward"]
-                          if str(base["meta"]["steps"]) in base["ddim16"] else None}
+            rows[seed] = {
+                "wall_s": budget,
+                "pam_step": step,
+                "pam": pam["ddim16"][str(step)]["avg_max_reward"],
+                "action_only": base["ddim16"][str(base["meta"]["steps"])]["avg_max_reward"]
+                if str(base["meta"]["steps"]) in base["ddim16"]
+                else None,
+            }
     return rows
 
 
@@ -940,11 +1200,15 @@ def plot_curves(runs: dict, anchors: int, path: Path, title: str) -> None:
                 by_time.plot(*zip(*timed), style, color=color, marker=".", label=label)
     batch = next((r["meta"]["recipe"]["batch"] for seeds in runs.values() for r in seeds.values()), None)
     if batch:
-        top = by_step.secondary_xaxis("top", functions=(lambda s: s * batch / anchors, lambda e: e * anchors / batch))
+        top = by_step.secondary_xaxis(
+            "top", functions=(lambda s: s * batch / anchors, lambda e: e * anchors / batch)
+        )
         top.set_xlabel("epoch")
     by_step.set_xlabel("training step")
     by_time.set_xlabel("training wall time (h, one thread, two runs side by side)")
-    episodes = next((c["n"] for seeds in runs.values() for r in seeds.values() for c in r.get("ddim16", {}).values()), 0)
+    episodes = next(
+        (c["n"] for seeds in runs.values() for r in seeds.values() for c in r.get("ddim16", {}).values()), 0
+    )
     by_step.set_ylabel(f"coverage (avg max reward)\n{episodes} episodes, DDIM-16, lead 1/8")
     for ax in (by_step, by_time):
         ax.grid(alpha=0.3)
@@ -958,26 +1222,56 @@ def plot_curves(runs: dict, anchors: int, path: Path, title: str) -> None:
 
 def print_sketch_errors(runs: dict) -> None:
     """Median sketch RMSE (E_rec's convention, pixels) per checkpoint: one sample and the best of several."""
-    rows = [(arm, seed, run["sketch_error"]) for arm, seeds in runs.items() for seed, run in sorted(seeds.items())
-            if run.get("sketch_error")]
+    rows = [
+        (arm, seed, run["sketch_error"])
+        for arm, seeds in runs.items()
+        for seed, run in sorted(seeds.items())
+        if run.get("sketch_error")
+    ]
     if not rows:
         return
-    print("\n### Sketch error vs the true remaining path, validation episodes (median RMSE over anchors, px; "
-          "B-spline floor E_rec = 3.2 px, delta_step = 8 px)\n")
+    print(
+        "\n### Sketch error vs the true remaining path, validation episodes (median RMSE over anchors, px; "
+        "B-spline floor E_rec = 3.2 px, delta_step = 8 px)\n"
+    )
     cells = []
     for arm, seed, errors in rows:
         for step, e in sorted(errors["checkpoints"].items(), key=lambda kv: int(kv[0])):
             k = e["samples"]
-            cells.append([arm, seed, step, e["anchors"], f"{e['single_median']:.1f}", f"{e[f'best_of_{k}_median']:.1f} (K={k})"])
-    print("\n".join(markdown_table(["arm", "seed", "step", "anchors", "one sample", "best of K"], "llrrrr", cells)))
+            cells.append(
+                [
+                    arm,
+                    seed,
+                    step,
+                    e["anchors"],
+                    f"{e['single_median']:.1f}",
+                    f"{e[f'best_of_{k}_median']:.1f} (K={k})",
+                ]
+            )
+    print(
+        "\n".join(
+            markdown_table(["arm", "seed", "step", "anchors", "one sample", "best of K"], "llrrrr", cells)
+        )
+    )
 
 
 def print_stage_times(results: dict) -> None:
     print("\n### Stage wall times\n")
     print(f"port: {fmt(results.get('stages', {}).get('port_s'), '.0f')} s")
-    header = ["group", "arm", "seed", "train segments (s)", "train total h", "evals", "eval total h", "sketch error h"]
+    header = [
+        "group",
+        "arm",
+        "seed",
+        "train segments (s)",
+        "train total h",
+        "evals",
+        "eval total h",
+        "sketch error h",
+    ]
     rows = []
-    groups = [("main", results.get("runs", {}))] + [(f"pilot {k}", v) for k, v in results.get("pilot", {}).items()]
+    groups = [("main", results.get("runs", {}))] + [
+        (f"pilot {k}", v) for k, v in results.get("pilot", {}).items()
+    ]
     for group, runs in groups:
         for arm, seeds in runs.items():
             for seed, run in sorted(seeds.items()):
@@ -986,8 +1280,18 @@ def print_stage_times(results: dict) -> None:
                     segs = []
                 evals = [r["eval_s"] for r in run.get("ddim16", {}).values() if r.get("eval_s")]
                 evals += [run["ddpm100"]["eval_s"]] if run.get("ddpm100", {}).get("eval_s") else []
-                rows.append([group, arm, seed, ", ".join(f"{s:.0f}" for s in segs), f"{sum(segs) / 3600:.2f}", len(evals),
-                             f"{sum(evals) / 3600:.2f}", fmt((run.get("sketch_error") or {}).get("wall_s", 0) / 3600, ".2f")])
+                rows.append(
+                    [
+                        group,
+                        arm,
+                        seed,
+                        ", ".join(f"{s:.0f}" for s in segs),
+                        f"{sum(segs) / 3600:.2f}",
+                        len(evals),
+                        f"{sum(evals) / 3600:.2f}",
+                        fmt((run.get("sketch_error") or {}).get("wall_s", 0) / 3600, ".2f"),
+                    ]
+                )
     print("\n" + "\n".join(markdown_table(header, "llllrrrr", rows)))
 
 
@@ -1000,20 +1304,30 @@ def report(args) -> None:
     for name, runs in results.get("pilot", {}).items():
         summary.setdefault("pilot", {})[name] = print_run_table(f"Pilot {name}", runs)
     if results.get("pilot"):
-        pilot_runs = {f"{arm} {name}": seeds for name, runs in results["pilot"].items() for arm, seeds in runs.items()}
+        pilot_runs = {
+            f"{arm} {name}": seeds for name, runs in results["pilot"].items() for arm, seeds in runs.items()
+        }
         plot_pilot(pilot_runs, anchors, args.results.with_name(args.results.stem + "_pilot.png"))
     runs = results.get("runs", {})
     if runs:
-        summary["runs"] = print_run_table("Main runs and ablations (DDIM K=16, lead 1/8; zero_lead at lead 0)", runs)
+        summary["runs"] = print_run_table(
+            "Main runs and ablations (DDIM K=16, lead 1/8; zero_lead at lead 0)", runs
+        )
         summary["paired"] = paired_rows(runs)
         if summary["paired"]:
             print_paired(summary["paired"])
         summary["equal_time"] = equal_time_rows(runs)
         for seed, row in summary["equal_time"].items():
-            print(f"\nequal time, seed {seed}: within action-only's {row['wall_s'] / 3600:.2f} h PAM reached step "
-                  f"{row['pam_step']}, coverage {row['pam']:.3f} vs action-only's final {fmt(row['action_only'])}")
-        plot_curves(runs, anchors, args.results.with_name(args.results.stem + "_curve.png"),
-                    "Push-T keypoints, DP split (90 episodes), converged CPU protocol")
+            print(
+                f"\nequal time, seed {seed}: within action-only's {row['wall_s'] / 3600:.2f} h PAM reached step "
+                f"{row['pam_step']}, coverage {row['pam']:.3f} vs action-only's final {fmt(row['action_only'])}"
+            )
+        plot_curves(
+            runs,
+            anchors,
+            args.results.with_name(args.results.stem + "_curve.png"),
+            "Push-T keypoints, DP split (90 episodes), converged CPU protocol",
+        )
         summary["ablations"] = ablation_rows(runs)
         if set(summary["ablations"]) - set(MAIN_ARMS):
             print_ablations(summary["ablations"])
@@ -1034,8 +1348,13 @@ def plot_pilot(runs: dict, anchors: int, path: Path) -> None:
         for seed, run in sorted(seeds.items()):
             curve, batch = run.get("ddim16", {}), run["meta"]["recipe"]["batch"]
             steps = sorted(int(s) for s in curve)
-            ax.plot([s * batch / anchors for s in steps], [curve[str(s)]["avg_max_reward"] for s in steps],
-                    "-" if label.startswith("pam") else "--", marker=".", label=f"{label} seed {seed}")
+            ax.plot(
+                [s * batch / anchors for s in steps],
+                [curve[str(s)]["avg_max_reward"] for s in steps],
+                "-" if label.startswith("pam") else "--",
+                marker=".",
+                label=f"{label} seed {seed}",
+            )
     save_epoch_plot(fig, ax, path, "coverage (avg max reward, DDIM-16)", "Recipe pilot", 6)
 
 
@@ -1100,17 +1419,29 @@ def make_jobs(args, split: dict) -> list[Job]:
         pairs = parse_job_list(args.jobs) if args.jobs else [(arm, seed) for seed in seeds for arm in ordered]
         for arm, seed in pairs:
             trained = EVAL_ONLY_ARMS.get(arm, (arm, None))[0]
-            jobs.append(Job(arm, seed, recipe, group, root / f"{trained}_seed{seed}", steps, save_freq,
-                            ddpm=args.ddpm and not args.pilot))
+            jobs.append(
+                Job(
+                    arm,
+                    seed,
+                    recipe,
+                    group,
+                    root / f"{trained}_seed{seed}",
+                    steps,
+                    save_freq,
+                    ddpm=args.ddpm and not args.pilot,
+                )
+            )
     return sorted(jobs, key=lambda j: j.arm in EVAL_ONLY_ARMS)  # eval-only jobs wait for their trainer: last
 
 
 def protocol(args, split: dict) -> dict:
     return {
         "data": f"Push-T keypoints ({OBS_TYPE}), Diffusion Policy split: {len(split['train'])} training episodes, "
-                f"{split['frames']} frames, {split['anchors']} anchors (drop_n_last_frames {DROP_N_LAST_FRAMES})",
-        "train_cli": Path(args.train_cli_path).name, "threads_per_run": args.threads,
-        "parallel_runs": args.parallel, "eval": f"{args.eval_episodes} episodes, env seeds {args.eval_seed}.."
+        f"{split['frames']} frames, {split['anchors']} anchors (drop_n_last_frames {DROP_N_LAST_FRAMES})",
+        "train_cli": Path(args.train_cli_path).name,
+        "threads_per_run": args.threads,
+        "parallel_runs": args.parallel,
+        "eval": f"{args.eval_episodes} episodes, env seeds {args.eval_seed}.."
         f"{args.eval_seed + args.eval_episodes - 1}, DDIM K=16 lead {args.eval_lead:g} (zero_lead: 0); last "
         "checkpoint also DDPM K=100; eval precision follows the checkpoint's use_amp",
     }  # precision and machine are per run: runs/<arm>/<seed>/meta
@@ -1120,24 +1451,40 @@ def main(argv: list[str] | None = None) -> None:
     parser = make_parser(__doc__)
     parser.add_argument("--arms", default="pam,action_only", help=f"of {list(ARMS) + list(EVAL_ONLY_ARMS)}")
     parser.add_argument("--seeds", default="0,1", help="training seeds")
-    parser.add_argument("--jobs", default=None,
-                        help="explicit ARM:SEED list, run in this order (instead of --arms x --seeds), e.g. "
-                             "pam:1,action_only:1,auxiliary_only:0: a free worker picks up the next one")
+    parser.add_argument(
+        "--jobs",
+        default=None,
+        help="explicit ARM:SEED list, run in this order (instead of --arms x --seeds), e.g. "
+        "pam:1,action_only:1,auxiliary_only:0: a free worker picks up the next one",
+    )
     parser.add_argument("--layers", type=int, default=4)
     parser.add_argument("--dim", type=int, default=128)
     parser.add_argument("--heads", type=int, default=4)
     parser.add_argument("--batch-size", type=int, default=256)
-    parser.add_argument("--lr", type=float, default=3e-4, help="--policy.optimizer_lr (3e-4: the pilot's choice)")
-    parser.add_argument("--warmup", type=int, default=500, help="--policy.scheduler_warmup_steps (DP uses 500)")
+    parser.add_argument(
+        "--lr", type=float, default=3e-4, help="--policy.optimizer_lr (3e-4: the pilot's choice)"
+    )
+    parser.add_argument(
+        "--warmup", type=int, default=500, help="--policy.scheduler_warmup_steps (DP uses 500)"
+    )
     parser.add_argument("--epochs", type=float, default=150.0, help="budget in epochs of training anchors")
     parser.add_argument("--checkpoints", type=int, default=15, help="evenly spaced checkpoints per run")
     parser.add_argument("--save-freq", type=int, default=None, help="overrides --checkpoints")
-    parser.add_argument("--amp", action=argparse.BooleanOptionalAction, default=None,
-                        help="bf16 autocast; default: on only where the CPU has native bf16 (AMX, AVX512-BF16)")
+    parser.add_argument(
+        "--amp",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="bf16 autocast; default: on only where the CPU has native bf16 (AMX, AVX512-BF16)",
+    )
     parser.add_argument("--train-cli", default="lerobot-pam-train")
-    parser.add_argument("--pilot", action="store_true", help="short runs over --pilot-grid, results under 'pilot'")
-    parser.add_argument("--pilot-grid", default="lr=1e-4;lr=3e-4;lr=3e-4,dim=256",
-                        help="';'-separated cells of key=value overrides (lr, warmup, dim, layers, heads, batch)")
+    parser.add_argument(
+        "--pilot", action="store_true", help="short runs over --pilot-grid, results under 'pilot'"
+    )
+    parser.add_argument(
+        "--pilot-grid",
+        default="lr=1e-4;lr=3e-4;lr=3e-4,dim=256",
+        help="';'-separated cells of key=value overrides (lr, warmup, dim, layers, heads, batch)",
+    )
     parser.add_argument("--pilot-epochs", type=float, default=40.0)
     parser.add_argument("--pilot-checkpoints", type=int, default=4)
     parser.add_argument("--split-seed", type=int, default=42)
@@ -1147,30 +1494,53 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--eval-batch", type=int, default=10)
     parser.add_argument("--eval-seed", type=int, default=100000)
     parser.add_argument("--eval-lead", type=float, default=0.125)
-    parser.add_argument("--eval-episode-length", type=int, default=None, help="shorter episodes (smoke tests only)")
-    parser.add_argument("--ddpm", action=argparse.BooleanOptionalAction, default=True,
-                        help="also evaluate the last checkpoint with 100-step DDPM (not in --pilot)")
+    parser.add_argument(
+        "--eval-episode-length", type=int, default=None, help="shorter episodes (smoke tests only)"
+    )
+    parser.add_argument(
+        "--ddpm",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also evaluate the last checkpoint with 100-step DDPM (not in --pilot)",
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
     parser.add_argument("--parallel", type=int, default=2, help="runs at a time")
-    parser.add_argument("--eval-during-training", action="store_true",
-                        help="evaluate each checkpoint as soon as it is written, beside its trainer (two processes "
-                             "per run: use with --parallel 1 on 2 cores)")
-    parser.add_argument("--from-shipped", action="store_true",
-                        help="an eval-only arm (zero_lead) whose source run is not on disk evaluates that run's shipped "
-                             "final checkpoint (benchmarks/checkpoints/) instead of retraining it: one checkpoint")
+    parser.add_argument(
+        "--eval-during-training",
+        action="store_true",
+        help="evaluate each checkpoint as soon as it is written, beside its trainer (two processes "
+        "per run: use with --parallel 1 on 2 cores)",
+    )
+    parser.add_argument(
+        "--from-shipped",
+        action="store_true",
+        help="an eval-only arm (zero_lead) whose source run is not on disk evaluates that run's shipped "
+        "final checkpoint (benchmarks/checkpoints/) instead of retraining it: one checkpoint",
+    )
     parser.add_argument("--data-root", type=Path, default=REPO / "bench_runs" / "data" / "pusht_keypoints")
     parser.add_argument("--out", type=Path, default=REPO / "bench_runs" / "converged_pusht")
-    parser.add_argument("--results", type=Path, default=REPO / "benchmarks" / "results" / "converged_pusht.json")
-    parser.add_argument("--sketch-error", action=argparse.BooleanOptionalAction, default=True,
-                        help="sketch error vs the true remaining path on the validation episodes (sketch arms)")
-    parser.add_argument("--sketch-stride", type=int, default=4, help="every k-th validation anchor (4: 102 anchors)")
+    parser.add_argument(
+        "--results", type=Path, default=REPO / "benchmarks" / "results" / "converged_pusht.json"
+    )
+    parser.add_argument(
+        "--sketch-error",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="sketch error vs the true remaining path on the validation episodes (sketch arms)",
+    )
+    parser.add_argument(
+        "--sketch-stride", type=int, default=4, help="every k-th validation anchor (4: 102 anchors)"
+    )
     parser.add_argument("--sketch-samples", type=int, default=8, help="samples per anchor (best-of)")
     parser.add_argument("--sketch-error-run", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--sketch-error-out", type=Path, default=None, help=argparse.SUPPRESS)
     parser.add_argument("--report", action="store_true")
-    parser.add_argument("--ship", action="store_true",
-                        help="export every evaluated run's final checkpoint to benchmarks/checkpoints/ (EMA only) with "
-                             "its commands and expected numbers; seed-0 PAM also into the package")
+    parser.add_argument(
+        "--ship",
+        action="store_true",
+        help="export every evaluated run's final checkpoint to benchmarks/checkpoints/ (EMA only) with "
+        "its commands and expected numbers; seed-0 PAM also into the package",
+    )
     args = parser.parse_args(argv)
     if args.amp is None:
         args.amp = native_bf16()
@@ -1178,19 +1548,32 @@ def main(argv: list[str] | None = None) -> None:
         return report(args)
     if args.eval_batch > args.eval_episodes or args.eval_episodes < 1:
         raise SystemExit("--eval-batch must be <= --eval-episodes, and --eval-episodes >= 1.")
-    small = [f"--{name.replace('_', '-')}" for name in ("checkpoints", "pilot_checkpoints", "sketch_samples",
-                                                          "sketch_stride", "parallel", "threads")
-             if getattr(args, name) < 1] + (["--save-freq"] if args.save_freq is not None and args.save_freq < 1 else [])
+    small = [
+        f"--{name.replace('_', '-')}"
+        for name in (
+            "checkpoints",
+            "pilot_checkpoints",
+            "sketch_samples",
+            "sketch_stride",
+            "parallel",
+            "threads",
+        )
+        if getattr(args, name) < 1
+    ] + (["--save-freq"] if args.save_freq is not None and args.save_freq < 1 else [])
     if small:
         raise SystemExit(f"{', '.join(small)} must be >= 1.")
     parse_arms_and_seeds(args)  # before any porting or training
     if args.sketch_error_run is not None:
         lengths = episode_lengths(args.data_root)
-        return sketch_error_main(args, dp_split(lengths, args.split_seed, args.val_ratio, args.max_train_episodes))
+        return sketch_error_main(
+            args, dp_split(lengths, args.split_seed, args.val_ratio, args.max_train_episodes)
+        )
     args.train_cli_path = resolve_cli(args.train_cli)
     args.data_root, args.out = args.data_root.resolve(), args.out.resolve()
     port_s = ensure_dataset(args.data_root)
-    split = dp_split(episode_lengths(args.data_root), args.split_seed, args.val_ratio, args.max_train_episodes)
+    split = dp_split(
+        episode_lengths(args.data_root), args.split_seed, args.val_ratio, args.max_train_episodes
+    )
     if args.ship:
         return ship(args, split)
     jobs = make_jobs(args, split)
@@ -1203,15 +1586,20 @@ def main(argv: list[str] | None = None) -> None:
         update_results(args.results, ["stages", "port_s"], port_s)
     update_results(args.results, ["split"], split)
     update_results(args.results, ["protocol"], protocol(args, split))
-    print(f"split: val {split['val']}, {len(split['train'])} train episodes, {split['frames']} frames, "
-          f"{split['anchors']} anchors; {len(jobs)} jobs, {jobs[0].steps} steps each (save every {jobs[0].save_freq})",
-          flush=True)
+    print(
+        f"split: val {split['val']}, {len(split['train'])} train episodes, {split['frames']} frames, "
+        f"{split['anchors']} anchors; {len(jobs)} jobs, {jobs[0].steps} steps each (save every {jobs[0].save_freq})",
+        flush=True,
+    )
     with ThreadPoolExecutor(max_workers=args.parallel) as pool:
         futures = [(job, pool.submit(run_job, job, args, split)) for job in jobs]
         for job, future in futures:
             curve = future.result()
-            print(f"{'/'.join(job.group)} {job.arm} seed {job.seed}: "
-                  + ", ".join(f"{s}: {v['avg_max_reward']:.3f}" for s, v in curve.items()), flush=True)
+            print(
+                f"{'/'.join(job.group)} {job.arm} seed {job.seed}: "
+                + ", ".join(f"{s}: {v['avg_max_reward']:.3f}" for s, v in curve.items()),
+                flush=True,
+            )
     report(args)
 
 

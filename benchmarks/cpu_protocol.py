@@ -44,8 +44,12 @@ EVAL_ONLY_ARMS = {"zero_lead": ("pam", ["--policy.sketch_lead=0.0"])}
 
 def backbone_flags(args) -> list[str]:
     return [
-        f"--policy.n_layers={args.layers}", f"--policy.dim_model={args.dim}", f"--policy.n_heads={args.heads}",
-        "--policy.num_inference_steps=16", "--policy.sampler=ddim", "--policy.device=cpu",
+        f"--policy.n_layers={args.layers}",
+        f"--policy.dim_model={args.dim}",
+        f"--policy.n_heads={args.heads}",
+        "--policy.num_inference_steps=16",
+        "--policy.sampler=ddim",
+        "--policy.device=cpu",
         f"--policy.scheduler_warmup_steps={args.warmup}",
     ]
 
@@ -69,10 +73,21 @@ def train(arm: str, seed: int, args, run_dir: Path) -> None:
         cmd = [str(BIN / "lerobot-train"), f"--config_path={last}", "--resume=true", "--policy.device=cpu"]
     else:
         cmd = [
-            str(BIN / "lerobot-train"), "--dataset.repo_id=local/pusht_keypoints", f"--dataset.root={args.data_root}",
-            "--policy.type=pam", *backbone_flags(args), *ARMS[arm], f"--steps={args.steps}",
-            f"--batch_size={args.batch_size}", f"--save_freq={args.save_freq}", "--env_eval_freq=0",
-            "--log_freq=100", "--num_workers=0", f"--seed={seed}", f"--output_dir={run_dir}", "--wandb.enable=false",
+            str(BIN / "lerobot-train"),
+            "--dataset.repo_id=local/pusht_keypoints",
+            f"--dataset.root={args.data_root}",
+            "--policy.type=pam",
+            *backbone_flags(args),
+            *ARMS[arm],
+            f"--steps={args.steps}",
+            f"--batch_size={args.batch_size}",
+            f"--save_freq={args.save_freq}",
+            "--env_eval_freq=0",
+            "--log_freq=100",
+            "--num_workers=0",
+            f"--seed={seed}",
+            f"--output_dir={run_dir}",
+            "--wandb.enable=false",
         ]
     run_logged(cmd, run_dir.parent / f"{run_dir.name}.log", args.threads)
 
@@ -81,13 +96,25 @@ def evaluate(checkpoint: Path, out: Path, extra: list[str], args, log: Path) -> 
     info_path = out / "eval_info.json"
     if not info_path.exists():
         cmd = [
-            str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--policy.device=cpu", "--env.type=pusht",
-            f"--env.obs_type={OBS_TYPE}", f"--eval.n_episodes={args.eval_episodes}", f"--eval.batch_size={args.eval_batch}",
-            "--eval.use_async_envs=false", f"--seed={args.eval_seed}", f"--output_dir={out}", *extra,
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={checkpoint}",
+            "--policy.device=cpu",
+            "--env.type=pusht",
+            f"--env.obs_type={OBS_TYPE}",
+            f"--eval.n_episodes={args.eval_episodes}",
+            f"--eval.batch_size={args.eval_batch}",
+            "--eval.use_async_envs=false",
+            f"--seed={args.eval_seed}",
+            f"--output_dir={out}",
+            *extra,
         ]
         run_logged(cmd, log, args.threads)
     overall = json.loads(info_path.read_text())["overall"]
-    return {"avg_max_reward": overall["avg_max_reward"], "pc_success": overall["pc_success"], "n": overall["n_episodes"]}
+    return {
+        "avg_max_reward": overall["avg_max_reward"],
+        "pc_success": overall["pc_success"],
+        "n": overall["n_episodes"],
+    }
 
 
 def run_one(arm: str, seed: int, args) -> dict:
@@ -122,10 +149,16 @@ def _merge_result(args, arm: str, seed: int, curve: dict) -> None:
 def protocol(args) -> dict:
     return {
         "data": "Push-T keypoints, all 206 episodes (ported from pusht_cchi_v7_replay.zarr)",
-        "backbone": f"{args.layers} layers x {args.dim}, {args.heads} heads", "batch_size": args.batch_size,
-        "steps": args.steps, "save_freq": args.save_freq, "warmup": args.warmup, "sampler": "DDIM K=16, lead 1/8",
+        "backbone": f"{args.layers} layers x {args.dim}, {args.heads} heads",
+        "batch_size": args.batch_size,
+        "steps": args.steps,
+        "save_freq": args.save_freq,
+        "warmup": args.warmup,
+        "sampler": "DDIM K=16, lead 1/8",
         "eval": f"{args.eval_episodes} episodes, env seeds {args.eval_seed}..{args.eval_seed + args.eval_episodes - 1}",
-        "threads_per_run": args.threads, "machine": "2-core CPU VM (shared)", "date": time.strftime("%Y-%m-%d"),
+        "threads_per_run": args.threads,
+        "machine": "2-core CPU VM (shared)",
+        "date": time.strftime("%Y-%m-%d"),
     }
 
 
@@ -147,25 +180,48 @@ def report(args) -> None:
     results = json.loads(args.results.read_text())
     steps = list(range(args.save_freq, args.steps + 1, args.save_freq))
     late = steps[len(steps) // 2] if len(steps) > 1 else steps[0]
+
     def cell(curve: dict, step: int) -> str:
-        return f"{curve[str(step)]['avg_max_reward']:.3f} ({curve[str(step)]['pc_success']:.0f}%)" if str(step) in curve else "-"
+        return (
+            f"{curve[str(step)]['avg_max_reward']:.3f} ({curve[str(step)]['pc_success']:.0f}%)"
+            if str(step) in curve
+            else "-"
+        )
 
     header = ["arm", "seed", *(f"step {s}" for s in steps), f"mean from step {late}"]
-    print("\n".join(markdown_table(header, "ll" + "r" * (len(steps) + 1), [
-        [arm, seed, *(cell(curve, s) for s in steps), f"{late_mean(curve, late):.3f}"]
-        for arm, seeds in results["runs"].items() for seed, curve in sorted(seeds.items())
-    ])))
+    print(
+        "\n".join(
+            markdown_table(
+                header,
+                "ll" + "r" * (len(steps) + 1),
+                [
+                    [arm, seed, *(cell(curve, s) for s in steps), f"{late_mean(curve, late):.3f}"]
+                    for arm, seeds in results["runs"].items()
+                    for seed, curve in sorted(seeds.items())
+                ],
+            )
+        )
+    )
     curves_png = args.results.with_name(args.results.stem + "_curve.png")
     fig, ax = plt.subplots(figsize=(6, 4))
     for arm, color in MAIN_ARMS.items():
         seeds = results["runs"].get(arm, {})
         for seed, curve in sorted(seeds.items()):
-            ax.plot([int(s) for s in curve], [v["avg_max_reward"] for v in curve.values()], color=color, alpha=0.35,
-                    lw=1, marker=".", label=f"{arm} seed {seed}")
+            ax.plot(
+                [int(s) for s in curve],
+                [v["avg_max_reward"] for v in curve.values()],
+                color=color,
+                alpha=0.35,
+                lw=1,
+                marker=".",
+                label=f"{arm} seed {seed}",
+            )
         complete = [c for c in seeds.values() if all(str(s) in c for s in steps)]
         if len(complete) > 1:
             mean = [sum(c[str(s)]["avg_max_reward"] for c in complete) / len(complete) for s in steps]
-            ax.plot(steps, mean, color=color, lw=2.5, marker="o", label=f"{arm} mean of {len(complete)} seeds")
+            ax.plot(
+                steps, mean, color=color, lw=2.5, marker="o", label=f"{arm} mean of {len(complete)} seeds"
+            )
     ax.set_xlabel("training step")
     ax.set_ylabel("coverage (avg max reward, 50 episodes)")
     ax.set_title("Push-T keypoints, CPU protocol")
@@ -175,9 +231,12 @@ def report(args) -> None:
     fig.savefig(curves_png, dpi=120)
     print(f"\nplot: {curves_png}")
     ablation_png = args.results.with_name(args.results.stem + "_ablations.png")
-    rows = [(f"{arm} seed {seed}", late_mean(curve, late), MAIN_ARMS.get(arm, "tab:gray"))
-            for arm, seeds in results["runs"].items() for seed, curve in sorted(seeds.items())
-            if all(str(s) in curve for s in steps)]
+    rows = [
+        (f"{arm} seed {seed}", late_mean(curve, late), MAIN_ARMS.get(arm, "tab:gray"))
+        for arm, seeds in results["runs"].items()
+        for seed, curve in sorted(seeds.items())
+        if all(str(s) in curve for s in steps)
+    ]
     if len(rows) > 2:
         fig, ax = plt.subplots(figsize=(7, 3.5))
         ax.barh([r[0] for r in rows][::-1], [r[1] for r in rows][::-1], color=[r[2] for r in rows][::-1])
@@ -221,7 +280,11 @@ def main() -> None:
     with ThreadPoolExecutor(max_workers=args.parallel) as pool:
         for (arm, seed), future in zip(jobs, [pool.submit(run_one, arm, seed, args) for arm, seed in jobs]):
             curve = future.result()
-            print(f"{arm} seed {seed}: " + ", ".join(f"{s}: {v['avg_max_reward']:.3f}" for s, v in curve.items()), flush=True)
+            print(
+                f"{arm} seed {seed}: "
+                + ", ".join(f"{s}: {v['avg_max_reward']:.3f}" for s, v in curve.items()),
+                flush=True,
+            )
     report(args)
 
 

@@ -62,7 +62,9 @@ def ensure_dataset(args) -> Path:
     if (root / "meta" / "info.json").exists():
         return root
     if args.zarr_path is None:
-        raise SystemExit(f"No LeRobotDataset at {root}; pass --zarr-path to port pusht_cchi_v7_replay.zarr there.")
+        raise SystemExit(
+            f"No LeRobotDataset at {root}; pass --zarr-path to port pusht_cchi_v7_replay.zarr there."
+        )
     from lerobot_pam.datasets import port_pusht
 
     port_pusht(Path(args.zarr_path), args.repo_id, root, obs_type=PIXELS)
@@ -78,21 +80,41 @@ def environment(args) -> dict:
 
 def train_command(arm: str, args, root: Path, out: Path) -> list[str]:
     return [
-        sys.executable, "-m", "lerobot.scripts.lerobot_train", f"--dataset.repo_id={args.repo_id}",
-        f"--dataset.root={root}", "--policy.type=pam", f"--policy.device={args.device}", *ARMS[arm],
-        f"--batch_size={args.batch_size}", f"--steps={args.steps}", f"--save_freq={args.save_freq}",
-        "--env_eval_freq=0", f"--log_freq={args.log_freq}", f"--num_workers={args.num_workers}",
-        f"--seed={args.seed}", f"--output_dir={out}", "--wandb.enable=false",
+        sys.executable,
+        "-m",
+        "lerobot.scripts.lerobot_train",
+        f"--dataset.repo_id={args.repo_id}",
+        f"--dataset.root={root}",
+        "--policy.type=pam",
+        f"--policy.device={args.device}",
+        *ARMS[arm],
+        f"--batch_size={args.batch_size}",
+        f"--steps={args.steps}",
+        f"--save_freq={args.save_freq}",
+        "--env_eval_freq=0",
+        f"--log_freq={args.log_freq}",
+        f"--num_workers={args.num_workers}",
+        f"--seed={args.seed}",
+        f"--output_dir={out}",
+        "--wandb.enable=false",
     ]
 
 
 def eval_command(checkpoint: Path, args, out: Path) -> list[str]:
     return [
-        sys.executable, "-m", "lerobot.scripts.lerobot_eval", f"--policy.path={checkpoint}",
-        f"--policy.device={args.device}", "--env.type=pusht", f"--env.obs_type={PIXELS}",
-        f"--env.episode_length={args.episode_length}", f"--eval.n_episodes={args.episodes}",
-        f"--eval.batch_size={min(args.eval_batch_size, args.episodes)}", "--eval.use_async_envs=false",
-        f"--seed={args.eval_seed}", f"--output_dir={out}",
+        sys.executable,
+        "-m",
+        "lerobot.scripts.lerobot_eval",
+        f"--policy.path={checkpoint}",
+        f"--policy.device={args.device}",
+        "--env.type=pusht",
+        f"--env.obs_type={PIXELS}",
+        f"--env.episode_length={args.episode_length}",
+        f"--eval.n_episodes={args.episodes}",
+        f"--eval.batch_size={min(args.eval_batch_size, args.episodes)}",
+        "--eval.use_async_envs=false",
+        f"--seed={args.eval_seed}",
+        f"--output_dir={out}",
     ]
 
 
@@ -102,7 +124,9 @@ def start(cmd: list[str], log: Path, env: dict) -> subprocess.Popen:
     handle.write("$ " + " ".join(cmd) + "\n")
     handle.flush()
     # own process group: a budget stop reaches the dataloader workers too
-    return subprocess.Popen(cmd, stdout=handle, stderr=subprocess.STDOUT, env=env, cwd=REPO, start_new_session=True)
+    return subprocess.Popen(
+        cmd, stdout=handle, stderr=subprocess.STDOUT, env=env, cwd=REPO, start_new_session=True
+    )
 
 
 def stop(process: subprocess.Popen) -> None:
@@ -134,7 +158,9 @@ def saved_steps(run_dir: Path) -> list[int]:
     folder = run_dir / "checkpoints"
     if not folder.is_dir():
         return []
-    return sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit() and (p / "training_state").is_dir())
+    return sorted(
+        int(p.name) for p in folder.iterdir() if p.name.isdigit() and (p / "training_state").is_dir()
+    )
 
 
 def copy_log_tail(log: Path, target: Path) -> None:
@@ -146,7 +172,11 @@ def gpu_name(device: str) -> str:
     try:
         import torch
 
-        return torch.cuda.get_device_name(0) if device.startswith("cuda") and torch.cuda.is_available() else "cpu"
+        return (
+            torch.cuda.get_device_name(0)
+            if device.startswith("cuda") and torch.cuda.is_available()
+            else "cpu"
+        )
     except Exception as error:  # noqa: BLE001
         return f"unknown ({error})"
 
@@ -155,10 +185,16 @@ def main() -> None:
     parser = make_parser(__doc__)
     parser.add_argument("--dataset-root", default="bench_runs/gpu_protocol/data/pusht")
     parser.add_argument("--repo-id", default="local/pusht")
-    parser.add_argument("--zarr-path", default=None, help="port pusht_cchi_v7_replay.zarr from here if the dataset is missing")
+    parser.add_argument(
+        "--zarr-path", default=None, help="port pusht_cchi_v7_replay.zarr from here if the dataset is missing"
+    )
     parser.add_argument("--device", default="cuda")
-    parser.add_argument("--steps", type=int, default=3000, help="step budget (and the cosine schedule's length)")
-    parser.add_argument("--train-budget-s", type=float, default=240.0, help="wall seconds the two trainings get")
+    parser.add_argument(
+        "--steps", type=int, default=3000, help="step budget (and the cosine schedule's length)"
+    )
+    parser.add_argument(
+        "--train-budget-s", type=float, default=240.0, help="wall seconds the two trainings get"
+    )
     parser.add_argument("--save-freq", type=int, default=500)
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--num-workers", type=int, default=8)
@@ -168,15 +204,23 @@ def main() -> None:
     parser.add_argument("--eval-batch-size", type=int, default=50)
     parser.add_argument("--eval-seed", type=int, default=100000)
     parser.add_argument("--episode-length", type=int, default=300)
-    parser.add_argument("--wall-budget-s", type=float, default=570.0, help="the whole script, evaluation included")
+    parser.add_argument(
+        "--wall-budget-s", type=float, default=570.0, help="the whole script, evaluation included"
+    )
     parser.add_argument("--threads", type=int, default=None, help="OMP threads per process (default: unset)")
     parser.add_argument("--work-dir", type=Path, default=REPO / "bench_runs" / "gpu_protocol" / "runs")
-    parser.add_argument("--output", type=Path, default=None,
-                        help="default: $OUT/gpu_protocol.json if $OUT is set, else benchmarks/results/gpu_protocol.json")
+    parser.add_argument(
+        "--output",
+        type=Path,
+        default=None,
+        help="default: $OUT/gpu_protocol.json if $OUT is set, else benchmarks/results/gpu_protocol.json",
+    )
     args = parser.parse_args()
     began = time.monotonic()
     out_dir = Path(os.environ["OUT"]) if os.environ.get("OUT") else None
-    output = args.output or (out_dir / "gpu_protocol.json" if out_dir else REPO / "benchmarks" / "results" / "gpu_protocol.json")
+    output = args.output or (
+        out_dir / "gpu_protocol.json" if out_dir else REPO / "benchmarks" / "results" / "gpu_protocol.json"
+    )
     env = environment(args)
     if args.save_freq > args.steps:
         args.save_freq = args.steps
@@ -189,7 +233,9 @@ def main() -> None:
     logs = {f"{arm}_train": args.work_dir / f"{arm}_train.log" for arm in ARMS}
     print(f"training both arms for {args.steps} steps or {args.train_budget_s:.0f} s", flush=True)
     train_began = time.monotonic()
-    training = {arm: start(train_command(arm, args, root, runs[arm]), logs[f"{arm}_train"], env) for arm in ARMS}
+    training = {
+        arm: start(train_command(arm, args, root, runs[arm]), logs[f"{arm}_train"], env) for arm in ARMS
+    }
     train_ended = wait_all(training, train_began + args.train_budget_s)
     train_s = time.monotonic() - train_began
     steps = {arm: saved_steps(run) for arm, run in runs.items()}
@@ -204,8 +250,13 @@ def main() -> None:
             logs[f"{arm}_eval"] = args.work_dir / f"{arm}_eval.log"
         eval_began = time.monotonic()
         processes = {
-            arm: start(eval_command(runs[arm] / "checkpoints" / f"{step:06d}" / "pretrained_model", args, eval_dirs[arm]),
-                       logs[f"{arm}_eval"], env)
+            arm: start(
+                eval_command(
+                    runs[arm] / "checkpoints" / f"{step:06d}" / "pretrained_model", args, eval_dirs[arm]
+                ),
+                logs[f"{arm}_eval"],
+                env,
+            )
             for arm in ARMS
         }
         eval_ended = wait_all(processes, began + args.wall_budget_s)
@@ -214,21 +265,34 @@ def main() -> None:
             info = folder / "eval_info.json"
             if info.exists():
                 overall = json.loads(info.read_text())["overall"]
-                evals[arm] = {k: overall.get(k) for k in ("avg_max_reward", "pc_success", "avg_sum_reward", "n_episodes")}
+                evals[arm] = {
+                    k: overall.get(k)
+                    for k in ("avg_max_reward", "pc_success", "avg_sum_reward", "n_episodes")
+                }
     else:
         step = None
 
     result = {
         "protocol": {
-            "data": f"image Push-T, all episodes ({root})", "config": "PamConfig defaults (Table 7): 8 layers x 256, "
-            "4 heads, M=12, lead 1/8, DDIM K=16 at inference, EMA", "batch_size": args.batch_size,
-            "num_workers": args.num_workers, "steps_planned": args.steps, "train_budget_s": args.train_budget_s,
-            "save_freq": args.save_freq, "seed": args.seed, "concurrent": "both arms train, then evaluate, at once on one GPU",
+            "data": f"image Push-T, all episodes ({root})",
+            "config": "PamConfig defaults (Table 7): 8 layers x 256, "
+            "4 heads, M=12, lead 1/8, DDIM K=16 at inference, EMA",
+            "batch_size": args.batch_size,
+            "num_workers": args.num_workers,
+            "steps_planned": args.steps,
+            "train_budget_s": args.train_budget_s,
+            "save_freq": args.save_freq,
+            "seed": args.seed,
+            "concurrent": "both arms train, then evaluate, at once on one GPU",
             "eval": f"lerobot-eval, {args.episodes} episodes, env seeds {args.eval_seed}..{args.eval_seed + args.episodes - 1}, "
-                    f"batch {min(args.eval_batch_size, args.episodes)}, episode length {args.episode_length}",
+            f"batch {min(args.eval_batch_size, args.episodes)}, episode length {args.episode_length}",
         },
-        "device": gpu_name(args.device), "date": time.strftime("%Y-%m-%d %H:%M"),
-        "evaluated_step": step, "saved_steps": steps, "training": train_ended, "evaluation": eval_ended,
+        "device": gpu_name(args.device),
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+        "evaluated_step": step,
+        "saved_steps": steps,
+        "training": train_ended,
+        "evaluation": eval_ended,
         "lr_schedule_complete": step == args.steps,
         "steps_per_s_incl_startup": {arm: (max(s) / train_s if s else None) for arm, s in steps.items()},
         "results": evals,

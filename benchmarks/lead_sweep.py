@@ -59,18 +59,24 @@ class PairedNoise:
     def noise(self, episode: int, step: int) -> tuple[torch.Tensor, torch.Tensor]:
         seed = int(np.random.SeedSequence([self.sampler_seed, episode, step]).generate_state(1)[0])
         generator = torch.Generator().manual_seed(seed)
-        return torch.randn(self.action_shape, generator=generator), torch.randn(self.sketch_shape, generator=generator)
+        return torch.randn(self.action_shape, generator=generator), torch.randn(
+            self.sketch_shape, generator=generator
+        )
 
     def __call__(self, batch, noise=None, return_sketch=False, sketch_noise=None, generator=None, **kwargs):
         if len(self.episodes) != _batch_size(batch):
-            raise RuntimeError(f"PairedNoise.start got {len(self.episodes)} episodes for a batch of {_batch_size(batch)}.")
+            raise RuntimeError(
+                f"PairedNoise.start got {len(self.episodes)} episodes for a batch of {_batch_size(batch)}."
+            )
         pairs = [self.noise(episode, self.step) for episode in self.episodes]
         device = self.policy.config.device
         action_noise = torch.stack([a for a, _ in pairs]).to(device)
         sketch_noise = torch.stack([z for _, z in pairs]).to(device)
         self.step += 1
         start = time.perf_counter()
-        out = self.predict(batch, noise=action_noise, return_sketch=return_sketch, sketch_noise=sketch_noise, **kwargs)
+        out = self.predict(
+            batch, noise=action_noise, return_sketch=return_sketch, sketch_noise=sketch_noise, **kwargs
+        )
         _sync(device)
         self.chunk_seconds.append(time.perf_counter() - start)
         return out
@@ -109,7 +115,9 @@ class Rollouts:
         from lerobot.envs.factory import make_env
 
         if num not in self.envs:
-            self.envs[num] = next(iter(make_env(self.env_cfg, n_envs=num, use_async_envs=False)[self.env_cfg.type].values()))
+            self.envs[num] = next(
+                iter(make_env(self.env_cfg, n_envs=num, use_async_envs=False)[self.env_cfg.type].values())
+            )
         return self.envs[num]
 
     def run(self, seeds: list[int]) -> tuple[list[float], list[bool]]:
@@ -117,7 +125,15 @@ class Rollouts:
         from lerobot.scripts.lerobot_eval import rollout
 
         with torch.no_grad():
-            data = rollout(self.env(len(seeds)), self.policy, self.env_pre, self.env_post, self.pre, self.post, seeds=seeds)
+            data = rollout(
+                self.env(len(seeds)),
+                self.policy,
+                self.env_pre,
+                self.env_post,
+                self.pre,
+                self.post,
+                seeds=seeds,
+            )
         steps = data["done"].shape[1]
         done_at = torch.argmax(data["done"].to(int), dim=1)
         mask = (torch.arange(steps)[None] <= (done_at + 1)[:, None]).int()
@@ -163,18 +179,27 @@ def summarize(cells: dict, leads: list[float], seeds: list[int], latency: dict) 
         coverage = [float(np.mean(c["max_reward"])) for c in per_seed]
         success = [100.0 * float(np.mean(c["success"])) for c in per_seed]
         zero = [cells.get(f"{seed}:{lead_label(leads[0])}") for seed in seeds if f"{seed}:{key}" in cells]
-        paired = [float(np.mean(np.subtract(c["max_reward"], z["max_reward"]))) for c, z in zip(per_seed, zero) if z]
-        rows.append({
-            "lead": key, "eta": lead, "k_lead": per_seed[0]["k_lead"] if per_seed else None,
-            "nfe": per_seed[0]["nfe"] if per_seed else None, "seeds": len(per_seed),
-            "coverage_per_seed": coverage,
-            "coverage_mean": float(np.mean(coverage)) if coverage else None,
-            "coverage_std": float(np.std(coverage, ddof=1)) if len(coverage) > 1 else None,
-            "success_pct_mean": float(np.mean(success)) if success else None,
-            f"paired_delta_vs_lead_{lead_label(leads[0])}": float(np.mean(paired)) if paired else None,
-            "latency_ms_batch1": latency.get(key),
-            "chunk_ms_in_rollout_median": float(np.median([c["chunk_ms_median"] for c in per_seed])) if per_seed else None,
-        })
+        paired = [
+            float(np.mean(np.subtract(c["max_reward"], z["max_reward"]))) for c, z in zip(per_seed, zero) if z
+        ]
+        rows.append(
+            {
+                "lead": key,
+                "eta": lead,
+                "k_lead": per_seed[0]["k_lead"] if per_seed else None,
+                "nfe": per_seed[0]["nfe"] if per_seed else None,
+                "seeds": len(per_seed),
+                "coverage_per_seed": coverage,
+                "coverage_mean": float(np.mean(coverage)) if coverage else None,
+                "coverage_std": float(np.std(coverage, ddof=1)) if len(coverage) > 1 else None,
+                "success_pct_mean": float(np.mean(success)) if success else None,
+                f"paired_delta_vs_lead_{lead_label(leads[0])}": float(np.mean(paired)) if paired else None,
+                "latency_ms_batch1": latency.get(key),
+                "chunk_ms_in_rollout_median": float(np.median([c["chunk_ms_median"] for c in per_seed]))
+                if per_seed
+                else None,
+            }
+        )
     return rows
 
 
@@ -191,23 +216,47 @@ def markdown(rows: list[dict], meta: dict) -> str:
         std = f" ± {r['coverage_std']:.3f}" if r["coverage_std"] is not None else ""
         return f"{r['coverage_mean']:.3f}{std}" if r["coverage_mean"] is not None else "-"
 
-    header = ["lead eta", "offset k_lead", "NFE", "coverage (mean ± std over seeds)", "success %",
-              f"paired Δ vs lead {delta_key.removeprefix('paired_delta_vs_lead_')}", "latency per chunk, ms (batch 1, median)"]
-    lines += markdown_table(header, "lrrlrrr", [
-        [r["lead"], r["k_lead"], r["nfe"], coverage(r), fmt(r["success_pct_mean"], ".1f"), fmt(r[delta_key], "+.3f"),
-         fmt(r["latency_ms_batch1"], ".1f")]
-        for r in rows
-    ])
+    header = [
+        "lead eta",
+        "offset k_lead",
+        "NFE",
+        "coverage (mean ± std over seeds)",
+        "success %",
+        f"paired Δ vs lead {delta_key.removeprefix('paired_delta_vs_lead_')}",
+        "latency per chunk, ms (batch 1, median)",
+    ]
+    lines += markdown_table(
+        header,
+        "lrrlrrr",
+        [
+            [
+                r["lead"],
+                r["k_lead"],
+                r["nfe"],
+                coverage(r),
+                fmt(r["success_pct_mean"], ".1f"),
+                fmt(r[delta_key], "+.3f"),
+                fmt(r["latency_ms_batch1"], ".1f"),
+            ]
+            for r in rows
+        ],
+    )
     return "\n".join(lines)
 
 
 def main() -> None:
     parser = make_parser(__doc__)
-    parser.add_argument("--policy.path", dest="policy_path", required=True, help="PAM pretrained_model folder")
+    parser.add_argument(
+        "--policy.path", dest="policy_path", required=True, help="PAM pretrained_model folder"
+    )
     parser.add_argument("--leads", default=DEFAULT_LEADS)
     parser.add_argument("--sampler-seeds", default="0,1,2")
-    parser.add_argument("--episodes", type=int, default=50, help="initial conditions per (lead, sampler seed)")
-    parser.add_argument("--start-seed", type=int, default=4300000, help="env seed of the first initial condition")
+    parser.add_argument(
+        "--episodes", type=int, default=50, help="initial conditions per (lead, sampler seed)"
+    )
+    parser.add_argument(
+        "--start-seed", type=int, default=4300000, help="env seed of the first initial condition"
+    )
     parser.add_argument("--batch-size", type=int, default=50, help="envs stepped together (SyncVectorEnv)")
     parser.add_argument("--num-inference-steps", type=int, default=16, help="K of the DDIM base budget")
     parser.add_argument("--max-steps", type=int, default=300, help="episode length (gym_pusht default 300)")
@@ -234,11 +283,14 @@ def main() -> None:
     obs_type = args.obs_type or _obs_type_of(checkpoint)
     env_seeds = list(range(args.start_seed, args.start_seed + args.episodes))
     protocol = {
-        "checkpoint": str(checkpoint), "sampler": f"DDIM K={args.num_inference_steps} (deterministic), EMA weights",
-        "episodes": args.episodes, "env_seeds": f"{env_seeds[0]}..{env_seeds[-1]}", "obs_type": obs_type,
+        "checkpoint": str(checkpoint),
+        "sampler": f"DDIM K={args.num_inference_steps} (deterministic), EMA weights",
+        "episodes": args.episodes,
+        "env_seeds": f"{env_seeds[0]}..{env_seeds[-1]}",
+        "obs_type": obs_type,
         "max_steps": args.max_steps,
         "noise_pairing": "initial action + sketch noise from "
-                         "torch.Generator(SeedSequence([sampler_seed, env_seed, decision_step]))",
+        "torch.Generator(SeedSequence([sampler_seed, env_seed, decision_step]))",
     }
     previous = json.loads(args.output.read_text()) if args.output.exists() else {}
     cells = previous.get("cells", {}) if previous.get("protocol") == protocol else {}
@@ -262,9 +314,14 @@ def main() -> None:
                 success += successes
                 progress.update(len(batch_seeds))
             cells[f"{seed}:{key}"] = {
-                "sampler_seed": seed, "lead": key, "k_lead": lead_offset(lead, args.num_inference_steps),
-                "nfe": len(schedules[key]), "max_reward": max_reward, "success": success,
-                "coverage": float(np.mean(max_reward)), "chunk_ms_median": 1e3 * statistics.median(paired.chunk_seconds),
+                "sampler_seed": seed,
+                "lead": key,
+                "k_lead": lead_offset(lead, args.num_inference_steps),
+                "nfe": len(schedules[key]),
+                "max_reward": max_reward,
+                "success": success,
+                "coverage": float(np.mean(max_reward)),
+                "chunk_ms_median": 1e3 * statistics.median(paired.chunk_seconds),
                 "seconds": time.perf_counter() - started,
             }
             progress.set_postfix(seed=seed, lead=key, coverage=f"{cells[f'{seed}:{key}']['coverage']:.3f}")
@@ -278,13 +335,20 @@ def main() -> None:
     rows = summarize(cells, leads, seeds, latency)
     meta = {**protocol, "sampler_seeds": seeds, "machine": machine}
     table = markdown(rows, meta)
-    write_json(args.output, {
-        "protocol": protocol, "sampler_seeds": seeds, "machine": machine, "date": time.strftime("%Y-%m-%d"),
-        "latency_repeats": args.latency_repeats,
-        "notes": "coverage_std: sample std (ddof=1) of the per-seed coverages; paired delta: mean over seeds of the "
-                 "per-episode max-reward difference to the first lead, same noise; latency: batch 1, leads interleaved",
-        "rows": rows, "cells": cells,
-    })
+    write_json(
+        args.output,
+        {
+            "protocol": protocol,
+            "sampler_seeds": seeds,
+            "machine": machine,
+            "date": time.strftime("%Y-%m-%d"),
+            "latency_repeats": args.latency_repeats,
+            "notes": "coverage_std: sample std (ddof=1) of the per-seed coverages; paired delta: mean over seeds of the "
+            "per-episode max-reward difference to the first lead, same noise; latency: batch 1, leads interleaved",
+            "rows": rows,
+            "cells": cells,
+        },
+    )
     args.output.with_suffix(".md").write_text(table + "\n")
     print(table)
     print(f"\nwrote {args.output} and {args.output.with_suffix('.md')}")

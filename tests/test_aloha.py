@@ -21,16 +21,25 @@ from lerobot_pam.aloha import rendering  # noqa: E402  (sets MUJOCO_GL before mu
 from lerobot_pam.aloha.expert import STATE_NAMES, make_expert  # noqa: E402
 
 BIN = Path(sys.executable).parent
-SMALL_POLICY = ["--policy.n_layers=2", "--policy.dim_model=64", "--policy.n_heads=2", "--policy.num_inference_steps=4"]
+SMALL_POLICY = [
+    "--policy.n_layers=2",
+    "--policy.dim_model=64",
+    "--policy.n_heads=2",
+    "--policy.num_inference_steps=4",
+]
 SUBSAMPLE, IMAGE_SIZE = 5, (96, 128)  # the test recording: 10 fps, small frames (keeps rendering short)
 RENDER_PROBLEM = rendering.rendering_problem()
-needs_rendering = pytest.mark.skipif(RENDER_PROBLEM is not None, reason=f"no headless MuJoCo rendering: {RENDER_PROBLEM}")
+needs_rendering = pytest.mark.skipif(
+    RENDER_PROBLEM is not None, reason=f"no headless MuJoCo rendering: {RENDER_PROBLEM}"
+)
 
 
 def run(cmd: list[str], timeout: int = 600, env: dict | None = None) -> subprocess.CompletedProcess:
     env = {**(env or os.environ), "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
-    assert result.returncode == 0, f"{' '.join(cmd)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
+    assert result.returncode == 0, (
+        f"{' '.join(cmd)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
+    )
     return result
 
 
@@ -66,7 +75,9 @@ def rollout(env, task: str, seed: int) -> tuple[list[float], np.ndarray]:
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_transfer_cube_expert_succeeds(state_env, seed):
     rewards, commands = rollout(state_env("transfer_cube"), "transfer_cube", seed)
-    assert max(rewards) == 4 and rewards[-1] == 4, f"seed {seed}: rewards reached {max(rewards)}, ended at {rewards[-1]}"
+    assert max(rewards) == 4 and rewards[-1] == 4, (
+        f"seed {seed}: rewards reached {max(rewards)}, ended at {rewards[-1]}"
+    )
     assert commands.shape[1] == 14 and np.all(np.isfinite(commands))
     assert commands[:, [6, 13]].min() >= 0.0 and commands[:, [6, 13]].max() <= 1.0  # normalized grippers
 
@@ -97,7 +108,9 @@ def test_backend_is_picked_in_a_fresh_process_only_when_unset():
     picked = run([sys.executable, "-c", code], env=env).stdout.strip().splitlines()[-1]
     expected = "egl" if rendering.egl_works() else ("osmesa" if rendering.osmesa_works() else "None")
     assert picked == expected
-    kept = run([sys.executable, "-c", code], env={**env, "MUJOCO_GL": "osmesa"}).stdout.strip().splitlines()[-1]
+    kept = (
+        run([sys.executable, "-c", code], env={**env, "MUJOCO_GL": "osmesa"}).stdout.strip().splitlines()[-1]
+    )
     assert kept == "osmesa"
 
 
@@ -126,10 +139,18 @@ def test_eval_entry_point_ends_a_diverged_episode_as_a_failure(monkeypatch):
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
     root = tmp_path_factory.mktemp("aloha") / "transfer_cube"
-    result = run([
-        str(BIN / "lerobot-pam-record-aloha"), "--repo-id=local/aloha_test", f"--root={root}", "--num-episodes=2",
-        "--task=transfer_cube", "--seed=0", f"--subsample={SUBSAMPLE}", f"--image-size={IMAGE_SIZE[0]}x{IMAGE_SIZE[1]}",
-    ])
+    result = run(
+        [
+            str(BIN / "lerobot-pam-record-aloha"),
+            "--repo-id=local/aloha_test",
+            f"--root={root}",
+            "--num-episodes=2",
+            "--task=transfer_cube",
+            "--seed=0",
+            f"--subsample={SUBSAMPLE}",
+            f"--image-size={IMAGE_SIZE[0]}x{IMAGE_SIZE[1]}",
+        ]
+    )
     assert "Kept 2 successful episodes of 2 tried" in result.stdout
     return root
 
@@ -178,7 +199,9 @@ def test_recorded_dataset_schema_and_episode_boundaries(recorded, state_env):
         assert ends[episode] - starts[episode] == len(expected["action"])
         first, last = dataset[starts[episode]], dataset[ends[episode] - 1]
         assert int(first["frame_index"]) == 0 and int(first["episode_index"]) == episode
-        np.testing.assert_allclose(first["observation.state"].numpy(), expected["observation.state"][0], atol=1e-6)
+        np.testing.assert_allclose(
+            first["observation.state"].numpy(), expected["observation.state"][0], atol=1e-6
+        )
         np.testing.assert_allclose(last["action"].numpy(), expected["action"][-1], atol=1e-6)
     image = dataset[5]["observation.images.top"]
     assert tuple(image.shape) == (3, *IMAGE_SIZE) and 0.05 < float(image.mean()) < 0.9
@@ -191,13 +214,27 @@ def test_recorded_dataset_schema_and_episode_boundaries(recorded, state_env):
 @pytest.mark.slow
 def test_train_then_eval_in_the_standard_aloha_env(recorded, tmp_path):
     train_dir = tmp_path / "train"
-    run([
-        str(BIN / "lerobot-train"), "--dataset.repo_id=local/aloha_test", f"--dataset.root={recorded}",
-        "--policy.type=pam", "--policy.device=cpu", *SMALL_POLICY, "--policy.num_control_points=10",
-        f"--policy.resize_shape=[{IMAGE_SIZE[0]},{IMAGE_SIZE[1]}]", "--policy.crop_shape=[88,120]",
-        "--steps=2", "--batch_size=2", "--save_freq=2", "--env_eval_freq=0", "--log_freq=1", "--num_workers=0",
-        f"--output_dir={train_dir}", "--wandb.enable=false",
-    ])
+    run(
+        [
+            str(BIN / "lerobot-train"),
+            "--dataset.repo_id=local/aloha_test",
+            f"--dataset.root={recorded}",
+            "--policy.type=pam",
+            "--policy.device=cpu",
+            *SMALL_POLICY,
+            "--policy.num_control_points=10",
+            f"--policy.resize_shape=[{IMAGE_SIZE[0]},{IMAGE_SIZE[1]}]",
+            "--policy.crop_shape=[88,120]",
+            "--steps=2",
+            "--batch_size=2",
+            "--save_freq=2",
+            "--env_eval_freq=0",
+            "--log_freq=1",
+            "--num_workers=0",
+            f"--output_dir={train_dir}",
+            "--wandb.enable=false",
+        ]
+    )
     checkpoint = train_dir / "checkpoints" / "000002" / "pretrained_model"
     from lerobot_pam.configuration_pam import PamConfig
 
@@ -209,10 +246,20 @@ def test_train_then_eval_in_the_standard_aloha_env(recorded, tmp_path):
     # made by LeRobot, before any PAM code runs, and the plugin sets nothing at import: on a headless
     # machine the user names the backend (README), as here.
     env = {**os.environ, "MUJOCO_GL": rendering.ensure_mujoco_gl() or "egl"}
-    run([
-        str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=aloha", "--env.task=AlohaTransferCube-v0",
-        "--env.episode_length=10", "--eval.n_episodes=1", "--eval.batch_size=1", "--eval.use_async_envs=false",
-        "--policy.device=cpu", f"--output_dir={tmp_path / 'eval'}",
-    ], env=env)
+    run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={checkpoint}",
+            "--env.type=aloha",
+            "--env.task=AlohaTransferCube-v0",
+            "--env.episode_length=10",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            "--eval.use_async_envs=false",
+            "--policy.device=cpu",
+            f"--output_dir={tmp_path / 'eval'}",
+        ],
+        env=env,
+    )
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1 and 0.0 <= info["overall"]["avg_max_reward"] <= 4.0

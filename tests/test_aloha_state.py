@@ -26,17 +26,26 @@ from lerobot_pam.aloha.expert import STATE_NAMES  # noqa: E402
 from lerobot_pam.aloha.state_env import ENV_STATE_NAMES, GYM_TASKS, AlohaStateEnv  # noqa: E402
 
 BIN = Path(sys.executable).parent
-SMALL_POLICY = ["--policy.n_layers=2", "--policy.dim_model=64", "--policy.n_heads=2", "--policy.num_inference_steps=4"]
+SMALL_POLICY = [
+    "--policy.n_layers=2",
+    "--policy.dim_model=64",
+    "--policy.n_heads=2",
+    "--policy.num_inference_steps=4",
+]
 REPEAT = 5  # the test recording and evaluation: 10 Hz control
 RENDER_PROBLEM = rendering.rendering_problem()
-needs_rendering = pytest.mark.skipif(RENDER_PROBLEM is not None, reason=f"no headless MuJoCo rendering: {RENDER_PROBLEM}")
+needs_rendering = pytest.mark.skipif(
+    RENDER_PROBLEM is not None, reason=f"no headless MuJoCo rendering: {RENDER_PROBLEM}"
+)
 START_POSE = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0])  # gym_aloha's START_ARM_POSE, per arm
 
 
 def run(cmd: list[str], timeout: int = 600) -> subprocess.CompletedProcess:
     env = {**os.environ, "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
-    assert result.returncode == 0, f"{' '.join(cmd)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
+    assert result.returncode == 0, (
+        f"{' '.join(cmd)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
+    )
     return result
 
 
@@ -63,9 +72,15 @@ def test_plugin_is_discovered_and_maps_features_for_both_tasks():
         assert config.type == "aloha_state" and config.fps == 50 and config.episode_length == 400
         features = env_to_policy_features(config)
         assert set(features) == {"action", "observation.state", "observation.environment_state"}
-        assert features["observation.state"].type is FeatureType.STATE and features["observation.state"].shape == (14,)
+        assert features["observation.state"].type is FeatureType.STATE and features[
+            "observation.state"
+        ].shape == (14,)
         assert features["observation.environment_state"].type is FeatureType.ENV
-        assert features["observation.environment_state"].shape == (env_dim,) == (len(ENV_STATE_NAMES[GYM_TASKS[task]]),)
+        assert (
+            features["observation.environment_state"].shape
+            == (env_dim,)
+            == (len(ENV_STATE_NAMES[GYM_TASKS[task]]),)
+        )
         assert features["action"].type is FeatureType.ACTION and features["action"].shape == (14,)
         assert config.gym_id == f"lerobot_env_aloha_state/{task}" and config.gym_id in gym.registry
     held = config_class(task="AlohaTransferCube-v0", action_repeat=REPEAT)
@@ -74,14 +89,17 @@ def test_plugin_is_discovered_and_maps_features_for_both_tasks():
     assert held.gym_kwargs["action_interpolation"] == "linear" and held.gym_kwargs["render_shadows"] is True
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    ({"task": "AlohaPegInHole-v0"}, "not an aloha_state task"),
-    ({"action_repeat": 3}, "must divide"),
-    ({"action_repeat": 0}, "must divide"),
-    ({"action_repeat": 5, "fps": 50}, "contradicts --env.action_repeat=5"),
-    ({"episode_length": 0}, "must be >= 1"),
-    ({"action_interpolation": "cubic"}, "action_interpolation must be one of"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"task": "AlohaPegInHole-v0"}, "not an aloha_state task"),
+        ({"action_repeat": 3}, "must divide"),
+        ({"action_repeat": 0}, "must divide"),
+        ({"action_repeat": 5, "fps": 50}, "contradicts --env.action_repeat=5"),
+        ({"episode_length": 0}, "must be >= 1"),
+        ({"action_interpolation": "cubic"}, "action_interpolation must be one of"),
+    ],
+)
 def test_plugin_config_names_the_bad_option(kwargs, message):
     from lerobot_env_aloha_state import AlohaStateEnvConfig
 
@@ -108,16 +126,25 @@ def count_renders(monkeypatch):
     return calls
 
 
-@pytest.mark.parametrize("task, objects", [("AlohaTransferCube-v0", ("red_box_joint",)),
-                                           ("AlohaInsertion-v0", ("red_peg_joint", "blue_socket_joint"))])
-def test_observations_are_the_simulators_joints_and_object_poses_and_nothing_is_rendered(task, objects, count_renders):
+@pytest.mark.parametrize(
+    "task, objects",
+    [
+        ("AlohaTransferCube-v0", ("red_box_joint",)),
+        ("AlohaInsertion-v0", ("red_peg_joint", "blue_socket_joint")),
+    ],
+)
+def test_observations_are_the_simulators_joints_and_object_poses_and_nothing_is_rendered(
+    task, objects, count_renders
+):
     import gymnasium as gym
     from gym_aloha.tasks.sim import BimanualViperXTask
     from gym_aloha.utils import sample_box_pose, sample_insertion_pose
     from lerobot_env_aloha_state import AlohaStateEnvConfig
 
     config = AlohaStateEnvConfig(task=task)
-    env = gym.make(config.gym_id, disable_env_checker=True, **config.gym_kwargs)  # as LeRobot's create_envs does
+    env = gym.make(
+        config.gym_id, disable_env_checker=True, **config.gym_kwargs
+    )  # as LeRobot's create_envs does
     observation, info = env.reset(seed=7)
     assert set(observation) == {"agent_pos", "environment_state"} and info["is_success"] is False
     assert observation["agent_pos"].dtype == np.float64 and observation["agent_pos"].shape == (14,)
@@ -126,14 +153,19 @@ def test_observations_are_the_simulators_joints_and_object_poses_and_nothing_is_
     assert env.observation_space.contains(observation)
     physics = env.unwrapped.physics
     np.testing.assert_array_equal(observation["agent_pos"], BimanualViperXTask.get_qpos(physics))
-    np.testing.assert_array_equal(observation["environment_state"],
-                                  np.concatenate([physics.named.data.qpos[name] for name in objects]))
+    np.testing.assert_array_equal(
+        observation["environment_state"], np.concatenate([physics.named.data.qpos[name] for name in objects])
+    )
     sampled = sample_box_pose(7) if len(objects) == 1 else np.concatenate(sample_insertion_pose(7))
-    np.testing.assert_allclose(observation["environment_state"], sampled, atol=1e-9)  # the seed's object poses
+    np.testing.assert_allclose(
+        observation["environment_state"], sampled, atol=1e-9
+    )  # the seed's object poses
     np.testing.assert_allclose(observation["agent_pos"][:6], START_POSE, atol=1e-9)
     for _ in range(3):
         observation, reward, terminated, truncated, info = env.step(hold_command(env))
-        assert env.observation_space.contains(observation) and reward == 0 and not terminated and not truncated
+        assert (
+            env.observation_space.contains(observation) and reward == 0 and not terminated and not truncated
+        )
     assert not np.allclose(observation["agent_pos"][:6], START_POSE, atol=1e-3)  # the arms moved
     assert count_renders == []  # neither reset nor step rendered a camera
     assert env.unwrapped.task_description and env.unwrapped.metadata["render_fps"] == 50
@@ -142,7 +174,9 @@ def test_observations_are_the_simulators_joints_and_object_poses_and_nothing_is_
 
 @needs_rendering
 def test_render_draws_the_top_camera_on_demand(count_renders):
-    env = AlohaStateEnv("transfer_cube", action_repeat=REPEAT, visualization_width=320, visualization_height=240)
+    env = AlohaStateEnv(
+        "transfer_cube", action_repeat=REPEAT, visualization_width=320, visualization_height=240
+    )
     env.reset(seed=0)
     env.step(hold_command(env))
     assert count_renders == []
@@ -150,12 +184,19 @@ def test_render_draws_the_top_camera_on_demand(count_renders):
     assert count_renders == ["top"] and frame.shape == (240, 320, 3) and frame.dtype == np.uint8
     assert frame.std() > 0 and frame.flags["C_CONTIGUOUS"]
     env.close()
-    plain = AlohaStateEnv("transfer_cube", action_repeat=REPEAT, visualization_width=320, visualization_height=240,
-                          render_shadows=False)
+    plain = AlohaStateEnv(
+        "transfer_cube",
+        action_repeat=REPEAT,
+        visualization_width=320,
+        visualization_height=240,
+        render_shadows=False,
+    )
     plain.reset(seed=0)
     plain.step(hold_command(plain))
     unshadowed = plain.render().astype(int)
-    assert unshadowed.shape == frame.shape and unshadowed.mean() > frame.mean()  # the shadows are gone, nothing else
+    assert (
+        unshadowed.shape == frame.shape and unshadowed.mean() > frame.mean()
+    )  # the shadows are gone, nothing else
     assert np.median(np.abs(unshadowed - frame).sum(-1)) < 10
     plain.close()
 
@@ -190,15 +231,22 @@ def test_the_two_interpolations_differ_and_k1_makes_them_equal():
     from lerobot_pam.aloha.state_env import held_commands
 
     previous, action = np.zeros(14, np.float32), np.full(14, 1.0, np.float32)
-    np.testing.assert_allclose(held_commands(previous, action, 5, "linear")[:, 0], [0.2, 0.4, 0.6, 0.8, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(
+        held_commands(previous, action, 5, "linear")[:, 0], [0.2, 0.4, 0.6, 0.8, 1.0], rtol=1e-6
+    )
     np.testing.assert_array_equal(held_commands(previous, action, 5, "hold"), np.ones((5, 14), np.float32))
-    np.testing.assert_array_equal(held_commands(previous, action, 1, "linear"), held_commands(previous, action, 1, "hold"))
+    np.testing.assert_array_equal(
+        held_commands(previous, action, 1, "linear"), held_commands(previous, action, 1, "hold")
+    )
 
 
-@pytest.mark.parametrize("rewards, reward, success", [
-    ([1, 4, 3, 2, 0], 4.0, True),  # success at the 2nd held step counts, though the cube later drops
-    ([0, 1, 2, 1, 0], 2.0, False),  # the furthest stage reached over the held steps
-])
+@pytest.mark.parametrize(
+    "rewards, reward, success",
+    [
+        ([1, 4, 3, 2, 0], 4.0, True),  # success at the 2nd held step counts, though the cube later drops
+        ([0, 1, 2, 1, 0], 2.0, False),  # the furthest stage reached over the held steps
+    ],
+)
 def test_held_steps_report_the_highest_reward_and_any_success(monkeypatch, rewards, reward, success):
     env = AlohaStateEnv("transfer_cube", action_repeat=REPEAT)
     env.reset(seed=0)
@@ -222,7 +270,10 @@ def test_diverged_simulation_ends_the_episode_as_a_failure():
     env.reset(seed=0)
     observation, reward, terminated, truncated, info = env.step(np.full(14, np.nan, dtype=np.float32))
     assert terminated and not truncated and reward == 0.0
-    assert info == {"is_success": False, "physics_error": True} and set(observation) == {"agent_pos", "environment_state"}
+    assert info == {"is_success": False, "physics_error": True} and set(observation) == {
+        "agent_pos",
+        "environment_state",
+    }
     observation, _ = env.reset(seed=0)  # the next episode starts clean
     np.testing.assert_allclose(observation["agent_pos"][:6], START_POSE, atol=1e-6)
 
@@ -244,7 +295,12 @@ def test_state_recording_at_k_sends_the_plans_interval_ends_and_k1_is_the_image_
 
     held, info = run_state_episode(AlohaStateEnv("transfer_cube", action_repeat=REPEAT), "transfer_cube", 4)
     steps = info["env_steps"] // REPEAT
-    assert len(held["action"]) == len(held["observation.state"]) == len(held["observation.environment_state"]) == steps
+    assert (
+        len(held["action"])
+        == len(held["observation.state"])
+        == len(held["observation.environment_state"])
+        == steps
+    )
     assert held["observation.environment_state"].shape == (steps, 7) and held["action"].dtype == np.float32
     every_step, _ = run_state_episode(AlohaStateEnv("transfer_cube", action_repeat=1), "transfer_cube", 4)
     env = make_env("transfer_cube", cameras=())
@@ -257,7 +313,9 @@ def test_state_recording_at_k_sends_the_plans_interval_ends_and_k1_is_the_image_
     # objects' reset poses) that plan is the smooth run's; later phases aim at where the objects really are
     ends = np.arange(REPEAT - 1, 60, REPEAT)
     np.testing.assert_array_equal(held["action"][: len(ends)], image_mode["action"][ends])
-    assert not np.array_equal(held["observation.state"][1], image_mode["observation.state"][REPEAT])  # held, not smooth
+    assert not np.array_equal(
+        held["observation.state"][1], image_mode["observation.state"][REPEAT]
+    )  # held, not smooth
 
 
 @pytest.fixture(scope="module")
@@ -267,11 +325,22 @@ def recorded(tmp_path_factory):
     root = tmp_path_factory.mktemp("aloha_state") / "transfer_cube"
     stdout = io.StringIO()
     with contextlib.redirect_stdout(stdout):
-        code = main(["--obs-type=state", "--repo-id=local/aloha_state_test", f"--root={root}", "--num-episodes=2",
-                     "--task=transfer_cube", "--seed=0", f"--subsample={REPEAT}"])
+        code = main(
+            [
+                "--obs-type=state",
+                "--repo-id=local/aloha_state_test",
+                f"--root={root}",
+                "--num-episodes=2",
+                "--task=transfer_cube",
+                "--seed=0",
+                f"--subsample={REPEAT}",
+            ]
+        )
     assert code == 0 and "Kept 2 successful episodes of 2 tried" in stdout.getvalue(), stdout.getvalue()
-    assert ("--env.type=aloha_state --env.task=AlohaTransferCube-v0 --env.action_repeat=5 "
-            "--env.action_interpolation=linear") in stdout.getvalue()
+    assert (
+        "--env.type=aloha_state --env.task=AlohaTransferCube-v0 --env.action_repeat=5 "
+        "--env.action_interpolation=linear"
+    ) in stdout.getvalue()
     return root
 
 
@@ -288,15 +357,21 @@ def test_state_dataset_schema_episodes_and_sketch_dims(recorded):
     assert features["observation.state"]["names"] == STATE_NAMES == features["action"]["names"]
     assert features["observation.state"]["shape"] == [14] == features["action"]["shape"]
     env_state = features["observation.environment_state"]
-    assert env_state["names"] == ENV_STATE_NAMES["transfer_cube"] == ["cube_x", "cube_y", "cube_z", "cube_qw",
-                                                                       "cube_qx", "cube_qy", "cube_qz"]
+    assert (
+        env_state["names"]
+        == ENV_STATE_NAMES["transfer_cube"]
+        == ["cube_x", "cube_y", "cube_z", "cube_qw", "cube_qx", "cube_qy", "cube_qz"]
+    )
     assert env_state["shape"] == [7] and env_state["dtype"] == "float32"
     summary = json.loads((recorded / "pam_recording.json").read_text())
     assert summary["seeds"] == [0, 1] and summary["obs_type"] == "state" and summary["subsample"] == REPEAT
     assert summary["action_interpolation"] == "linear"
 
     dataset = LeRobotDataset("local/aloha_state_test", root=recorded)
-    starts, ends = list(dataset.meta.episodes["dataset_from_index"]), list(dataset.meta.episodes["dataset_to_index"])
+    starts, ends = (
+        list(dataset.meta.episodes["dataset_from_index"]),
+        list(dataset.meta.episodes["dataset_to_index"]),
+    )
     env = AlohaStateEnv("transfer_cube", action_repeat=REPEAT)
     for episode, seed in enumerate(summary["seeds"]):  # each episode is exactly that seed's held rollout
         expected, _ = run_state_episode(env, "transfer_cube", seed)
@@ -346,12 +421,25 @@ def test_visualizer_routes_a_state_checkpoint_to_aloha_state(tmp_path):
 @pytest.mark.slow
 def test_train_then_eval_and_visualize_in_the_state_env(recorded, tmp_path):
     train_dir = tmp_path / "train"
-    run([
-        str(BIN / "lerobot-train"), "--dataset.repo_id=local/aloha_state_test", f"--dataset.root={recorded}",
-        "--policy.type=pam", "--policy.device=cpu", *SMALL_POLICY, "--policy.num_control_points=6",
-        "--steps=2", "--batch_size=2", "--save_freq=2", "--env_eval_freq=0", "--log_freq=1", "--num_workers=0",
-        f"--output_dir={train_dir}", "--wandb.enable=false",
-    ])
+    run(
+        [
+            str(BIN / "lerobot-train"),
+            "--dataset.repo_id=local/aloha_state_test",
+            f"--dataset.root={recorded}",
+            "--policy.type=pam",
+            "--policy.device=cpu",
+            *SMALL_POLICY,
+            "--policy.num_control_points=6",
+            "--steps=2",
+            "--batch_size=2",
+            "--save_freq=2",
+            "--env_eval_freq=0",
+            "--log_freq=1",
+            "--num_workers=0",
+            f"--output_dir={train_dir}",
+            "--wandb.enable=false",
+        ]
+    )
     checkpoint = train_dir / "checkpoints" / "000002" / "pretrained_model"
     from lerobot_pam.configuration_pam import PamConfig
 
@@ -360,23 +448,42 @@ def test_train_then_eval_and_visualize_in_the_state_env(recorded, tmp_path):
     assert config.input_features["observation.environment_state"].shape == (7,)
     assert not config.image_features and config.output_features["action"].shape == (14,)
 
-    run([
-        str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=aloha_state",
-        "--env.task=AlohaTransferCube-v0", f"--env.action_repeat={REPEAT}", "--env.episode_length=4",
-        "--env.visualization_width=160", "--env.visualization_height=120", "--eval.n_episodes=2",
-        "--eval.batch_size=2", "--eval.use_async_envs=false", "--policy.device=cpu", "--seed=100000",
-        f"--output_dir={tmp_path / 'eval'}",
-    ])
+    run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={checkpoint}",
+            "--env.type=aloha_state",
+            "--env.task=AlohaTransferCube-v0",
+            f"--env.action_repeat={REPEAT}",
+            "--env.episode_length=4",
+            "--env.visualization_width=160",
+            "--env.visualization_height=120",
+            "--eval.n_episodes=2",
+            "--eval.batch_size=2",
+            "--eval.use_async_envs=false",
+            "--policy.device=cpu",
+            "--seed=100000",
+            f"--output_dir={tmp_path / 'eval'}",
+        ]
+    )
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2 and 0.0 <= info["overall"]["avg_max_reward"] <= 4.0
     assert len(info["per_task"][0]["metrics"]["successes"]) == 2
-    assert sorted(p.name for p in (tmp_path / "eval" / "videos").rglob("*.mp4"))  # render() on demand, for the videos
+    assert sorted(
+        p.name for p in (tmp_path / "eval" / "videos").rglob("*.mp4")
+    )  # render() on demand, for the videos
 
     video = tmp_path / "viz.mp4"
-    result = run([
-        str(BIN / "lerobot-pam-visualize"), f"--policy.path={checkpoint}", "--env.type=aloha_state",
-        "--env.task=AlohaTransferCube-v0", "--max-steps=3", f"--output={video}",
-    ])
+    result = run(
+        [
+            str(BIN / "lerobot-pam-visualize"),
+            f"--policy.path={checkpoint}",
+            "--env.type=aloha_state",
+            "--env.task=AlohaTransferCube-v0",
+            "--max-steps=3",
+            f"--output={video}",
+        ]
+    )
     # 3 steps, or fewer when the episode ends first (an untrained policy's wild joint targets can fling the
     # cube into the left gripper: gym_aloha then reports success, and the visualizer stops there)
     wrote = re.search(r"(\d+) steps, 1 replans, max reward [\d.]+, success (True|False)", result.stdout)
@@ -389,4 +496,6 @@ def test_train_then_eval_and_visualize_in_the_state_env(recorded, tmp_path):
     frames = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
     fps = capture.get(cv2.CAP_PROP_FPS)
     capture.release()
-    assert frames == steps + 1 and round(fps) == 50 // REPEAT  # action repeat read from the training data's fps
+    assert (
+        frames == steps + 1 and round(fps) == 50 // REPEAT
+    )  # action repeat read from the training data's fps

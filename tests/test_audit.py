@@ -31,7 +31,9 @@ def straight_line_episodes(seed=0):
     return np.concatenate(states), np.concatenate(episodes)
 
 
-def brute_force_e_rec(table: ConfigurationTable, anchors: np.ndarray, m: int, parameterization="arc_length") -> float:
+def brute_force_e_rec(
+    table: ConfigurationTable, anchors: np.ndarray, m: int, parameterization="arc_length"
+) -> float:
     """E_rec(M) one anchor at a time with the NumPy sketch path (independent of the batched fitter)."""
     squared, count = 0.0, 0
     for anchor in anchors:
@@ -76,7 +78,9 @@ def test_delta_step_of_uniform_steps():
     """Unit steps along x in 2-D with one pause per episode: delta_step = sqrt(moving / (pairs * 2))."""
     path = np.array([[0, 0], [1, 0], [2, 0], [2, 0], [3, 0]], dtype=float)
     table = ConfigurationTable.from_arrays(np.concatenate([path, path + 10]), np.repeat([0, 1], 5))
-    assert delta_step(table) == pytest.approx(np.sqrt(6 / (8 * 2)), rel=1e-15)  # the 10-jump between episodes is not a step
+    assert delta_step(table) == pytest.approx(
+        np.sqrt(6 / (8 * 2)), rel=1e-15
+    )  # the 10-jump between episodes is not a step
 
 
 @pytest.mark.parametrize("parameterization", ["arc_length", "time"])
@@ -86,7 +90,9 @@ def test_matches_per_anchor_numpy_computation(parameterization):
     states = np.concatenate([np.cumsum(rng.normal(size=(n, 3)), axis=0) for n in lengths])
     states[5:9] = states[5]  # a pause
     table = ConfigurationTable.from_arrays(states, np.repeat(np.arange(4), lengths))
-    result = audit_capacity(table, [4, 7, 12], parameterization=parameterization, drop_n_last_frames=3, batch_size=16)
+    result = audit_capacity(
+        table, [4, 7, 12], parameterization=parameterization, drop_n_last_frames=3, batch_size=16
+    )
     anchors = training_anchors(table, 3)
     for row in result["candidates"]:
         expected = brute_force_e_rec(table, anchors, row["num_control_points"], parameterization)
@@ -147,7 +153,9 @@ def tiny_dataset(tmp_path_factory):
         "observation.state": {"dtype": "float32", "shape": (3,), "names": ["x", "y", "gripper"]},
         "action": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
     }
-    dataset = LeRobotDataset.create("local/pam_circle", fps=10, features=features, root=root, use_videos=False)
+    dataset = LeRobotDataset.create(
+        "local/pam_circle", fps=10, features=features, root=root, use_videos=False
+    )
     states = circle_episodes()
     for episode in states.reshape(2, 120, 3):
         for state in episode:
@@ -166,8 +174,12 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
 def test_cli_writes_json_png_and_recommends(tiny_dataset, tmp_path):
     root, states = tiny_dataset
     out = tmp_path / "audit"
-    process = run_cli(f"--dataset.root={root}", "--dataset.repo_id=local/pam_circle",
-                      "--num-control-points=4,6,8,10,12,16", f"--output-dir={out}")
+    process = run_cli(
+        f"--dataset.root={root}",
+        "--dataset.repo_id=local/pam_circle",
+        "--num-control-points=4,6,8,10,12,16",
+        f"--output-dir={out}",
+    )
     assert process.returncode == 0, process.stderr
     result = json.loads((out / "audit.json").read_text())
     assert (out / "audit.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -182,19 +194,37 @@ def test_cli_writes_json_png_and_recommends(tiny_dataset, tmp_path):
     assert f"recommended M = {passing[0]}" in process.stdout
     table = ConfigurationTable.from_dataset(root)  # the CLI wraps the pure function
     expected = audit_capacity(table, [4, 6, 8, 10, 12, 16])
-    assert [row["e_rec"] for row in result["candidates"]] == pytest.approx([row["e_rec"] for row in expected["candidates"]])
+    assert [row["e_rec"] for row in result["candidates"]] == pytest.approx(
+        [row["e_rec"] for row in expected["candidates"]]
+    )
 
 
 def test_cli_exclusion_and_anchor_flags(tiny_dataset, tmp_path, capsys):
     """The same `main` in-process (the console script's start-up is dominated by importing LeRobot)."""
     root, _ = tiny_dataset
     out = tmp_path / "audit"
-    assert main([f"--dataset.root={root}", "--exclude=", "--drop-n-last-frames=0", "--num-control-points=[12]",
-                 "--parameterization=time", f"--output-dir={out}"]) == 0
+    assert (
+        main(
+            [
+                f"--dataset.root={root}",
+                "--exclude=",
+                "--drop-n-last-frames=0",
+                "--num-control-points=[12]",
+                "--parameterization=time",
+                f"--output-dir={out}",
+            ]
+        )
+        == 0
+    )
     result = json.loads((out / "audit.json").read_text())
     assert result["sketch_dims"] == [0, 1, 2] and result["num_anchors"] == 240
     assert result["parameterization"] == "time" and result["delta_step"] > 300  # the gripper jumps are in
-    assert main([f"--dataset.root={root}", "--exclude=x,gripper", "--num-control-points=4", f"--output-dir={out}"]) == 0
+    assert (
+        main(
+            [f"--dataset.root={root}", "--exclude=x,gripper", "--num-control-points=4", f"--output-dir={out}"]
+        )
+        == 0
+    )
     assert json.loads((out / "audit.json").read_text())["sketch_dims"] == [1]
     assert "| 4 |" in capsys.readouterr().out
 
@@ -231,6 +261,20 @@ def test_anchors_and_statistics_follow_the_training_episodes():
 def test_cli_audits_the_training_episodes(tiny_dataset, tmp_path):
     root, _ = tiny_dataset
     out = tmp_path / "audit"
-    assert main([f"--dataset.root={root}", "--dataset.episodes=1", "--num-control-points=12", f"--output-dir={out}"]) == 0
+    assert (
+        main(
+            [
+                f"--dataset.root={root}",
+                "--dataset.episodes=1",
+                "--num-control-points=12",
+                f"--output-dir={out}",
+            ]
+        )
+        == 0
+    )
     result = json.loads((out / "audit.json").read_text())
-    assert result["num_episodes"] == 1 and result["num_anchors"] == 120 - 7 and result["training_episodes"] == [1]
+    assert (
+        result["num_episodes"] == 1
+        and result["num_anchors"] == 120 - 7
+        and result["training_episodes"] == [1]
+    )

@@ -16,7 +16,9 @@ ZARR = ROOT.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
 
 
 def _load():
-    spec = importlib.util.spec_from_file_location("converged_pusht", ROOT / "benchmarks" / "converged_pusht.py")
+    spec = importlib.util.spec_from_file_location(
+        "converged_pusht", ROOT / "benchmarks" / "converged_pusht.py"
+    )
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses look their module up while the file executes
     spec.loader.exec_module(module)
@@ -69,9 +71,23 @@ def test_parse_grid_overrides_base_and_rejects_unknown_keys():
 
 
 def _job_args(**overrides):
-    values = dict(layers=4, dim=128, heads=4, batch_size=256, lr=3e-4, warmup=500, epochs=150.0,
-                  arms="pam,action_only", seeds="0,1", jobs=None, pilot=False, checkpoints=15, save_freq=None,
-                  ddpm=True, out=Path("/runs"))
+    values = dict(
+        layers=4,
+        dim=128,
+        heads=4,
+        batch_size=256,
+        lr=3e-4,
+        warmup=500,
+        epochs=150.0,
+        arms="pam,action_only",
+        seeds="0,1",
+        jobs=None,
+        pilot=False,
+        checkpoints=15,
+        save_freq=None,
+        ddpm=True,
+        out=Path("/runs"),
+    )
     return argparse.Namespace(**{**values, **overrides})
 
 
@@ -81,9 +97,16 @@ def test_jobs_follow_an_explicit_list_in_order_with_eval_only_arms_last():
     assert default == [("pam", 0), ("action_only", 0), ("pam", 1), ("action_only", 1)]
     jobs = bench.make_jobs(_job_args(jobs="zero_lead:0,pam:1,auxiliary_only:0"), split)
     assert [(j.arm, j.seed, j.run_dir.name) for j in jobs] == [
-        ("pam", 1, "pam_seed1"), ("auxiliary_only", 0, "auxiliary_only_seed0"), ("zero_lead", 0, "pam_seed0")]
-    for bad, message in [("pam", "ARM:SEED"), ("pam:x", "ARM:SEED"), ("nope:0", "Unknown arms"),
-                         ("pam:1,pam:1", "without repeats")]:
+        ("pam", 1, "pam_seed1"),
+        ("auxiliary_only", 0, "auxiliary_only_seed0"),
+        ("zero_lead", 0, "pam_seed0"),
+    ]
+    for bad, message in [
+        ("pam", "ARM:SEED"),
+        ("pam:x", "ARM:SEED"),
+        ("nope:0", "Unknown arms"),
+        ("pam:1,pam:1", "without repeats"),
+    ]:
         with pytest.raises(SystemExit, match=message):
             bench.parse_arms_and_seeds(_job_args(jobs=bad))
     with pytest.raises(SystemExit, match="--pilot"):
@@ -107,8 +130,12 @@ def test_bootstrap_ci_brackets_the_mean_and_is_reproducible():
 
 def test_paired_rows_pairs_episodes_and_pools_seeds():
     def run(rewards_by_step):  # success: reward above 0.85 here
-        return {"ddim16": {str(s): {"max_rewards": r, "successes": [v > 0.85 for v in r]}
-                           for s, r in rewards_by_step.items()}}
+        return {
+            "ddim16": {
+                str(s): {"max_rewards": r, "successes": [v > 0.85 for v in r]}
+                for s, r in rewards_by_step.items()
+            }
+        }
 
     steps = range(1, 7)
     runs = {
@@ -127,14 +154,18 @@ def test_paired_rows_pairs_episodes_and_pools_seeds():
 
 def test_ablation_rows_take_the_last_five_checkpoints_and_pair_each_variant_with_pam():
     def run(rewards_by_step, ddpm=None):
-        curve = {str(s): {"max_rewards": r, "avg_max_reward": sum(r) / len(r), "pc_success": 50.0 * (s % 2)}
-                 for s, r in rewards_by_step.items()}
+        curve = {
+            str(s): {"max_rewards": r, "avg_max_reward": sum(r) / len(r), "pc_success": 50.0 * (s % 2)}
+            for s, r in rewards_by_step.items()
+        }
         return {"ddim16": curve, **({"ddpm100": {"avg_max_reward": ddpm}} if ddpm is not None else {})}
 
     steps = range(1, 8)
-    runs = {"pam": {"0": run({s: [0.6, 0.8] for s in steps}, ddpm=0.75)},
-            "auxiliary_only": {"0": run({s: [0.5, 0.5 + 0.1 * (s % 2)] for s in steps})},
-            "bidirectional": {"1": run({s: [0.1, 0.1] for s in steps})}}  # another seed: not in seed 0's table
+    runs = {
+        "pam": {"0": run({s: [0.6, 0.8] for s in steps}, ddpm=0.75)},
+        "auxiliary_only": {"0": run({s: [0.5, 0.5 + 0.1 * (s % 2)] for s in steps})},
+        "bidirectional": {"1": run({s: [0.1, 0.1] for s in steps})},
+    }  # another seed: not in seed 0's table
     rows = bench.ablation_rows(runs, seed=0)
     assert list(rows) == ["pam", "auxiliary_only"]
     aux = rows["auxiliary_only"]
@@ -145,20 +176,36 @@ def test_ablation_rows_take_the_last_five_checkpoints_and_pair_each_variant_with
     assert rows["pam"]["ddpm100_last"] == 0.75
     # zero_lead on the final checkpoint only, evaluated on another machine: paired with pam_rerun (same machine)
     runs["zero_lead"] = {"0": run({7: [0.9, 0.7]})}
-    assert bench.ablation_rows(runs)["zero_lead"]["vs_pam"]["mean"] == pytest.approx(0.8 - 0.7)  # no rerun: vs pam
+    assert bench.ablation_rows(runs)["zero_lead"]["vs_pam"]["mean"] == pytest.approx(
+        0.8 - 0.7
+    )  # no rerun: vs pam
     runs["pam_rerun"] = {"0": run({7: [0.7, 0.5]})}
     zero = bench.ablation_rows(runs)["zero_lead"]
-    assert zero["steps"] == [7] and zero["reference"] == "pam_rerun" and zero["vs_pam"]["mean"] == pytest.approx(0.2)
+    assert (
+        zero["steps"] == [7]
+        and zero["reference"] == "pam_rerun"
+        and zero["vs_pam"]["mean"] == pytest.approx(0.2)
+    )
 
 
 def test_sketch_error_wall_time_survives_a_rerun_that_finds_everything_cached(tmp_path, monkeypatch):
     run_dir = tmp_path / "pam_seed0"
     job = bench.Job("pam", 0, bench.Recipe(), ("runs",), run_dir, 10, 5, ddpm=False)
-    args = argparse.Namespace(eval_lead=0.125, data_root=tmp_path, sketch_stride=4, sketch_samples=8, split_seed=42,
-                              val_ratio=0.02, max_train_episodes=90, threads=1)
+    args = argparse.Namespace(
+        eval_lead=0.125,
+        data_root=tmp_path,
+        sketch_stride=4,
+        sketch_samples=8,
+        split_seed=42,
+        val_ratio=0.02,
+        max_train_episodes=90,
+        threads=1,
+    )
     out = tmp_path / "sketch_error" / "pam_seed0_lead0.125"
     out.mkdir(parents=True)
-    bench.write_json(out / "000005.json", {"step": 5, "single_median": 50.0})  # legacy: no per-checkpoint time
+    bench.write_json(
+        out / "000005.json", {"step": 5, "single_median": 50.0}
+    )  # legacy: no per-checkpoint time
     monkeypatch.setattr(bench, "run_logged", lambda cmd, log, threads: 2.0)  # every checkpoint already cached
     assert bench.sketch_errors(job, args, previous={"wall_s": 300.0})["wall_s"] == 300.0
 
@@ -175,9 +222,16 @@ def test_sketch_error_wall_time_survives_a_rerun_that_finds_everything_cached(tm
 
 
 def test_eval_record_reads_lerobot_eval_per_episode_values():
-    info = {"per_task": [{"task_group": "pusht", "task_id": 0,
-                          "metrics": {"max_rewards": [0.2, 1.0], "successes": [False, True], "sum_rewards": [1, 2]}}],
-            "overall": {"avg_max_reward": 0.6, "pc_success": 50.0, "n_episodes": 2, "eval_s": 9.0}}
+    info = {
+        "per_task": [
+            {
+                "task_group": "pusht",
+                "task_id": 0,
+                "metrics": {"max_rewards": [0.2, 1.0], "successes": [False, True], "sum_rewards": [1, 2]},
+            }
+        ],
+        "overall": {"avg_max_reward": 0.6, "pc_success": 50.0, "n_episodes": 2, "eval_s": 9.0},
+    }
     record = bench.eval_record(info, None, 100000)
     assert record["max_rewards"] == [0.2, 1.0] and record["successes"] == [False, True]
     assert record["eval_s"] == 9.0 and record["first_env_seed"] == 100000
@@ -203,7 +257,9 @@ def test_true_sketch_paths_match_a_fitted_spline_decoded_like_the_policy():
     true, kept = bench.true_sketch_paths(table, anchors, 64)
     assert kept.all() and true.shape == (3, 64, 2)
     np.testing.assert_allclose(true[:, 0], states[anchors])  # each path starts at the current configuration
-    fitted = np.stack([decode_sketch(fit_sketch(states[a:], 12, eps=table.eps), 64) + states[a] for a in anchors])
+    fitted = np.stack(
+        [decode_sketch(fit_sketch(states[a:], 12, eps=table.eps), 64) + states[a] for a in anchors]
+    )
     errors = bench.path_rmse(fitted[None], true)  # (1, 3)
     assert errors.max() < 1.0
     assert bench.path_rmse(fitted[None] + 10.0, true).min() == pytest.approx(10.0, abs=1.0)
@@ -222,12 +278,24 @@ def test_ship_run_exports_the_final_checkpoint_with_its_commands_and_expected_nu
     run_dir = tmp_path / "runs" / "pam_seed0"
     job = bench.Job("pam", 0, bench.Recipe(), ("runs",), run_dir, steps=4, save_freq=2, ddpm=True)
     trained_checkpoint(run_dir / "checkpoints" / "000004" / "pretrained_model")
-    (run_dir.parent / "pam_seed0.timing.json").write_text(json.dumps(
-        {"command": [f"{bench.BIN}/lerobot-pam-train", f"--output_dir={run_dir}", "--steps=4"]}))
-    args = argparse.Namespace(eval_episodes=2, eval_batch=2, eval_seed=7, eval_lead=0.125, eval_episode_length=None)
-    row = {"avg_max_reward": 0.5, "pc_success": 50.0, "n": 2, "first_env_seed": 7, "max_rewards": [0.2, 0.8],
-           "successes": [False, True], "eval_s": 3.0}
-    assert bench.ship_run(job, args, {"runs": {"pam": {"0": {"ddim16": {"2": row}}}}}) is None  # final not evaluated
+    (run_dir.parent / "pam_seed0.timing.json").write_text(
+        json.dumps({"command": [f"{bench.BIN}/lerobot-pam-train", f"--output_dir={run_dir}", "--steps=4"]})
+    )
+    args = argparse.Namespace(
+        eval_episodes=2, eval_batch=2, eval_seed=7, eval_lead=0.125, eval_episode_length=None
+    )
+    row = {
+        "avg_max_reward": 0.5,
+        "pc_success": 50.0,
+        "n": 2,
+        "first_env_seed": 7,
+        "max_rewards": [0.2, 0.8],
+        "successes": [False, True],
+        "eval_s": 3.0,
+    }
+    assert (
+        bench.ship_run(job, args, {"runs": {"pam": {"0": {"ddim16": {"2": row}}}}}) is None
+    )  # final not evaluated
     results = {"runs": {"pam": {"0": {"ddim16": {"4": row}, "ddpm100": {"step": 4, **row}}}}}
     dest = bench.ship_run(job, args, results)
 
@@ -239,7 +307,10 @@ def test_ship_run_exports_the_final_checkpoint_with_its_commands_and_expected_nu
     assert ddim["eval_command"].startswith("lerobot-eval --policy.path=shipped/pam_seed0 ")
     assert "--policy.num_inference_steps=16" in ddim["eval_command"] and "--seed=7" in ddim["eval_command"]
     assert ddim["expected"]["max_rewards"] == [0.2, 0.8] and "eval_s" not in ddim["expected"]
-    assert "--policy.sampler=ddpm --policy.num_inference_steps=100" in reproduce["rows"]["ddpm100"]["eval_command"]
+    assert (
+        "--policy.sampler=ddpm --policy.num_inference_steps=100"
+        in reproduce["rows"]["ddpm100"]["eval_command"]
+    )
 
 
 def _checkpoint(run_dir: Path, step: int, link: bool = True) -> Path:
@@ -279,8 +350,10 @@ def test_eval_during_training_evaluates_each_checkpoint_as_the_trainer_writes_it
     seen = []
 
     def train(job, args, split):  # writes checkpoint 2, waits until it was evaluated, then writes 4
-        bench.write_json(job.timing_path, {"command": [], "segments": [{"start": 0.0, "resume_step": 0, "end": None}],
-                                           "checkpoints": {}})
+        bench.write_json(
+            job.timing_path,
+            {"command": [], "segments": [{"start": 0.0, "resume_step": 0, "end": None}], "checkpoints": {}},
+        )
         for step in (2, 4):
             _checkpoint(run_dir, step)
             assert release[step].wait(10), f"checkpoint {step} was not evaluated while training ran"
@@ -293,12 +366,25 @@ def test_eval_during_training_evaluates_each_checkpoint_as_the_trainer_writes_it
     monkeypatch.setattr(bench, "train", train)
     monkeypatch.setattr(bench, "evaluate", evaluate)
     monkeypatch.setattr(bench, "POLL_S", 0.01)
-    args = argparse.Namespace(eval_lead=0.125, eval_episodes=50, eval_seed=100000, eval_episode_length=None,
-                              from_shipped=False, eval_during_training=True, amp=False,
-                              results=tmp_path / "results.json", sketch_error=False, pilot=False)
+    args = argparse.Namespace(
+        eval_lead=0.125,
+        eval_episodes=50,
+        eval_seed=100000,
+        eval_episode_length=None,
+        from_shipped=False,
+        eval_during_training=True,
+        amp=False,
+        results=tmp_path / "results.json",
+        sketch_error=False,
+        pilot=False,
+    )
     curve = bench.run_job(job, args, {})
     assert sorted(curve) == ["2", "4"]
-    assert [s for s, _ in seen] == ["000002", "000004", "000004"]  # DDIM-16 at each, then DDPM-100 on the last
+    assert [s for s, _ in seen] == [
+        "000002",
+        "000004",
+        "000004",
+    ]  # DDIM-16 at each, then DDPM-100 on the last
     assert seen[-1][1].startswith("ddpm100") and seen[0][1].startswith("ddim16_lead0.125")
     meta = bench.read_json(args.results)["runs"]["bidirectional"]["0"]["meta"]
     assert meta["steps"] == 4 and set(meta["train_wall_s"]) == {"2", "4"} and meta["amp_bf16"] is False
@@ -308,23 +394,46 @@ def test_eval_during_training_evaluates_each_checkpoint_as_the_trainer_writes_it
 def test_from_shipped_evaluates_the_shipped_final_checkpoint_and_trains_nothing(tmp_path, monkeypatch):
     shipped = ROOT / "benchmarks" / "checkpoints" / "pusht_keypoints" / "pam_seed0"
     recipe = bench.Recipe(4, 128, 4, 256, 3e-4, 500, 150.0)
-    job = bench.Job("zero_lead", 0, recipe, ("runs",), tmp_path / "pam_seed0", steps=6285, save_freq=419, ddpm=True)
+    job = bench.Job(
+        "zero_lead", 0, recipe, ("runs",), tmp_path / "pam_seed0", steps=6285, save_freq=419, ddpm=True
+    )
     seen = []
     monkeypatch.setattr(bench, "train", lambda *a: pytest.fail("--from-shipped must not train"))
-    monkeypatch.setattr(bench, "evaluate", lambda checkpoint, out, flags, args, log: seen.append(
-        (checkpoint, out.parent.name, flags)) or {"avg_max_reward": 0.9})
-    args = argparse.Namespace(eval_lead=0.125, eval_episodes=50, eval_seed=100000, eval_episode_length=None,
-                              from_shipped=True, eval_during_training=False,
-                              results=tmp_path / "results.json", sketch_error=True, pilot=False)
-    bench.write_json(args.results, {"runs": {"pam": {"0": {"meta": {"steps": 6285, "train_wall_s": {"6285": 9.0}}}}}})
+    monkeypatch.setattr(
+        bench,
+        "evaluate",
+        lambda checkpoint, out, flags, args, log: (
+            seen.append((checkpoint, out.parent.name, flags)) or {"avg_max_reward": 0.9}
+        ),
+    )
+    args = argparse.Namespace(
+        eval_lead=0.125,
+        eval_episodes=50,
+        eval_seed=100000,
+        eval_episode_length=None,
+        from_shipped=True,
+        eval_during_training=False,
+        results=tmp_path / "results.json",
+        sketch_error=True,
+        pilot=False,
+    )
+    bench.write_json(
+        args.results, {"runs": {"pam": {"0": {"meta": {"steps": 6285, "train_wall_s": {"6285": 9.0}}}}}}
+    )
     assert list(bench.run_job(job, args, {})) == ["6285"]
-    assert [(c, o) for c, o, _ in seen] == [(shipped, "ddim16_lead0_ep50_seed100000"),
-                                            (shipped, "ddpm100_lead0_ep50_seed100000")]
+    assert [(c, o) for c, o, _ in seen] == [
+        (shipped, "ddim16_lead0_ep50_seed100000"),
+        (shipped, "ddpm100_lead0_ep50_seed100000"),
+    ]
     assert all("--policy.sketch_lead=0.0" in f for _, _, f in seen)
     meta = bench.read_json(args.results)["runs"]["zero_lead"]["0"]["meta"]
-    assert meta["source"] == "benchmarks/checkpoints/pusht_keypoints/pam_seed0" and meta["train_wall_s"] == {"6285": 9.0}
+    assert meta["source"] == "benchmarks/checkpoints/pusht_keypoints/pam_seed0" and meta["train_wall_s"] == {
+        "6285": 9.0
+    }
     with pytest.raises(SystemExit, match="not step 100"):
-        bench.run_job(bench.Job("zero_lead", 0, recipe, ("runs",), tmp_path / "pam_seed0", 100, 50, True), args, {})
+        bench.run_job(
+            bench.Job("zero_lead", 0, recipe, ("runs",), tmp_path / "pam_seed0", 100, 50, True), args, {}
+        )
 
 
 def test_ship_keeps_one_copy_of_the_packaged_run_and_links_to_it(tmp_path, monkeypatch):
@@ -335,7 +444,9 @@ def test_ship_keeps_one_copy_of_the_packaged_run_and_links_to_it(tmp_path, monke
     monkeypatch.setattr(bench, "SHIP_DIR", tmp_path / "shipped")
     monkeypatch.setattr(bench, "REPO", tmp_path)
     monkeypatch.setattr(packaged, "HERE", tmp_path / "package")
-    job = bench.Job("pam", 0, bench.Recipe(), ("runs",), tmp_path / "runs" / "pam_seed0", steps=4, save_freq=2, ddpm=False)
+    job = bench.Job(
+        "pam", 0, bench.Recipe(), ("runs",), tmp_path / "runs" / "pam_seed0", steps=4, save_freq=2, ddpm=False
+    )
     monkeypatch.setattr(bench, "make_jobs", lambda args, split: [job])
 
     exports = [0]

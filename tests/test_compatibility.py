@@ -21,7 +21,9 @@ from lerobot_pam.checkpoints import shipped_checkpoint
 from lerobot_pam.run_context import control_rate
 
 REPO = Path(__file__).resolve().parents[1]
-TRANSFER_CUBE = REPO / "benchmarks" / "checkpoints" / "aloha_state_transfer_cube" / "pam_k10"  # trained at 5 fps
+TRANSFER_CUBE = (
+    REPO / "benchmarks" / "checkpoints" / "aloha_state_transfer_cube" / "pam_k10"
+)  # trained at 5 fps
 
 
 def aloha_state(**overrides):
@@ -41,8 +43,11 @@ def load_for_env(checkpoint: Path, env_cfg, **config_overrides):
 
 
 def test_a_checkpoint_run_at_another_rate_is_an_error_naming_both_rates_and_the_flag():
-    with pytest.raises(ValueError, match=r"recorded at 5 fps, and lerobot-eval --env.type=aloha_state runs it at "
-                                         r"50 fps.*\(--env.action_repeat=10\).*--policy.allow_rate_mismatch=true"):
+    with pytest.raises(
+        ValueError,
+        match=r"recorded at 5 fps, and lerobot-eval --env.type=aloha_state runs it at "
+        r"50 fps.*\(--env.action_repeat=10\).*--policy.allow_rate_mismatch=true",
+    ):
         load_for_env(TRANSFER_CUBE, aloha_state())  # the env's default: 50 Hz
     policy = load_for_env(TRANSFER_CUBE, aloha_state(action_repeat=10))
     assert policy.config.training_fps == 5
@@ -64,7 +69,9 @@ def test_the_rollout_loop_rate_is_read_from_lerobot_rollout():
 
 
 def test_a_checkpoint_of_another_robot_names_the_features_instead_of_a_state_dict_error():
-    with pytest.raises(ValueError, match=r"trained for another robot or env: action: checkpoint \(14,\), here \(2,\)"):
+    with pytest.raises(
+        ValueError, match=r"trained for another robot or env: action: checkpoint \(14,\), here \(2,\)"
+    ):
         load_for_env(TRANSFER_CUBE, PushtEnv(obs_type="environment_state_agent_pos"))
     with pytest.raises(ValueError, match=r"action: checkpoint \(2,\), here \(14,\)"):
         load_for_env(shipped_checkpoint(), aloha_state(action_repeat=5))
@@ -78,7 +85,9 @@ def test_a_checkpoint_of_another_robot_names_the_features_instead_of_a_state_dic
 
 def test_an_unsupported_lerobot_is_refused_with_the_supported_range(monkeypatch):
     compatibility.require_supported_lerobot()  # the installed one is supported
-    with pytest.raises(RuntimeError, match=r"needs LeRobot 0\.6\.1.*found lerobot 0\.7\.0.*pip install 'lerobot==0\.6\.1'"):
+    with pytest.raises(
+        RuntimeError, match=r"needs LeRobot 0\.6\.1.*found lerobot 0\.7\.0.*pip install 'lerobot==0\.6\.1'"
+    ):
         compatibility.require_supported_lerobot("0.7.0")
     import lerobot
 
@@ -120,7 +129,9 @@ def test_discovering_the_plugin_sets_no_environment_and_imports_no_mujoco():
         "print(os.environ.get('MUJOCO_GL'), 'lerobot_pam.aloha' in sys.modules, 'mujoco' in sys.modules)\n"
     )
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY")}
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     assert result.stdout.strip().splitlines()[-1] == "None False False"
 

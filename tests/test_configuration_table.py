@@ -34,14 +34,18 @@ def write_dataset(root, states, episode, first_index=0, names=NAMES, split=(0, 5
         rows = order[lo:hi]
         table = pa.table(
             {
-                "observation.state": pa.array(list(states[rows].astype(np.float32)), type=pa.list_(pa.float32(), states.shape[1])),
+                "observation.state": pa.array(
+                    list(states[rows].astype(np.float32)), type=pa.list_(pa.float32(), states.shape[1])
+                ),
                 "index": pa.array(index[rows], type=pa.int64()),
                 "episode_index": pa.array(episode[rows], type=pa.int64()),
             }
         )
         pq.write_table(table, root / "data" / "chunk-000" / f"file-{k:03d}.parquet")
     (root / "meta").mkdir()
-    info = {"features": {"observation.state": {"dtype": "float32", "shape": [states.shape[1]], "names": names}}}
+    info = {
+        "features": {"observation.state": {"dtype": "float32", "shape": [states.shape[1]], "names": names}}
+    }
     (root / "meta" / "info.json").write_text(json.dumps(info))
     return root
 
@@ -67,7 +71,9 @@ def test_remaining_paths_and_lengths():
     assert paths.shape == (5, 6, 4) and paths.dtype == torch.float64
     for row, (start, length) in enumerate(zip([0, 3, 4, 5, 10], lengths.tolist())):
         np.testing.assert_array_equal(paths[row, :length].numpy(), states[start : start + length])
-        np.testing.assert_array_equal(paths[row, length:].numpy(), np.broadcast_to(states[start + length - 1], (6 - length, 4)))
+        np.testing.assert_array_equal(
+            paths[row, length:].numpy(), np.broadcast_to(states[start + length - 1], (6 - length, 4))
+        )
     paths_np, lengths_np = table.remaining_paths(np.array([101]))
     np.testing.assert_array_equal(lengths_np.numpy(), [3])
     np.testing.assert_array_equal(paths_np[0].numpy(), states[1:4])
@@ -95,7 +101,14 @@ def test_gripper_excluded_by_default_by_name():
 
 @pytest.mark.parametrize(
     "exclude, kept",
-    [([1], [0, 2, 3]), (["1"], [0, 2, 3]), ([-1], [0, 1, 2]), (["y", 3], [0, 2]), (["z", "-4"], [1, 2]), ([], [0, 1, 2, 3])],
+    [
+        ([1], [0, 2, 3]),
+        (["1"], [0, 2, 3]),
+        ([-1], [0, 1, 2]),
+        (["y", 3], [0, 2]),
+        (["z", "-4"], [1, 2]),
+        ([], [0, 1, 2, 3]),
+    ],
 )
 def test_exclusion_by_index_and_name(exclude, kept):
     states, episode = make_states()

@@ -11,8 +11,17 @@ NUM_SKETCH, HORIZON, NUM_OBS = 5, 6, 2
 def make_denoiser(attention: str, use_sketch: bool = True) -> JointDenoiser:
     torch.manual_seed(0)
     net = JointDenoiser(
-        action_dim=2, horizon=HORIZON, obs_feature_dim=7, num_obs=NUM_OBS, sketch_dim=3 if use_sketch else None,
-        num_sketch_tokens=NUM_SKETCH, dim=32, n_layers=2, n_heads=4, dropout=0.0, attention=attention,
+        action_dim=2,
+        horizon=HORIZON,
+        obs_feature_dim=7,
+        num_obs=NUM_OBS,
+        sketch_dim=3 if use_sketch else None,
+        num_sketch_tokens=NUM_SKETCH,
+        dim=32,
+        n_layers=2,
+        n_heads=4,
+        dropout=0.0,
+        attention=attention,
     ).eval()
     with torch.no_grad():  # zero-initialized modulations/heads would make every output 0
         for param in net.parameters():
@@ -140,11 +149,20 @@ def test_prepared_memory_gives_the_same_numbers_as_the_raw_memory(attention):
     levels = torch.tensor([10.0, 50.0])
     memory = net.encode_memory(obs)
     prepared = net.prepare_memory(memory)
-    assert len(prepared) == len(net.blocks) and prepared[0][0].shape == (2, 4, NUM_OBS, 8)  # (B, heads, S, D/h)
-    for raw, reused in zip(net(sketch, action, levels, levels + 3, memory), net(sketch, action, levels, levels + 3, prepared)):
+    assert len(prepared) == len(net.blocks) and prepared[0][0].shape == (
+        2,
+        4,
+        NUM_OBS,
+        8,
+    )  # (B, heads, S, D/h)
+    for raw, reused in zip(
+        net(sketch, action, levels, levels + 3, memory), net(sketch, action, levels, levels + 3, prepared)
+    ):
         assert torch.equal(raw, reused)
     if attention != "bidirectional":
-        assert torch.equal(net.forward_sketch(sketch, levels, memory), net.forward_sketch(sketch, levels, prepared))
+        assert torch.equal(
+            net.forward_sketch(sketch, levels, memory), net.forward_sketch(sketch, levels, prepared)
+        )
 
 
 def test_attention_biases_are_the_masks():

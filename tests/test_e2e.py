@@ -15,34 +15,62 @@ from lerobot_pam.datasets import EMBEDDED_REPO_IDS, embedded_dataset_root
 
 BIN = Path(sys.executable).parent
 KEYPOINTS, PIXELS = "environment_state_agent_pos", "pixels_agent_pos"
-SMALL_POLICY = ["--policy.n_layers=2", "--policy.dim_model=64", "--policy.n_heads=2", "--policy.num_inference_steps=4"]
+SMALL_POLICY = [
+    "--policy.n_layers=2",
+    "--policy.dim_model=64",
+    "--policy.n_heads=2",
+    "--policy.num_inference_steps=4",
+]
 
 
 def run(cmd: list[str], timeout: int = 600, check: bool = True) -> subprocess.CompletedProcess:
     env = {**os.environ, "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
     if check:
-        assert result.returncode == 0, f"{' '.join(cmd)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
+        assert result.returncode == 0, (
+            f"{' '.join(cmd)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
+        )
     return result
 
 
 def train(obs_type: str, output_dir: Path, steps: int, extra: list[str] = ()) -> Path:
-    run([
-        str(BIN / "lerobot-train"), f"--dataset.repo_id={EMBEDDED_REPO_IDS[obs_type]}",
-        f"--dataset.root={embedded_dataset_root(obs_type)}", "--policy.type=pam", "--policy.device=cpu",
-        *SMALL_POLICY, f"--steps={steps}", "--batch_size=4", f"--save_freq={max(1, steps // 2)}",
-        "--env_eval_freq=0", "--log_freq=1", "--num_workers=0", f"--output_dir={output_dir}",
-        "--wandb.enable=false", *extra,
-    ])
+    run(
+        [
+            str(BIN / "lerobot-train"),
+            f"--dataset.repo_id={EMBEDDED_REPO_IDS[obs_type]}",
+            f"--dataset.root={embedded_dataset_root(obs_type)}",
+            "--policy.type=pam",
+            "--policy.device=cpu",
+            *SMALL_POLICY,
+            f"--steps={steps}",
+            "--batch_size=4",
+            f"--save_freq={max(1, steps // 2)}",
+            "--env_eval_freq=0",
+            "--log_freq=1",
+            "--num_workers=0",
+            f"--output_dir={output_dir}",
+            "--wandb.enable=false",
+            *extra,
+        ]
+    )
     return output_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model"
 
 
 def evaluate(checkpoint: Path, obs_type: str, output_dir: Path) -> dict:
-    run([
-        str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=pusht", f"--env.obs_type={obs_type}",
-        "--eval.n_episodes=2", "--eval.batch_size=2", "--eval.use_async_envs=false", "--policy.device=cpu",
-        "--env.episode_length=20", f"--output_dir={output_dir}",
-    ])
+    run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={checkpoint}",
+            "--env.type=pusht",
+            f"--env.obs_type={obs_type}",
+            "--eval.n_episodes=2",
+            "--eval.batch_size=2",
+            "--eval.use_async_envs=false",
+            "--policy.device=cpu",
+            "--env.episode_length=20",
+            f"--output_dir={output_dir}",
+        ]
+    )
     return json.loads((output_dir / "eval_info.json").read_text())
 
 
@@ -72,10 +100,15 @@ def test_train_eval_resume_on_keypoints(tmp_path):
     assert info["overall"]["n_episodes"] == 2 and 0.0 <= info["overall"]["avg_max_reward"] <= 1.0
     # resume from the step-2 checkpoint and finish at step 6
     resume_config = tmp_path / "train" / "checkpoints" / "000002" / "pretrained_model" / "train_config.json"
-    run([
-        str(BIN / "lerobot-train"), f"--config_path={resume_config}", "--resume=true", "--steps=6",
-        "--policy.device=cpu",
-    ])
+    run(
+        [
+            str(BIN / "lerobot-train"),
+            f"--config_path={resume_config}",
+            "--resume=true",
+            "--steps=6",
+            "--policy.device=cpu",
+        ]
+    )
     step = json.loads((tmp_path / "train/checkpoints/000006/training_state/training_step.json").read_text())
     assert step["step"] == 6
 
@@ -101,13 +134,17 @@ def test_checkpoint_round_trip_with_processors_gives_identical_actions(tmp_path)
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
     dataset = LeRobotDataset(EMBEDDED_REPO_IDS[KEYPOINTS], root=embedded_dataset_root(KEYPOINTS))
     frame = dataset[10]
-    observation = {k: v for k, v in frame.items() if k in ("observation.state", "observation.environment_state")}
+    observation = {
+        k: v for k, v in frame.items() if k in ("observation.state", "observation.environment_state")
+    }
     batch = pre(observation)
     assert SKETCH_TARGET not in batch and SKETCH_MIN in batch  # inference: no target, stats restored
     outputs = []
     for _ in range(2):
         reloaded = PamPolicy.from_pretrained(checkpoint)
-        actions, path = reloaded.predict_action_chunk(batch, return_sketch=True, generator=torch.Generator().manual_seed(3))
+        actions, path = reloaded.predict_action_chunk(
+            batch, return_sketch=True, generator=torch.Generator().manual_seed(3)
+        )
         outputs.append((post(actions), path))
     assert torch.equal(outputs[0][0], outputs[1][0]) and torch.equal(outputs[0][1], outputs[1][1])
     torch.testing.assert_close(outputs[0][1][0, 0], frame["observation.state"].float())

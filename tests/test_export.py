@@ -9,7 +9,10 @@ from test_policy import fake_batch, inference_obs, tiny_config
 from lerobot_pam.export import export, main
 from lerobot_pam.modeling_pam import PamPolicy
 
-PROCESSOR_FILES = {"policy_preprocessor.json": b'{"steps": []}', "policy_postprocessor_step_0_x.safetensors": b"\x01\x02"}
+PROCESSOR_FILES = {
+    "policy_preprocessor.json": b'{"steps": []}',
+    "policy_postprocessor_step_0_x.safetensors": b"\x01\x02",
+}
 
 
 def trained_checkpoint(path, steps: int = 3):

@@ -34,7 +34,12 @@ from lerobot_pam.training_stats import episode_stats, use_training_episode_stats
 ZARR_PATH = Path(__file__).resolve().parents[1].parent / "shared/data/pusht_cchi_v7_replay.zarr"
 needs_zarr = pytest.mark.skipif(not ZARR_PATH.exists(), reason=f"{ZARR_PATH} not present")
 BIN = Path(sys.executable).parent
-SMALL_POLICY = ["--policy.n_layers=2", "--policy.dim_model=64", "--policy.n_heads=2", "--policy.num_inference_steps=4"]
+SMALL_POLICY = [
+    "--policy.n_layers=2",
+    "--policy.dim_model=64",
+    "--policy.n_heads=2",
+    "--policy.num_inference_steps=4",
+]
 
 
 # ── helpers ────────────────────────────────────────────────────────────────────────────────
@@ -194,16 +199,20 @@ def test_parquet_images_are_read_as_lerobot_reads_them(tmp_path):
         "observation.state": {"dtype": "float32", "shape": (2,), "names": None},
         "action": {"dtype": "float32", "shape": (2,), "names": None},
     }
-    dataset = LeRobotDataset.create("test/images", fps=10, features=features, root=tmp_path / "ds", use_videos=False)
+    dataset = LeRobotDataset.create(
+        "test/images", fps=10, features=features, root=tmp_path / "ds", use_videos=False
+    )
     rng = np.random.default_rng(0)
     for length in (4, 6):
         for _ in range(length):
-            dataset.add_frame({
-                "observation.image": rng.integers(0, 256, (8, 8, 3), dtype=np.uint8),
-                "observation.state": rng.normal(size=2).astype(np.float32),
-                "action": rng.normal(size=2).astype(np.float32),
-                "task": "move",
-            })
+            dataset.add_frame(
+                {
+                    "observation.image": rng.integers(0, 256, (8, 8, 3), dtype=np.uint8),
+                    "observation.state": rng.normal(size=2).astype(np.float32),
+                    "action": rng.normal(size=2).astype(np.float32),
+                    "task": "move",
+                }
+            )
         dataset.save_episode()
     dataset.finalize()
     ref, fast = pair("test/images", tmp_path / "ds")
@@ -225,7 +234,9 @@ def test_subset_stats_are_lerobots_over_those_episodes(keypoints_pair):
     assert set(numeric_keys(subset)) == set(expected) and "action" in expected
     for key, stats in expected.items():
         for name, value in stats.items():
-            np.testing.assert_allclose(subset.meta.stats[key][name], value, rtol=1e-12, err_msg=f"{key}.{name}")
+            np.testing.assert_allclose(
+                subset.meta.stats[key][name], value, rtol=1e-12, err_msg=f"{key}.{name}"
+            )
     assert subset.meta.stats["action"]["count"][0] == subset.num_frames == 60 + 56
     assert not np.allclose(subset.meta.stats["action"]["mean"], full_stats["action"]["mean"])
 
@@ -236,7 +247,9 @@ def test_whole_dataset_recompute_matches_lerobots_stored_stats(keypoints_pair):
     stats = episode_stats(ref, list(range(ref.meta.total_episodes)))
     for key, values in stats.items():
         for name, value in values.items():
-            np.testing.assert_allclose(value, ref.meta.stats[key][name], rtol=1e-6, atol=1e-9, err_msg=f"{key}.{name}")
+            np.testing.assert_allclose(
+                value, ref.meta.stats[key][name], rtol=1e-6, atol=1e-9, err_msg=f"{key}.{name}"
+            )
 
 
 def test_image_stats_are_kept_and_full_dataset_is_untouched():
@@ -292,7 +305,9 @@ def test_factory_builds_fast_datasets_with_training_stats():
 def run(cmd: list[str]) -> subprocess.CompletedProcess:
     env = {**os.environ, "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
-    assert result.returncode == 0, f"{' '.join(cmd)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
+    assert result.returncode == 0, (
+        f"{' '.join(cmd)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
+    )
     return result
 
 
@@ -300,13 +315,25 @@ def run(cmd: list[str]) -> subprocess.CompletedProcess:
 def test_lerobot_pam_train_trains_and_resumes_on_an_episode_subset(tmp_path, keypoints_pair):
     from safetensors.torch import load_file
 
-    result = run([
-        str(BIN / "lerobot-pam-train"), f"--dataset.repo_id={EMBEDDED_REPO_IDS[KEYPOINTS]}",
-        f"--dataset.root={embedded_dataset_root(KEYPOINTS)}", "--dataset.episodes=[0,1]", "--policy.type=pam",
-        "--policy.device=cpu", *SMALL_POLICY, "--steps=2", "--batch_size=4", "--save_freq=2",
-        "--env_eval_freq=0", "--log_freq=1", "--num_workers=0", f"--output_dir={tmp_path / 'train'}",
-        "--wandb.enable=false",
-    ])
+    result = run(
+        [
+            str(BIN / "lerobot-pam-train"),
+            f"--dataset.repo_id={EMBEDDED_REPO_IDS[KEYPOINTS]}",
+            f"--dataset.root={embedded_dataset_root(KEYPOINTS)}",
+            "--dataset.episodes=[0,1]",
+            "--policy.type=pam",
+            "--policy.device=cpu",
+            *SMALL_POLICY,
+            "--steps=2",
+            "--batch_size=4",
+            "--save_freq=2",
+            "--env_eval_freq=0",
+            "--log_freq=1",
+            "--num_workers=0",
+            f"--output_dir={tmp_path / 'train'}",
+            "--wandb.enable=false",
+        ]
+    )
     assert "FastLeRobotDataset" in result.stdout + result.stderr
     checkpoint = tmp_path / "train" / "checkpoints" / "000002" / "pretrained_model"
     (normalizer,) = checkpoint.glob("policy_preprocessor_step_*_normalizer_processor.safetensors")
@@ -320,10 +347,16 @@ def test_lerobot_pam_train_trains_and_resumes_on_an_episode_subset(tmp_path, key
     full_mean = torch.as_tensor(ref.meta.stats["action"]["mean"], dtype=torch.float32)
     assert not torch.allclose(saved["action.mean"], full_mean)
 
-    run([
-        str(BIN / "lerobot-pam-train"), f"--config_path={checkpoint / 'train_config.json'}", "--resume=true",
-        "--steps=3", "--save_freq=3", "--policy.device=cpu",
-    ])
+    run(
+        [
+            str(BIN / "lerobot-pam-train"),
+            f"--config_path={checkpoint / 'train_config.json'}",
+            "--resume=true",
+            "--steps=3",
+            "--save_freq=3",
+            "--policy.device=cpu",
+        ]
+    )
     assert (tmp_path / "train" / "checkpoints" / "000003" / "pretrained_model" / "model.safetensors").exists()
 
 

@@ -22,8 +22,16 @@ from lerobot_pam.processor_pam import SKETCH_TARGET, PamSketchTargetStep, make_p
 BIN = Path(sys.executable).parent
 ROOT_A = embedded_dataset_root(KEYPOINTS)
 REPO_A, REPO_B = EMBEDDED_REPO_IDS[KEYPOINTS], "local/pusht_keypoints_last_two"
-COMMON = ["--policy.device=cpu", "--batch_size=4", "--steps=2", "--save_freq=2", "--env_eval_freq=0",
-          "--log_freq=1", "--num_workers=0", "--wandb.enable=false"]
+COMMON = [
+    "--policy.device=cpu",
+    "--batch_size=4",
+    "--steps=2",
+    "--save_freq=2",
+    "--env_eval_freq=0",
+    "--log_freq=1",
+    "--num_workers=0",
+    "--wandb.enable=false",
+]
 
 
 @pytest.fixture(scope="module")
@@ -53,16 +61,33 @@ def fresh_step(repo_id: str, root: Path) -> tuple[PamSketchTargetStep, LeRobotDa
 def checkpoint_a(tmp_path_factory) -> Path:
     """A tiny PAM trained 2 steps on dataset A (the embedded keypoint Push-T data)."""
     output_dir = tmp_path_factory.mktemp("a") / "train"
-    run([str(BIN / "lerobot-pam-train"), "--policy.type=pam", *SMALL_POLICY, f"--dataset.repo_id={REPO_A}",
-         f"--dataset.root={ROOT_A}", f"--output_dir={output_dir}", *COMMON])
+    run(
+        [
+            str(BIN / "lerobot-pam-train"),
+            "--policy.type=pam",
+            *SMALL_POLICY,
+            f"--dataset.repo_id={REPO_A}",
+            f"--dataset.root={ROOT_A}",
+            f"--output_dir={output_dir}",
+            *COMMON,
+        ]
+    )
     return output_dir / "checkpoints" / "000002" / "pretrained_model"
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("cli", ["lerobot-pam-train", "lerobot-train"])
 def test_fine_tuning_on_another_dataset_refits_the_sketch_statistics(tmp_path, checkpoint_a, root_b, cli):
-    run([str(BIN / cli), f"--policy.path={checkpoint_a}", f"--dataset.repo_id={REPO_B}", f"--dataset.root={root_b}",
-         f"--output_dir={tmp_path / 'b'}", *COMMON])
+    run(
+        [
+            str(BIN / cli),
+            f"--policy.path={checkpoint_a}",
+            f"--dataset.repo_id={REPO_B}",
+            f"--dataset.root={root_b}",
+            f"--output_dir={tmp_path / 'b'}",
+            *COMMON,
+        ]
+    )
     checkpoint_b = tmp_path / "b" / "checkpoints" / "000002" / "pretrained_model"
     tuned, original = sketch_step(checkpoint_b), sketch_step(checkpoint_a)
     fresh, meta_b = fresh_step(REPO_B, root_b)
@@ -74,15 +99,22 @@ def test_fine_tuning_on_another_dataset_refits_the_sketch_statistics(tmp_path, c
     # the sketch targets B's frames get are those of a fresh run on B
     tuned.bind_dataset(meta_b, refit=False)
     frames = {"observation": {}, "complementary_data": {"index": torch.arange(meta_b.total_frames)}}
-    assert torch.equal(tuned(frames)["complementary_data"][SKETCH_TARGET], fresh(frames)["complementary_data"][SKETCH_TARGET])
+    assert torch.equal(
+        tuned(frames)["complementary_data"][SKETCH_TARGET], fresh(frames)["complementary_data"][SKETCH_TARGET]
+    )
     # nothing in either checkpoint names a dataset folder of this machine (config.json's pretrained_path is
     # LeRobot's record of the checkpoint fine-tuned from; lerobot-pam-export drops it)
     for checkpoint in (checkpoint_a, checkpoint_b):
         config = json.loads((checkpoint / "config.json").read_text())
         config.pop("pretrained_path")
-        texts = [(checkpoint / name).read_text() for name in ("policy_preprocessor.json", "policy_postprocessor.json")]
+        texts = [
+            (checkpoint / name).read_text()
+            for name in ("policy_preprocessor.json", "policy_postprocessor.json")
+        ]
         for text in [*texts, json.dumps(config)]:
-            assert str(tmp_path.parent) not in text and str(ROOT_A) not in text and '"dataset_root"' not in text
+            assert (
+                str(tmp_path.parent) not in text and str(ROOT_A) not in text and '"dataset_root"' not in text
+            )
         assert config["training_fps"] == 10
 
 
@@ -91,10 +123,22 @@ def test_resuming_on_another_dataset_is_refused_naming_both(tmp_path, checkpoint
     resume = tmp_path / "train"  # a copy: resuming writes into the run folder
     shutil.copytree(checkpoint_a.parents[2], resume)
     config = resume / "checkpoints" / "000002" / "pretrained_model" / "train_config.json"
-    result = run([str(BIN / "lerobot-pam-train"), f"--config_path={config}", "--resume=true", "--steps=4",
-                  f"--dataset.root={root_b}", f"--dataset.repo_id={REPO_B}", f"--output_dir={resume}"], check=False)
+    result = run(
+        [
+            str(BIN / "lerobot-pam-train"),
+            f"--config_path={config}",
+            "--resume=true",
+            "--steps=4",
+            f"--dataset.root={root_b}",
+            f"--dataset.repo_id={REPO_B}",
+            f"--output_dir={resume}",
+        ],
+        check=False,
+    )
     assert result.returncode != 0
-    assert "Resuming PAM on a dataset" in result.stderr and "fine-tune on this one" in result.stderr, result.stderr[-3000:]
+    assert "Resuming PAM on a dataset" in result.stderr and "fine-tune on this one" in result.stderr, (
+        result.stderr[-3000:]
+    )
 
 
 @pytest.mark.slow
@@ -107,4 +151,6 @@ def test_plain_lerobot_train_reads_the_subset_from_a_config_file(tmp_path, check
     path.write_text(json.dumps(config))
     result = run([str(BIN / "lerobot-train"), f"--config_path={path}"], check=False)
     assert result.returncode != 0
-    assert "--dataset.episodes=[0,1]: plain lerobot-train does not tell the policy" in result.stderr, result.stderr[-3000:]
+    assert "--dataset.episodes=[0,1]: plain lerobot-train does not tell the policy" in result.stderr, (
+        result.stderr[-3000:]
+    )

@@ -25,8 +25,11 @@ LEADS = [0.0, 1 / 8, 1.0]
 
 def reference_scheduler(config, sampler: str):
     kwargs = dict(
-        num_train_timesteps=config.num_train_timesteps, beta_schedule=config.beta_schedule,
-        prediction_type="epsilon", clip_sample=config.clip_sample, clip_sample_range=config.clip_sample_range,
+        num_train_timesteps=config.num_train_timesteps,
+        beta_schedule=config.beta_schedule,
+        prediction_type="epsilon",
+        clip_sample=config.clip_sample,
+        clip_sample_range=config.clip_sample_range,
     )
     return DDIMScheduler(**kwargs) if sampler == "ddim" else DDPMScheduler(**kwargs)
 
@@ -86,7 +89,9 @@ def reference_loss(policy, batch) -> torch.Tensor:
     num = clean_action.shape[0]
     if config.objective == "diffusion":
         corrupter = DDPMScheduler(
-            num_train_timesteps=config.num_train_timesteps, beta_schedule=config.beta_schedule, prediction_type="epsilon"
+            num_train_timesteps=config.num_train_timesteps,
+            beta_schedule=config.beta_schedule,
+            prediction_type="epsilon",
         )
         draw = lambda: torch.randint(0, config.num_train_timesteps, (num,))  # noqa: E731
         corrupt = corrupter.add_noise
@@ -102,7 +107,11 @@ def reference_loss(policy, batch) -> torch.Tensor:
     sketch_noise = torch.randn_like(clean_sketch)
     noisy_sketch = corrupt(clean_sketch, sketch_noise, sketch_level)
     u_sketch, u_action = model.denoiser(
-        noisy_sketch, noisy_action, _network_levels(config, sketch_level), _network_levels(config, action_level), memory
+        noisy_sketch,
+        noisy_action,
+        _network_levels(config, sketch_level),
+        _network_levels(config, action_level),
+        memory,
     )
     action_loss = F.mse_loss(u_action, target(clean_action, action_noise), reduction="none").mean(dim=(1, 2))
     sketch_loss = F.mse_loss(u_sketch, target(clean_sketch, sketch_noise), reduction="none").mean(dim=(1, 2))
@@ -110,14 +119,20 @@ def reference_loss(policy, batch) -> torch.Tensor:
 
 
 def _network_levels(config, levels: torch.Tensor) -> torch.Tensor:
-    return levels.float() * float(config.num_train_timesteps) if config.objective == "flow" else levels.float()
+    return (
+        levels.float() * float(config.num_train_timesteps) if config.objective == "flow" else levels.float()
+    )
 
 
 def random_policy(objective: str, sampler: str, lead: float, attention: str = "block_causal") -> PamPolicy:
     """A tiny policy whose weights are all drawn (the adaLN-zero gates would otherwise hide the sketch)."""
     steps = 10 if sampler == "ddpm" else 8
     config = tiny_config(
-        objective=objective, sampler=sampler, sketch_lead=lead, use_ema=False, num_inference_steps=steps,
+        objective=objective,
+        sampler=sampler,
+        sketch_lead=lead,
+        use_ema=False,
+        num_inference_steps=steps,
         attention=attention,
     )
     policy = PamPolicy(config)
@@ -145,7 +160,9 @@ def test_reverse_step_is_diffusers_step(sampler, clip_sample, num_steps):
         x_ours = objective.update(x_ours, eps, timestep, next_timestep, generator=ours)
         x_ref = scheduler.step(eps, timestep, x_ref, generator=ref).prev_sample
         assert torch.equal(x_ours, x_ref), (sampler, timestep)
-    assert torch.equal(torch.randn(1, generator=ours), torch.randn(1, generator=ref))  # the same number of draws
+    assert torch.equal(
+        torch.randn(1, generator=ours), torch.randn(1, generator=ref)
+    )  # the same number of draws
 
 
 @pytest.mark.parametrize("attention", ["block_causal", "bidirectional"])
@@ -162,7 +179,11 @@ def test_sampled_actions_and_sketch_match_the_reference(objective, sampler, lead
     action_noise = torch.randn(3, config.horizon, 2, generator=draws)
     sketch_noise = torch.randn(3, config.num_control_points - 1, 2, generator=draws)
     actions, sketch_path = policy.predict_action_chunk(
-        obs, noise=action_noise, sketch_noise=sketch_noise, generator=torch.Generator().manual_seed(4), return_sketch=True
+        obs,
+        noise=action_noise,
+        sketch_noise=sketch_noise,
+        generator=torch.Generator().manual_seed(4),
+        return_sketch=True,
     )
     ref_sketch, ref_actions = reference_sample(
         policy, observation, action_noise, sketch_noise, torch.Generator().manual_seed(4)

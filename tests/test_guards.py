@@ -28,7 +28,12 @@ from lerobot_pam.modeling_pam import PamPolicy
 from lerobot_pam.processor_pam import make_pam_pre_post_processors
 
 BIN = Path(sys.executable).parent
-SMALL_POLICY = ["--policy.n_layers=2", "--policy.dim_model=64", "--policy.n_heads=2", "--policy.num_inference_steps=4"]
+SMALL_POLICY = [
+    "--policy.n_layers=2",
+    "--policy.dim_model=64",
+    "--policy.n_heads=2",
+    "--policy.num_inference_steps=4",
+]
 BAD_EPISODE, BAD_FRAMES = 2, (5, 9)  # frame_index values poisoned in the `action` column
 
 
@@ -40,7 +45,9 @@ def poisoned_copy(tmp_path: Path, column: str = "action", value: float = float("
     path = next((root / "data").glob("**/*.parquet"))
     table = pq.read_table(path)
     values = np.stack(table[column].to_numpy(zero_copy_only=False)).astype(np.float32)  # (F, d)
-    rows = (table["episode_index"].to_numpy() == BAD_EPISODE) & np.isin(table["frame_index"].to_numpy(), BAD_FRAMES)
+    rows = (table["episode_index"].to_numpy() == BAD_EPISODE) & np.isin(
+        table["frame_index"].to_numpy(), BAD_FRAMES
+    )
     values[rows, 0] = value
     poisoned = pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1), pa.float32()), values.shape[1])
     index = table.schema.get_field_index(column)
@@ -66,10 +73,21 @@ def cli(cmd: list[str], timeout: int = 600) -> subprocess.CompletedProcess:
 
 def train_cmd(root: Path, output_dir: Path, steps: int, *extra: str) -> list[str]:
     return [
-        str(BIN / "lerobot-train"), f"--dataset.repo_id={EMBEDDED_REPO_IDS[KEYPOINTS]}", f"--dataset.root={root}",
-        "--policy.type=pam", "--policy.device=cpu", *SMALL_POLICY, f"--steps={steps}", "--batch_size=4",
-        "--save_freq=1", "--env_eval_freq=0", "--log_freq=1", "--num_workers=0", f"--output_dir={output_dir}",
-        "--wandb.enable=false", *extra,
+        str(BIN / "lerobot-train"),
+        f"--dataset.repo_id={EMBEDDED_REPO_IDS[KEYPOINTS]}",
+        f"--dataset.root={root}",
+        "--policy.type=pam",
+        "--policy.device=cpu",
+        *SMALL_POLICY,
+        f"--steps={steps}",
+        "--batch_size=4",
+        "--save_freq=1",
+        "--env_eval_freq=0",
+        "--log_freq=1",
+        "--num_workers=0",
+        f"--output_dir={output_dir}",
+        "--wandb.enable=false",
+        *extra,
     ]
 
 
@@ -102,7 +120,9 @@ def test_only_the_training_episodes_are_checked(tmp_path):
 
 
 def test_clean_embedded_datasets_pass():
-    check_dataset_finite(embedded_dataset_root(KEYPOINTS), ["observation.state", "observation.environment_state", "action"])
+    check_dataset_finite(
+        embedded_dataset_root(KEYPOINTS), ["observation.state", "observation.environment_state", "action"]
+    )
     check_dataset_finite(embedded_dataset_root(PIXELS), ["observation.state", "action", "observation.image"])
 
 
@@ -123,12 +143,16 @@ def test_non_finite_loss_names_the_step_and_the_stream(use_ema):
         policy.forward(batch)
         policy.update()
     poison(policy.model.denoiser.sketch_out)  # only the sketch stream's output head
-    with pytest.raises(FloatingPointError, match=r"at training step 4: \{'sketch_loss': nan\} \(sketch stream\)"):
+    with pytest.raises(
+        FloatingPointError, match=r"at training step 4: \{'sketch_loss': nan\} \(sketch stream\)"
+    ):
         policy.forward(batch)
     restored = PamPolicy(tiny_config(use_ema=use_ema))  # the step count survives a save / resume
     restored.load_state_dict(policy.state_dict())
     poison(restored.model.denoiser)
-    with pytest.raises(FloatingPointError, match=r"step 4: .*'action_loss': nan.*action stream and sketch stream"):
+    with pytest.raises(
+        FloatingPointError, match=r"step 4: .*'action_loss': nan.*action stream and sketch stream"
+    ):
         restored.forward(batch)
 
 
@@ -161,11 +185,17 @@ def test_a_non_finite_gradient_stops_the_optimizer_step_and_keeps_the_weights(ba
     weight = policy.model.denoiser.action_out.weight
     weight.grad[0, 0] = bad
     before = {name: tensor.clone() for name, tensor in policy.state_dict().items()}
-    with pytest.raises(FloatingPointError, match=r"gradients went non-finite at training step 1: the loss was finite"):
+    with pytest.raises(
+        FloatingPointError, match=r"gradients went non-finite at training step 1: the loss was finite"
+    ):
         optimizer.step()
     assert all(torch.equal(before[name], tensor) for name, tensor in policy.state_dict().items())
-    torch.nn.utils.clip_grad_norm_(policy.parameters(), 10.0)  # what LeRobot does first: every gradient NaN now
-    with pytest.raises(FloatingPointError, match=r"in (1|68) of 68 parameter gradients \(e\.g\. \['model\.denoiser"):
+    torch.nn.utils.clip_grad_norm_(
+        policy.parameters(), 10.0
+    )  # what LeRobot does first: every gradient NaN now
+    with pytest.raises(
+        FloatingPointError, match=r"in (1|68) of 68 parameter gradients \(e\.g\. \['model\.denoiser"
+    ):
         optimizer.step()
 
 
@@ -195,7 +225,9 @@ def test_non_finite_weights_are_an_error_naming_the_file(tmp_path):
     policy = PamPolicy(tiny_config())
     poison(policy.average.denoiser.action_out)
     policy.save_pretrained(tmp_path / "diverged")
-    with pytest.raises(ValueError, match=r"diverged/model.safetensors holds NaN/inf weights .*average.denoiser.action_out"):
+    with pytest.raises(
+        ValueError, match=r"diverged/model.safetensors holds NaN/inf weights .*average.denoiser.action_out"
+    ):
         PamPolicy.from_pretrained(tmp_path / "diverged")
 
 
@@ -213,7 +245,9 @@ def test_overwritten_middle_bytes_are_an_error_naming_the_file(checkpoint, fill)
 def test_truncated_file_is_an_error_naming_the_file(checkpoint):
     model_file = model_file_of(checkpoint)
     model_file.write_bytes(model_file.read_bytes()[: model_file.stat().st_size // 2])
-    with pytest.raises(ValueError, match=r"checkpoint/model.safetensors: it is corrupt or truncated.*Re-save it"):
+    with pytest.raises(
+        ValueError, match=r"checkpoint/model.safetensors: it is corrupt or truncated.*Re-save it"
+    ):
         PamPolicy.from_pretrained(checkpoint)
 
 
@@ -234,7 +268,9 @@ def test_non_finite_actions_never_leave_the_policy():
     obs = inference_obs(policy.config, fake_batch(policy.config))
     bad_obs = {**obs, "observation.environment_state": obs["observation.environment_state"].clone()}
     bad_obs["observation.environment_state"][0, 1] = float("nan")
-    with pytest.raises(FloatingPointError, match=r"non-finite actions.*NaN/inf in \['observation.environment_state'\]"):
+    with pytest.raises(
+        FloatingPointError, match=r"non-finite actions.*NaN/inf in \['observation.environment_state'\]"
+    ):
         policy.select_action(bad_obs)
     policy.reset()
     poison(policy.inference_model.denoiser.action_out)
@@ -242,7 +278,9 @@ def test_non_finite_actions_never_leave_the_policy():
         policy.predict_action_chunk(obs)
 
 
-@pytest.mark.parametrize("objective,sampler", [("diffusion", "ddim"), ("diffusion", "ddpm"), ("flow", "euler")])
+@pytest.mark.parametrize(
+    "objective,sampler", [("diffusion", "ddim"), ("diffusion", "ddpm"), ("flow", "euler")]
+)
 @pytest.mark.parametrize("bad", [float("inf"), -float("inf"), float("nan")])
 def test_infinite_actions_are_caught_before_the_clamp(monkeypatch, objective, sampler, bad):
     """The clamp to clip_sample_range would turn +-inf into a saturated, finite action: check before it."""
@@ -275,7 +313,9 @@ def test_keypoint_policy_on_pixel_observations_says_which_feature_and_what_to_do
 def test_pixel_policy_on_keypoint_observations_points_to_pixels():
     policy = PamPolicy(tiny_config(images=True)).eval()
     with pytest.raises(ValueError, match=r"lacks \['observation.image'\].*--env.obs_type=pixels_agent_pos"):
-        policy.select_action({"observation.state": torch.rand(1, 2), "observation.environment_state": torch.rand(1, 4)})
+        policy.select_action(
+            {"observation.state": torch.rand(1, 2), "observation.environment_state": torch.rand(1, 4)}
+        )
 
 
 # ---------------------------------------------------------------------- 7. one quiet line for the PyAV fallback
@@ -285,14 +325,16 @@ def test_pyav_fallback_is_one_line_without_a_traceback(tmp_path):
     """torchcodec installed but unloadable (no FFmpeg): LeRobot's warning embeds torchcodec's traceback."""
     fake = tmp_path / "fake" / "torchcodec"
     fake.mkdir(parents=True)
-    (fake / "__init__.py").write_text(textwrap.dedent('''
+    (fake / "__init__.py").write_text(
+        textwrap.dedent("""
         raise RuntimeError(
             "Could not load libtorchcodec. Likely causes:\\n  1. FFmpeg is not properly installed\\n"
             "[start of libtorchcodec loading traceback]\\nFFmpeg version 8:\\nTraceback (most recent call last):\\n"
             "  File \\"x.py\\", line 1\\nOSError: libavutil.so.60: cannot open shared object file: No such file or directory\\n"
             "[end of libtorchcodec loading traceback]."
         )
-    '''))
+    """)
+    )
     code = (
         "import logging; logging.basicConfig()\n"
         "import lerobot_policy_pam\n"
@@ -301,7 +343,9 @@ def test_pyav_fallback_is_one_line_without_a_traceback(tmp_path):
         "assert get_safe_default_video_backend() == 'pyav'\n"
     )
     env = {**os.environ, "PYTHONPATH": f"{fake.parent}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300
+    )
     assert result.returncode == 0, result.stderr
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert "Traceback" not in result.stderr and len(lines) == 1, result.stderr
@@ -323,8 +367,12 @@ def test_lerobot_train_rejects_a_nan_dataset_at_setup(tmp_path):
 @pytest.mark.slow
 def test_lerobot_train_stops_on_a_diverging_loss_without_saving_it(tmp_path):
     cmd = train_cmd(
-        embedded_dataset_root(KEYPOINTS), tmp_path / "train", 6,
-        "--policy.optimizer_lr=1e30", "--policy.scheduler_warmup_steps=0", "--policy.optimizer_grad_clip_norm=1e30",
+        embedded_dataset_root(KEYPOINTS),
+        tmp_path / "train",
+        6,
+        "--policy.optimizer_lr=1e30",
+        "--policy.scheduler_warmup_steps=0",
+        "--policy.optimizer_grad_clip_norm=1e30",
     )
     result = cli(cmd)
     assert result.returncode != 0
@@ -336,9 +384,13 @@ def test_lerobot_train_stops_on_a_diverging_loss_without_saving_it(tmp_path):
 
 @pytest.mark.slow
 def test_pam_config_messages_reach_lerobot_train_and_eval(tmp_path):
-    result = cli(train_cmd(embedded_dataset_root(KEYPOINTS), tmp_path / "train", 1, "--policy.num_control_points=3"))
+    result = cli(
+        train_cmd(embedded_dataset_root(KEYPOINTS), tmp_path / "train", 1, "--policy.num_control_points=3")
+    )
     assert result.returncode != 0
-    assert "num_control_points must be >= 4 for a clamped cubic B-spline, got 3" in result.stdout + result.stderr
+    assert (
+        "num_control_points must be >= 4 for a clamped cubic B-spline, got 3" in result.stdout + result.stderr
+    )
     result = cli(train_cmd(embedded_dataset_root(KEYPOINTS), tmp_path / "train", 1, "--policy.sampler=euler"))
     assert result.returncode != 0 and "sampler 'euler' does not fit objective 'diffusion'" in result.stderr
 
@@ -346,11 +398,20 @@ def test_pam_config_messages_reach_lerobot_train_and_eval(tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     checkpoint = tmp_path / "good" / "checkpoints" / "000001" / "pretrained_model"
     eval_cmd = [
-        str(BIN / "lerobot-eval"), f"--policy.path={checkpoint}", "--env.type=pusht", "--eval.n_episodes=1",
-        "--eval.batch_size=1", "--eval.use_async_envs=false", "--policy.device=cpu", "--env.episode_length=4",
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={checkpoint}",
+        "--env.type=pusht",
+        "--eval.n_episodes=1",
+        "--eval.batch_size=1",
+        "--eval.use_async_envs=false",
+        "--policy.device=cpu",
+        "--env.episode_length=4",
     ]
     result = cli([*eval_cmd, "--policy.horizon=4", f"--output_dir={tmp_path / 'eval_bad_knob'}"])
-    assert result.returncode != 0 and "n_action_steps=8 must be in [1, horizon - n_obs_steps + 1 = 3]" in result.stderr
+    assert (
+        result.returncode != 0
+        and "n_action_steps=8 must be in [1, horizon - n_obs_steps + 1 = 3]" in result.stderr
+    )
 
     # a keypoint checkpoint on the pixel env (the default obs_type): told what is missing and what to do
     result = cli([*eval_cmd, f"--output_dir={tmp_path / 'eval_pixels'}"])

@@ -35,16 +35,25 @@ def _toy_sampler(sketch_hook=None, sketch_start=0.0):
         return x - u
 
     z, a = staggered_sample(
-        denoise, update, torch.full((1, 3, 2), 1.0 + sketch_start), torch.ones(1, 4, 2), schedule, sketch_hook=sketch_hook
+        denoise,
+        update,
+        torch.full((1, 3, 2), 1.0 + sketch_start),
+        torch.ones(1, 4, 2),
+        schedule,
+        sketch_hook=sketch_hook,
     )
     return z, a, calls, schedule
 
 
 def test_hook_sees_every_call_and_identity_hook_changes_nothing():
     seen = []
-    z, a, calls, schedule = _toy_sampler(lambda k, call, sketch: seen.append((k, call, sketch.clone())) or sketch)
+    z, a, calls, schedule = _toy_sampler(
+        lambda k, call, sketch: seen.append((k, call, sketch.clone())) or sketch
+    )
     z0, a0, calls0, _ = _toy_sampler()
-    assert [k for k, _, _ in seen] == list(range(len(schedule))) and len(calls) == len(calls0) == len(schedule)
+    assert [k for k, _, _ in seen] == list(range(len(schedule))) and len(calls) == len(calls0) == len(
+        schedule
+    )
     assert [call for _, call, _ in seen] == list(schedule)
     assert torch.equal(a, a0) and torch.equal(z, z0)
 
@@ -71,12 +80,26 @@ def checkpoint(tmp_path_factory) -> Path:
     float32 resolution."""
     out = tmp_path_factory.mktemp("intervention") / "train"
     cmd = [
-        str(BIN / "lerobot-train"), f"--dataset.repo_id={EMBEDDED_REPO_IDS[KEYPOINTS]}",
-        f"--dataset.root={embedded_dataset_root(KEYPOINTS)}", "--policy.type=pam", "--policy.device=cpu",
-        "--policy.n_layers=2", "--policy.dim_model=64", "--policy.n_heads=2", "--policy.num_inference_steps=4",
-        "--policy.optimizer_lr=0.1", "--policy.scheduler_warmup_steps=0", "--policy.use_ema=false",
-        "--steps=2", "--batch_size=4", "--save_freq=2", "--env_eval_freq=0", "--log_freq=1", "--num_workers=0",
-        f"--output_dir={out}", "--wandb.enable=false",
+        str(BIN / "lerobot-train"),
+        f"--dataset.repo_id={EMBEDDED_REPO_IDS[KEYPOINTS]}",
+        f"--dataset.root={embedded_dataset_root(KEYPOINTS)}",
+        "--policy.type=pam",
+        "--policy.device=cpu",
+        "--policy.n_layers=2",
+        "--policy.dim_model=64",
+        "--policy.n_heads=2",
+        "--policy.num_inference_steps=4",
+        "--policy.optimizer_lr=0.1",
+        "--policy.scheduler_warmup_steps=0",
+        "--policy.use_ema=false",
+        "--steps=2",
+        "--batch_size=4",
+        "--save_freq=2",
+        "--env_eval_freq=0",
+        "--log_freq=1",
+        "--num_workers=0",
+        f"--output_dir={out}",
+        "--wandb.enable=false",
     ]
     env = {**os.environ, "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
@@ -90,16 +113,25 @@ def setup(checkpoint):
     from lerobot_pam.viz import load_policy
 
     policy, pre, post = load_policy(checkpoint)
-    dataset, keys = intervention.open_dataset(EMBEDDED_REPO_IDS[KEYPOINTS], embedded_dataset_root(KEYPOINTS), policy.config)
+    dataset, keys = intervention.open_dataset(
+        EMBEDDED_REPO_IDS[KEYPOINTS], embedded_dataset_root(KEYPOINTS), policy.config
+    )
     batches = {i: pre(intervention.observation_window(dataset, i, keys)) for i in (30, 29, 59)}
     generator = torch.Generator().manual_seed(0)
     num = 3
-    expand = lambda b: {k: v.expand(num, *v.shape[1:]) if torch.is_tensor(v) and v.ndim and v.shape[0] == 1 else v  # noqa: E731
-                        for k, v in b.items()}
+
+    def expand(b):
+        return {
+            k: v.expand(num, *v.shape[1:]) if torch.is_tensor(v) and v.ndim and v.shape[0] == 1 else v
+            for k, v in b.items()
+        }
+
     noise = {
         "action": torch.randn(num, policy.config.horizon, 2, generator=generator),
         "action_other": torch.randn(num, policy.config.horizon, 2, generator=generator),
-        "sketch": torch.randn(num, policy.config.num_control_points - 1, policy.config.sketch_dim, generator=generator),
+        "sketch": torch.randn(
+            num, policy.config.num_control_points - 1, policy.config.sketch_dim, generator=generator
+        ),
     }
     return policy, post, {i: expand(b) for i, b in batches.items()}, noise
 
@@ -126,12 +158,15 @@ def test_replaying_own_trajectory_is_bit_exact_and_nfe_unchanged(setup):
     policy, _, batches, noise = setup
     policy.reset()
     native, native_calls = _count_denoiser_calls(
-        policy, lambda: policy.predict_action_chunk(batches[30], noise=noise["action"], sketch_noise=noise["sketch"])
+        policy,
+        lambda: policy.predict_action_chunk(batches[30], noise=noise["action"], sketch_noise=noise["sketch"]),
     )
     (recorded, trajectory), record_calls = _count_denoiser_calls(
         policy, lambda: record_sketch(policy, batches[30], noise["action"], noise["sketch"])
     )
-    replayed, replay_calls = _count_denoiser_calls(policy, lambda: replay_sketch(policy, batches[30], noise["action"], trajectory))
+    replayed, replay_calls = _count_denoiser_calls(
+        policy, lambda: replay_sketch(policy, batches[30], noise["action"], trajectory)
+    )
     assert torch.equal(recorded, native) and torch.equal(replayed, native)
     assert native_calls == record_calls == replay_calls == policy.num_function_evaluations == len(trajectory)
 
@@ -155,11 +190,21 @@ def test_console_script_writes_table_json_and_plot(checkpoint, tmp_path, capsys)
     from lerobot_pam.intervention import main
 
     out = tmp_path / "out"
-    assert main([
-        f"--policy.path={checkpoint}", f"--dataset.root={embedded_dataset_root(KEYPOINTS)}",
-        f"--dataset.repo_id={EMBEDDED_REPO_IDS[KEYPOINTS]}", "--frame-index=30", "--donor-different=+25",
-        "--num-sketches=3", "--num-action-noises=2", f"--output-dir={out}",
-    ]) == 0
+    assert (
+        main(
+            [
+                f"--policy.path={checkpoint}",
+                f"--dataset.root={embedded_dataset_root(KEYPOINTS)}",
+                f"--dataset.repo_id={EMBEDDED_REPO_IDS[KEYPOINTS]}",
+                "--frame-index=30",
+                "--donor-different=+25",
+                "--num-sketches=3",
+                "--num-action-noises=2",
+                f"--output-dir={out}",
+            ]
+        )
+        == 0
+    )
     result = json.loads((out / "intervention.json").read_text())
     assert (out / "intervention.png").stat().st_size > 0
     assert {f["index"] for f in result["frames"].values()} == {30, 29, 55}
@@ -189,7 +234,9 @@ def test_drawn_frames_cover_the_episodes_round_robin_and_follow_the_seed():
 
     targets = draw_targets(BOUNDS, None, 8, 0, -1, "+25")
     episodes = [locate(BOUNDS, t)[0] for t in targets]
-    assert sorted(episodes) == [0, 0, 1, 1, 2, 2, 3, 3] and len(set(targets)) == 8 and targets == sorted(targets)
+    assert (
+        sorted(episodes) == [0, 0, 1, 1, 2, 2, 3, 3] and len(set(targets)) == 8 and targets == sorted(targets)
+    )
     assert draw_targets(BOUNDS, None, 8, 0, -1, "+25") == targets
     assert draw_targets(BOUNDS, None, 8, 1, -1, "+25") != targets
     three = [locate(BOUNDS, t)[0] for t in draw_targets(BOUNDS, None, 3, 0, -1, "+25")]
@@ -203,18 +250,25 @@ def test_drawn_frames_never_clamp_a_donor_nor_reuse_the_target(same, different):
     from lerobot_pam.intervention import draw_targets, valid_targets
 
     for start, end in BOUNDS.values():
-        expected = [t for t in range(start, end)
-                    if _donor_is_clean(BOUNDS, t, f"{same:+d}") and _donor_is_clean(BOUNDS, t, different)]
+        expected = [
+            t
+            for t in range(start, end)
+            if _donor_is_clean(BOUNDS, t, f"{same:+d}") and _donor_is_clean(BOUNDS, t, different)
+        ]
         assert valid_targets(start, end, same, different).tolist() == expected
     for seed in range(5):
         for target in draw_targets(BOUNDS, [0, 1, 2], 6, seed, same, different):
-            assert _donor_is_clean(BOUNDS, target, f"{same:+d}") and _donor_is_clean(BOUNDS, target, different)
+            assert _donor_is_clean(BOUNDS, target, f"{same:+d}") and _donor_is_clean(
+                BOUNDS, target, different
+            )
 
 
 def test_drawing_rejects_impossible_requests_with_the_fix():
     from lerobot_pam.intervention import draw_targets
 
-    with pytest.raises(ValueError, match=r"episode 3, which has only 8 valid target frames.*lower --num-frames"):
+    with pytest.raises(
+        ValueError, match=r"episode 3, which has only 8 valid target frames.*lower --num-frames"
+    ):
         draw_targets(BOUNDS, [3], 9, 0, -1, "+40")
     with pytest.raises(ValueError, match=r"Episode 3 .*has no frame whose.*leave it out of --episodes"):
         draw_targets(BOUNDS, [3], 1, 0, -1, "+49")
@@ -230,8 +284,14 @@ def _cli_error(capsys, *flags) -> str:
     from lerobot_pam.intervention import main
 
     with pytest.raises(SystemExit) as exit_info:
-        main(["--policy.path=/nonexistent", f"--dataset.root={embedded_dataset_root(KEYPOINTS)}",
-              f"--dataset.repo_id={EMBEDDED_REPO_IDS[KEYPOINTS]}", *flags])
+        main(
+            [
+                "--policy.path=/nonexistent",
+                f"--dataset.root={embedded_dataset_root(KEYPOINTS)}",
+                f"--dataset.repo_id={EMBEDDED_REPO_IDS[KEYPOINTS]}",
+                *flags,
+            ]
+        )
     assert exit_info.value.code == 2
     return capsys.readouterr().err
 
@@ -253,7 +313,10 @@ def test_cli_rejects_bad_frame_selections_before_loading_the_checkpoint(capsys):
 
 
 def _frame(episode, different, noise, same):
-    return {"episode": episode, "displacement": {"different_route": different, "action_noise": noise, "same_route": same}}
+    return {
+        "episode": episode,
+        "displacement": {"different_route": different, "action_noise": noise, "same_route": same},
+    }
 
 
 def test_aggregate_gives_exact_median_quartiles_ratio_and_counts():
@@ -267,14 +330,22 @@ def test_aggregate_gives_exact_median_quartiles_ratio_and_counts():
     ]
     summary = aggregate(frames, step=2)
     different = summary["displacement"]["different_route"]
-    assert different["median"] == [2.5, 2.5] and different["q25"] == [0.75, 1.75] and different["q75"] == [5.0, 4.75]
+    assert (
+        different["median"] == [2.5, 2.5]
+        and different["q25"] == [0.75, 1.75]
+        and different["q75"] == [5.0, 4.75]
+    )
     assert different["min"] == [0.0, 1.0] and different["max"] == [8.0, 10.0]
     assert summary["displacement"]["same_route"]["median"] == [2.5, 0.75]
     ratio = summary["ratio_different_over_same_route"]
     assert ratio["per_frame"] == [2.0, None, 3.0, 5.0] and ratio["median"] == 3.0
     assert ratio["q25"] == 2.5 and ratio["q75"] == 4.0
-    assert summary["counts"] == {"frames": 4, "different_over_same_route": 4, "different_over_action_noise": 2,
-                                 "different_over_both": 2}
+    assert summary["counts"] == {
+        "frames": 4,
+        "different_over_same_route": 4,
+        "different_over_action_noise": 2,
+        "different_over_both": 2,
+    }
     assert summary["episodes"] == [0, 2, 5] and summary["num_frames"] == 4 and summary["report_step"] == 2
 
 
@@ -291,14 +362,21 @@ def test_aggregate_of_one_frame_is_that_frame():
 
 
 @pytest.mark.slow
-def test_console_script_over_drawn_frames_writes_per_frame_results_aggregate_and_plot(checkpoint, tmp_path, capsys):
+def test_console_script_over_drawn_frames_writes_per_frame_results_aggregate_and_plot(
+    checkpoint, tmp_path, capsys
+):
     import numpy as np
 
     from lerobot_pam.intervention import main
 
-    common = [f"--policy.path={checkpoint}", f"--dataset.root={embedded_dataset_root(KEYPOINTS)}",
-              f"--dataset.repo_id={EMBEDDED_REPO_IDS[KEYPOINTS]}", "--donor-different=+25",
-              "--num-sketches=2", "--num-action-noises=2"]
+    common = [
+        f"--policy.path={checkpoint}",
+        f"--dataset.root={embedded_dataset_root(KEYPOINTS)}",
+        f"--dataset.repo_id={EMBEDDED_REPO_IDS[KEYPOINTS]}",
+        "--donor-different=+25",
+        "--num-sketches=2",
+        "--num-action-noises=2",
+    ]
     assert main([*common, "--num-frames=3", "--frame-seed=1", f"--output-dir={tmp_path / 'drawn'}"]) == 0
     out, err = capsys.readouterr()
     result = json.loads((tmp_path / "drawn" / "intervention.json").read_text())

@@ -19,7 +19,9 @@ def tiny_config(images: bool = False, **overrides) -> PamConfig:
         inputs["observation.environment_state"] = PolicyFeature(FeatureType.ENV, (4,))
     kwargs = {**TINY, "crop_shape": (56, 56) if images else None, **overrides}
     return PamConfig(
-        input_features=inputs, output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))}, device="cpu",
+        input_features=inputs,
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (2,))},
+        device="cpu",
         **kwargs,
     )
 
@@ -78,7 +80,9 @@ def test_config_defaults_follow_table7():
     assert PamConfig(objective="flow").sampler == "euler"
 
 
-@pytest.mark.parametrize("overrides", [{}, {"use_sketch": False}, {"objective": "flow"}, {"attention": "auxiliary_only"}])
+@pytest.mark.parametrize(
+    "overrides", [{}, {"use_sketch": False}, {"objective": "flow"}, {"attention": "auxiliary_only"}]
+)
 def test_every_trainable_parameter_gets_a_gradient(overrides):
     """DDP safety: each forward uses every parameter."""
     config = tiny_config(images=True, **overrides)
@@ -88,7 +92,11 @@ def test_every_trainable_parameter_gets_a_gradient(overrides):
             param.add_(torch.randn_like(param) * 0.05)
     loss, _ = policy.forward(fake_batch(config))
     loss.backward()
-    unused = [n for n, p in policy.model.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.any())]
+    unused = [
+        n
+        for n, p in policy.model.named_parameters()
+        if p.requires_grad and (p.grad is None or not p.grad.any())
+    ]
     assert unused == []
     assert all(not p.requires_grad for p in policy.average.parameters())
     grouped = sum(len(g["params"]) for g in policy.get_optim_params())
@@ -153,7 +161,9 @@ def test_ema_copies_constant_buffers_instead_of_averaging_them():
     policy = PamPolicy(config)
     for _ in range(3):
         policy.update()
-    for (name, averaged), (_, live) in zip(policy.average.named_buffers(), policy.model.named_buffers(), strict=True):
+    for (name, averaged), (_, live) in zip(
+        policy.average.named_buffers(), policy.model.named_buffers(), strict=True
+    ):
         assert torch.equal(averaged, live), name
     actions = policy.eval().predict_action_chunk(inference_obs(config, fake_batch(config, num=2)))
     assert torch.isfinite(actions).all()
@@ -264,7 +274,9 @@ def test_padding_mask_divides_the_action_loss_by_the_valid_steps(monkeypatch, us
     batch["action_is_pad"] = pad
     errors = []
     mse = torch.nn.functional.mse_loss
-    monkeypatch.setattr(torch.nn.functional, "mse_loss", lambda *a, **k: errors.append(mse(*a, **k)) or errors[-1])
+    monkeypatch.setattr(
+        torch.nn.functional, "mse_loss", lambda *a, **k: errors.append(mse(*a, **k)) or errors[-1]
+    )
     loss, info = policy.forward(batch)
     action_error = errors[0]  # (B, H, d_a), the first call is the action stream's
     valid = ~pad

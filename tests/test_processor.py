@@ -34,7 +34,8 @@ def pam_config(meta, **overrides) -> PamConfig:
     config = PamConfig(
         input_features={k: f for k, f in features.items() if f.type is not FeatureType.ACTION},
         output_features={k: f for k, f in features.items() if f.type is FeatureType.ACTION},
-        device="cpu", **overrides,
+        device="cpu",
+        **overrides,
     )
     config._runtime_dataset_meta = meta
     return config
@@ -45,7 +46,9 @@ def test_targets_are_the_normalized_fit_of_the_remaining_path(meta):
     step.fit_statistics()
     table = ConfigurationTable.from_dataset(ROOT)
     index = torch.tensor([0, 17, 59, 60, 228])  # episode starts/ends included
-    out = step({"observation": {"observation.state": torch.zeros(5, 2, 2)}, "complementary_data": {"index": index}})
+    out = step(
+        {"observation": {"observation.state": torch.zeros(5, 2, 2)}, "complementary_data": {"index": index}}
+    )
     targets = out["complementary_data"][SKETCH_TARGET]
     assert targets.shape == (5, 11, 2)
     for row, frame in enumerate(index.tolist()):
@@ -53,7 +56,9 @@ def test_targets_are_the_normalized_fit_of_the_remaining_path(meta):
         expected = fit_sketch(table.configurations[frame:end], 12, eps=table.eps)[1:]
         physical = step.normalizer.unnormalize(targets[row : row + 1])[0].numpy()
         np.testing.assert_allclose(physical, expected, atol=1e-3)
-    assert np.allclose(targets[-1].numpy(), step.normalizer.normalize(torch.zeros(1, 11, 2))[0].numpy())  # last frame
+    assert np.allclose(
+        targets[-1].numpy(), step.normalizer.normalize(torch.zeros(1, 11, 2))[0].numpy()
+    )  # last frame
 
 
 def test_statistics_cover_the_training_anchors(meta):
@@ -92,7 +97,11 @@ def test_statistics_round_trip_through_save_and_load(tmp_path, meta):
 def test_step_order_puts_sketch_before_device_and_normalizer(meta):
     pre, post = make_pam_pre_post_processors(pam_config(meta), dataset_stats=meta.stats)
     names = [type(s).__name__ for s in pre.steps]
-    assert names.index("PamSketchTargetStep") < names.index("DeviceProcessorStep") < names.index("NormalizerProcessorStep")
+    assert (
+        names.index("PamSketchTargetStep")
+        < names.index("DeviceProcessorStep")
+        < names.index("NormalizerProcessorStep")
+    )
     pre_only, _ = make_pam_pre_post_processors(pam_config(meta, use_sketch=False), dataset_stats=meta.stats)
     assert "PamSketchTargetStep" not in [type(s).__name__ for s in pre_only.steps]
 
@@ -105,11 +114,15 @@ def test_training_batch_without_dataset_gives_clear_error():
 
 def test_bad_dataset_root_names_the_fix(tmp_path, meta):
     with pytest.raises(FileNotFoundError, match="sketch_dataset_root"):
-        make_pam_pre_post_processors(pam_config(meta, sketch_dataset_root=str(tmp_path)), dataset_stats=meta.stats)
+        make_pam_pre_post_processors(
+            pam_config(meta, sketch_dataset_root=str(tmp_path)), dataset_stats=meta.stats
+        )
 
 
 def test_normalizer_constant_dims_keep_unit_scale():
-    targets = torch.stack([torch.tensor([[0.0, 5.0]]), torch.tensor([[2.0, 5.0]])])  # (2, 1, 2): dim 1 constant
+    targets = torch.stack(
+        [torch.tensor([[0.0, 5.0]]), torch.tensor([[2.0, 5.0]])]
+    )  # (2, 1, 2): dim 1 constant
     normalizer = SketchNormalizer.from_targets(targets)
     out = normalizer.normalize(targets)
     assert out[:, 0, 0].tolist() == [-1.0, 1.0] and out[:, 0, 1].tolist() == [0.0, 0.0]
@@ -178,7 +191,9 @@ def test_plain_lerobot_train_on_an_episode_subset_is_refused(monkeypatch, subset
     meta = LeRobotDatasetMetadata(EMBEDDED_REPO_IDS[KEYPOINTS], root=ROOT)  # no training_episodes
     parsed = SimpleNamespace(dataset=SimpleNamespace(**{"episodes": None, "eval_split": 0.0, **subset}))
     monkeypatch.setattr("lerobot_pam.training_checks.training_config", lambda: parsed)
-    monkeypatch.setattr("sys.argv", ["lerobot-train", "--config_path=cfg.json"])  # nothing on the command line
+    monkeypatch.setattr(
+        "sys.argv", ["lerobot-train", "--config_path=cfg.json"]
+    )  # nothing on the command line
     with pytest.raises(ValueError, match=r"Run lerobot-pam-train with the same flags"):
         make_pam_pre_post_processors(pam_config(meta), dataset_stats=meta.stats, dataset_meta=meta)
     meta.training_episodes = [0, 1]  # what lerobot-pam-train records
@@ -192,7 +207,9 @@ def test_a_streaming_training_run_is_refused_once_with_the_reason(monkeypatch):
     meta.training_episodes = None
     parsed = SimpleNamespace(dataset=SimpleNamespace(episodes=None, eval_split=0.0, streaming=True))
     monkeypatch.setattr("lerobot_pam.processor_pam.training_config", lambda: parsed)
-    with pytest.raises(ValueError, match=r"PAM does not train from a streaming dataset.*without --dataset.streaming"):
+    with pytest.raises(
+        ValueError, match=r"PAM does not train from a streaming dataset.*without --dataset.streaming"
+    ):
         make_pam_pre_post_processors(pam_config(meta), dataset_stats=meta.stats, dataset_meta=meta)
 
 

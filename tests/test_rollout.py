@@ -18,8 +18,12 @@ from lerobot_pam.modeling_pam import PamPolicy
 from lerobot_pam.rtc import push_new_observation
 
 ROLLOUT_FLAGS = [
-    "--policy.device=cpu", "--robot.type=pusht_sim", "--fps=10", "--play_sounds=false",
-    '--rename_map={"observation.images.top": "observation.image"}', "--return_to_initial_position=false",
+    "--policy.device=cpu",
+    "--robot.type=pusht_sim",
+    "--fps=10",
+    "--play_sounds=false",
+    '--rename_map={"observation.images.top": "observation.image"}',
+    "--return_to_initial_position=false",
 ]
 
 
@@ -69,7 +73,12 @@ def test_pusht_sim_follows_the_robot_contract(tmp_path):
     robot.connect()
     observation = robot.get_observation()
     image = observation["top"]
-    assert image.dtype == np.uint8 and image.shape == (96, 96, 3) and image.flags.c_contiguous and image.flags.owndata
+    assert (
+        image.dtype == np.uint8
+        and image.shape == (96, 96, 3)
+        and image.flags.c_contiguous
+        and image.flags.owndata
+    )
     torch.from_numpy(image)  # would fail on a negative-stride view
     assert 0 <= observation["x.pos"] <= 512 and robot.block_keypoints().shape == (16,)
     sent = robot.send_action({"x.pos": 1000.0, "y.pos": -5.0})
@@ -123,19 +132,27 @@ def test_rtc_steers_the_chunk_onto_the_leftover_and_leaves_the_sketch_alone(obje
     config = policy.config
     obs = inference_obs(config, fake_batch(config, num=1))
     noise = torch.randn(1, config.horizon, 2, generator=torch.Generator().manual_seed(1))
-    sketch_noise = torch.randn(1, config.num_control_points - 1, 2, generator=torch.Generator().manual_seed(2))
+    sketch_noise = torch.randn(
+        1, config.num_control_points - 1, 2, generator=torch.Generator().manual_seed(2)
+    )
     leftover = torch.full((5, 2), 0.5)  # the previous chunk's unexecuted actions (normalized)
 
     def chunk(prev):
         policy.reset()
         return policy.predict_action_chunk(
-            obs, noise=noise.clone(), sketch_noise=sketch_noise.clone(), return_sketch=True,
-            inference_delay=2, prev_chunk_left_over=prev,
+            obs,
+            noise=noise.clone(),
+            sketch_noise=sketch_noise.clone(),
+            return_sketch=True,
+            inference_delay=2,
+            prev_chunk_left_over=prev,
         )
 
     free, free_sketch = chunk(None)
     guided, guided_sketch = chunk(leftover)
-    assert free.shape == guided.shape == (1, config.horizon - config.n_obs_steps + 1, 2)  # to the horizon's end
+    assert (
+        free.shape == guided.shape == (1, config.horizon - config.n_obs_steps + 1, 2)
+    )  # to the horizon's end
     error = lambda actions: (actions[0, :2] - 0.5).abs().mean()  # noqa: E731  (the delayed steps, weight 1)
     assert error(guided) < 0.5 * error(free)
     torch.testing.assert_close(guided_sketch, free_sketch)  # the sketch does not read the actions
@@ -160,13 +177,17 @@ def test_epsilon_guidance_is_flow_guidance_in_flow_coordinates():
     gen = torch.Generator().manual_seed(0)
     clean, eps = 0.8 * torch.rand(1, 8, 2, generator=gen) - 0.4, torch.randn(1, 8, 2, generator=gen)
     x = abar.sqrt() * clean + (1 - abar).sqrt() * eps  # a clean estimate inside the clip range
-    guide = lambda prefix: ActionPrefixGuide(objective, RTCProcessor(RTCConfig(execution_horizon=4)), prefix, 2, None, 1)  # noqa: E731
+    guide = lambda prefix: ActionPrefixGuide(  # noqa: E731
+        objective, RTCProcessor(RTCConfig(execution_horizon=4)), prefix, 2, None, 1
+    )
     torch.testing.assert_close(guide(clean[0, 1:5])(x, eps, timestep), eps, atol=1e-5, rtol=1e-5)
     target = torch.zeros(4, 2)
     guided_eps = guide(target)(x, eps, timestep)
     guided_clean = (x - (1 - abar).sqrt() * guided_eps) / abar.sqrt()
     assert (guided_clean[0, 1:3] - target[:2]).abs().mean() < (clean[0, 1:3] - target[:2]).abs().mean()
-    assert torch.equal(guided_eps[:, :1], eps[:, :1]) and torch.equal(guided_eps[:, 5:], eps[:, 5:])  # unweighted: as is
+    assert torch.equal(guided_eps[:, :1], eps[:, :1]) and torch.equal(
+        guided_eps[:, 5:], eps[:, 5:]
+    )  # unweighted: as is
 
 
 def test_rtc_observation_history_skips_a_repeated_observation():
@@ -187,14 +208,27 @@ def test_lerobot_rollout_episodic_records_a_dataset_that_loads(pixel_checkpoint,
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = tmp_path / "rollout_dataset"
-    run([
-        str(BIN / "lerobot-rollout"), "--strategy.type=episodic", "--inference.type=sync",
-        f"--policy.path={pixel_checkpoint}", *ROLLOUT_FLAGS, "--robot.episode_length=20",
-        f"--robot.summary_path={tmp_path / 'summary.json'}", "--strategy.reset_to_initial_position=false",
-        "--dataset.repo_id=local/rollout_pam_pusht", f"--dataset.root={root}", "--dataset.no_stamp=true",
-        "--dataset.push_to_hub=false", "--dataset.fps=10", "--dataset.num_episodes=2", "--dataset.episode_time_s=2",
-        "--dataset.reset_time_s=0", "--dataset.single_task=Push the T onto the target",
-    ])
+    run(
+        [
+            str(BIN / "lerobot-rollout"),
+            "--strategy.type=episodic",
+            "--inference.type=sync",
+            f"--policy.path={pixel_checkpoint}",
+            *ROLLOUT_FLAGS,
+            "--robot.episode_length=20",
+            f"--robot.summary_path={tmp_path / 'summary.json'}",
+            "--strategy.reset_to_initial_position=false",
+            "--dataset.repo_id=local/rollout_pam_pusht",
+            f"--dataset.root={root}",
+            "--dataset.no_stamp=true",
+            "--dataset.push_to_hub=false",
+            "--dataset.fps=10",
+            "--dataset.num_episodes=2",
+            "--dataset.episode_time_s=2",
+            "--dataset.reset_time_s=0",
+            "--dataset.single_task=Push the T onto the target",
+        ]
+    )
     dataset = LeRobotDataset("local/rollout_pam_pusht", root=root)
     assert dataset.num_episodes == 2 and dataset.num_frames > 0
     assert dataset.features["observation.state"]["names"] == ["x.pos", "y.pos"]
@@ -208,11 +242,19 @@ def test_lerobot_rollout_episodic_records_a_dataset_that_loads(pixel_checkpoint,
 
 @pytest.mark.slow
 def test_lerobot_rollout_with_real_time_chunking(pixel_checkpoint, tmp_path):
-    result = run([
-        str(BIN / "lerobot-rollout"), "--strategy.type=base", "--inference.type=rtc",
-        "--inference.rtc.execution_horizon=8", "--inference.queue_threshold=12", f"--policy.path={pixel_checkpoint}",
-        *ROLLOUT_FLAGS, "--duration=4", f"--robot.summary_path={tmp_path / 'summary.json'}",
-    ])
+    result = run(
+        [
+            str(BIN / "lerobot-rollout"),
+            "--strategy.type=base",
+            "--inference.type=rtc",
+            "--inference.rtc.execution_horizon=8",
+            "--inference.queue_threshold=12",
+            f"--policy.path={pixel_checkpoint}",
+            *ROLLOUT_FLAGS,
+            "--duration=4",
+            f"--robot.summary_path={tmp_path / 'summary.json'}",
+        ]
+    )
     assert "RTC inference error" not in result.stdout + result.stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["actions"] >= 5  # the background thread kept the queue fed
@@ -223,8 +265,15 @@ def test_lerobot_rollout_at_another_rate_than_the_training_data_is_refused(pixel
     """The checkpoint was trained on 10 fps data: --fps=30 is an error naming both rates and the flag,
     raised while the policy loads, before the robot connects."""
     flags = [flag for flag in ROLLOUT_FLAGS if not flag.startswith("--fps")]
-    command = [str(BIN / "lerobot-rollout"), "--strategy.type=base", "--inference.type=sync",
-               f"--policy.path={pixel_checkpoint}", *flags, "--fps=30", "--duration=2"]
+    command = [
+        str(BIN / "lerobot-rollout"),
+        "--strategy.type=base",
+        "--inference.type=sync",
+        f"--policy.path={pixel_checkpoint}",
+        *flags,
+        "--fps=30",
+        "--duration=2",
+    ]
     result = run(command, check=False)
     assert result.returncode != 0
     assert "trained on data recorded at 10 fps, and lerobot-rollout runs it at 30 fps" in result.stderr
@@ -249,10 +298,16 @@ def test_visualize_writes_a_playable_video_with_the_sketch_drawn(pixel_checkpoin
     from lerobot_pam.viz import draw_prediction
 
     video, stills = tmp_path / "rollout.mp4", tmp_path / "stills.png"
-    result = run([
-        str(BIN / "lerobot-pam-visualize"), f"--policy.path={pixel_checkpoint}", f"--output={video}",
-        "--max-steps=6", "--size=192", f"--stills={stills}",
-    ])
+    result = run(
+        [
+            str(BIN / "lerobot-pam-visualize"),
+            f"--policy.path={pixel_checkpoint}",
+            f"--output={video}",
+            "--max-steps=6",
+            "--size=192",
+            f"--stills={stills}",
+        ]
+    )
     assert "6 steps" in result.stdout
     frames = decode_video(video)
     assert len(frames) == 7 and frames[0].shape == (192, 192, 3)
@@ -261,8 +316,11 @@ def test_visualize_writes_a_playable_video_with_the_sketch_drawn(pixel_checkpoin
     assert np.abs(sheet[40:, 192:384].astype(int) - frames[2][40:].astype(int)).mean() < 3  # below the label
     # frame 0 is the reset scene (deterministic for the seed) with the first replan drawn on
     env = gym.make(
-        "gym_pusht/PushT-v0", obs_type="pixels_agent_pos", render_mode="rgb_array",
-        visualization_width=192, visualization_height=192,
+        "gym_pusht/PushT-v0",
+        obs_type="pixels_agent_pos",
+        render_mode="rgb_array",
+        visualization_width=192,
+        visualization_height=192,
     )
     env.reset(seed=100000)
     plain = draw_prediction(env.render(), None, None)
@@ -300,15 +358,25 @@ def test_aloha_sketch_is_projected_through_forward_kinematics(tmp_path):
     np.testing.assert_allclose(tools[0], live, atol=1e-9)  # FK of the current configuration = the simulator
     assert np.linalg.norm(tools[1] - tools[0], axis=-1).min() > 0.05
     camera = np.c_[tools.reshape(-1, 3), np.ones(4)] @ Camera(physics, 480, 640, camera_id="top").matrix.T
-    np.testing.assert_allclose(projector.project(tools.reshape(-1, 3), 480, 640), camera[:, :2] / camera[:, 2:], atol=1e-6)
+    np.testing.assert_allclose(
+        projector.project(tools.reshape(-1, 3), 480, 640), camera[:, :2] / camera[:, 2:], atol=1e-6
+    )
     frame = observation["pixels"]["top"]
-    drawn = np.abs(draw_aloha_prediction(frame, projector, np.linspace(joints, moved, 16), moved[None]).astype(int) - frame).sum(-1) > 0
+    drawn = (
+        np.abs(
+            draw_aloha_prediction(frame, projector, np.linspace(joints, moved, 16), moved[None]).astype(int)
+            - frame
+        ).sum(-1)
+        > 0
+    )
     end = np.round(projector.pixels(moved[None], 480, 640)[0]).astype(int)  # (2 sides, xy)
     assert all(drawn[y - 2 : y + 3, x - 2 : x + 3].any() for x, y in end) and drawn.mean() < 0.05
     env.close()
     # the whole video path with a tiny untrained ALOHA-shaped PAM (14-d state, one camera)
     policy, pre, post = tiny_aloha_policy()
-    result = record_aloha_rollout(None, tmp_path / "aloha.mp4", max_steps=3, policy_and_processors=(policy, pre, post))
+    result = record_aloha_rollout(
+        None, tmp_path / "aloha.mp4", max_steps=3, policy_and_processors=(policy, pre, post)
+    )
     frames = decode_video(result.video_path)
     assert result.replans == 1 and len(frames) == 4 and frames[0].shape == (480, 640, 3)
 
@@ -319,20 +387,31 @@ def tiny_aloha_policy():
     from lerobot_pam.configuration_pam import PamConfig
     from lerobot_pam.processor_pam import PamSketchTargetStep, make_pam_pre_post_processors
 
-    names = [f"{side}_arm_{joint}" for side in ("left", "right") for joint in
-             ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")]
+    names = [
+        f"{side}_arm_{joint}"
+        for side in ("left", "right")
+        for joint in ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")
+    ]
     config = PamConfig(
         input_features={
             "observation.state": PolicyFeature(FeatureType.STATE, (14,)),
             "observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, 480, 640)),
         },
         output_features={"action": PolicyFeature(FeatureType.ACTION, (14,))},
-        device="cpu", n_layers=1, dim_model=32, n_heads=2, num_inference_steps=2, sketch_state_names=names,
+        device="cpu",
+        n_layers=1,
+        dim_model=32,
+        n_heads=2,
+        num_inference_steps=2,
+        sketch_state_names=names,
     )
     assert config.sketch_dim == 12  # grippers are not in the sketch
     bounds = {"min": -torch.full((14,), 3.2), "max": torch.full((14,), 3.2)}
-    stats = {"observation.state": bounds, "action": bounds,
-             "observation.images.top": {"mean": torch.full((3, 1, 1), 0.5), "std": torch.full((3, 1, 1), 0.25)}}
+    stats = {
+        "observation.state": bounds,
+        "action": bounds,
+        "observation.images.top": {"mean": torch.full((3, 1, 1), 0.5), "std": torch.full((3, 1, 1), 0.25)},
+    }
     pre, post = make_pam_pre_post_processors(config, dataset_stats=stats)
     sketch_step = next(step for step in pre.steps if isinstance(step, PamSketchTargetStep))
     sketch_step.load_state_dict({"sketch_min": -torch.ones(11, 12), "sketch_max": torch.ones(11, 12)})
@@ -342,9 +421,13 @@ def tiny_aloha_policy():
 def test_visualize_cli_routes_a_14_dof_checkpoint_to_aloha(tmp_path, capsys):
     from lerobot_pam.viz import _env_type_of, main
 
-    (tmp_path / "config.json").write_text(json.dumps({"input_features": {"observation.state": {"shape": [14]}}}))
+    (tmp_path / "config.json").write_text(
+        json.dumps({"input_features": {"observation.state": {"shape": [14]}}})
+    )
     assert _env_type_of(tmp_path) == "aloha"
-    (tmp_path / "config.json").write_text(json.dumps({"input_features": {"observation.state": {"shape": [2]}}}))
+    (tmp_path / "config.json").write_text(
+        json.dumps({"input_features": {"observation.state": {"shape": [2]}}})
+    )
     assert _env_type_of(tmp_path) == "pusht"
     with pytest.raises(SystemExit):
         main(["--help"])
@@ -362,7 +445,7 @@ def test_contact_sheet_picks_evenly_spaced_frames_and_shrinks_tall_ones(tmp_path
     sheet_path = write_contact_sheet(tmp_path / "clip.mp4", tmp_path / "sheet.png", count=4, max_height=240)
     sheet = cv2.imread(str(sheet_path))
     assert sheet.shape == (240, 4 * 320, 3)
-    levels = [int(np.median(sheet[60:, k * 320:(k + 1) * 320])) for k in range(4)]
+    levels = [int(np.median(sheet[60:, k * 320 : (k + 1) * 320])) for k in range(4)]
     assert all(abs(level - 30 * index) <= 4 for level, index in zip(levels, (0, 2, 4, 6))), levels
     (tmp_path / "empty.mp4").write_bytes(b"")
     with pytest.raises(ValueError, match="not a readable video"):

@@ -90,6 +90,10 @@ def test_sampler_calls_network_once_per_call_and_updates_only_active_streams():
 def test_action_only_sampling_ignores_sketch():
     schedule = discrete_schedule(DiffusionObjective(sampler="ddim").inference_levels(16), 0.0)
     z, a = staggered_sample(
-        lambda z, a, call: (None, torch.ones_like(a)), lambda x, u, level, next_level: x + u, None, torch.zeros(1, 4, 2), schedule
+        lambda z, a, call: (None, torch.ones_like(a)),
+        lambda x, u, level, next_level: x + u,
+        None,
+        torch.zeros(1, 4, 2),
+        schedule,
     )
     assert z is None and float(a[0, 0, 0]) == 16

@@ -22,12 +22,16 @@ from lerobot_pam.modeling_pam import PamPolicy
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 RESULTS = ROOT / "benchmarks" / "results" / "converged_pusht.json"
-SHIPPED = sorted(path.parent for path in (ROOT / "benchmarks" / "checkpoints" / "pusht_keypoints").glob("*/reproduce.json"))
+SHIPPED = sorted(
+    path.parent for path in (ROOT / "benchmarks" / "checkpoints" / "pusht_keypoints").glob("*/reproduce.json")
+)
 FIRST_BATCH = 10  # the benchmark evaluates in batches of 10: its first batch replays exactly on its own
 # The rows were measured with bf16 autocast on AMX. Another CPU rounds bf16 (and even fp32) differently, and
 # Push-T's contacts grow a 1-ulp difference into another trajectory: there the replay is statistical, not exact.
 SAME_KERNELS = "amx_bf16" in Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else False
-CONVERGED_MARGIN = 0.1  # a 10-episode mean of a converged policy, elsewhere: within 0.1 of the row's (untrained: ~0.1)
+CONVERGED_MARGIN = (
+    0.1  # a 10-episode mean of a converged policy, elsewhere: within 0.1 of the row's (untrained: ~0.1)
+)
 
 
 def reproduce_of(folder: Path) -> dict:
@@ -69,8 +73,13 @@ def test_lerobot_eval_on_the_packaged_checkpoint_replays_the_rows_first_batch(tm
     args = shlex.split(row["eval_command"])[1:]
     args = [a for a in args if not a.startswith(("--policy.path=", "--output_dir=", "--eval.n_episodes="))]
     assert f"--eval.batch_size={FIRST_BATCH}" in args
-    cmd = [str(BIN / "lerobot-eval"), f"--policy.path={folder}", f"--output_dir={tmp_path / 'eval'}",
-           f"--eval.n_episodes={FIRST_BATCH}", *args]
+    cmd = [
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={folder}",
+        f"--output_dir={tmp_path / 'eval'}",
+        f"--eval.n_episodes={FIRST_BATCH}",
+        *args,
+    ]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env)
     assert result.returncode == 0, result.stderr[-4000:]
@@ -82,7 +91,9 @@ def test_lerobot_eval_on_the_packaged_checkpoint_replays_the_rows_first_batch(tm
     else:
         assert len(task["metrics"]["max_rewards"]) == FIRST_BATCH
         mean, wanted = sum(task["metrics"]["max_rewards"]) / FIRST_BATCH, sum(expected) / FIRST_BATCH
-        assert mean >= wanted - CONVERGED_MARGIN, f"{mean:.3f} on this CPU vs the row's {wanted:.3f} (measured on AMX)"
+        assert mean >= wanted - CONVERGED_MARGIN, (
+            f"{mean:.3f} on this CPU vs the row's {wanted:.3f} (measured on AMX)"
+        )
 
 
 def test_the_demo_films_the_best_evaluated_episode():

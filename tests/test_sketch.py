@@ -258,7 +258,9 @@ def test_endpoints_hold_exactly(path, m, parameterization):
 @FAST
 @given(path=random_paths(), m=control_points)
 def test_batched_endpoints_hold_exactly(path, m):
-    coeffs = BatchedSketchFitter(m)(torch.from_numpy(path)[None], torch.tensor([len(path)]), eps=default_eps(path))[0]
+    coeffs = BatchedSketchFitter(m)(
+        torch.from_numpy(path)[None], torch.tensor([len(path)]), eps=default_eps(path)
+    )[0]
     np.testing.assert_array_equal(coeffs[0].numpy(), 0.0)
     if resample_path(path) is not None:
         np.testing.assert_array_equal(coeffs[-1].numpy(), path[-1] - path[0])
@@ -298,13 +300,16 @@ def test_degenerate_paths_give_zero_sketch(parameterization):
 
 
 @pytest.mark.parametrize("parameterization", ["arc_length", "time"])
-@pytest.mark.parametrize("length, zero", [(0.3, True), (0.7, True), (np.nextafter(1.0, 0.0), True), (1.0, False), (1.2, False)])
+@pytest.mark.parametrize(
+    "length, zero", [(0.3, True), (0.7, True), (np.nextafter(1.0, 0.0), True), (1.0, False), (1.2, False)]
+)
 def test_zero_sketch_exactly_when_total_length_below_eps(parameterization, length, zero):
     """L < eps -> zero sketch; L >= eps keeps the endpoint even if every sample is dropped."""
     path = np.array([[0.0, 0.0], [0.6 * length, 0.0], [0.6 * length, 0.4 * length]])  # L = length, eps = 1
     coeffs = fit_sketch(path, 6, eps=1.0, parameterization=parameterization)
     batched = BatchedSketchFitter(6, parameterization=parameterization)(
-        torch.from_numpy(path)[None], torch.tensor([3]), eps=1.0)[0].numpy()
+        torch.from_numpy(path)[None], torch.tensor([3]), eps=1.0
+    )[0].numpy()
     np.testing.assert_allclose(batched, coeffs, atol=1e-15)
     if zero:
         np.testing.assert_array_equal(coeffs, 0.0)
@@ -326,9 +331,13 @@ def test_sketch_scales_with_the_path(vertices, scale, m):
     """eps is relative to the range, so huge and tiny paths give the scaled sketch, all finite."""
     coeffs = fit_sketch(vertices * scale, m)
     assert np.all(np.isfinite(coeffs))
-    np.testing.assert_allclose(coeffs, scale * fit_sketch(vertices, m), rtol=0, atol=1e-9 * scale * scale_of(vertices))
+    np.testing.assert_allclose(
+        coeffs, scale * fit_sketch(vertices, m), rtol=0, atol=1e-9 * scale * scale_of(vertices)
+    )
     batched = BatchedSketchFitter(m)(
-        torch.from_numpy(vertices * scale)[None], torch.tensor([len(vertices)]), eps=default_eps(vertices * scale)
+        torch.from_numpy(vertices * scale)[None],
+        torch.tensor([len(vertices)]),
+        eps=default_eps(vertices * scale),
     )[0].numpy()
     np.testing.assert_allclose(batched, coeffs, rtol=0, atol=1e-10 * scale * scale_of(vertices))
 
@@ -407,7 +416,9 @@ def test_batched_fitter_matches_numpy_on_padded_batches(paths, m, parameterizati
         reference = resample_path(p, eps=eps, parameterization=parameterization)
         assert bool(degenerate[i]) == (reference is None)
         if reference is not None:
-            np.testing.assert_allclose(resampled[i].numpy(), reference, rtol=0, atol=1e-12 * max(scale_of(p), 1.0))
+            np.testing.assert_allclose(
+                resampled[i].numpy(), reference, rtol=0, atol=1e-12 * max(scale_of(p), 1.0)
+            )
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
@@ -416,11 +427,15 @@ def test_fit_sketch_torch_input_returns_torch(dtype):
     result = fit_sketch(torch.tensor(path, dtype=dtype), 12)
     assert torch.is_tensor(result) and result.dtype == dtype and result.shape == (12, 3)
     expected = fit_sketch(np.asarray(torch.tensor(path, dtype=dtype), dtype=np.float64), 12)
-    np.testing.assert_allclose(result.double().numpy(), expected, rtol=1e-6 if dtype == torch.float32 else 1e-12, atol=1e-6)
+    np.testing.assert_allclose(
+        result.double().numpy(), expected, rtol=1e-6 if dtype == torch.float32 else 1e-12, atol=1e-6
+    )
 
 
 def test_batched_fitter_handles_all_single_sample_batch():
-    coeffs = BatchedSketchFitter(6)(torch.ones(3, 1, 2, dtype=torch.float64), torch.ones(3, dtype=torch.long), eps=1e-8)
+    coeffs = BatchedSketchFitter(6)(
+        torch.ones(3, 1, 2, dtype=torch.float64), torch.ones(3, dtype=torch.long), eps=1e-8
+    )
     assert coeffs.shape == (3, 6, 2) and (coeffs == 0).all()
 
 
@@ -438,7 +453,9 @@ def test_retention_drops_increments_at_most_eps(eps, kept):
     expected = np.stack([np.interp(grid, phase_all[kept], RETENTION_PATH[kept, j]) for j in range(2)], 1)
     expected[-1] = RETENTION_PATH[-1]
     np.testing.assert_allclose(resample_path(RETENTION_PATH, eps=eps), expected, rtol=0, atol=1e-15)
-    batched, _ = BatchedSketchFitter(12).resample(torch.from_numpy(RETENTION_PATH)[None], torch.tensor([4]), eps=eps)
+    batched, _ = BatchedSketchFitter(12).resample(
+        torch.from_numpy(RETENTION_PATH)[None], torch.tensor([4]), eps=eps
+    )
     np.testing.assert_allclose(batched[0].numpy(), expected, rtol=0, atol=1e-15)
 
 
@@ -454,7 +471,9 @@ def test_retention_compares_with_the_preceding_original_sample():
     resampled = resample_path(drift, eps=0.5)
     np.testing.assert_array_equal(resampled[:-1], 0.0)  # only q_t retained, then the endpoint
     assert resampled[-1, 0] == pytest.approx(1.2)
-    batched, degenerate = BatchedSketchFitter(6).resample(torch.from_numpy(drift)[None], torch.tensor([4]), eps=0.5)
+    batched, degenerate = BatchedSketchFitter(6).resample(
+        torch.from_numpy(drift)[None], torch.tensor([4]), eps=0.5
+    )
     assert not degenerate[0]
     np.testing.assert_allclose(batched[0].numpy(), resampled, atol=1e-15)
 
@@ -488,8 +507,11 @@ def test_time_variant_equals_arc_length_at_constant_speed(length):
 
 @FAST
 @given(
-    targets=hnp.arrays(np.float32, st.tuples(st.integers(2, 30), st.integers(3, 11), st.integers(1, 3)),
-                       elements=st.floats(-1000, 1000, width=32)),
+    targets=hnp.arrays(
+        np.float32,
+        st.tuples(st.integers(2, 30), st.integers(3, 11), st.integers(1, 3)),
+        elements=st.floats(-1000, 1000, width=32),
+    ),
     constant_entry=st.booleans(),
 )
 def test_normalizer_round_trip_and_range(targets, constant_entry):
@@ -509,14 +531,18 @@ def test_normalizer_round_trip_and_range(targets, constant_entry):
     np.testing.assert_allclose(normalized[:, constant].numpy(), shifted[:, constant].numpy(), atol=1e-6)
     if constant_entry:
         assert bool(constant[0, 0]) and (normalized[:, 0, 0] == 0).all()
-    np.testing.assert_allclose(normalizer.unnormalize(normalized).numpy(), targets.numpy(), rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(
+        normalizer.unnormalize(normalized).numpy(), targets.numpy(), rtol=1e-5, atol=1e-3
+    )
 
 
 def test_normalizer_float64_round_trip_is_tight():
     targets = torch.randn(100, 11, 2, dtype=torch.float64) * torch.tensor([1.0, 1e3])
     normalizer = SketchNormalizer.from_targets(targets)
     values = torch.randn(7, 11, 2, dtype=torch.float64)
-    np.testing.assert_allclose(normalizer.unnormalize(normalizer.normalize(values)).numpy(), values.numpy(), atol=1e-12)
+    np.testing.assert_allclose(
+        normalizer.unnormalize(normalizer.normalize(values)).numpy(), values.numpy(), atol=1e-12
+    )
 
 
 def test_normalizer_constant_entries_keep_unit_scale():
@@ -526,7 +552,9 @@ def test_normalizer_constant_entries_keep_unit_scale():
     normalizer = SketchNormalizer.from_targets(targets)
     probe = torch.tensor([[[0.5], [3.0], [12.0]]])
     out = normalizer.normalize(probe)
-    np.testing.assert_allclose(out.numpy().ravel(), [0.5, 0.0, 2.0], atol=1e-7)  # unit scale, minimum subtracted
+    np.testing.assert_allclose(
+        out.numpy().ravel(), [0.5, 0.0, 2.0], atol=1e-7
+    )  # unit scale, minimum subtracted
     np.testing.assert_allclose(normalizer.unnormalize(out).numpy(), probe.numpy(), atol=1e-6)
 
 

@@ -40,11 +40,13 @@ def root(tmp_path_factory):
     rng = np.random.default_rng(0)
     for episode, length in enumerate(EPISODE_LENGTHS):
         for _ in range(length):
-            dataset.add_frame({
-                "observation.state": rng.normal(episode, 1.0, size=3).astype(np.float32),
-                "action": rng.uniform(-1, 1, size=2).astype(np.float32),
-                "task": "push" if episode % 2 else "pull",
-            })
+            dataset.add_frame(
+                {
+                    "observation.state": rng.normal(episode, 1.0, size=3).astype(np.float32),
+                    "action": rng.uniform(-1, 1, size=2).astype(np.float32),
+                    "task": "push" if episode % 2 else "pull",
+                }
+            )
         dataset.save_episode()
     dataset.finalize()
     return root

@@ -75,7 +75,9 @@ def reconstruction_errors(
     Paper: App. A.3 (E_rec(M)).
     """
     fitters = {m: BatchedSketchFitter(m, num_phase_samples, parameterization) for m in num_control_points}
-    bases = {m: torch.from_numpy(fit_operator(m, num_phase_samples).basis.copy()) for m in num_control_points}  # (N, M)
+    bases = {
+        m: torch.from_numpy(fit_operator(m, num_phase_samples).basis.copy()) for m in num_control_points
+    }  # (N, M)
     squared_error = dict.fromkeys(num_control_points, 0.0)
     resampler = next(iter(fitters.values()))
     num_degenerate = 0
@@ -134,7 +136,8 @@ def audit_capacity(
     return {
         "delta_step": reference,
         "candidates": [
-            {"num_control_points": m, "e_rec": errors[m], "normalized_error": errors[m] / reference} for m in candidates
+            {"num_control_points": m, "e_rec": errors[m], "normalized_error": errors[m] / reference}
+            for m in candidates
         ],
         "recommended_num_control_points": recommend(errors, reference),
         "num_anchors": int(len(anchors)),
@@ -157,8 +160,12 @@ def format_table(result: dict) -> str:
     """Markdown table of M, E_rec(M), E_rec/delta_step, with the recommended row marked."""
     lines = ["| M | E_rec(M) | E_rec / delta_step |", "|---:|---:|---:|"]
     for row in result["candidates"]:
-        mark = " <- recommended" if row["num_control_points"] == result["recommended_num_control_points"] else ""
-        lines.append(f"| {row['num_control_points']} | {row['e_rec']:.4g} | {row['normalized_error']:.4f}{mark} |")
+        mark = (
+            " <- recommended" if row["num_control_points"] == result["recommended_num_control_points"] else ""
+        )
+        lines.append(
+            f"| {row['num_control_points']} | {row['e_rec']:.4g} | {row['normalized_error']:.4f}{mark} |"
+        )
     return "\n".join(lines)
 
 
@@ -177,8 +184,14 @@ def plot_audit(result: dict, path: Path, title: str = "") -> None:
     axis.axhline(1.0, linestyle="--", color="gray", label="ratio = 1")
     recommended = result["recommended_num_control_points"]
     if recommended is not None:
-        axis.plot([recommended], [ratio[ms.index(recommended)]], "o", color="tab:blue", markersize=9,
-                  label=f"recommended M = {recommended}")
+        axis.plot(
+            [recommended],
+            [ratio[ms.index(recommended)]],
+            "o",
+            color="tab:blue",
+            markersize=9,
+            label=f"recommended M = {recommended}",
+        )
     axis.set_yscale("log")
     axis.yaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
     axis.yaxis.set_minor_locator(matplotlib.ticker.LogLocator(subs=(2.0, 3.0, 5.0)))
@@ -216,36 +229,70 @@ def build_parser() -> argparse.ArgumentParser:
         prog="lerobot-pam-audit",
         description="PAM sketch capacity audit (Appendix A.3): E_rec(M) vs the per-step motion reference delta_step.",
     )
-    parser.add_argument("--dataset.repo_id", dest="repo_id", default=None,
-                        help="dataset repo id; locates the dataset under $HF_LEROBOT_HOME when --dataset.root is not given")
-    parser.add_argument("--dataset.root", dest="root", default=None,
-                        help="local LeRobotDataset root (the folder holding meta/ and data/)")
-    parser.add_argument("--dataset.episodes", dest="episodes", type=_int_list, default=None,
-                        help="training episodes to audit, comma-separated indices (default: every episode)")
+    parser.add_argument(
+        "--dataset.repo_id",
+        dest="repo_id",
+        default=None,
+        help="dataset repo id; locates the dataset under $HF_LEROBOT_HOME when --dataset.root is not given",
+    )
+    parser.add_argument(
+        "--dataset.root",
+        dest="root",
+        default=None,
+        help="local LeRobotDataset root (the folder holding meta/ and data/)",
+    )
+    parser.add_argument(
+        "--dataset.episodes",
+        dest="episodes",
+        type=_int_list,
+        default=None,
+        help="training episodes to audit, comma-separated indices (default: every episode)",
+    )
     parser.add_argument("--state-key", default="observation.state", help="robot-configuration feature")
-    parser.add_argument("--exclude", type=_exclude_list, default=None,
-                        help="dims left out of the sketch, indices or names, comma-separated; default: names "
-                             "containing 'gripper'; '' or 'none' keeps every dim")
-    parser.add_argument("--num-control-points", type=_int_list, default=list(DEFAULT_CANDIDATES),
-                        help="candidate M values, comma-separated (default: %(default)s)")
+    parser.add_argument(
+        "--exclude",
+        type=_exclude_list,
+        default=None,
+        help="dims left out of the sketch, indices or names, comma-separated; default: names "
+        "containing 'gripper'; '' or 'none' keeps every dim",
+    )
+    parser.add_argument(
+        "--num-control-points",
+        type=_int_list,
+        default=list(DEFAULT_CANDIDATES),
+        help="candidate M values, comma-separated (default: %(default)s)",
+    )
     parser.add_argument("--num-phase-samples", type=int, default=DEFAULT_NUM_PHASE_SAMPLES)
     parser.add_argument("--parameterization", choices=PARAMETERIZATIONS, default="arc_length")
-    parser.add_argument("--drop-n-last-frames", type=int, default=DEFAULT_DROP_N_LAST_FRAMES,
-                        help="anchors = training-sampler frames: the last N frames of each episode are never "
-                             "sampled (7 for LeRobot's diffusion policy / Diffusion Policy's Push-T sampler; "
-                             "0 = every frame)")
+    parser.add_argument(
+        "--drop-n-last-frames",
+        type=int,
+        default=DEFAULT_DROP_N_LAST_FRAMES,
+        help="anchors = training-sampler frames: the last N frames of each episode are never "
+        "sampled (7 for LeRobot's diffusion policy / Diffusion Policy's Push-T sampler; "
+        "0 = every frame)",
+    )
     parser.add_argument("--batch-size", type=int, default=DEFAULT_BATCH_SIZE, help="anchors per batch")
-    parser.add_argument("--output-dir", type=Path, default=Path("outputs/pam_audit"),
-                        help="where audit.json and audit.png are written")
+    parser.add_argument(
+        "--output-dir",
+        type=Path,
+        default=Path("outputs/pam_audit"),
+        help="where audit.json and audit.png are written",
+    )
     return parser
 
 
 def resolve_root(repo_id: str | None, root: str | None) -> Path:
     """--dataset.root, else $HF_LEROBOT_HOME/<repo_id> (LeRobot's default); must exist."""
     if root is None and repo_id is None:
-        raise SystemExit("error: pass --dataset.root=/path/to/dataset (or --dataset.repo_id of a dataset in $HF_LEROBOT_HOME).")
+        raise SystemExit(
+            "error: pass --dataset.root=/path/to/dataset (or --dataset.repo_id of a dataset in $HF_LEROBOT_HOME)."
+        )
     if root is None:
-        home = os.environ.get("HF_LEROBOT_HOME") or Path(os.environ.get("HF_HOME", "~/.cache/huggingface")) / "lerobot"
+        home = (
+            os.environ.get("HF_LEROBOT_HOME")
+            or Path(os.environ.get("HF_HOME", "~/.cache/huggingface")) / "lerobot"
+        )
         path = Path(home).expanduser() / repo_id
     else:
         path = Path(root).expanduser()
@@ -261,23 +308,39 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     root = resolve_root(args.repo_id, args.root)
     try:
-        table = ConfigurationTable.from_dataset(root, args.state_key, exclude=args.exclude, training_episodes=args.episodes)
+        table = ConfigurationTable.from_dataset(
+            root, args.state_key, exclude=args.exclude, training_episodes=args.episodes
+        )
         result = audit_capacity(
-            table, args.num_control_points, args.num_phase_samples, args.parameterization,
-            args.drop_n_last_frames, args.batch_size, progress=True,
+            table,
+            args.num_control_points,
+            args.num_phase_samples,
+            args.parameterization,
+            args.drop_n_last_frames,
+            args.batch_size,
+            progress=True,
         )
     except (FileNotFoundError, KeyError, ValueError) as error:
         raise SystemExit(f"error: {error.args[0] if error.args else error}") from error
     result = {"dataset_root": str(root), "repo_id": args.repo_id, "state_key": args.state_key, **result}
     args.output_dir.mkdir(parents=True, exist_ok=True)
     (args.output_dir / "audit.json").write_text(json.dumps(result, indent=2))
-    plot_audit(result, args.output_dir / "audit.png", title=f"{args.repo_id or root.name}: δ_step = {result['delta_step']:.4g}")
-    print(f"{result['num_anchors']} anchors in {result['num_episodes']} episodes, sketch dims {result['sketch_dims']}, "
-          f"delta_step = {result['delta_step']:.6g}")
+    plot_audit(
+        result,
+        args.output_dir / "audit.png",
+        title=f"{args.repo_id or root.name}: δ_step = {result['delta_step']:.4g}",
+    )
+    print(
+        f"{result['num_anchors']} anchors in {result['num_episodes']} episodes, sketch dims {result['sketch_dims']}, "
+        f"delta_step = {result['delta_step']:.6g}"
+    )
     print(format_table(result))
     recommended = result["recommended_num_control_points"]
-    print(f"recommended M = {recommended} (smallest M with E_rec(M) < delta_step)" if recommended is not None
-          else "no candidate reaches E_rec(M) < delta_step; try larger M")
+    print(
+        f"recommended M = {recommended} (smallest M with E_rec(M) < delta_step)"
+        if recommended is not None
+        else "no candidate reaches E_rec(M) < delta_step; try larger M"
+    )
     print(f"wrote {args.output_dir / 'audit.json'} and {args.output_dir / 'audit.png'}")
     return 0
 

@@ -62,12 +62,20 @@ def require_matching_features(pretrained_dir: str | Path, config: Any) -> None:
     saved = saved_features(pretrained_dir)
     if saved is None:
         return
-    current = {name: tuple(f.shape) for name, f in {**config.input_features, **config.output_features}.items()}
+    current = {
+        name: tuple(f.shape) for name, f in {**config.input_features, **config.output_features}.items()
+    }
     current.update(env_features())
-    differ = {name: (saved[name], current[name]) for name in saved.keys() & current.keys() if saved[name] != current[name]}
+    differ = {
+        name: (saved[name], current[name])
+        for name in saved.keys() & current.keys()
+        if saved[name] != current[name]
+    }
     if not differ:
         return
-    listing = "; ".join(f"{name}: checkpoint {want}, here {got}" for name, (want, got) in sorted(differ.items()))
+    listing = "; ".join(
+        f"{name}: checkpoint {want}, here {got}" for name, (want, got) in sorted(differ.items())
+    )
     raise ValueError(
         f"The PAM checkpoint {pretrained_dir} was trained for another robot or env: {listing}. Run it on the "
         "robot or env whose features it was trained on (its config.json lists them), e.g. --env.type/--env.task "
@@ -88,6 +96,8 @@ def require_matching_rate(config: Any) -> None:
         f"({rate.flag})"
     )
     if getattr(config, "allow_rate_mismatch", False):
-        logging.getLogger("lerobot_pam").warning(f"{message}. Running anyway: --policy.allow_rate_mismatch=true.")
+        logging.getLogger("lerobot_pam").warning(
+            f"{message}. Running anyway: --policy.allow_rate_mismatch=true."
+        )
         return
     raise ValueError(f"{message}, or pass --policy.allow_rate_mismatch=true to run it anyway.")

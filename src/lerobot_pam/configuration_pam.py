@@ -163,30 +163,52 @@ class PamConfig(PreTrainedConfig):
             self.num_control_points >= 4,
             f"num_control_points must be >= 4 for a clamped cubic B-spline, got {self.num_control_points}.",
         )
-        _require(self.num_phase_samples >= self.num_control_points, "num_phase_samples must be >= num_control_points.")
+        _require(
+            self.num_phase_samples >= self.num_control_points,
+            "num_phase_samples must be >= num_control_points.",
+        )
         _require(
             self.sketch_parameterization in PARAMETERIZATIONS,
             f"sketch_parameterization must be one of {PARAMETERIZATIONS}, got {self.sketch_parameterization!r}.",
         )
         _require(0.0 <= self.sketch_lead <= 1.0, f"sketch_lead must lie in [0, 1], got {self.sketch_lead}.")
-        _require(self.attention in ATTENTIONS, f"attention must be one of {ATTENTIONS}, got {self.attention!r}.")
-        _require(self.objective in OBJECTIVES, f"objective must be one of {OBJECTIVES}, got {self.objective!r}.")
+        _require(
+            self.attention in ATTENTIONS, f"attention must be one of {ATTENTIONS}, got {self.attention!r}."
+        )
+        _require(
+            self.objective in OBJECTIVES, f"objective must be one of {OBJECTIVES}, got {self.objective!r}."
+        )
         allowed = SAMPLERS_BY_OBJECTIVE[self.objective]
         _require(
             self.sampler in allowed,
             f"sampler {self.sampler!r} does not fit objective {self.objective!r}; use one of {allowed} "
             "(ddpm/ddim for --policy.objective=diffusion, euler for --policy.objective=flow).",
         )
-        _require(self.num_inference_steps >= 1, f"num_inference_steps must be >= 1, got {self.num_inference_steps}.")
+        _require(
+            self.num_inference_steps >= 1,
+            f"num_inference_steps must be >= 1, got {self.num_inference_steps}.",
+        )
         if self.objective == "diffusion":
             _require(
                 self.num_inference_steps <= self.num_train_timesteps,
                 f"num_inference_steps={self.num_inference_steps} exceeds num_train_timesteps={self.num_train_timesteps}.",
             )
-        _require(self.dim_model % self.n_heads == 0, f"dim_model={self.dim_model} must be divisible by n_heads={self.n_heads}.")
-        _require(self.sketch_loss_weight >= 0 and self.action_loss_weight > 0, "Loss weights must be >= 0 (action > 0).")
-        _require(0.0 <= self.attention_dropout < 1.0, f"attention_dropout must be in [0, 1), got {self.attention_dropout}.")
-        _require(self.vision_backbone.startswith("resnet"), f"vision_backbone must be a ResNet, got {self.vision_backbone}.")
+        _require(
+            self.dim_model % self.n_heads == 0,
+            f"dim_model={self.dim_model} must be divisible by n_heads={self.n_heads}.",
+        )
+        _require(
+            self.sketch_loss_weight >= 0 and self.action_loss_weight > 0,
+            "Loss weights must be >= 0 (action > 0).",
+        )
+        _require(
+            0.0 <= self.attention_dropout < 1.0,
+            f"attention_dropout must be in [0, 1), got {self.attention_dropout}.",
+        )
+        _require(
+            self.vision_backbone.startswith("resnet"),
+            f"vision_backbone must be a ResNet, got {self.vision_backbone}.",
+        )
         _require(
             not (self.use_group_norm and self.pretrained_backbone_weights),
             "use_group_norm replaces BatchNorm and would ruin pretrained weights; set one of them off.",
@@ -216,7 +238,10 @@ class PamConfig(PreTrainedConfig):
             )
         if self.image_features:
             shapes = {tuple(ft.shape) for ft in self.image_features.values()}
-            _require(len(shapes) == 1, f"All cameras must share one shape (after --policy.resize_shape); got {shapes}.")
+            _require(
+                len(shapes) == 1,
+                f"All cameras must share one shape (after --policy.resize_shape); got {shapes}.",
+            )
             (channels, height, width) = next(iter(shapes))
             size = self.resize_shape or (height, width)
             if self.crop_shape is not None:
@@ -240,7 +265,9 @@ class PamConfig(PreTrainedConfig):
 
         state = self.input_features.get(self.sketch_state_key)
         if state is None:
-            raise ValueError(f"{self.sketch_state_key!r} is not an input feature; set --policy.sketch_state_key.")
+            raise ValueError(
+                f"{self.sketch_state_key!r} is not an input feature; set --policy.sketch_state_key."
+            )
         dim = state.shape[-1]
         excluded = resolve_excluded_dims(self.sketch_state_names, self.sketch_exclude_dims, dim)
         return [i for i in range(dim) if i not in excluded]

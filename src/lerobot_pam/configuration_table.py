@@ -25,7 +25,9 @@ import torch
 from lerobot_pam.sketch import default_eps
 
 
-def resolve_excluded_dims(names: Sequence[str] | None, exclude: Sequence[int | str] | None, dim: int) -> list[int]:
+def resolve_excluded_dims(
+    names: Sequence[str] | None, exclude: Sequence[int | str] | None, dim: int
+) -> list[int]:
     """Indices of dimensions left out of the sketch.
 
     `exclude=None` drops every dimension whose name contains "gripper" (grippers stay in the
@@ -106,7 +108,9 @@ class ConfigurationTable:
             )
         table = parquet.to_table(columns=[state_key, "index", "episode_index"])
         if table.num_rows == 0:
-            raise ValueError(f"The dataset at {root} has no frames; record or port episodes before building sketches.")
+            raise ValueError(
+                f"The dataset at {root} has no frames; record or port episodes before building sketches."
+            )
         if state_names is None:
             state_names = read_state_names(root, state_key)
         order = np.argsort(table.column("index").to_numpy())
@@ -133,9 +137,13 @@ class ConfigurationTable:
         states = np.asarray(states, dtype=np.float64).reshape(len(states), -1)
         episode_index = np.asarray(episode_index)
         if index is not None and not np.array_equal(index, first_index + np.arange(len(index))):
-            raise ValueError("Dataset frame indices are not contiguous; re-export the dataset with LeRobot's tools.")
+            raise ValueError(
+                "Dataset frame indices are not contiguous; re-export the dataset with LeRobot's tools."
+            )
         if len(episode_index) > 1 and np.any(np.diff(episode_index) < 0):
-            raise ValueError("Frames are not grouped by episode; the dataset's `index` order must follow episodes.")
+            raise ValueError(
+                "Frames are not grouped by episode; the dataset's `index` order must follow episodes."
+            )
         excluded = resolve_excluded_dims(state_names, exclude, states.shape[1])
         sketch_dims = [i for i in range(states.shape[1]) if i not in excluded]
         if not sketch_dims:
@@ -153,9 +161,15 @@ class ConfigurationTable:
                     f"(it has {len(np.unique(episode_index))}, indices {int(episode_index.min())}.."
                     f"{int(episode_index.max())}); pass indices of the dataset's episodes, or None for all."
                 )
-        training = np.ones(len(episode_index), bool) if training_episodes is None else np.isin(episode_index, training_episodes)
+        training = (
+            np.ones(len(episode_index), bool)
+            if training_episodes is None
+            else np.isin(episode_index, training_episodes)
+        )
         eps = default_eps(configurations[training])
-        return cls(configurations, episode_index, episode_end, first_index, sketch_dims, training_episodes, eps)
+        return cls(
+            configurations, episode_index, episode_end, first_index, sketch_dims, training_episodes, eps
+        )
 
     def __len__(self) -> int:
         return len(self.configurations)

@@ -82,16 +82,22 @@ def run_converged(output_dir: Path, episodes: int):
     _run(eval_command(checkpoint, eval_dir, episodes))
     info = json.loads((eval_dir / "eval_info.json").read_text())
     seed, coverage = best_episode_seed(info, EVAL_SEED)
-    video = record_pusht_rollout(checkpoint, output_dir / "converged_pam_sketch_rollout.mp4", KEYPOINTS, seed=seed)
+    video = record_pusht_rollout(
+        checkpoint, output_dir / "converged_pam_sketch_rollout.mp4", KEYPOINTS, seed=seed
+    )
     return checkpoint, info["overall"], seed, coverage, video
 
 
 def print_converged(checkpoint: Path, overall: dict, seed: int, coverage: float, video) -> None:
     print(f"\nconverged PAM   {checkpoint} (shipped with the package)")
-    print(f"lerobot-eval    coverage (avg_max_reward) {overall['avg_max_reward']:.3f}, success {overall['pc_success']:.0f}% "
-          f"over {overall['n_episodes']} episodes")
-    print(f"sketch video    {video.video_path}: env seed {seed} (the best of those episodes, coverage {coverage:.3f}); "
-          f"this rollout reached {video.max_reward:.3f}{', success' if video.success else ''}")
+    print(
+        f"lerobot-eval    coverage (avg_max_reward) {overall['avg_max_reward']:.3f}, success {overall['pc_success']:.0f}% "
+        f"over {overall['n_episodes']} episodes"
+    )
+    print(
+        f"sketch video    {video.video_path}: env seed {seed} (the best of those episodes, coverage {coverage:.3f}); "
+        f"this rollout reached {video.max_reward:.3f}{', success' if video.success else ''}"
+    )
 
 
 def best_episode_seed(eval_info: dict, first_seed: int) -> tuple[int, float]:
@@ -109,8 +115,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=64)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--seed", type=int, default=1000)
-    parser.add_argument("--converged", action=argparse.BooleanOptionalAction, default=True,
-                        help="also evaluate the shipped converged PAM and draw its sketch video")
+    parser.add_argument(
+        "--converged",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also evaluate the shipped converged PAM and draw its sketch video",
+    )
     args = parser.parse_args(argv)
     if args.output_dir.exists() and any(args.output_dir.iterdir()):
         parser.error(f"{args.output_dir} is not empty; pass --output-dir to a new folder or delete it.")
@@ -123,14 +133,20 @@ def main(argv: list[str] | None = None) -> int:
 
     from lerobot_pam.viz import record_pusht_rollout
 
-    video = record_pusht_rollout(checkpoint, args.output_dir / "pam_sketch_rollout.mp4", KEYPOINTS, seed=EVAL_SEED)
+    video = record_pusht_rollout(
+        checkpoint, args.output_dir / "pam_sketch_rollout.mp4", KEYPOINTS, seed=EVAL_SEED
+    )
     converged = run_converged(args.output_dir, args.eval_episodes) if args.converged else None
     print("\n== PAM demo ==")
     print(f"checkpoint      {checkpoint}")
-    print(f"lerobot-eval    coverage (avg_max_reward) {overall['avg_max_reward']:.3f}, success {overall['pc_success']:.0f}% "
-          f"over {overall['n_episodes']} episodes")
+    print(
+        f"lerobot-eval    coverage (avg_max_reward) {overall['avg_max_reward']:.3f}, success {overall['pc_success']:.0f}% "
+        f"over {overall['n_episodes']} episodes"
+    )
     print(f"sketch video    {video.video_path} ({video.steps} steps, {video.replans} replans)")
-    print("Trained on 4 embedded demonstrations for a few minutes: expect low coverage; the full recipe is in README.")
+    print(
+        "Trained on 4 embedded demonstrations for a few minutes: expect low coverage; the full recipe is in README."
+    )
     if converged is not None:
         print_converged(*converged)
     return 0

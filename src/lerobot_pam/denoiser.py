@@ -107,7 +107,9 @@ class Attention(nn.Module):
         """x (B, T, D) attends context (B, S, D), or its precomputed keys_values, with additive bias (T, S)."""
         key, value = self.keys_values(context) if isinstance(context, Tensor) else context
         dropout = self.dropout if self.training else 0.0
-        attended = F.scaled_dot_product_attention(self._heads(self.query(x)), key, value, attn_mask=bias, dropout_p=dropout)
+        attended = F.scaled_dot_product_attention(
+            self._heads(self.query(x)), key, value, attn_mask=bias, dropout_p=dropout
+        )
         return self.out(attended.transpose(1, 2).flatten(2))
 
     def _heads(self, t: Tensor) -> Tensor:  # (B, n, D) -> (B, h, n, D/h)
@@ -125,7 +127,9 @@ class AdaLNZeroBlock(nn.Module):
         self.cross_attention = Attention(dim, n_heads, dropout)
         self.norm_ff = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.feed_forward = nn.Sequential(
-            nn.Linear(dim, ff_multiplier * dim), nn.GELU(approximate="tanh"), nn.Linear(ff_multiplier * dim, dim)
+            nn.Linear(dim, ff_multiplier * dim),
+            nn.GELU(approximate="tanh"),
+            nn.Linear(ff_multiplier * dim, dim),
         )
         self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 7 * dim))
         nn.init.zeros_(self.modulation[-1].weight)
@@ -140,8 +144,18 @@ class AdaLNZeroBlock(nn.Module):
         The modulation depends only on a stream's level, so it is computed (1 + scale included) on
         one row per stream and gathered to that stream's tokens: the same numbers as per token.
         """
-        shift_sa, scale_sa, gate_sa, gate_ca, shift_ff, scale_ff, gate_ff = self.modulation(stream_cond).chunk(7, dim=-1)
-        per_stream = (shift_sa, 1 + scale_sa, gate_sa, gate_ca, shift_ff, 1 + scale_ff, gate_ff)  # (B, n_streams, D) each
+        shift_sa, scale_sa, gate_sa, gate_ca, shift_ff, scale_ff, gate_ff = self.modulation(
+            stream_cond
+        ).chunk(7, dim=-1)
+        per_stream = (
+            shift_sa,
+            1 + scale_sa,
+            gate_sa,
+            gate_ca,
+            shift_ff,
+            1 + scale_ff,
+            gate_ff,
+        )  # (B, n_streams, D) each
         modulation = broadcast_streams(torch.cat(per_stream, dim=-1), index)  # (B, T, 7D)
         shift_sa, scale_sa, gate_sa, gate_ca, shift_ff, scale_ff, gate_ff = modulation.chunk(7, dim=-1)
         h = self.norm_self(x) * scale_sa + shift_sa
@@ -220,7 +234,9 @@ class JointDenoiser(nn.Module):
             self.sketch_type = nn.Parameter(torch.empty(dim).normal_(std=0.02))
             self.sketch_level = LevelEmbedder(dim)
             self.sketch_out = nn.Linear(dim, sketch_dim)
-        self.blocks = nn.ModuleList(AdaLNZeroBlock(dim, n_heads, ff_multiplier, dropout) for _ in range(n_layers))
+        self.blocks = nn.ModuleList(
+            AdaLNZeroBlock(dim, n_heads, ff_multiplier, dropout) for _ in range(n_layers)
+        )
         self.final = FinalLayer(dim)
         for head in [self.action_out] + ([self.sketch_out] if self.use_sketch else []):
             nn.init.zeros_(head.weight)
@@ -255,9 +271,13 @@ class JointDenoiser(nn.Module):
         if self.use_sketch:
             sketch_tokens = self.sketch_in(sketch) + self.sketch_position + self.sketch_type  # (B, M-1, D)
             tokens = torch.cat([sketch_tokens, tokens], dim=1)  # (B, T, D)
-            stream_cond = torch.cat([self.sketch_level(sketch_level)[:, None], stream_cond], dim=1)  # (B, 2, D)
+            stream_cond = torch.cat(
+                [self.sketch_level(sketch_level)[:, None], stream_cond], dim=1
+            )  # (B, 2, D)
         for block, block_memory in zip(self.blocks, self._memory_per_block(memory), strict=True):
-            tokens = block(tokens, stream_cond, self.stream_index, block_memory, self.self_bias, self.memory_bias)
+            tokens = block(
+                tokens, stream_cond, self.stream_index, block_memory, self.self_bias, self.memory_bias
+            )
         tokens = self.final(tokens, stream_cond, self.stream_index)
         # contiguous slices: on a strided input, matmul's folding (hence float rounding) depends on
         # whether the weight requires grad, which would make an EMA copy round unlike the same weights

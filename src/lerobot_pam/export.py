@@ -34,7 +34,8 @@ def without_paths(pipeline: dict) -> dict:
     """A saved pipeline config without the dataset folder older PAM sketch steps recorded (`dataset_root`)."""
     steps = [
         {**step, "config": {k: v for k, v in step.get("config", {}).items() if k != "dataset_root"}}
-        if "config" in step else step
+        if "config" in step
+        else step
         for step in pipeline.get("steps", [])
     ]
     return {**pipeline, "steps": steps}
@@ -54,11 +55,15 @@ def export(checkpoint: str | Path, output_dir: str | Path) -> Path:
     """Write the inference-only copy of `checkpoint` (a pretrained_model folder) to `output_dir`."""
     checkpoint, output_dir = Path(checkpoint), Path(output_dir)
     if not (checkpoint / "config.json").exists():
-        raise SystemExit(f"{checkpoint} is not a checkpoint folder (no config.json); pass .../pretrained_model.")
+        raise SystemExit(
+            f"{checkpoint} is not a checkpoint folder (no config.json); pass .../pretrained_model."
+        )
     processors = processor_files(checkpoint)
     if not processors:
-        raise SystemExit(f"{checkpoint} has no saved processors (policy_preprocessor*.json); export a checkpoint "
-                         "written by lerobot-train.")
+        raise SystemExit(
+            f"{checkpoint} has no saved processors (policy_preprocessor*.json); export a checkpoint "
+            "written by lerobot-train."
+        )
     if output_dir.exists() and any(output_dir.iterdir()):
         raise SystemExit(f"{output_dir} is not empty; pass --output-dir to a new folder or delete it.")
     policy = PamPolicy.from_pretrained(str(checkpoint))
@@ -69,12 +74,15 @@ def export(checkpoint: str | Path, output_dir: str | Path) -> Path:
     exported.save_pretrained(output_dir)
     for path in processors:
         pipeline = json.loads(path.read_text()) if path.suffix == ".json" else None
-        if pipeline is not None and without_paths(pipeline) != pipeline:  # an older step's dataset folder: drop it
+        if (
+            pipeline is not None and without_paths(pipeline) != pipeline
+        ):  # an older step's dataset folder: drop it
             (output_dir / path.name).write_text(json.dumps(without_paths(pipeline), indent=2) + "\n")
         else:
             shutil.copy2(path, output_dir / path.name)
     provenance = {
-        "source": "/".join(checkpoint.resolve().parts[-4:]), "optimizer_steps": int(exported.ema_step),
+        "source": "/".join(checkpoint.resolve().parts[-4:]),
+        "optimizer_steps": int(exported.ema_step),
         "weights": "EMA" if had_ema else "trained (the source had no EMA)",
         "source_weights_sha256": _checksum(checkpoint / "model.safetensors"),
     }
@@ -91,15 +99,18 @@ def _checksum(model_file: Path) -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="lerobot-pam-export", description=__doc__.splitlines()[0])
-    parser.add_argument("--policy.path", dest="policy_path", type=Path, required=True,
-                        help="a PAM pretrained_model folder")
+    parser.add_argument(
+        "--policy.path", dest="policy_path", type=Path, required=True, help="a PAM pretrained_model folder"
+    )
     parser.add_argument("--output-dir", type=Path, required=True)
     args = parser.parse_args(argv)
     output_dir = export(args.policy_path, args.output_dir)
     source_mb = (args.policy_path / "model.safetensors").stat().st_size / 1e6
     export_mb = (output_dir / "model.safetensors").stat().st_size / 1e6
-    print(f"wrote {output_dir}: model.safetensors {export_mb:.1f} MB (source {source_mb:.1f} MB); "
-          f"evaluate it with lerobot-eval --policy.path={output_dir}")
+    print(
+        f"wrote {output_dir}: model.safetensors {export_mb:.1f} MB (source {source_mb:.1f} MB); "
+        f"evaluate it with lerobot-eval --policy.path={output_dir}"
+    )
     return 0
 
 

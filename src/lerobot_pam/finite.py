@@ -48,16 +48,22 @@ def training_columns(config: Any, meta: Any) -> list[str]:
     """Numeric parquet columns the policy reads: its input features and outputs (`action`)."""
     features = meta.features
     names = [*config.input_features, *config.output_features]
-    return [name for name in names if name in features and features[name].get("dtype") not in NON_NUMERIC_DTYPES]
+    return [
+        name for name in names if name in features and features[name].get("dtype") not in NON_NUMERIC_DTYPES
+    ]
 
 
 def check_training_data_finite(config: Any, meta: Any) -> None:
     """Raise if a column `config` trains on holds NaN/inf in the episodes trained on."""
     episodes = getattr(meta, "training_episodes", None)
-    check_dataset_finite(meta.root, training_columns(config, meta), episodes if isinstance(episodes, list) else None)
+    check_dataset_finite(
+        meta.root, training_columns(config, meta), episodes if isinstance(episodes, list) else None
+    )
 
 
-def check_dataset_finite(root: str | Path, columns: Sequence[str], episodes: Iterable[int] | None = None) -> None:
+def check_dataset_finite(
+    root: str | Path, columns: Sequence[str], episodes: Iterable[int] | None = None
+) -> None:
     """Raise ValueError naming every column of `columns` that holds NaN or inf (in `episodes`)."""
     files = sorted((Path(root) / "data").glob("**/*.parquet"))
     if not columns or not files:
@@ -88,7 +94,11 @@ def _scan(table: pa.Table, column: str) -> NonFinite | None:
     """Non-finite values of one (scalar or list-valued) float column of `table`."""
     array = table[column].combine_chunks()
     parents = np.arange(len(array))
-    while pa.types.is_list(array.type) or pa.types.is_fixed_size_list(array.type) or pa.types.is_large_list(array.type):
+    while (
+        pa.types.is_list(array.type)
+        or pa.types.is_fixed_size_list(array.type)
+        or pa.types.is_large_list(array.type)
+    ):
         parents = parents[np.asarray(pc.list_parent_indices(array))]
         array = pc.list_flatten(array)
     if not pa.types.is_floating(array.type):
@@ -148,7 +158,8 @@ def guard_optimizer_steps(policy: torch.nn.Module) -> None:
 def _refuse_non_finite_gradients(optimizer: torch.optim.Optimizer, args, kwargs) -> None:
     guarded = [
         (getattr(p, GUARD_ATTRIBUTE), p.grad)
-        for group in optimizer.param_groups for p in group["params"]
+        for group in optimizer.param_groups
+        for p in group["params"]
         if p.grad is not None and getattr(p, GUARD_ATTRIBUTE, None) is not None
     ]
     if not guarded:

@@ -90,7 +90,9 @@ class SketchReplay:
 
     def __call__(self, k: int, call: Call, sketch: Tensor) -> Tensor:
         if k >= len(self.trajectory):
-            raise ValueError(f"The recorded trajectory has {len(self.trajectory)} calls; the schedule has more.")
+            raise ValueError(
+                f"The recorded trajectory has {len(self.trajectory)} calls; the schedule has more."
+            )
         self.calls += 1
         return self.trajectory[k].to(device=sketch.device, dtype=sketch.dtype)
 
@@ -99,7 +101,9 @@ def record_sketch(policy, batch: dict, action_noise: Tensor, sketch_noise: Tenso
     """Sample once; returns (normalized actions (B, n, d_a), sketch trajectory (calls, B, M-1, d_q))."""
     recorder = SketchRecorder()
     policy.reset()
-    actions = policy.predict_action_chunk(batch, noise=action_noise, sketch_noise=sketch_noise, sketch_hook=recorder)
+    actions = policy.predict_action_chunk(
+        batch, noise=action_noise, sketch_noise=sketch_noise, sketch_hook=recorder
+    )
     return actions, recorder.trajectory
 
 
@@ -108,7 +112,9 @@ def replay_sketch(policy, batch: dict, action_noise: Tensor, trajectory: Tensor)
     replay = SketchReplay(trajectory)
     policy.reset()
     # the sketch noise is overwritten at the first call; pass the recorded start to draw nothing
-    actions = policy.predict_action_chunk(batch, noise=action_noise, sketch_noise=trajectory[0], sketch_hook=replay)
+    actions = policy.predict_action_chunk(
+        batch, noise=action_noise, sketch_noise=trajectory[0], sketch_hook=replay
+    )
     if replay.calls != len(trajectory):
         raise RuntimeError(f"Replayed {replay.calls} calls of a {len(trajectory)}-call trajectory.")
     return actions
@@ -117,7 +123,9 @@ def replay_sketch(policy, batch: dict, action_noise: Tensor, trajectory: Tensor)
 # ------------------------------------------------------------------ the policy and the frames
 
 
-def set_sampling(policy, sampler: str | None = None, num_inference_steps: int | None = None, lead: float | None = None):
+def set_sampling(
+    policy, sampler: str | None = None, num_inference_steps: int | None = None, lead: float | None = None
+):
     """Change a loaded PAM policy's sampler / K / lead; rebuilds its objective and schedule."""
     from lerobot_pam.noise import make_objective
 
@@ -156,7 +164,10 @@ def episode_table(meta) -> dict[int, tuple[int, int]]:
     return {
         int(episode): (int(start), int(end))
         for episode, start, end in zip(
-            episodes["episode_index"], episodes["dataset_from_index"], episodes["dataset_to_index"], strict=True
+            episodes["episode_index"],
+            episodes["dataset_from_index"],
+            episodes["dataset_to_index"],
+            strict=True,
         )
     }
 
@@ -167,7 +178,9 @@ def locate(bounds: dict[int, tuple[int, int]], index: int) -> tuple[int, int, in
         if start <= index < end:
             return episode, start, end
     total = max(end for _, end in bounds.values())
-    raise ValueError(f"Frame index {index} is outside the dataset (0..{total - 1}); pass a global index in that range.")
+    raise ValueError(
+        f"Frame index {index} is outside the dataset (0..{total - 1}); pass a global index in that range."
+    )
 
 
 def episode_bounds(dataset, index: int) -> tuple[int, int, int]:
@@ -186,7 +199,9 @@ def parse_donor(spec: str | int) -> tuple[bool, int]:
     try:
         value = int(text)
     except ValueError:
-        raise ValueError(f"Donor {text!r} is neither '+k'/'-k' (frames from the target) nor a global index.") from None
+        raise ValueError(
+            f"Donor {text!r} is neither '+k'/'-k' (frames from the target) nor a global index."
+        ) from None
     return text[:1] in ("+", "-"), value
 
 
@@ -208,8 +223,11 @@ def donor_indices(dataset, target: int, same_offset: int, different: str | int) 
         relative, value = parse_donor(spec)
         if relative and indices[name] != target + value:
             same = " = the target, so this comparison measures nothing" if indices[name] == target else ""
-            print(f"warning: frame {target}: the {name} donor {spec} leaves the episode; clamped to "
-                  f"{indices[name]}{same}. Use --num-frames to draw frames whose donors stay inside.", file=sys.stderr)
+            print(
+                f"warning: frame {target}: the {name} donor {spec} leaves the episode; clamped to "
+                f"{indices[name]}{same}. Use --num-frames to draw frames whose donors stay inside.",
+                file=sys.stderr,
+            )
     return indices
 
 
@@ -221,7 +239,9 @@ def parse_indices(text: str) -> list[int]:
     try:
         values = [int(part) for part in text.split(",")]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of integers (e.g. 60,400,1210).") from None
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a comma-separated list of integers (e.g. 60,400,1210)."
+        ) from None
     if len(set(values)) != len(values):
         raise argparse.ArgumentTypeError(f"{text!r} repeats an index; list each one once.")
     return values
@@ -242,15 +262,21 @@ def valid_targets(start: int, end: int, same_offset: int, different: str | int) 
 
 
 def draw_targets(
-    bounds: dict[int, tuple[int, int]], episodes: list[int] | None, num_frames: int, seed: int,
-    same_offset: int, different: str | int,
+    bounds: dict[int, tuple[int, int]],
+    episodes: list[int] | None,
+    num_frames: int,
+    seed: int,
+    same_offset: int,
+    different: str | int,
 ) -> list[int]:
     """`num_frames` distinct target frames (sorted global indices), round-robin over `episodes` (default: all)
     visited in a seeded random order; within an episode uniformly among its `valid_targets`."""
     episodes = list(bounds) if episodes is None else list(episodes)
     unknown = sorted(set(episodes) - set(bounds))
     if unknown:
-        raise ValueError(f"--episodes {unknown} are not in the dataset (episodes {min(bounds)}..{max(bounds)}).")
+        raise ValueError(
+            f"--episodes {unknown} are not in the dataset (episodes {min(bounds)}..{max(bounds)})."
+        )
     if num_frames < 1:
         raise ValueError(f"--num-frames must be at least 1 (got {num_frames}).")
     rng = np.random.default_rng(seed)
@@ -264,11 +290,13 @@ def draw_targets(
             raise ValueError(
                 f"Episode {episode} (global frames {start}..{end - 1}) has no frame whose same-route donor "
                 f"({same_offset:+d}) and different-route donor ({different}) both stay inside the episode and differ "
-                "from the target; leave it out of --episodes or shorten --donor-same-offset / --donor-different.")
+                "from the target; leave it out of --episodes or shorten --donor-same-offset / --donor-different."
+            )
         if len(candidates) < count:
             raise ValueError(
                 f"--num-frames {num_frames} puts {count} frames in episode {episode}, which has only {len(candidates)} "
-                "valid target frames (both donors inside the episode); lower --num-frames or add episodes (--episodes).")
+                "valid target frames (both donors inside the episode); lower --num-frames or add episodes (--episodes)."
+            )
         targets += rng.choice(candidates, count, replace=False).tolist()
     return sorted(targets)
 
@@ -282,8 +310,14 @@ def choose_targets(args, bounds: dict[int, tuple[int, int]]) -> list[int]:
         for index in args.frame_index:
             locate(bounds, index)
         return list(args.frame_index)
-    return draw_targets(bounds, args.episodes, args.num_frames, args.frame_seed or 0,
-                        args.donor_same_offset, args.donor_different)
+    return draw_targets(
+        bounds,
+        args.episodes,
+        args.num_frames,
+        args.frame_seed or 0,
+        args.donor_same_offset,
+        args.donor_different,
+    )
 
 
 # ------------------------------------------------------------------ the experiment
@@ -301,7 +335,12 @@ def rms_displacement(first: Tensor, second: Tensor) -> Tensor:
 
 
 def run_intervention(
-    policy, pre, post, frames: dict[str, dict[str, Tensor]], num_sketches: int = 20, num_action_noises: int = 10,
+    policy,
+    pre,
+    post,
+    frames: dict[str, dict[str, Tensor]],
+    num_sketches: int = 20,
+    num_action_noises: int = 10,
     seed: int = 0,
 ) -> dict:
     """Record each set's sketch trajectories, replay them at the target and measure displacements.
@@ -322,14 +361,19 @@ def run_intervention(
     batches = {name: pre(dict(window)) for name, window in frames.items()}
 
     def expand(batch: dict, num: int) -> dict:
-        return {k: v.expand(num, *v.shape[1:]) if torch.is_tensor(v) and v.ndim and v.shape[0] == 1 else v
-                for k, v in batch.items()}
+        return {
+            k: v.expand(num, *v.shape[1:]) if torch.is_tensor(v) and v.ndim and v.shape[0] == 1 else v
+            for k, v in batch.items()
+        }
 
     # 1. record: one run per sketch noise at each donor observation (the action noise is held: eps_0)
     trajectories = {}
     for name, batch in batches.items():
         _, trajectories[name] = record_sketch(
-            policy, expand(batch, num_sketches), action_noise[:1].expand(num_sketches, *action_shape), sketch_noise
+            policy,
+            expand(batch, num_sketches),
+            action_noise[:1].expand(num_sketches, *action_shape),
+            sketch_noise,
         )
     # 2. replay every (sketch i, action noise j) at the target observation; row = i * J + j
     pairs = num_sketches * num_action_noises
@@ -338,7 +382,9 @@ def run_intervention(
     positions = {}
     for name, trajectory in trajectories.items():
         actions = replay_sketch(policy, target, noise, trajectory.repeat_interleave(num_action_noises, dim=1))
-        positions[name] = unnormalized_positions(post, actions).reshape(num_sketches, num_action_noises, -1, action_shape[1])
+        positions[name] = unnormalized_positions(post, actions).reshape(
+            num_sketches, num_action_noises, -1, action_shape[1]
+        )
 
     displacement = {}
     for comparison, (first, second) in COMPARISONS.items():
@@ -359,16 +405,23 @@ def run_intervention(
 
 def stack_curves(per_frame: list[dict]) -> dict[str, np.ndarray]:
     """Per comparison, every frame's RMS displacement curve: (frames, action steps)."""
-    return {comparison: np.array([frame["displacement"][comparison] for frame in per_frame], dtype=float)
-            for comparison in COMPARISONS}
+    return {
+        comparison: np.array([frame["displacement"][comparison] for frame in per_frame], dtype=float)
+        for comparison in COMPARISONS
+    }
 
 
 def spread(curves: np.ndarray) -> dict[str, list[float]]:
     """Per action step over frames: median, 25 % and 75 % quantiles (linear interpolation), min, max.
     curves (frames, steps) -> lists of length steps."""
     q25, median, q75 = np.percentile(curves, [25, 50, 75], axis=0)  # each (steps,)
-    return {"median": median.tolist(), "q25": q25.tolist(), "q75": q75.tolist(),
-            "min": curves.min(0).tolist(), "max": curves.max(0).tolist()}
+    return {
+        "median": median.tolist(),
+        "q25": q25.tolist(),
+        "q75": q75.tolist(),
+        "min": curves.min(0).tolist(),
+        "max": curves.max(0).tolist(),
+    }
 
 
 def route_ratio(curves: dict[str, np.ndarray], step: int) -> list[float | None]:
@@ -383,8 +436,12 @@ def exceed_counts(curves: dict[str, np.ndarray], step: int) -> dict[str, int]:
     different = curves["different_route"][:, step - 1]  # (frames,)
     over_same = different > curves["same_route"][:, step - 1]  # (frames,)
     over_noise = different > curves["action_noise"][:, step - 1]  # (frames,)
-    return {"frames": len(different), "different_over_same_route": int(over_same.sum()),
-            "different_over_action_noise": int(over_noise.sum()), "different_over_both": int((over_same & over_noise).sum())}
+    return {
+        "frames": len(different),
+        "different_over_same_route": int(over_same.sum()),
+        "different_over_action_noise": int(over_noise.sum()),
+        "different_over_both": int((over_same & over_noise).sum()),
+    }
 
 
 def aggregate(per_frame: list[dict], step: int) -> dict:
@@ -394,8 +451,10 @@ def aggregate(per_frame: list[dict], step: int) -> dict:
     finite = [r for r in ratio if r is not None]
     q25, median, q75 = np.percentile(finite, [25, 50, 75]).tolist() if finite else (None, None, None)
     return {
-        "num_frames": len(per_frame), "episodes": sorted({frame["episode"] for frame in per_frame}),
-        "report_step": step, "displacement": {comparison: spread(values) for comparison, values in curves.items()},
+        "num_frames": len(per_frame),
+        "episodes": sorted({frame["episode"] for frame in per_frame}),
+        "report_step": step,
+        "displacement": {comparison: spread(values) for comparison, values in curves.items()},
         "ratio_different_over_same_route": {"per_frame": ratio, "median": median, "q25": q25, "q75": q75},
         "counts": exceed_counts(curves, step),
     }
@@ -456,28 +515,42 @@ def plot_frames(per_frame: list[dict], summary: dict, path: Path, title: str, un
 def print_single(frame: dict, bounds: tuple[int, int], step: int, units: str) -> None:
     start, end = bounds
     same, different = frame["donors"]["same_route"]["index"], frame["donors"]["diff_route"]["index"]
-    print(f"frame {frame['index']} (episode {frame['episode']}, frames {start}..{end - 1}); same-route donor {same}, "
-          f"different-route donor {different}; NFE {frame['nfe']}")
+    print(
+        f"frame {frame['index']} (episode {frame['episode']}, frames {start}..{end - 1}); same-route donor {same}, "
+        f"different-route donor {different}; NFE {frame['nfe']}"
+    )
     print(f"\n| comparison | RMS displacement at action step {step} ({units}) |\n|---|---:|")
     for comparison in ("different_route", "action_noise", "same_route"):
         print(f"| {comparison.replace('_', ' ')} | {frame['displacement'][comparison][step - 1]:.2f} |")
 
 
 def print_aggregate(summary: dict, units: str) -> None:
-    step, counts, ratio = summary["report_step"], summary["counts"], summary["ratio_different_over_same_route"]
+    step, counts, ratio = (
+        summary["report_step"],
+        summary["counts"],
+        summary["ratio_different_over_same_route"],
+    )
     print(f"{summary['num_frames']} frames from {len(summary['episodes'])} episodes {summary['episodes']}")
-    print(f"\n| comparison | median at step {step} ({units}) | IQR | min-max over frames |\n|---|---:|---:|---:|")
+    print(
+        f"\n| comparison | median at step {step} ({units}) | IQR | min-max over frames |\n|---|---:|---:|---:|"
+    )
     for comparison in ("different_route", "action_noise", "same_route"):
         stats = {key: values[step - 1] for key, values in summary["displacement"][comparison].items()}
-        print(f"| {comparison.replace('_', ' ')} | {stats['median']:.2f} | {stats['q25']:.2f}-{stats['q75']:.2f} "
-              f"| {stats['min']:.2f}-{stats['max']:.2f} |")
+        print(
+            f"| {comparison.replace('_', ' ')} | {stats['median']:.2f} | {stats['q25']:.2f}-{stats['q75']:.2f} "
+            f"| {stats['min']:.2f}-{stats['max']:.2f} |"
+        )
     frames = counts["frames"]
-    print(f"\ndifferent route > same route in {counts['different_over_same_route']}/{frames} frames, "
-          f"> action noise in {counts['different_over_action_noise']}/{frames}, "
-          f"> both in {counts['different_over_both']}/{frames}")
+    print(
+        f"\ndifferent route > same route in {counts['different_over_same_route']}/{frames} frames, "
+        f"> action noise in {counts['different_over_action_noise']}/{frames}, "
+        f"> both in {counts['different_over_both']}/{frames}"
+    )
     if ratio["median"] is not None:
-        print(f"different / same route at step {step}: median {ratio['median']:.2f} "
-              f"(IQR {ratio['q25']:.2f}-{ratio['q75']:.2f})")
+        print(
+            f"different / same route at step {step}: median {ratio['median']:.2f} "
+            f"(IQR {ratio['q25']:.2f}-{ratio['q75']:.2f})"
+        )
 
 
 # ------------------------------------------------------------------ the command
@@ -489,28 +562,58 @@ def build_parser() -> argparse.ArgumentParser:
         description="Sketch dependence (PAM Figure 7): replace the sketch denoising trajectory with donor "
         "sketches at matching noise levels and measure how far the predicted actions move.",
     )
-    parser.add_argument("--policy.path", dest="policy_path", required=True, help="PAM pretrained_model folder")
+    parser.add_argument(
+        "--policy.path", dest="policy_path", required=True, help="PAM pretrained_model folder"
+    )
     parser.add_argument("--dataset.root", dest="dataset_root", required=True)
-    parser.add_argument("--dataset.repo_id", dest="repo_id", default=None, help="default: local/<root folder name>")
-    parser.add_argument("--frame-index", type=parse_indices, default=None,
-                        help="global dataset index of the target frame, or several, comma-separated (60,400,1210)")
-    parser.add_argument("--num-frames", type=int, default=None,
-                        help="instead of --frame-index: draw this many target frames, round-robin over --episodes")
-    parser.add_argument("--episodes", type=parse_indices, default=None,
-                        help="with --num-frames: episodes to draw from, comma-separated (default: all)")
-    parser.add_argument("--frame-seed", type=int, default=None, help="with --num-frames: seed of the draw (default 0)")
-    parser.add_argument("--donor-same-offset", type=int, default=-1, help="same-route donor, frames from the target")
-    parser.add_argument("--donor-different", default="+40",
-                        help="different-route donor: '+k'/'-k' frames within the episode, or a global index")
+    parser.add_argument(
+        "--dataset.repo_id", dest="repo_id", default=None, help="default: local/<root folder name>"
+    )
+    parser.add_argument(
+        "--frame-index",
+        type=parse_indices,
+        default=None,
+        help="global dataset index of the target frame, or several, comma-separated (60,400,1210)",
+    )
+    parser.add_argument(
+        "--num-frames",
+        type=int,
+        default=None,
+        help="instead of --frame-index: draw this many target frames, round-robin over --episodes",
+    )
+    parser.add_argument(
+        "--episodes",
+        type=parse_indices,
+        default=None,
+        help="with --num-frames: episodes to draw from, comma-separated (default: all)",
+    )
+    parser.add_argument(
+        "--frame-seed", type=int, default=None, help="with --num-frames: seed of the draw (default 0)"
+    )
+    parser.add_argument(
+        "--donor-same-offset", type=int, default=-1, help="same-route donor, frames from the target"
+    )
+    parser.add_argument(
+        "--donor-different",
+        default="+40",
+        help="different-route donor: '+k'/'-k' frames within the episode, or a global index",
+    )
     parser.add_argument("--num-sketches", type=int, default=20)
     parser.add_argument("--num-action-noises", type=int, default=10)
-    parser.add_argument("--action-steps", type=int, default=None,
-                        help="predicted steps to compare (default: the chunk, n_action_steps; at most horizon - n_obs + 1)")
+    parser.add_argument(
+        "--action-steps",
+        type=int,
+        default=None,
+        help="predicted steps to compare (default: the chunk, n_action_steps; at most horizon - n_obs + 1)",
+    )
     parser.add_argument("--num-inference-steps", type=int, default=None, help="default: the checkpoint's")
     parser.add_argument("--sketch-lead", type=float, default=None, help="default: the checkpoint's")
-    parser.add_argument("--seed", type=int, default=0,
-                        help="seed of the sketch and action noises (the same at every frame)")
-    parser.add_argument("--units", default=None, help="label of the action units (default: pixels for Push-T)")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of the sketch and action noises (the same at every frame)"
+    )
+    parser.add_argument(
+        "--units", default=None, help="label of the action units (default: pixels for Push-T)"
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--output-dir", type=Path, default=Path("outputs/intervention"))
     return parser
@@ -518,13 +621,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def check_frame_flags(args, parser: argparse.ArgumentParser) -> None:
     if args.frame_index is not None and args.num_frames is not None:
-        parser.error("pass either --frame-index (the target frames by global index) or --num-frames "
-                     "(frames drawn over --episodes), not both.")
+        parser.error(
+            "pass either --frame-index (the target frames by global index) or --num-frames "
+            "(frames drawn over --episodes), not both."
+        )
     if args.frame_index is None and args.num_frames is None:
-        parser.error("name the target frames: --frame-index=60[,400,...] or --num-frames=N "
-                     "[--episodes=E1,E2,...] [--frame-seed=S].")
+        parser.error(
+            "name the target frames: --frame-index=60[,400,...] or --num-frames=N "
+            "[--episodes=E1,E2,...] [--frame-seed=S]."
+        )
     if args.frame_index is not None and (args.episodes is not None or args.frame_seed is not None):
-        parser.error("--episodes and --frame-seed choose drawn frames; use them with --num-frames, not --frame-index.")
+        parser.error(
+            "--episodes and --frame-seed choose drawn frames; use them with --num-frames, not --frame-index."
+        )
 
 
 def run_frames(policy, pre, post, dataset, keys: list[str], targets: list[int], args) -> list[dict]:
@@ -536,10 +645,18 @@ def run_frames(policy, pre, post, dataset, keys: list[str], targets: list[int], 
         indices = donor_indices(dataset, target, args.donor_same_offset, args.donor_different)
         windows = {name: observation_window(dataset, index, keys) for name, index in indices.items()}
         began = time.perf_counter()
-        result = run_intervention(policy, pre, post, windows, args.num_sketches, args.num_action_noises, args.seed)
+        result = run_intervention(
+            policy, pre, post, windows, args.num_sketches, args.num_action_noises, args.seed
+        )
         donors = {name: frame_info(dataset, indices[name]) for name in ("same_route", "diff_route")}
-        per_frame.append({**frame_info(dataset, target), "donors": donors, **result,
-                          "seconds": time.perf_counter() - began})
+        per_frame.append(
+            {
+                **frame_info(dataset, target),
+                "donors": donors,
+                **result,
+                "seconds": time.perf_counter() - began,
+            }
+        )
     return per_frame
 
 
@@ -555,7 +672,9 @@ def load_sampling_policy(args, parser: argparse.ArgumentParser):
     from lerobot_pam.viz_common import load_policy
 
     if not (Path(args.policy_path) / "config.json").exists():
-        parser.error(f"{args.policy_path} is not a checkpoint folder (no config.json); pass .../pretrained_model.")
+        parser.error(
+            f"{args.policy_path} is not a checkpoint folder (no config.json); pass .../pretrained_model."
+        )
     policy, pre, post = load_policy(args.policy_path, args.device)
     config = policy.config
     # deterministic sampling (the paper: EMA weights, deterministic 16-step DDIM); DDPM would add noise per step
@@ -577,15 +696,23 @@ def write_outputs(result: dict, dataset, args) -> None:
     if len(per_frame) == 1:  # the single-frame record as before, at the top level
         frame = per_frame[0]
         _, start, end = episode_bounds(dataset, frame["index"])
-        result.update(frames={"native": frame_info(dataset, frame["index"]), **frame["donors"]},
-                      displacement=frame["displacement"], positions=frame["positions"], seconds=frame["seconds"])
-        title = (f"{name}: frame {frame['index']} (episode {frame['episode']}, step {frame['frame_in_episode']}); "
-                 f"donors {frame['donors']['same_route']['index']} / {frame['donors']['diff_route']['index']}")
+        result.update(
+            frames={"native": frame_info(dataset, frame["index"]), **frame["donors"]},
+            displacement=frame["displacement"],
+            positions=frame["positions"],
+            seconds=frame["seconds"],
+        )
+        title = (
+            f"{name}: frame {frame['index']} (episode {frame['episode']}, step {frame['frame_in_episode']}); "
+            f"donors {frame['donors']['same_route']['index']} / {frame['donors']['diff_route']['index']}"
+        )
         plot(result, args.output_dir / "intervention.png", title)
         print_single(frame, (start, end), summary["report_step"], units)
     else:
-        title = (f"{name}: {len(per_frame)} frames from {len(summary['episodes'])} episodes; donors "
-                 f"{args.donor_same_offset:+d} / {args.donor_different}\nmedian, 25-75 % band, thin lines: single frames")
+        title = (
+            f"{name}: {len(per_frame)} frames from {len(summary['episodes'])} episodes; donors "
+            f"{args.donor_same_offset:+d} / {args.donor_different}\nmedian, 25-75 % band, thin lines: single frames"
+        )
         plot_frames(per_frame, summary, args.output_dir / "intervention.png", title, units)
         print_aggregate(summary, units)
         save_positions(per_frame, args.output_dir / "positions.npz")  # the bulk; the JSON stays readable
@@ -596,8 +723,11 @@ def write_outputs(result: dict, dataset, args) -> None:
 def save_positions(per_frame: list[dict], path: Path) -> None:
     """Move each frame's predicted positions out of its JSON record into one float32 npz,
     keyed '<frame index>/<set>' with shape (sketches, action noises, steps, dims)."""
-    arrays = {f"{frame['index']}/{name}": np.asarray(value, dtype=np.float32)
-              for frame in per_frame for name, value in frame.pop("positions").items()}
+    arrays = {
+        f"{frame['index']}/{name}": np.asarray(value, dtype=np.float32)
+        for frame in per_frame
+        for name, value in frame.pop("positions").items()
+    }
     np.savez_compressed(path, **arrays)
 
 
@@ -619,17 +749,27 @@ def main(argv: list[str] | None = None) -> int:
     per_frame = run_frames(policy, pre, post, dataset, keys, targets, args)
     is_pusht = "pusht" in f"{repo_id} {args.dataset_root}".lower()
     result = {
-        "checkpoint": str(args.policy_path), "dataset": {"repo_id": repo_id, "root": str(args.dataset_root)},
-        "selection": {"frame_index": args.frame_index, "num_frames": args.num_frames, "episodes": args.episodes,
-                      "frame_seed": None if args.frame_index is not None else args.frame_seed or 0,
-                      "donor_same_offset": args.donor_same_offset, "donor_different": args.donor_different},
-        "num_sketches": args.num_sketches, "num_action_noises": args.num_action_noises, "seed": args.seed,
+        "checkpoint": str(args.policy_path),
+        "dataset": {"repo_id": repo_id, "root": str(args.dataset_root)},
+        "selection": {
+            "frame_index": args.frame_index,
+            "num_frames": args.num_frames,
+            "episodes": args.episodes,
+            "frame_seed": None if args.frame_index is not None else args.frame_seed or 0,
+            "donor_same_offset": args.donor_same_offset,
+            "donor_different": args.donor_different,
+        },
+        "num_sketches": args.num_sketches,
+        "num_action_noises": args.num_action_noises,
+        "seed": args.seed,
         "sampler": f"{config.sampler} K={config.num_inference_steps}, lead {config.sketch_lead}",
-        "nfe": policy.num_function_evaluations, "units": args.units or ("pixels" if is_pusht else "action units"),
+        "nfe": policy.num_function_evaluations,
+        "units": args.units or ("pixels" if is_pusht else "action units"),
         "action_steps": config.n_action_steps,
         "pairing": "sketch noise xi_i shared by the three sets, action noise eps_j shared by all; "
-                   "action_noise pairs (i, j) with (i, j') for all j < j'; the same noises (--seed) at every frame",
-        "per_frame": per_frame, "aggregate": aggregate(per_frame, min(REPORT_STEP, config.n_action_steps)),
+        "action_noise pairs (i, j) with (i, j') for all j < j'; the same noises (--seed) at every frame",
+        "per_frame": per_frame,
+        "aggregate": aggregate(per_frame, min(REPORT_STEP, config.n_action_steps)),
     }
     write_outputs(result, dataset, args)
     return 0

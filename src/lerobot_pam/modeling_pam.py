@@ -160,22 +160,32 @@ class PamPolicy(PreTrainedPolicy):
         noisy_sketch = sketch_network_level = None
         if self.config.use_sketch:
             clean_sketch = self._sketch_target(batch)  # (B, M-1, d_q)
-            sketch_level = action_level if self.config.shared_time_training else (
-                self.objective.sample_levels(num, clean_action.device)
+            sketch_level = (
+                action_level
+                if self.config.shared_time_training
+                else (self.objective.sample_levels(num, clean_action.device))
             )
             sketch_noise = torch.randn_like(clean_sketch)
             noisy_sketch = self.objective.corrupt(clean_sketch, sketch_noise, sketch_level)
             sketch_network_level = self.objective.network_level(sketch_level)
         u_sketch, u_action = self._training_denoiser()(
-            noisy_sketch, noisy_action, sketch_network_level, self.objective.network_level(action_level), memory
+            noisy_sketch,
+            noisy_action,
+            sketch_network_level,
+            self.objective.network_level(action_level),
+            memory,
         )
-        action_error = F.mse_loss(u_action, self.objective.target(clean_action, action_noise), reduction="none")
+        action_error = F.mse_loss(
+            u_action, self.objective.target(clean_action, action_noise), reduction="none"
+        )
         action_per_example, action_loss = self._action_loss(action_error, batch)  # (B,), ()
         per_example = self.config.action_loss_weight * action_per_example  # (B,)
         loss = self.config.action_loss_weight * action_loss
         info = {"action_loss": action_loss.item()}
         if self.config.use_sketch:
-            sketch_error = F.mse_loss(u_sketch, self.objective.target(clean_sketch, sketch_noise), reduction="none")
+            sketch_error = F.mse_loss(
+                u_sketch, self.objective.target(clean_sketch, sketch_noise), reduction="none"
+            )
             per_example = per_example + self.config.sketch_loss_weight * sketch_error.mean(dim=(1, 2))
             loss = loss + self.config.sketch_loss_weight * sketch_error.mean()
             info["sketch_loss"] = sketch_error.mean().item()
@@ -280,7 +290,9 @@ class PamPolicy(PreTrainedPolicy):
             observation = {k: torch.stack(list(self._queues[k]), dim=1) for k in self._queues if k != ACTION}
         else:
             observation = self._with_stacked_images(dict(batch), add_time_dim=True)
-        normalized_sketch, actions = self._sample(observation, noise, sketch_noise, generator, guide, sketch_hook)
+        normalized_sketch, actions = self._sample(
+            observation, noise, sketch_noise, generator, guide, sketch_hook
+        )
         start = self.config.n_obs_steps - 1
         actions = actions[:, start:] if rtc_call else actions[:, start : start + self.config.n_action_steps]
         if not return_sketch:
@@ -297,15 +309,20 @@ class PamPolicy(PreTrainedPolicy):
         model = self.inference_model
         encoded = model.encode(observation)  # (B, S, D), once per chunk
         num, device = encoded.shape[0], encoded.device
-        memory = model.denoiser.prepare_memory(encoded)  # each block's cross-attention keys/values, for every call
+        memory = model.denoiser.prepare_memory(
+            encoded
+        )  # each block's cross-attention keys/values, for every call
         action_shape = (num, self.config.horizon, self.config.action_feature.shape[0])
         action = noise if noise is not None else torch.randn(action_shape, device=device, generator=generator)
         sketch = None
         if self.config.use_sketch:
             sketch_shape = (num, self.config.num_control_points - 1, self.config.sketch_dim)
-            sketch = sketch_noise if sketch_noise is not None else (
-                torch.randn(sketch_shape, device=device, generator=generator)
+            sketch = (
+                sketch_noise
+                if sketch_noise is not None
+                else (torch.randn(sketch_shape, device=device, generator=generator))
             )
+
         def network_level(level) -> Tensor:  # a timestep or gamma -> what the denoiser embeds (B,)
             return self.objective.network_level(torch.full((num,), level, device=device))
 
@@ -355,9 +372,13 @@ class PamPolicy(PreTrainedPolicy):
         batch = self._with_stacked_images(batch)
         self._queues = populate_queues(self._queues, batch)
         if len(self._queues[ACTION]) == 0:
-            can_decode = self.config.use_sketch and all(k in batch for k in (SKETCH_MIN, SKETCH_MAX, CONFIGURATION))
+            can_decode = self.config.use_sketch and all(
+                k in batch for k in (SKETCH_MIN, SKETCH_MAX, CONFIGURATION)
+            )
             if can_decode:
-                actions, self.last_sketch_path = self.predict_action_chunk(batch, noise=noise, return_sketch=True)
+                actions, self.last_sketch_path = self.predict_action_chunk(
+                    batch, noise=noise, return_sketch=True
+                )
             else:
                 actions = self.predict_action_chunk(batch, noise=noise)
             self._queues[ACTION].extend(actions.transpose(0, 1))
@@ -389,7 +410,9 @@ class PamPolicy(PreTrainedPolicy):
         return policy
 
     @classmethod
-    def _load_as_safetensor(cls, model: PamPolicy, model_file: str, map_location: str, strict: bool) -> PamPolicy:
+    def _load_as_safetensor(
+        cls, model: PamPolicy, model_file: str, map_location: str, strict: bool
+    ) -> PamPolicy:
         """LeRobot's loading, plus: an unreadable, altered or non-finite file, or a checkpoint of another
         robot's features, is an error naming it."""
         require_matching_features(Path(model_file).parent, model.config)

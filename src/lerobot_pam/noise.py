@@ -105,7 +105,9 @@ class DiffusionObjective:
         """
         abar = self.sample_scheduler.alphas_cumprod
         if next_timestep is not CLEAN and not 0 <= next_timestep < timestep:
-            raise ValueError(f"A reverse step goes from timestep {timestep} to a smaller one or to CLEAN, got {next_timestep}.")
+            raise ValueError(
+                f"A reverse step goes from timestep {timestep} to a smaller one or to CLEAN, got {next_timestep}."
+            )
         abar_t = abar[timestep]
         abar_next = abar.new_tensor(1.0) if next_timestep is CLEAN else abar[next_timestep]
         beta_t = 1 - abar_t
@@ -117,7 +119,9 @@ class DiffusionObjective:
             return abar_next ** (0.5) * clean + (1 - abar_next) ** (0.5) * eps
         alpha_t = abar_t / abar_next  # the step's own alpha
         step_beta = 1 - alpha_t
-        mean = (abar_next ** (0.5) * step_beta) / beta_t * clean + alpha_t ** (0.5) * (1 - abar_next) / beta_t * sample
+        mean = (abar_next ** (0.5) * step_beta) / beta_t * clean + alpha_t ** (0.5) * (
+            1 - abar_next
+        ) / beta_t * sample
         if timestep == 0:
             return mean
         noise = randn_tensor(eps.shape, generator=generator, device=eps.device, dtype=eps.dtype)
@@ -148,7 +152,9 @@ class FlowObjective:
         """What the denoiser embeds: N * gamma (B,)."""
         return gammas.float() * self.level_scale
 
-    def update(self, sample: Tensor, velocity: Tensor, gamma: float, next_gamma: float, generator=None) -> Tensor:
+    def update(
+        self, sample: Tensor, velocity: Tensor, gamma: float, next_gamma: float, generator=None
+    ) -> Tensor:
         """Explicit Euler step x <- x - (gamma - next_gamma) u. Paper: Alg. 1 UPDATE, Euler (App. B.2)."""
         return sample - (gamma - next_gamma) * velocity
 

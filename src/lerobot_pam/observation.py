@@ -41,7 +41,8 @@ class ObservationEncoder(nn.Module):
             batch_size, steps = images.shape[:2]
             flat = images.flatten(0, 1)  # (B*S, n_cams, C, H, W)
             per_camera = [
-                self.rgb_encoders[min(i, len(self.rgb_encoders) - 1)](flat[:, i]) for i in range(len(self.camera_keys))
+                self.rgb_encoders[min(i, len(self.rgb_encoders) - 1)](flat[:, i])
+                for i in range(len(self.camera_keys))
             ]
             features.append(torch.cat(per_camera, dim=-1).unflatten(0, (batch_size, steps)))
         if self.use_state:

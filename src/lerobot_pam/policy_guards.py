@@ -49,12 +49,16 @@ def require_intact_file(model_file: str) -> None:
     with safe_open(model_file, "pt") as handle:
         expected = (handle.metadata() or {}).get(CHECKSUM_KEY)
     if expected is not None and weights_checksum(load_file(model_file)) != expected:
-        raise ValueError(f"The PAM checkpoint {model_file} is corrupt: its weights fail their checksum. {CHECKPOINT_FIX}")
+        raise ValueError(
+            f"The PAM checkpoint {model_file} is corrupt: its weights fail their checksum. {CHECKPOINT_FIX}"
+        )
 
 
 def unreadable_file(model_file: str, error: Exception) -> ValueError:
     """The error for a checkpoint file safetensors cannot read."""
-    return ValueError(f"Cannot read the PAM checkpoint {model_file}: it is corrupt or truncated ({error}). {CHECKPOINT_FIX}")
+    return ValueError(
+        f"Cannot read the PAM checkpoint {model_file}: it is corrupt or truncated ({error}). {CHECKPOINT_FIX}"
+    )
 
 
 UNREADABLE = (SafetensorError, OSError)  # what reading a corrupt or truncated file raises
@@ -77,7 +81,9 @@ def require_finite_weights(model: nn.Module, model_file: str) -> None:
 
 def require_finite_loss(info: dict[str, float], step: int, config: PamConfig) -> None:
     """A NaN/inf loss stops training before its optimizer step (`step`: this one), so no checkpoint saves it."""
-    bad = {name: value for name, value in info.items() if isinstance(value, float) and not math.isfinite(value)}
+    bad = {
+        name: value for name, value in info.items() if isinstance(value, float) and not math.isfinite(value)
+    }
     if bad:
         raise FloatingPointError(
             f"PAM's training loss went non-finite at training step {step}: {bad} "
@@ -110,7 +116,8 @@ def require_observation_features(config: PamConfig, batch: dict[str, Tensor]) ->
     )
     raise ValueError(
         f"The observation lacks {missing}, which this PAM policy was trained on (it has {given}); "
-        + "; ".join(fixes) + "."
+        + "; ".join(fixes)
+        + "."
     )
 
 
@@ -119,14 +126,15 @@ def require_finite_actions(actions: Tensor, observation: dict[str, Tensor]) -> N
     if actions.isfinite().all():
         return
     bad_inputs = [
-        key for key, value in observation.items()
+        key
+        for key, value in observation.items()
         if isinstance(value, Tensor) and value.is_floating_point() and not value.isfinite().all()
     ]
     cause = (
         f"the observation holds NaN/inf in {bad_inputs} (check the sensors / env and the normalization "
         "statistics: a zero-range min/max divides by zero)"
-        if bad_inputs else
-        "the observation is finite, so check the checkpoint's weights and its normalization statistics "
+        if bad_inputs
+        else "the observation is finite, so check the checkpoint's weights and its normalization statistics "
         "(policy_preprocessor/postprocessor *.safetensors)"
     )
     raise FloatingPointError(f"PAM sampled non-finite actions; none was returned: {cause}.")

@@ -7,8 +7,8 @@ allow-list (``SUPPORTED_POLICIES``) and never registers third-party plugins. Thi
 differently for the duration of :func:`main`:
 
 * ``policy_server.SUPPORTED_POLICIES`` -> LeRobot's list plus ``"pam"``;
-* ``policy_server.PolicyServer`` -> :class:`PamPolicyServer`, LeRobot's servicer with five methods
-  wrapped (each calls LeRobot's own and adds to it, see the class).
+* ``policy_server.PolicyServer`` -> :class:`PamPolicyServer`, LeRobot's servicer with four members
+  wrapped (each calls LeRobot's own, or leaves a non-PAM policy to it, and adds to it: see the class).
 
 Why this is the cleanest mechanism LeRobot 0.6.1 allows: the allow-list is a module global that
 ``SendPolicyInstructions`` reads at call time, with no parameter or registry to extend it, and
@@ -23,9 +23,10 @@ flags plus ``--rename_map`` and ``--sketch_log``) and handed to the undecorated 
 the LeRobot version is checked first (the wrapped methods are those of the supported versions).
 
 The sketch does not travel back to the robot: the reply is a pickled ``list[TimedAction]`` that the
-0.6.1 client reads for timestep, timestamp and action only (and rebuilds where chunks overlap), so
-anything added to it would reach no caller. The server logs where each chunk's sketch ends and,
-with ``--sketch_log``, appends the whole decoded path to a JSON-lines file.
+0.6.1 client reads for timestep, timestamp and action only (and rebuilds where chunks overlap). An
+extra attribute would unpickle there and go unread; a new field or message would change the
+protocol. So the server logs where each chunk's sketch ends and, with ``--sketch_log``, appends the
+whole decoded path (in the robot's joint units, with its joint names) to a JSON-lines file.
 
     lerobot-pam-policy-server --host=0.0.0.0 --port=8080 --fps=10 \\
         --rename_map='{"observation.images.top": "observation.image"}' --sketch_log=outputs/sketches.jsonl
@@ -33,12 +34,10 @@ with ``--sketch_log``, appends the whole decoded path to a JSON-lines file.
 
 from __future__ import annotations
 
-import errno
 import json
 import logging
 import pickle  # nosec: LeRobot's wire format; this server reads exactly what LeRobot's does
 import signal
-import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,9 +55,7 @@ from lerobot.utils.import_utils import register_third_party_plugins
 
 from lerobot_pam.compatibility import require_supported_lerobot
 from lerobot_pam.modeling_pam import PamPolicy
-from lerobot_pam.rtc import push_new_observation
-
-RENAME_FLAG_EXAMPLE = """--rename_map='{"observation.images.top": "observation.image"}'"""
+from lerobot_pam.remote_checks import require_free_port, require_robot_features
 
 
 @dataclass
@@ -67,68 +64,27 @@ class PamPolicyServerConfig(PolicyServerConfig):
 
     rename_map: dict[str, str] = field(
         default_factory=dict,
-        metadata={"help": "robot feature name -> checkpoint feature name, used when the client sends none "
-                          "(LeRobot 0.6.1's robot_client never does)"},
+        metadata={
+            "help": "robot feature name -> checkpoint feature name, used when the client sends none "
+            "(LeRobot 0.6.1's robot_client never does)"
+        },
     )
     sketch_log: str | None = field(
         default=None, metadata={"help": "append each chunk's decoded sketch to this JSON-lines file"}
     )
 
 
-def missing_robot_features(config, robot_features: dict[str, dict], rename_map: dict[str, str]) -> list[str]:
-    """The checkpoint's input features the robot does not provide (names after `rename_map`), with
-    the reason: absent, or a state of another size. Cameras of any size qualify (the server resizes them)."""
-    provided = {rename_map.get(name, name): feature for name, feature in robot_features.items()}
-    problems = []
-    for name, feature in config.input_features.items():
-        if name not in provided:
-            problems.append(f"{name} (not provided)")
-        elif name == OBS_STATE and tuple(provided[name]["shape"]) != tuple(feature.shape):
-            problems.append(f"{name} (checkpoint {tuple(feature.shape)}, robot {tuple(provided[name]['shape'])})")
-    return problems
-
-
-def require_robot_features(config, robot_features: dict[str, dict], rename_map: dict[str, str], path: str) -> None:
-    """Raise, naming both sides and the fix, if the robot cannot feed the checkpoint at `path`."""
-    problems = missing_robot_features(config, robot_features, rename_map)
-    if not problems:
-        return
-    raise ValueError(
-        f"The checkpoint {path} needs {'; '.join(problems)}, which the robot does not provide: it provides "
-        f"{sorted(robot_features)}{f' (renamed by {rename_map})' if rename_map else ''}. Serve a checkpoint trained "
-        "on this robot's features (keypoint checkpoints need observation.environment_state, which LeRobot's "
-        "robot_client never sends), or map the robot's names onto the checkpoint's with "
-        f"lerobot-pam-policy-server {RENAME_FLAG_EXAMPLE}."
-    )
-
-
-def require_free_port(host: str, port: int) -> None:
-    """Raise if another process holds `host:port`: gRPC binds with SO_REUSEPORT, so a second server
-    on the port would start and silently share its clients with the first."""
-    for family, kind, proto, _, address in socket.getaddrinfo(host, port, type=socket.SOCK_STREAM):
-        with socket.socket(family, kind, proto) as probe:
-            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            try:
-                probe.bind(address)
-            except OSError as error:
-                if error.errno != errno.EADDRINUSE:
-                    continue  # e.g. no IPv6 here: gRPC binds the addresses it can
-                raise SystemExit(
-                    f"lerobot-pam-policy-server: port {port} on {host} is in use (another policy server?). "
-                    f"Stop the process holding it (`ss -ltnp 'sport = :{port}'` names it) or pick another --port, "
-                    "and give the robot client the same one (--server_address=<host>:<port>)."
-                ) from error
-
-
 class PamPolicyServer(policy_server.PolicyServer):
-    """LeRobot's ``PolicyServer``; for a PAM checkpoint it also
+    """LeRobot's ``PolicyServer``. For any policy it applies the server's ``--rename_map`` when the
+    client sends none, to the preprocessor (as LeRobot does) and to the cameras' lookup before it
+    (``policy_image_features``), and sends every refusal back as a gRPC INVALID_ARGUMENT naming it.
+    For a PAM checkpoint it also
 
-    * applies the server's ``--rename_map`` when the client sends none, to the preprocessor (as
-      LeRobot does) and to the cameras' lookup before it (``policy_image_features``);
-    * refuses a checkpoint whose input features the robot does not provide, at the handshake, as a
-      gRPC INVALID_ARGUMENT the client logs, instead of an error on every later observation;
-    * keeps PAM's observation history (n_obs_steps) across chunks, as lerobot-rollout's RTC does:
-      the server never calls ``select_action``, so each chunk's observation is pushed into it;
+    * refuses one whose input features the robot does not provide, at the handshake (the client
+      logs it and exits), instead of failing on every observation after it;
+    * samples as lerobot-rollout's RTC does: each chunk's observation joins PAM's observation history
+      and the client gets up to the whole predicted horizon (``--actions_per_chunk`` <= 15 at the
+      defaults);
     * logs each chunk's latency and where its sketch ends, and appends the sketch to ``--sketch_log``.
     """
 
@@ -144,7 +100,7 @@ class PamPolicyServer(policy_server.PolicyServer):
         to_robot = {new: old for old, new in self.rename_map.items()}
         return {to_robot.get(key, key): feature for key, feature in self.policy.config.image_features.items()}
 
-    def SendPolicyInstructions(self, request, context):  # noqa: N802
+    def SendPolicyInstructions(self, request, context):  # noqa: N802  (gRPC method name)
         """LeRobot's policy loading, with the rename map filled in and the robot's features checked."""
         try:
             specs = pickle.loads(request.data)  # nosec
@@ -162,33 +118,43 @@ class PamPolicyServer(policy_server.PolicyServer):
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"lerobot-pam-policy-server: {error}")
 
     def _prepare_pam(self, specs: RemotePolicyConfig) -> None:
-        """Check the robot against the checkpoint; remember the sketch's joint names; say the rate."""
+        """Check the robot against the checkpoint; keep the sketch's joint names; say the chunk and rate."""
         config = self.policy.config
         require_robot_features(config, specs.lerobot_features, self.rename_map, specs.pretrained_name_or_path)
+        most = config.horizon - config.n_obs_steps + 1
+        if specs.actions_per_chunk > most:
+            self.logger.warning(
+                f"This PAM checkpoint predicts {most} actions from the current step (horizon - n_obs_steps "
+                f"+ 1): the client's --actions_per_chunk={specs.actions_per_chunk} gets {most}."
+            )
         names = (specs.lerobot_features.get(OBS_STATE) or {}).get("names")
         use_names = config.use_sketch and config.sketch_state_key == OBS_STATE and names
         self._sketch_names = [names[i] for i in config.sketch_dims] if use_names else None
-        if config.training_fps and abs(config.training_fps - self.config.fps) > 1e-6:
-            self.logger.warning(
-                f"This PAM checkpoint was trained at {config.training_fps:g} fps and the server times actions at "
-                f"--fps={self.config.fps}: restart it with --fps={config.training_fps:g}."
-            )
-        if config.training_fps:
-            self.logger.info(f"PAM checkpoint trained at {config.training_fps:g} fps: run the robot client "
-                             f"with --fps={config.training_fps:g}.")
+        fps = config.training_fps
+        if not fps:
+            return
+        rate = f"This PAM checkpoint was trained at {fps:g} fps: run the robot client with --fps={fps:g}"
+        if abs(fps - self.config.fps) > 1e-6:
+            self.logger.warning(f"{rate}, and this server with --fps={fps:g} (now {self.config.fps}).")
+        else:
+            self.logger.info(f"{rate}.")
 
     def _get_action_chunk(self, observation: dict[str, torch.Tensor]) -> torch.Tensor:
-        """PAM's chunk from this observation and the previous chunk's (the history), and its sketch."""
+        """PAM's chunk (up to the client's actions_per_chunk) and its decoded sketch.
+
+        Called as lerobot-rollout's RTC engine calls PAM, with no previous chunk to guide onto: the
+        observation joins PAM's n_obs_steps history (the server never calls ``select_action``) and
+        every predicted step from the current one comes back (horizon - n_obs_steps + 1, 15 at the
+        defaults), sampled exactly as ``select_action`` samples its first n_action_steps.
+        """
         if not isinstance(self.policy, PamPolicy):
             return super()._get_action_chunk(observation)
-        policy = self.policy
-        policy._queues = push_new_observation(policy._queues, policy._with_stacked_images(observation))
-        self._sketch = None
-        if policy.config.use_sketch:
-            chunk, sketch = policy.predict_action_chunk(observation, return_sketch=True)
+        self._sketch, predict = None, self.policy.predict_action_chunk
+        if self.policy.config.use_sketch:
+            chunk, sketch = predict(observation, return_sketch=True, inference_delay=0)
             self._sketch = sketch[0].detach().cpu()
         else:
-            chunk = policy.predict_action_chunk(observation)
+            chunk = predict(observation, inference_delay=0)
         return chunk[:, : self.actions_per_chunk, :]
 
     def _predict_action_chunk(self, observation_t):
@@ -211,8 +177,11 @@ class PamPolicyServer(policy_server.PolicyServer):
         if self._sketch is None or not self.config.sketch_log:
             return
         record = {
-            "timestep": step, "timestamp": observation_t.get_timestamp(), "latency_ms": round(latency_ms, 2),
-            "names": self._sketch_names, "sketch": [[round(v, 5) for v in point] for point in self._sketch.tolist()],
+            "timestep": step,
+            "timestamp": observation_t.get_timestamp(),
+            "latency_ms": round(latency_ms, 2),
+            "names": self._sketch_names,
+            "sketch": [[round(value, 5) for value in point] for point in self._sketch.tolist()],
         }
         path = Path(self.config.sketch_log)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -226,6 +195,7 @@ def _interrupt(signum, frame) -> None:
 
 
 def main() -> None:
+    """Parse LeRobot's server flags (and PAM's two), check the port, serve with PAM allowed until stopped."""
     require_supported_lerobot()
     register_third_party_plugins()
     cfg = draccus.parse(config_class=PamPolicyServerConfig)
@@ -239,7 +209,7 @@ def main() -> None:
         try:
             policy_server.serve.__wrapped__(cfg)
         except KeyboardInterrupt:
-            logging.info("lerobot-pam-policy-server stopped.")
+            logging.getLogger("lerobot_pam").info("lerobot-pam-policy-server stopped.")
 
 
 if __name__ == "__main__":

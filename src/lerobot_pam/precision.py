@@ -52,7 +52,10 @@ def native_bf16() -> bool:
         return False
     if cpu_flags() & set(BF16_CPU_FLAGS):
         return True
-    probes = (getattr(torch.cpu, "_is_amx_tile_supported", None), getattr(torch.cpu, "_is_avx512_bf16_supported", None))
+    probes = (
+        getattr(torch.cpu, "_is_amx_tile_supported", None),
+        getattr(torch.cpu, "_is_avx512_bf16_supported", None),
+    )
     return any(probe is not None and bool(probe()) for probe in probes)
 
 

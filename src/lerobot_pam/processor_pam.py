@@ -17,6 +17,12 @@ tolerance eps the fits use) come from the training episodes only (`training_epis
 training anchors (make_pam_pre_post_processors calls it), the pipeline saves them with the
 tolerance, and loading restores them without reading the dataset.
 
+A policy whose processors lack the checkpoint's statistics would be blind (unnormalized input,
+actions in the clip range), so both are errors naming the fix: an inference batch reaching a sketch
+step with no statistics (neither fitted nor loaded), and `make_pam_pre_post_processors` building a
+(un)normalizer without statistics for a feature it normalizes (LeRobot's `make_pre_post_processors`
+without `pretrained_path` lands there; training passes `dataset_stats`).
+
 A saved step holds no path: only `fitted_on`, the fitted dataset's size and fps. A step loaded
 from a checkpoint is bound to the dataset of the training run that uses it, at its first training
 batch (:meth:`PamSketchTargetStep.bind_dataset`): fine-tuning (`--policy.path` without `--resume`)
@@ -26,23 +32,24 @@ normalizer; resuming keeps the saved ones and checks that the dataset is the one
 
 from __future__ import annotations
 
+import json
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import json
-import logging
-
 import numpy as np
 import torch
-from lerobot.configs.types import PipelineFeatureType, PolicyFeature
+from lerobot.configs.types import NormalizationMode, PipelineFeatureType, PolicyFeature
+from lerobot.lerobot_types import EnvTransition, TransitionKey
 from lerobot.processor import (
+    NormalizerProcessorStep,
     PolicyAction,
     PolicyProcessorPipeline,
     ProcessorStep,
     ProcessorStepRegistry,
+    UnnormalizerProcessorStep,
 )
-from lerobot.lerobot_types import EnvTransition, TransitionKey
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 
 from lerobot_pam.configuration_pam import PamConfig
@@ -57,7 +64,17 @@ CONFIGURATION = "pam.configuration"
 SKETCH_MIN = "pam.sketch_min"
 SKETCH_MAX = "pam.sketch_max"
 STATS_BATCH = 4096  # anchors fitted at once when computing the normalization statistics
-FINGERPRINT_KEYS = ("total_episodes", "total_frames", "fps")  # meta/info.json entries naming a dataset's content
+FINGERPRINT_KEYS = (
+    "total_episodes",
+    "total_frames",
+    "fps",
+)  # meta/info.json entries naming a dataset's content
+BLIND_FIX = (
+    "The processors were built without the checkpoint's statistics, so the policy would act on unnormalized "
+    "input and return actions in [-1, 1] (the clip range), not the robot's units. Build them from the "
+    "checkpoint: make_pre_post_processors(policy.config, pretrained_path=<checkpoint>); to train, pass "
+    "dataset_stats=dataset.meta.stats."
+)
 
 
 def dataset_fingerprint(root: str | Path | None = None, meta: Any | None = None) -> dict[str, Any] | None:
@@ -92,11 +109,17 @@ class PamSketchTargetStep(ProcessorStep):
 
     _table: ConfigurationTable | None = field(default=None, init=False, repr=False)
     _normalizer: SketchNormalizer | None = field(default=None, init=False, repr=False)
-    _eps: float | None = field(default=None, init=False, repr=False)  # the fits' tolerance, saved with the stats
-    _bound: bool = field(default=False, init=False, repr=False)  # dataset fitted on / bound to in this process
+    _eps: float | None = field(
+        default=None, init=False, repr=False
+    )  # the fits' tolerance, saved with the stats
+    _bound: bool = field(
+        default=False, init=False, repr=False
+    )  # dataset fitted on / bound to in this process
 
     def __post_init__(self):
-        self._fitter = BatchedSketchFitter(self.num_control_points, self.num_phase_samples, self.parameterization)
+        self._fitter = BatchedSketchFitter(
+            self.num_control_points, self.num_phase_samples, self.parameterization
+        )
         self._sketch_dims: list[int] | None = None
 
     # ------------------------------------------------------------------ data
@@ -222,6 +245,8 @@ class PamSketchTargetStep(ProcessorStep):
                 self._bind_to_training_run()
             targets = self.fit_anchors(complementary["index"])
             complementary[SKETCH_TARGET] = self.normalizer.normalize(targets)
+        elif self._normalizer is None:
+            raise ValueError(f"PAM's sketch step has no statistics (neither fitted nor loaded). {BLIND_FIX}")
         if self._normalizer is not None:
             complementary[SKETCH_MIN] = self._normalizer.minimum
             complementary[SKETCH_MAX] = self._normalizer.maximum
@@ -246,7 +271,10 @@ class PamSketchTargetStep(ProcessorStep):
             self.fit_statistics()
         if self._normalizer is None:
             return {}
-        state = {"sketch_min": self._normalizer.minimum.clone(), "sketch_max": self._normalizer.maximum.clone()}
+        state = {
+            "sketch_min": self._normalizer.minimum.clone(),
+            "sketch_max": self._normalizer.maximum.clone(),
+        }
         if self._eps is not None:
             state["eps"] = torch.tensor(self._eps, dtype=torch.float64)
         return state
@@ -299,6 +327,21 @@ def make_sketch_step(config: PamConfig, dataset_meta: Any | None = None) -> PamS
     return step
 
 
+def require_normalization_stats(*steps: NormalizerProcessorStep | UnnormalizerProcessorStep) -> None:
+    """Raise if a (un)normalizer step has no statistics for a feature it normalizes: a blind policy."""
+    missing = sorted(
+        {
+            key
+            for step in steps
+            for key, feature in step.features.items()
+            if step.norm_map.get(feature.type, NormalizationMode.IDENTITY) is not NormalizationMode.IDENTITY
+            and key not in step.stats
+        }
+    )
+    if missing:
+        raise ValueError(f"PAM's processors have no normalization statistics for {missing}. {BLIND_FIX}")
+
+
 def make_pam_pre_post_processors(
     config: PamConfig,
     dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
@@ -314,8 +357,11 @@ def make_pam_pre_post_processors(
         require_known_training_episodes(meta)  # plain lerobot-train on a subset: an error, not leaked stats
         check_training_data_finite(config, meta)  # NaN/inf in the trained columns: an error at set-up
     steps = make_default_policy_processor_steps(config, dataset_stats)
+    require_normalization_stats(steps.normalize, steps.unnormalize)
     input_steps = [steps.rename_observations, steps.add_batch_dim]
     if config.use_sketch:
         input_steps.append(make_sketch_step(config, dataset_meta))
     input_steps += [steps.to_device, steps.normalize]
-    return make_policy_processor_pipelines(input_steps=input_steps, output_steps=[steps.unnormalize, steps.to_cpu])
+    return make_policy_processor_pipelines(
+        input_steps=input_steps, output_steps=[steps.unnormalize, steps.to_cpu]
+    )

@@ -56,7 +56,9 @@ def push_new_observation(queues: dict[str, deque], batch: dict[str, Tensor]) -> 
     """Append this observation to the observation queues unless it repeats the newest one."""
     keys = [key for key in queues if key != ACTION and key in batch]
     repeated = keys and all(
-        len(queues[key]) > 0 and queues[key][-1].shape == batch[key].shape and torch.equal(queues[key][-1], batch[key])
+        len(queues[key]) > 0
+        and queues[key][-1].shape == batch[key].shape
+        and torch.equal(queues[key][-1], batch[key])
         for key in keys
     )
     if repeated:
@@ -120,7 +122,9 @@ class ActionPrefixGuide:
         return torch.where(unguided, eps64, guided_eps).float()
 
 
-def make_action_guide(policy, prev_chunk_left_over: Tensor | None, inference_delay: int | None, execution_horizon: int | None):
+def make_action_guide(
+    policy, prev_chunk_left_over: Tensor | None, inference_delay: int | None, execution_horizon: int | None
+):
     """The guide for one RTC call, or None (first chunk: nothing to agree with; or RTC disabled)."""
     config: RTCConfig = getattr(policy.config, "rtc_config", None) or RTCConfig()
     if prev_chunk_left_over is None or not config.enabled or prev_chunk_left_over.numel() == 0:

@@ -78,7 +78,9 @@ def continuous_schedule(num_steps: int, lead: float) -> list[Call]:
     calls = []
     for k in range(num_calls):
         (z_now, a_now), (z_next, a_next) = levels(k), levels(k + 1)
-        calls.append(Call(z_now, a_now, z_next if z_next != z_now else None, a_next if a_next != a_now else None))
+        calls.append(
+            Call(z_now, a_now, z_next if z_next != z_now else None, a_next if a_next != a_now else None)
+        )
     return calls
 
 

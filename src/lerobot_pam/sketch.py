@@ -167,7 +167,9 @@ def resample_path(
         source_phase = np.arange(path.shape[0]) / (path.shape[0] - 1)
         source_points = relative
     grid = phase_grid(num_phase_samples)
-    resampled = np.stack([np.interp(grid, source_phase, source_points[:, j]) for j in range(path.shape[1])], 1)
+    resampled = np.stack(
+        [np.interp(grid, source_phase, source_points[:, j]) for j in range(path.shape[1])], 1
+    )
     resampled[0] = 0.0
     resampled[-1] = relative[-1]
     return resampled
@@ -188,11 +190,15 @@ def fit_sketch(
     """
     _check_num_control_points(num_control_points)
     if torch.is_tensor(path):
-        fitter = BatchedSketchFitter(num_control_points, num_phase_samples, parameterization, device=path.device)
+        fitter = BatchedSketchFitter(
+            num_control_points, num_phase_samples, parameterization, device=path.device
+        )
         eps = default_eps(path) if eps is None else eps
         padded = path.to(torch.float64)[None]
         lengths = torch.tensor([path.shape[0]], device=path.device)
-        return fitter(padded, lengths, eps=eps)[0].to(path.dtype if path.is_floating_point() else torch.float64)
+        return fitter(padded, lengths, eps=eps)[0].to(
+            path.dtype if path.is_floating_point() else torch.float64
+        )
     path = _as_path(path)
     resampled = resample_path(path, num_phase_samples, eps, parameterization)
     coeffs = np.zeros((num_control_points, path.shape[1]))
@@ -223,9 +229,13 @@ def decode_sketch(coeffs: np.ndarray | torch.Tensor, phase: np.ndarray | int) ->
 def _as_path(path: np.ndarray) -> np.ndarray:
     path = np.asarray(path, dtype=np.float64)
     if path.ndim != 2 or path.shape[0] < 1:
-        raise ValueError(f"A remaining path must be a (T >= 1, d) array of configurations, got shape {path.shape}.")
+        raise ValueError(
+            f"A remaining path must be a (T >= 1, d) array of configurations, got shape {path.shape}."
+        )
     if not np.all(np.isfinite(path)):
-        raise ValueError("The remaining path contains NaN or inf; clean the state column before fitting sketches.")
+        raise ValueError(
+            "The remaining path contains NaN or inf; clean the state column before fitting sketches."
+        )
     return path
 
 
@@ -266,7 +276,9 @@ class BatchedSketchFitter:
         return self.fit(resampled, degenerate)
 
     @torch.no_grad()
-    def resample(self, paths: torch.Tensor, lengths: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+    def resample(
+        self, paths: torch.Tensor, lengths: torch.Tensor, eps: float
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Phase-resampled relative paths (B, N, d) float64 and the degenerate mask (B,) (zero sketch)."""
         num_paths, max_len, dim = paths.shape
         lengths = lengths.to(self.grid.device).long()
@@ -300,7 +312,9 @@ class BatchedSketchFitter:
         coeffs = torch.cat([torch.zeros_like(z_end[:, None]), interior, z_end[:, None]], 1)  # (B, M, d)
         return torch.where(degenerate[:, None, None], 0.0, coeffs)
 
-    def _interpolate(self, source_phase: torch.Tensor, points: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    def _interpolate(
+        self, source_phase: torch.Tensor, points: torch.Tensor, keep: torch.Tensor
+    ) -> torch.Tensor:
         """Piecewise-linear interpolation of retained (phase, point) pairs onto the grid -> (B, N, d)."""
         positions = torch.arange(keep.shape[1], device=keep.device)
         last_kept = torch.where(keep, positions, 0).cummax(dim=1).values  # (B, L) forward fill
@@ -337,7 +351,9 @@ class SketchNormalizer:
     def from_targets(cls, targets: torch.Tensor) -> SketchNormalizer:
         """targets (num_targets, M-1, d) predicted coefficients, z_0 excluded."""
         if targets.ndim != 3 or targets.shape[0] == 0:
-            raise ValueError(f"Need (num_targets > 0, M-1, d) sketch targets to fit the normalizer, got {tuple(targets.shape)}.")
+            raise ValueError(
+                f"Need (num_targets > 0, M-1, d) sketch targets to fit the normalizer, got {tuple(targets.shape)}."
+            )
         return cls(targets.amin(0).to(torch.float32), targets.amax(0).to(torch.float32))
 
     def _affine(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -81,7 +81,9 @@ def use_training_episode_stats(dataset: LeRobotDataset) -> None:
     if dataset.episodes is None:
         dataset.meta.training_episodes = None
         return
-    loaded = set(np.unique(dataset.hf_dataset.with_format("numpy", columns=["episode_index"])[:]["episode_index"]))
+    loaded = set(
+        np.unique(dataset.hf_dataset.with_format("numpy", columns=["episode_index"])[:]["episode_index"])
+    )
     episodes = sorted(int(e) for e in set(dataset.episodes) if e in loaded)
     stats = episode_stats(dataset, episodes)
     dataset.meta.stats = {**(dataset.meta.stats or {}), **stats}

@@ -26,7 +26,10 @@ PUSHT_WORLD_SIZE = 512.0
 
 
 def draw_prediction(
-    frame: np.ndarray, sketch_path: np.ndarray | None, action_chunk: np.ndarray | None, world_size: float = PUSHT_WORLD_SIZE
+    frame: np.ndarray,
+    sketch_path: np.ndarray | None,
+    action_chunk: np.ndarray | None,
+    world_size: float = PUSHT_WORLD_SIZE,
 ) -> np.ndarray:
     """Draw a sketch path (P, 2) and an action chunk (n, 2), both in world units, on an RGB frame."""
     frame = np.ascontiguousarray(frame.copy())
@@ -58,8 +61,12 @@ def record_pusht_rollout(
     if not policy.config.use_sketch:
         raise ValueError("This checkpoint has no sketch (use_sketch=false); there is nothing to draw.")
     env = gym.make(
-        "gym_pusht/PushT-v0", obs_type=obs_type, render_mode="rgb_array",
-        visualization_width=size, visualization_height=size, max_episode_steps=max_steps,
+        "gym_pusht/PushT-v0",
+        obs_type=obs_type,
+        render_mode="rgb_array",
+        visualization_width=size,
+        visualization_height=size,
+        max_episode_steps=max_steps,
     )
     observation, _ = env.reset(seed=seed)
     policy.reset()
@@ -93,18 +100,41 @@ def main(argv: list[str] | None = None) -> int:
         prog="lerobot-pam-visualize",
         description="Render a Push-T or ALOHA rollout of a PAM checkpoint with the predicted sketch and action chunk drawn.",
     )
-    parser.add_argument("--policy.path", dest="policy_path", required=True, help="PAM pretrained_model folder")
+    parser.add_argument(
+        "--policy.path", dest="policy_path", required=True, help="PAM pretrained_model folder"
+    )
     parser.add_argument("--output", default="outputs/pam_rollout.mp4")
-    parser.add_argument("--env.type", dest="env_type", choices=["pusht", "aloha", "aloha_state"], default=None,
-                        help="default: aloha for a 14-d observation.state (aloha_state when it also takes "
-                             "observation.environment_state), else pusht")
-    parser.add_argument("--env.task", dest="task", default="insertion",
-                        help="ALOHA: insertion or transfer_cube (or AlohaInsertion-v0, AlohaTransferCube-v0)")
-    parser.add_argument("--env.action_repeat", dest="action_repeat", type=int, default=None,
-                        help="aloha_state: physics steps per action (default: 50 / the training data's fps)")
-    parser.add_argument("--env.action_interpolation", dest="action_interpolation", choices=["linear", "hold"],
-                        default=None, help="aloha_state: default: the training data's (else linear)")
-    parser.add_argument("--env.obs_type", dest="obs_type", default=None, help="Push-T; default: from the checkpoint")
+    parser.add_argument(
+        "--env.type",
+        dest="env_type",
+        choices=["pusht", "aloha", "aloha_state"],
+        default=None,
+        help="default: aloha for a 14-d observation.state (aloha_state when it also takes "
+        "observation.environment_state), else pusht",
+    )
+    parser.add_argument(
+        "--env.task",
+        dest="task",
+        default="insertion",
+        help="ALOHA: insertion or transfer_cube (or AlohaInsertion-v0, AlohaTransferCube-v0)",
+    )
+    parser.add_argument(
+        "--env.action_repeat",
+        dest="action_repeat",
+        type=int,
+        default=None,
+        help="aloha_state: physics steps per action (default: 50 / the training data's fps)",
+    )
+    parser.add_argument(
+        "--env.action_interpolation",
+        dest="action_interpolation",
+        choices=["linear", "hold"],
+        default=None,
+        help="aloha_state: default: the training data's (else linear)",
+    )
+    parser.add_argument(
+        "--env.obs_type", dest="obs_type", default=None, help="Push-T; default: from the checkpoint"
+    )
     parser.add_argument("--seed", type=int, default=100000)
     parser.add_argument("--max-steps", type=int, default=None, help="default: 300 (Push-T), 400 (ALOHA)")
     parser.add_argument("--size", type=int, default=384)
@@ -129,11 +159,22 @@ def main(argv: list[str] | None = None) -> int:
             repeat = args.action_repeat or recorded_repeat
             interpolation = args.action_interpolation or recorded_interpolation
         max_steps = args.max_steps or 400 // repeat
-        result = record_aloha_rollout(checkpoint, args.output, task, args.seed, max_steps, args.device,
-                                      env_type=env_type, action_repeat=repeat, action_interpolation=interpolation)
+        result = record_aloha_rollout(
+            checkpoint,
+            args.output,
+            task,
+            args.seed,
+            max_steps,
+            args.device,
+            env_type=env_type,
+            action_repeat=repeat,
+            action_interpolation=interpolation,
+        )
     else:
         obs_type = args.obs_type or _obs_type_of(checkpoint)
-        result = record_pusht_rollout(checkpoint, args.output, obs_type, args.seed, args.max_steps or 300, args.size, args.device)
+        result = record_pusht_rollout(
+            checkpoint, args.output, obs_type, args.seed, args.max_steps or 300, args.size, args.device
+        )
     print(
         f"wrote {result.video_path}: {result.steps} steps, {result.replans} replans, "
         f"max reward {result.max_reward:.3f}, success {result.success}"
@@ -161,11 +202,15 @@ def _control_of(checkpoint: Path) -> tuple[int, str]:
         root = Path(json.loads((checkpoint / "train_config.json").read_text())["dataset"]["root"])
         fps = json.loads((root / "meta" / "info.json").read_text())["fps"]
     except (OSError, KeyError, TypeError, ValueError):
-        print("lerobot-pam-visualize: the training data's fps is unknown; one physics step per action "
-              "(pass --env.action_repeat to change)")
+        print(
+            "lerobot-pam-visualize: the training data's fps is unknown; one physics step per action "
+            "(pass --env.action_repeat to change)"
+        )
         return 1, "linear"
     try:
-        interpolation = json.loads((root / "pam_recording.json").read_text()).get("action_interpolation") or "linear"
+        interpolation = (
+            json.loads((root / "pam_recording.json").read_text()).get("action_interpolation") or "linear"
+        )
     except (OSError, ValueError):
         interpolation = "linear"
     return max(1, 50 // int(fps)), interpolation
@@ -175,7 +220,11 @@ def _obs_type_of(checkpoint: Path) -> str:
     import json
 
     features = json.loads((checkpoint / "config.json").read_text()).get("input_features", {})
-    return "pixels_agent_pos" if any(k.startswith("observation.image") for k in features) else "environment_state_agent_pos"
+    return (
+        "pixels_agent_pos"
+        if any(k.startswith("observation.image") for k in features)
+        else "environment_state_agent_pos"
+    )
 
 
 if __name__ == "__main__":

@@ -49,12 +49,18 @@ class GripperProjector:
         self.camera_id = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
         if self.camera_id < 0:
             raise ValueError(f"The ALOHA model has no camera {camera!r}.")
-        self.qpos_address = np.array([
-            self.model.jnt_qposadr[mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, f"vx300s_{side}/{joint}")]
-            for side in SIDES
-            for joint in ARM_JOINTS
-        ])  # (12,) qpos index of each arm joint, in state order without grippers
-        self.site_ids = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, TOOL_SITES[side]) for side in SIDES]
+        self.qpos_address = np.array(
+            [
+                self.model.jnt_qposadr[
+                    mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, f"vx300s_{side}/{joint}")
+                ]
+                for side in SIDES
+                for joint in ARM_JOINTS
+            ]
+        )  # (12,) qpos index of each arm joint, in state order without grippers
+        self.site_ids = [
+            mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, TOOL_SITES[side]) for side in SIDES
+        ]
 
     @staticmethod
     def arm_joints(state: np.ndarray) -> np.ndarray:
@@ -108,8 +114,12 @@ def draw_aloha_prediction(
     if sketch_joints is not None:
         paths = np.round(projector.pixels(sketch_joints, height, width)).astype(np.int32)  # (P, 2, 2)
         for side in range(len(SIDES)):
-            cv2.polylines(frame, [np.ascontiguousarray(paths[:, side])], False, SKETCH_COLOR, thickness, cv2.LINE_AA)
-            cv2.circle(frame, tuple(int(c) for c in paths[-1, side]), 3 * thickness, SKETCH_COLOR, -1, cv2.LINE_AA)
+            cv2.polylines(
+                frame, [np.ascontiguousarray(paths[:, side])], False, SKETCH_COLOR, thickness, cv2.LINE_AA
+            )
+            cv2.circle(
+                frame, tuple(int(c) for c in paths[-1, side]), 3 * thickness, SKETCH_COLOR, -1, cv2.LINE_AA
+            )
     if chunk_joints is not None:
         points = np.round(projector.pixels(chunk_joints, height, width)).astype(np.int32)  # (n, 2, 2)
         for point in points.reshape(-1, 2):
@@ -174,17 +184,23 @@ def record_aloha_rollout(
         raise ValueError("This checkpoint has no sketch (use_sketch=false); there is nothing to draw.")
     state_dim = policy.config.input_features["observation.state"].shape[0]
     if state_dim != STATE_DIM:
-        raise ValueError(f"An ALOHA checkpoint has a {STATE_DIM}-d observation.state; this one has {state_dim}.")
+        raise ValueError(
+            f"An ALOHA checkpoint has a {STATE_DIM}-d observation.state; this one has {state_dim}."
+        )
     uses_env_state = "observation.environment_state" in policy.config.input_features
     if env_type == "aloha_state":
         if not uses_env_state:
-            raise ValueError("This checkpoint takes no observation.environment_state; roll it out with --env.type=aloha.")
+            raise ValueError(
+                "This checkpoint takes no observation.environment_state; roll it out with --env.type=aloha."
+            )
         env = make_aloha_state_env(task, action_repeat, action_interpolation)
         fps = env.metadata["render_fps"]
         camera_frame = lambda observation: env.render()  # noqa: E731
     elif env_type == "aloha":
         if uses_env_state:
-            raise ValueError("This checkpoint takes observation.environment_state; roll it out with --env.type=aloha_state.")
+            raise ValueError(
+                "This checkpoint takes observation.environment_state; roll it out with --env.type=aloha_state."
+            )
         env = make_aloha_env(task)
         camera_frame = lambda observation: np.ascontiguousarray(observation["pixels"]["top"]).copy()  # noqa: E731
     else:

@@ -34,7 +34,9 @@ def make_env(task: str = "transfer_cube", cameras: Sequence[str] = ("top",), max
     if task not in TASKS:
         raise ValueError(f"Unknown task {task!r}; choose one of {sorted(TASKS)}.")
     env = gym.make(
-        f"gym_aloha/{TASKS[task]}", obs_type="pixels_agent_pos", max_episode_steps=max_episode_steps,
+        f"gym_aloha/{TASKS[task]}",
+        obs_type="pixels_agent_pos",
+        max_episode_steps=max_episode_steps,
         disable_env_checker=True,
     )
     set_cameras(env, cameras)
@@ -57,7 +59,11 @@ def set_cameras(env, cameras: Sequence[str]) -> None:
         observation["qvel"] = self.get_qvel(physics)
         observation["env_state"] = self.get_env_state(physics)
         render = getattr(base, "pam_render", True)
-        images = {name: physics.render(height=HEIGHT, width=WIDTH, camera_id=name) for name in names} if render else {}
+        images = (
+            {name: physics.render(height=HEIGHT, width=WIDTH, camera_id=name) for name in names}
+            if render
+            else {}
+        )
         base.pam_images = images
         observation["images"] = {"top": images.get("top", blank), **images}
         return observation

@@ -89,8 +89,15 @@ def slerp(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
 class ArmIK:
     """Damped least-squares IK of one arm's tool point on a private copy of the model state."""
 
-    def __init__(self, model, side: str, tcp_offset: float = TCP_OFFSET, damping: float = 0.05,
-                 rotation_weight: float = 0.3, posture_gain: float = 0.2):
+    def __init__(
+        self,
+        model,
+        side: str,
+        tcp_offset: float = TCP_OFFSET,
+        damping: float = 0.05,
+        rotation_weight: float = 0.3,
+        posture_gain: float = 0.2,
+    ):
         import mujoco
 
         self.mujoco = mujoco
@@ -124,8 +131,14 @@ class ArmIK:
         rot = self.data.xmat[self.body].reshape(3, 3).copy()
         return self.data.xpos[self.body] + rot @ self.tcp_offset, rot
 
-    def solve(self, q0: np.ndarray, position: np.ndarray, rot: np.ndarray | None,
-              iterations: int = 20, tolerance: float = 1e-4) -> tuple[np.ndarray, float]:
+    def solve(
+        self,
+        q0: np.ndarray,
+        position: np.ndarray,
+        rot: np.ndarray | None,
+        iterations: int = 20,
+        tolerance: float = 1e-4,
+    ) -> tuple[np.ndarray, float]:
         """Joint solution near q0 for the tool pose; returns (q, final position error in m)."""
         q = np.array(q0, dtype=np.float64)
         error_norm = np.inf
@@ -348,6 +361,7 @@ def insertion_phases() -> list[Phase]:
         def target(expert):
             rot = TOP_DOWN_LEFT if body == "socket" else TOP_DOWN_RIGHT
             return expert.body_position(body) + np.array([dx, 0.0, 0.004]) + lift * up, rot
+
         return target
 
     def left_lift(expert):
@@ -358,6 +372,7 @@ def insertion_phases() -> list[Phase]:
 
     def peg_tip_at(offset):
         """Right tool pose that puts the peg's -x tip at socket centre + offset, on the socket's axis."""
+
         def target(expert):
             socket = expert.body_position("socket")
             socket_axis = expert.body_rotation("socket")[:, 0]
@@ -367,12 +382,21 @@ def insertion_phases() -> list[Phase]:
             tip = peg - PEG_HALF_LENGTH * peg_axis
             goal_tip = socket + offset * socket_axis
             return tool + (goal_tip - tip), TOP_DOWN_RIGHT
+
         return target
 
     return [
-        Phase("reach", 70, left=grasp_point("socket", SOCKET_GRASP_X, 0.08),
-              right=grasp_point("peg", PEG_GRASP_X, 0.08), left_gripper=OPEN, right_gripper=OPEN),
-        Phase("descend", 35, left=grasp_point("socket", SOCKET_GRASP_X), right=grasp_point("peg", PEG_GRASP_X)),
+        Phase(
+            "reach",
+            70,
+            left=grasp_point("socket", SOCKET_GRASP_X, 0.08),
+            right=grasp_point("peg", PEG_GRASP_X, 0.08),
+            left_gripper=OPEN,
+            right_gripper=OPEN,
+        ),
+        Phase(
+            "descend", 35, left=grasp_point("socket", SOCKET_GRASP_X), right=grasp_point("peg", PEG_GRASP_X)
+        ),
         Phase("grasp", 20, left_gripper=CLOSED, right_gripper=CLOSED),
         Phase("lift", 60, left=left_lift, right=right_lift),
         Phase("settle", 10),

@@ -69,7 +69,9 @@ def aloha_features(cameras: Sequence[str], image_size: tuple[int, int]) -> dict[
     """LeRobot feature spec of a recording."""
     features = {
         f"observation.images.{camera}": {
-            "dtype": "video", "shape": (*image_size, 3), "names": ["height", "width", "channel"],
+            "dtype": "video",
+            "shape": (*image_size, 3),
+            "names": ["height", "width", "channel"],
         }
         for camera in cameras
     }
@@ -116,18 +118,28 @@ def run_state_episode(env, task: str, seed: int) -> tuple[dict[str, np.ndarray],
         if info["is_success"] and first_success is None:
             first_success = step
     frames = {
-        "observation.state": np.stack(states), "observation.environment_state": np.stack(env_states),
+        "observation.state": np.stack(states),
+        "observation.environment_state": np.stack(env_states),
         "action": np.stack(actions),
     }
     info = {
-        "success": first_success is not None, "first_success_step": first_success, "env_steps": step * k,
-        "max_reward": max_reward, "max_ik_error": expert.max_ik_error,
+        "success": first_success is not None,
+        "first_success_step": first_success,
+        "env_steps": step * k,
+        "max_reward": max_reward,
+        "max_ik_error": expert.max_ik_error,
     }
     return frames, info
 
 
-def run_episode(env, task: str, seed: int, subsample: int = 1, cameras: Sequence[str] = DEFAULT_CAMERAS,
-                image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE) -> tuple[dict[str, np.ndarray], dict]:
+def run_episode(
+    env,
+    task: str,
+    seed: int,
+    subsample: int = 1,
+    cameras: Sequence[str] = DEFAULT_CAMERAS,
+    image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
+) -> tuple[dict[str, np.ndarray], dict]:
     """One scripted episode; returns (frames: feature -> (T, ...) array, info).
 
     Frames are kept every `subsample` env steps, starting at the reset observation. info holds
@@ -163,8 +175,11 @@ def run_episode(env, task: str, seed: int, subsample: int = 1, cameras: Sequence
     for camera in cameras:
         frames[f"observation.images.{camera}"] = np.stack(images[camera][: len(states)])
     info = {
-        "success": first_success is not None, "first_success_step": first_success, "env_steps": step,
-        "max_reward": max_reward, "max_ik_error": expert.max_ik_error,
+        "success": first_success is not None,
+        "first_success_step": first_success,
+        "env_steps": step,
+        "max_reward": max_reward,
+        "max_ik_error": expert.max_ik_error,
     }
     return frames, info
 
@@ -202,7 +217,9 @@ def record(
     if obs_type not in OBS_TYPES:
         raise ValueError(f"--obs-type must be one of {list(OBS_TYPES)}, got {obs_type!r}.")
     if subsample < 1 or ENV_FPS % subsample:
-        raise ValueError(f"--subsample must divide the env's {ENV_FPS} Hz (1, 2, 5, 10, 25, 50), got {subsample}.")
+        raise ValueError(
+            f"--subsample must divide the env's {ENV_FPS} Hz (1, 2, 5, 10, 25, 50), got {subsample}."
+        )
     max_tries = max_tries if max_tries is not None else 2 * num_episodes + 5
     root = Path(root).expanduser() if root is not None else HF_LEROBOT_HOME / repo_id
     prepare_root(root, overwrite)
@@ -219,7 +236,12 @@ def record(
         features = aloha_features(cameras, image_size)
     fps = ENV_FPS // subsample
     dataset = LeRobotDataset.create(
-        repo_id=repo_id, fps=fps, features=features, root=root, robot_type="aloha", use_videos=bool(cameras),
+        repo_id=repo_id,
+        fps=fps,
+        features=features,
+        root=root,
+        robot_type="aloha",
+        use_videos=bool(cameras),
     )
     kept, failed, tried = [], [], 0
     start = time.perf_counter()
@@ -238,7 +260,9 @@ def record(
                     bar.set_postfix(tried=tried, failed=len(failed))
                     continue
                 for t in range(len(frames["action"])):
-                    dataset.add_frame({key: values[t] for key, values in frames.items()} | {"task": TASK_PROMPTS[task]})
+                    dataset.add_frame(
+                        {key: values[t] for key, values in frames.items()} | {"task": TASK_PROMPTS[task]}
+                    )
                 dataset.save_episode()
                 kept.append(episode_seed)
                 bar.update(1)
@@ -248,15 +272,25 @@ def record(
             dataset.finalize()
             env.close()
     summary = {
-        "task": task, "env_id": f"{'lerobot_env_aloha_state' if state else 'gym_aloha'}/{TASKS[task]}",
-        "repo_id": repo_id, "root": str(root),
-        "episodes": len(kept), "tried": tried, "failed_seeds": failed, "seeds": kept, "first_seed": seed,
-        "obs_type": obs_type, "fps": fps, "subsample": subsample,
+        "task": task,
+        "env_id": f"{'lerobot_env_aloha_state' if state else 'gym_aloha'}/{TASKS[task]}",
+        "repo_id": repo_id,
+        "root": str(root),
+        "episodes": len(kept),
+        "tried": tried,
+        "failed_seeds": failed,
+        "seeds": kept,
+        "first_seed": seed,
+        "obs_type": obs_type,
+        "fps": fps,
+        "subsample": subsample,
         "action_interpolation": action_interpolation if state else None,
         "execution": f"every {subsample}-th command sent, spread over {subsample} physics steps "
-        f"(AlohaStateEnv action_repeat={subsample}, action_interpolation={action_interpolation})" if state
+        f"(AlohaStateEnv action_repeat={subsample}, action_interpolation={action_interpolation})"
+        if state
         else "the expert's 50 Hz commands, every subsample-th frame kept",
-        "image_size": None if state else list(image_size), "cameras": list(cameras),
+        "image_size": None if state else list(image_size),
+        "cameras": list(cameras),
         "seconds": round(time.perf_counter() - start, 1),
     }
     if kept:
@@ -298,26 +332,54 @@ def build_parser() -> argparse.ArgumentParser:
         "only successful episodes are kept.",
     )
     parser.add_argument("--repo-id", default=None, help="dataset id (default local/aloha_<task>)")
-    parser.add_argument("--root", type=Path, default=None, help="output dir (default $HF_LEROBOT_HOME/<repo-id>)")
-    parser.add_argument("--num-episodes", type=int, default=50, help="successful episodes to keep (default %(default)s)")
+    parser.add_argument(
+        "--root", type=Path, default=None, help="output dir (default $HF_LEROBOT_HOME/<repo-id>)"
+    )
+    parser.add_argument(
+        "--num-episodes", type=int, default=50, help="successful episodes to keep (default %(default)s)"
+    )
     parser.add_argument("--task", choices=sorted(TASKS), default="transfer_cube")
-    parser.add_argument("--seed", type=int, default=0, help="env seed of the first attempt; attempt i uses seed + i")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="env seed of the first attempt; attempt i uses seed + i"
+    )
     rate = parser.add_mutually_exclusive_group()
-    rate.add_argument("--subsample", type=int, default=None, help="keep every k-th 50 Hz env step (default 1); "
-                      "state: hold each command k physics steps")
-    rate.add_argument("--fps", type=int, default=None, help="dataset rate; must divide 50 (50, 25, 10, 5, ...)")
-    parser.add_argument("--obs-type", choices=OBS_TYPES, default="image",
-                        help="image: camera frames (lerobot-eval --env.type=aloha); state: object poses as "
-                             "observation.environment_state, nothing rendered, each command held for --subsample "
-                             "physics steps (lerobot-eval --env.type=aloha_state --env.action_repeat=k)")
-    parser.add_argument("--action-interpolation", choices=("linear", "hold"), default=None,
-                        help="state: how each action spreads over its --subsample physics steps (default linear: "
-                             "from the previous action; hold: unchanged); evaluate with the same")
-    parser.add_argument("--image-size", type=_size, default=None, help="HxW of the stored frames (default 120x160)")
-    parser.add_argument("--cameras", type=_cameras, default=None,
-                        help="comma-separated cameras (default top; lerobot-eval's aloha env only gives top); "
-                             "'none' records states and actions only (fast: no rendering)")
-    parser.add_argument("--max-tries", type=int, default=None, help="give up after this many attempts (default 2N+5)")
+    rate.add_argument(
+        "--subsample",
+        type=int,
+        default=None,
+        help="keep every k-th 50 Hz env step (default 1); state: hold each command k physics steps",
+    )
+    rate.add_argument(
+        "--fps", type=int, default=None, help="dataset rate; must divide 50 (50, 25, 10, 5, ...)"
+    )
+    parser.add_argument(
+        "--obs-type",
+        choices=OBS_TYPES,
+        default="image",
+        help="image: camera frames (lerobot-eval --env.type=aloha); state: object poses as "
+        "observation.environment_state, nothing rendered, each command held for --subsample "
+        "physics steps (lerobot-eval --env.type=aloha_state --env.action_repeat=k)",
+    )
+    parser.add_argument(
+        "--action-interpolation",
+        choices=("linear", "hold"),
+        default=None,
+        help="state: how each action spreads over its --subsample physics steps (default linear: "
+        "from the previous action; hold: unchanged); evaluate with the same",
+    )
+    parser.add_argument(
+        "--image-size", type=_size, default=None, help="HxW of the stored frames (default 120x160)"
+    )
+    parser.add_argument(
+        "--cameras",
+        type=_cameras,
+        default=None,
+        help="comma-separated cameras (default top; lerobot-eval's aloha env only gives top); "
+        "'none' records states and actions only (fast: no rendering)",
+    )
+    parser.add_argument(
+        "--max-tries", type=int, default=None, help="give up after this many attempts (default 2N+5)"
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --root")
     return parser
 
@@ -334,33 +396,54 @@ def main(argv: Sequence[str] | None = None) -> int:
         subsample = args.subsample or 1
     state = args.obs_type == "state"
     if state and (args.cameras is not None or args.image_size is not None):
-        parser.error("--cameras and --image-size apply to --obs-type image; a state recording renders nothing")
+        parser.error(
+            "--cameras and --image-size apply to --obs-type image; a state recording renders nothing"
+        )
     if not state and args.action_interpolation is not None:
-        parser.error("--action-interpolation applies to --obs-type state (image recordings keep the 50 Hz commands)")
+        parser.error(
+            "--action-interpolation applies to --obs-type state (image recordings keep the 50 Hz commands)"
+        )
     args.action_interpolation = args.action_interpolation or "linear"
     cameras = [] if state else (args.cameras if args.cameras is not None else list(DEFAULT_CAMERAS))
     image_size = args.image_size or DEFAULT_IMAGE_SIZE
     repo_id = args.repo_id or f"local/aloha_{'state_' if state else ''}{args.task}"
     try:
-        summary = record(repo_id, args.root, args.num_episodes, args.task, args.seed, subsample, image_size,
-                         cameras, args.overwrite, args.max_tries, obs_type=args.obs_type,
-                         action_interpolation=args.action_interpolation)
+        summary = record(
+            repo_id,
+            args.root,
+            args.num_episodes,
+            args.task,
+            args.seed,
+            subsample,
+            image_size,
+            cameras,
+            args.overwrite,
+            args.max_tries,
+            obs_type=args.obs_type,
+            action_interpolation=args.action_interpolation,
+        )
     except (FileExistsError, ValueError) as error:
         print(f"lerobot-pam-record-aloha: error: {error}", file=sys.stderr)
         return 2
-    print(f"Kept {summary['episodes']} successful episodes of {summary['tried']} tried "
-          f"(failed seeds: {summary['failed_seeds'] or 'none'}) at {summary['fps']} fps -> {summary['root']} "
-          f"in {summary['seconds']} s")
+    print(
+        f"Kept {summary['episodes']} successful episodes of {summary['tried']} tried "
+        f"(failed seeds: {summary['failed_seeds'] or 'none'}) at {summary['fps']} fps -> {summary['root']} "
+        f"in {summary['seconds']} s"
+    )
     if summary["episodes"] and state:
-        print(f"Train PAM on it, then evaluate at the same rate:\n"
-              f"  lerobot-train --policy.type=pam --dataset.repo_id={repo_id} --dataset.root={summary['root']}\n"
-              f"  lerobot-eval --policy.path=<checkpoint> --env.type=aloha_state --env.task={TASKS[args.task]} "
-              f"--env.action_repeat={subsample} --env.action_interpolation={args.action_interpolation}")
+        print(
+            f"Train PAM on it, then evaluate at the same rate:\n"
+            f"  lerobot-train --policy.type=pam --dataset.repo_id={repo_id} --dataset.root={summary['root']}\n"
+            f"  lerobot-eval --policy.path=<checkpoint> --env.type=aloha_state --env.task={TASKS[args.task]} "
+            f"--env.action_repeat={subsample} --env.action_interpolation={args.action_interpolation}"
+        )
     elif summary["episodes"] and cameras:
         h, w = image_size
-        print(f"Train PAM on it (the env renders 480x640; resize_shape makes the policy take both):\n"
-              f"  lerobot-train --policy.type=pam --dataset.repo_id={repo_id} --dataset.root={summary['root']} "
-              f"--policy.resize_shape=[{h},{w}] --policy.crop_shape=[{h - h // 12},{w - w // 12}]")
+        print(
+            f"Train PAM on it (the env renders 480x640; resize_shape makes the policy take both):\n"
+            f"  lerobot-train --policy.type=pam --dataset.repo_id={repo_id} --dataset.root={summary['root']} "
+            f"--policy.resize_shape=[{h},{w}] --policy.crop_shape=[{h - h // 12},{w - w // 12}]"
+        )
     return 0 if summary["episodes"] == args.num_episodes else 1
 
 

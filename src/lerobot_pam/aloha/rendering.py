@@ -124,7 +124,9 @@ def rendering_problem() -> str | None:
     try:
         from dm_control import mujoco as dm_mujoco
 
-        physics = dm_mujoco.Physics.from_xml_string("<mujoco><worldbody><geom size='.1'/></worldbody></mujoco>")
+        physics = dm_mujoco.Physics.from_xml_string(
+            "<mujoco><worldbody><geom size='.1'/></worldbody></mujoco>"
+        )
         physics.render(height=8, width=8)
     except Exception as error:  # any GL failure means no rendering
         return f"MuJoCo cannot render with MUJOCO_GL={backend}: {type(error).__name__}: {error}"

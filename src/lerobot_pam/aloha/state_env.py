@@ -50,7 +50,9 @@ from lerobot_pam.aloha.expert import ENV_FPS, STATE_NAMES, TASK_PROMPTS, TASKS
 
 POSE = ("x", "y", "z", "qw", "qx", "qy", "qz")  # a MuJoCo free joint's qpos: position, quaternion wxyz
 OBJECTS = {"transfer_cube": ("cube",), "insertion": ("peg", "socket")}  # in qpos order
-ENV_STATE_NAMES = {task: [f"{obj}_{field}" for obj in objects for field in POSE] for task, objects in OBJECTS.items()}
+ENV_STATE_NAMES = {
+    task: [f"{obj}_{field}" for obj in objects for field in POSE] for task, objects in OBJECTS.items()
+}
 GYM_TASKS = {gym_task: task for task, gym_task in TASKS.items()}  # "AlohaTransferCube-v0" -> "transfer_cube"
 ACTION_REPEATS = tuple(k for k in range(1, ENV_FPS + 1) if ENV_FPS % k == 0)  # integer control rates
 INTERPOLATIONS = ("linear", "hold")
@@ -76,11 +78,15 @@ def check_action_repeat(action_repeat: int) -> int:
 
 def check_interpolation(action_interpolation: str) -> str:
     if action_interpolation not in INTERPOLATIONS:
-        raise ValueError(f"action_interpolation must be one of {list(INTERPOLATIONS)}, got {action_interpolation!r}.")
+        raise ValueError(
+            f"action_interpolation must be one of {list(INTERPOLATIONS)}, got {action_interpolation!r}."
+        )
     return action_interpolation
 
 
-def held_commands(previous: np.ndarray, action: np.ndarray, action_repeat: int, action_interpolation: str) -> np.ndarray:
+def held_commands(
+    previous: np.ndarray, action: np.ndarray, action_repeat: int, action_interpolation: str
+) -> np.ndarray:
     """(k, 14) float32 actuator commands for the k physics steps of one control step; the last is `action`."""
     if action_interpolation == "hold":
         return np.repeat(action[None], action_repeat, axis=0)
@@ -95,9 +101,17 @@ class AlohaStateEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": ENV_FPS}
 
-    def __init__(self, task: str = "transfer_cube", action_repeat: int = 1, action_interpolation: str = "linear",
-                 render_mode: str = "rgb_array", visualization_width: int = 640, visualization_height: int = 480,
-                 camera: str = "top", render_shadows: bool = True):
+    def __init__(
+        self,
+        task: str = "transfer_cube",
+        action_repeat: int = 1,
+        action_interpolation: str = "linear",
+        render_mode: str = "rgb_array",
+        visualization_width: int = 640,
+        visualization_height: int = 480,
+        camera: str = "top",
+        render_shadows: bool = True,
+    ):
         ensure_mujoco_gl()
         from gym_aloha.env import AlohaEnv
 
@@ -112,18 +126,26 @@ class AlohaStateEnv(gym.Env):
         self.action_repeat = check_action_repeat(action_repeat)
         self.action_interpolation = check_interpolation(action_interpolation)
         self.render_mode = render_mode
-        self.visualization_width, self.visualization_height, self.camera = visualization_width, visualization_height, camera
+        self.visualization_width, self.visualization_height, self.camera = (
+            visualization_width,
+            visualization_height,
+            camera,
+        )
         self.metadata = {**self.metadata, "render_fps": ENV_FPS // self.action_repeat}
         self._aloha = AlohaEnv(self.task, obs_type="pixels_agent_pos", render_mode=render_mode)
         set_cameras(self._aloha, ())  # observations render nothing
-        self._env = self._aloha._env  # the dm_control env: the expert and the sketch projector read its physics
+        self._env = (
+            self._aloha._env
+        )  # the dm_control env: the expert and the sketch projector read its physics
         if not render_shadows:  # read when the first render creates the GL context
             self.physics.model.vis.quality.shadowsize = 0
         env_dim = len(ENV_STATE_NAMES[self.task])
-        self.observation_space = spaces.Dict({
-            "agent_pos": spaces.Box(-1000.0, 1000.0, shape=(len(STATE_NAMES),), dtype=np.float64),
-            "environment_state": spaces.Box(-1000.0, 1000.0, shape=(env_dim,), dtype=np.float64),
-        })
+        self.observation_space = spaces.Dict(
+            {
+                "agent_pos": spaces.Box(-1000.0, 1000.0, shape=(len(STATE_NAMES),), dtype=np.float64),
+                "environment_state": spaces.Box(-1000.0, 1000.0, shape=(env_dim,), dtype=np.float64),
+            }
+        )
         self.action_space = self._aloha.action_space
         self._last_observation: dict[str, np.ndarray] | None = None
         self._command: np.ndarray | None = None  # the last action sent (the interpolation's start)
@@ -143,7 +165,9 @@ class AlohaStateEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         observation, _ = self._aloha.reset(seed=seed)
-        self._command = np.asarray(observation["agent_pos"], dtype=np.float64)  # the start pose the actuators hold
+        self._command = np.asarray(
+            observation["agent_pos"], dtype=np.float64
+        )  # the start pose the actuators hold
         return self._observe(observation["agent_pos"]), {"is_success": False, "physics_error": False}
 
     def step(self, action):
@@ -151,7 +175,9 @@ class AlohaStateEnv(gym.Env):
 
         action = np.asarray(action, dtype=np.float32)
         if action.shape != self.action_space.shape:
-            raise ValueError(f"An ALOHA action is {self.action_space.shape} (14 joint targets), got shape {action.shape}.")
+            raise ValueError(
+                f"An ALOHA action is {self.action_space.shape} (14 joint targets), got shape {action.shape}."
+            )
         if self._command is None:
             raise RuntimeError("AlohaStateEnv.step before reset: call env.reset() first.")
         best_reward, success = 0.0, False
@@ -163,13 +189,22 @@ class AlohaStateEnv(gym.Env):
             best_reward = max(best_reward, float(reward))
             success = success or bool(info["is_success"])
         self._command = action
-        return self._observe(observation["agent_pos"]), best_reward, success, False, {
-            "is_success": success, "physics_error": False,
-        }
+        return (
+            self._observe(observation["agent_pos"]),
+            best_reward,
+            success,
+            False,
+            {
+                "is_success": success,
+                "physics_error": False,
+            },
+        )
 
     def render(self) -> np.ndarray:
         """The camera frame now, (visualization_height, visualization_width, 3) uint8."""
-        frame = self.physics.render(height=self.visualization_height, width=self.visualization_width, camera_id=self.camera)
+        frame = self.physics.render(
+            height=self.visualization_height, width=self.visualization_width, camera_id=self.camera
+        )
         return np.ascontiguousarray(frame)  # MuJoCo can hand out negative-stride views
 
     def close(self) -> None:

@@ -60,7 +60,9 @@ class AlohaStateEnvConfig(EnvConfig):
 
     def __post_init__(self):
         if self.task not in TASKS:
-            raise ValueError(f"--env.task={self.task!r} is not an aloha_state task; choose one of {list(TASKS)}.")
+            raise ValueError(
+                f"--env.task={self.task!r} is not an aloha_state task; choose one of {list(TASKS)}."
+            )
         if not isinstance(self.action_repeat, int) or self.action_repeat < 1 or ENV_FPS % self.action_repeat:
             raise ValueError(
                 f"--env.action_repeat must divide gym_aloha's {ENV_FPS} Hz (1, 2, 5, 10, 25, 50), got {self.action_repeat!r}."
@@ -79,8 +81,12 @@ class AlohaStateEnvConfig(EnvConfig):
         if self.episode_length is None:
             self.episode_length = EPISODE_SECONDS * fps
         if self.episode_length < 1:
-            raise ValueError(f"--env.episode_length counts control steps and must be >= 1, got {self.episode_length}.")
-        self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(ENV_STATE_DIMS[self.task],))
+            raise ValueError(
+                f"--env.episode_length counts control steps and must be >= 1, got {self.episode_length}."
+            )
+        self.features["environment_state"] = PolicyFeature(
+            type=FeatureType.ENV, shape=(ENV_STATE_DIMS[self.task],)
+        )
 
     @property
     def package_name(self) -> str:

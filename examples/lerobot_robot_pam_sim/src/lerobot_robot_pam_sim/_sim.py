@@ -117,9 +117,13 @@ class SimRobot(Robot, abc.ABC):
         if self._needs_reset:
             self.reset()
         joints = self._joint_positions(self._observation)
-        observation = {f"{name}.pos": float(value) for name, value in zip(self.joint_names, joints, strict=True)}
+        observation = {
+            f"{name}.pos": float(value) for name, value in zip(self.joint_names, joints, strict=True)
+        }
         # A copy: MuJoCo can hand out negative-stride views, which torch.from_numpy refuses.
-        observation[self.config.camera] = np.ascontiguousarray(self._camera_frame(self._observation), dtype=np.uint8).copy()
+        observation[self.config.camera] = np.ascontiguousarray(
+            self._camera_frame(self._observation), dtype=np.uint8
+        ).copy()
         return observation
 
     def send_action(self, action: dict[str, Any]) -> dict[str, Any]:
@@ -136,7 +140,9 @@ class SimRobot(Robot, abc.ABC):
         episode.max_reward = max(episode.max_reward, float(reward))
         episode.success = episode.success or bool(self.last_info.get("is_success", False))
         length = self.config.episode_length
-        self._needs_reset = (self.config.reset_on_success and episode.success) or (length > 0 and episode.steps >= length)
+        self._needs_reset = (self.config.reset_on_success and episode.success) or (
+            length > 0 and episode.steps >= length
+        )
         return {f"{name}.pos": float(value) for name, value in zip(self.joint_names, vector, strict=True)}
 
     def summary(self) -> dict:
@@ -150,7 +156,12 @@ class SimRobot(Robot, abc.ABC):
                 "interval_ms_p90": float(np.percentile(intervals, 90) * 1e3),
                 "interval_ms_max": float(intervals.max() * 1e3),
             }
-        return {"robot": self.name, "actions": len(self.action_times), **rate, "episodes": [asdict(e) for e in self.episodes]}
+        return {
+            "robot": self.name,
+            "actions": len(self.action_times),
+            **rate,
+            "episodes": [asdict(e) for e in self.episodes],
+        }
 
     def disconnect(self) -> None:
         if not self.is_connected:
@@ -159,8 +170,12 @@ class SimRobot(Robot, abc.ABC):
         self.env = None
         summary = self.summary()
         logger.info(
-            "%s: %d actions, %.1f Hz achieved, %d episode(s), %d success(es)", self.name, summary["actions"],
-            summary.get("achieved_hz", 0.0), len(self.episodes), sum(e.success for e in self.episodes),
+            "%s: %d actions, %.1f Hz achieved, %d episode(s), %d success(es)",
+            self.name,
+            summary["actions"],
+            summary.get("achieved_hz", 0.0),
+            len(self.episodes),
+            sum(e.success for e in self.episodes),
         )
         if self.config.summary_path:
             path = Path(self.config.summary_path)

@@ -15,7 +15,10 @@ ALOHA_JOINTS = tuple(
     for side in ("left", "right")
     for joint in ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")
 )
-ALOHA_ENV_IDS = {"insertion": "gym_aloha/AlohaInsertion-v0", "transfer_cube": "gym_aloha/AlohaTransferCube-v0"}
+ALOHA_ENV_IDS = {
+    "insertion": "gym_aloha/AlohaInsertion-v0",
+    "transfer_cube": "gym_aloha/AlohaTransferCube-v0",
+}
 
 
 class AlohaSim(SimRobot):
@@ -41,8 +44,11 @@ class AlohaSim(SimRobot):
                 f"(or pip install 'lerobot[aloha]'). ({error})"
             ) from error
         env = gym.make(
-            ALOHA_ENV_IDS[self.config.task], obs_type="pixels_agent_pos", render_mode="rgb_array",
-            observation_width=self.config.image_width, observation_height=self.config.image_height,
+            ALOHA_ENV_IDS[self.config.task],
+            obs_type="pixels_agent_pos",
+            render_mode="rgb_array",
+            observation_width=self.config.image_width,
+            observation_height=self.config.image_height,
         )
         try:
             env.reset(seed=self.config.seed)

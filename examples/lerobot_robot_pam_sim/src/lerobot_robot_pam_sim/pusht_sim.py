@@ -26,8 +26,11 @@ class PushTSim(SimRobot):
 
         size = self.config.image_size
         return gym.make(
-            "gym_pusht/PushT-v0", obs_type="pixels_agent_pos", render_mode="rgb_array",
-            observation_width=size, observation_height=size,
+            "gym_pusht/PushT-v0",
+            obs_type="pixels_agent_pos",
+            render_mode="rgb_array",
+            observation_width=size,
+            observation_height=size,
         )
 
     def _joint_positions(self, observation) -> np.ndarray:

@@ -1,0 +1,279 @@
+"""`lerobot-pam-policy-server` driven by LeRobot's unmodified `robot_client` over loopback, on the simulated
+Push-T robot (`pusht_sim`), and the checks it makes before serving (robot features, port)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from lerobot.utils.feature_utils import hw_to_dataset_features
+from test_e2e import BIN, PIXELS, train
+from test_policy import tiny_config
+
+from lerobot_pam.checkpoints import shipped_checkpoint
+from lerobot_pam.remote_checks import require_free_port, require_robot_features
+
+RENAME = {"observation.images.top": "observation.image"}  # pusht_sim's camera -> the Push-T checkpoint's
+PUSHT_SIM = {"x.pos": float, "y.pos": float, "top": (96, 96, 3)}  # PushTSim.observation_features
+STEPS = 30  # control steps each episode runs before the client is stopped
+ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
+
+
+def robot_features(observation_features: dict = PUSHT_SIM) -> dict[str, dict]:
+    """What LeRobot's robot_client sends the server at the handshake for a robot with these features."""
+    return hw_to_dataset_features(observation_features, "observation", use_video=False)
+
+
+# ---------------------------------------------------------------------------------- checks
+
+
+def test_a_keypoint_checkpoint_on_a_camera_robot_names_why_and_the_fix():
+    with pytest.raises(ValueError) as error:
+        require_robot_features(tiny_config(), robot_features(), {}, "ckpt")
+    message = str(error.value)
+    assert "needs observation.environment_state (not provided)" in message
+    assert "['observation.images.top', 'observation.state']" in message
+    assert "serve an image checkpoint" in message
+
+
+def test_a_camera_under_another_name_gets_the_rename_map_written_out():
+    config = tiny_config(images=True)  # observation.image, any size: the server resizes cameras
+    with pytest.raises(ValueError, match="--rename_map='" + json.dumps(RENAME) + "'"):
+        require_robot_features(config, robot_features(), {}, "ckpt")
+    require_robot_features(config, robot_features(), RENAME, "ckpt")
+
+
+def test_a_state_of_another_size_is_refused():
+    three_joints = {"x.pos": float, "y.pos": float, "z.pos": float, "top": (96, 96, 3)}
+    sizes = r"observation.state \(checkpoint \(2,\), robot \(3,\)\).*has 3 joints"
+    with pytest.raises(ValueError, match=sizes):
+        require_robot_features(tiny_config(images=True), robot_features(three_joints), RENAME, "ckpt")
+
+
+def test_a_port_in_use_is_refused_with_the_fix():
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        port = holder.getsockname()[1]
+        with pytest.raises(SystemExit, match=f"port {port} on 127.0.0.1 is in use.*pick another --port"):
+            require_free_port("127.0.0.1", port)
+    require_free_port("127.0.0.1", port)  # released: free again
+
+
+# ---------------------------------------------------------------------------------- over loopback
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def launch(cmd: list[str], log: Path, cwd: Path) -> subprocess.Popen:
+    """Start `cmd` in `cwd` (LeRobot's server and client write ./logs) with its output in `log`."""
+    with log.open("w") as handle:
+        return subprocess.Popen(cmd, stdout=handle, stderr=subprocess.STDOUT, env=ENV, cwd=cwd)
+
+
+def stop(process: subprocess.Popen, sig: int = signal.SIGINT, timeout: float = 30) -> int:
+    """Signal `process` and wait for it; kill it if it has not exited within `timeout` seconds."""
+    if process.poll() is None:
+        process.send_signal(sig)
+    try:
+        return process.wait(timeout)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait(10)
+        name = signal.Signals(sig).name
+        raise AssertionError(f"{process.args[:3]} ignored {name} for {timeout} s") from None
+
+
+def wait_until(condition, timeout: float, what: str, logs: list[Path]) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            tails = "\n".join(f"--- {log.name}\n{log.read_text()[-3000:]}" for log in logs)
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}\n{tails}")
+        time.sleep(0.2)
+
+
+@dataclass
+class Server:
+    process: subprocess.Popen
+    port: int
+    log: Path
+    sketch_log: Path
+    checkpoint: Path
+
+    def text(self, offset: int = 0) -> str:
+        return self.log.read_text()[offset:]
+
+    def chunks(self, offset: int) -> list[int]:
+        """Observation timesteps of the chunks served since `offset` (the server's own log line)."""
+        marker = "PAM chunk for observation #"
+        lines = [line for line in self.text(offset).splitlines() if marker in line]
+        return [int(line.split(marker)[1].split(":")[0]) for line in lines]
+
+    def sketches(self, skip: int = 0) -> list[dict]:
+        lines = self.sketch_log.read_text().splitlines() if self.sketch_log.exists() else []
+        return [json.loads(line) for line in lines[skip:]]
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    """lerobot-pam-policy-server on a free loopback port, with a tiny Push-T image checkpoint to serve."""
+    work = tmp_path_factory.mktemp("policy_server")
+    checkpoint = train(PIXELS, work / "train", steps=2)
+    port = free_port()
+    log, sketch_log = work / "server.log", work / "sketches.jsonl"
+    process = launch(
+        [
+            str(BIN / "lerobot-pam-policy-server"),
+            "--host=127.0.0.1",
+            f"--port={port}",
+            "--fps=10",
+            f"--rename_map={json.dumps(RENAME)}",
+            f"--sketch_log={sketch_log}",
+        ],
+        log,
+        work,
+    )
+    try:
+        wait_until(lambda: process.poll() is not None or accepts(port), 90, "the server to listen", [log])
+        assert process.poll() is None, log.read_text()[-3000:]
+        yield Server(process, port, log, sketch_log, checkpoint)
+    finally:
+        stop(process, signal.SIGTERM)
+    assert "lerobot-pam-policy-server stopped." in log.read_text()
+
+
+def accepts(port: int) -> bool:
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=1).close()
+        return True
+    except OSError:
+        return False
+
+
+def client(
+    server: Server,
+    work: Path,
+    checkpoint: Path | None = None,
+    port: int | None = None,
+    actions_per_chunk: int = 8,
+) -> list[str]:
+    """LeRobot's robot_client command for pusht_sim against `server`; the robot's summary goes to `work`."""
+    return [
+        sys.executable,
+        "-m",
+        "lerobot.async_inference.robot_client",
+        "--robot.type=pusht_sim",
+        f"--robot.calibration_dir={work / 'calibration'}",
+        f"--robot.summary_path={work / 'summary.json'}",
+        f"--server_address=127.0.0.1:{port or server.port}",
+        "--policy_type=pam",
+        f"--pretrained_name_or_path={checkpoint or server.checkpoint}",
+        "--policy_device=cpu",
+        f"--actions_per_chunk={actions_per_chunk}",
+        "--fps=10",
+    ]
+
+
+def run_to_end(command: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    """Run `command` (bounded: 120 s) in `cwd`; its stdout and stderr together in `.stdout`."""
+    return subprocess.run(
+        command,
+        check=False,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        timeout=120,
+        env=ENV,
+        cwd=cwd,
+    )
+
+
+def run_episode(
+    server: Server, work: Path, steps: int = STEPS, actions_per_chunk: int = 8
+) -> tuple[dict, str]:
+    """Run the client until the server has served a chunk for control step `steps`, then stop it with
+    Ctrl-C (its only way out). Returns the summary the robot wrote when the client disconnected it and
+    the server's log of the run."""
+    work.mkdir(exist_ok=True)
+    offset, log = len(server.text()), work / "client.log"
+
+    def reached() -> bool:
+        return max(server.chunks(offset), default=-1) >= steps
+
+    process = launch(client(server, work, actions_per_chunk=actions_per_chunk), log, work)
+    try:
+        wait_until(reached, 120, f"a chunk for step {steps}", [log, server.log])
+    finally:
+        stop(process)
+    assert "Client stopped" in log.read_text()  # LeRobot's shutdown ran: robot disconnected, channel closed
+    return json.loads((work / "summary.json").read_text()), server.text(offset)
+
+
+@pytest.mark.slow
+def test_lerobots_robot_client_runs_an_episode_on_pam(server, tmp_path):
+    from lerobot_robot_pam_sim import PushTSim, PushTSimConfig
+
+    seen = len(server.sketches())
+    summary, served = run_episode(server, tmp_path / "episode", actions_per_chunk=15)
+    # every action went through PushTSim.send_action, which reads the robot's own names (x.pos, y.pos)
+    assert summary["actions"] >= STEPS and summary["episodes"][0]["steps"] >= STEPS
+    assert ": 15 actions in " in served and "Error in StreamActions" not in served  # PAM's whole horizon
+    sketches = server.sketches(seen)
+    assert sketches and all(s["names"] == ["x.pos", "y.pos"] and len(s["sketch"]) == 64 for s in sketches)
+    robot = PushTSim(PushTSimConfig(calibration_dir=tmp_path / "calibration"))
+    robot.connect()
+    start = robot.get_observation()  # the scene the client's robot started from (same seed)
+    robot.disconnect()
+    assert sketches[0]["timestep"] == 0
+    assert sketches[0]["sketch"][0] == pytest.approx([start["x.pos"], start["y.pos"]], abs=1e-3)
+
+
+@pytest.mark.slow
+def test_a_client_that_dies_mid_episode_leaves_the_server_ready_for_the_next(server, tmp_path):
+    offset, log = len(server.text()), tmp_path / "dying.log"
+    dying = launch(client(server, tmp_path), log, tmp_path)
+    try:
+        wait_until(lambda: len(server.chunks(offset)) >= 2, 120, "two chunks", [log, server.log])
+    finally:
+        dying.kill()  # no goodbye: the connection just drops mid-episode
+        dying.wait(30)
+    summary, _ = run_episode(server, tmp_path / "next", steps=10)
+    assert summary["actions"] >= 10 and server.process.poll() is None
+
+
+@pytest.mark.slow
+def test_a_checkpoint_the_robot_cannot_feed_is_refused_at_the_handshake(server, tmp_path):
+    offset = len(server.text())
+    command = client(server, tmp_path, checkpoint=shipped_checkpoint())  # keypoints: needs environment_state
+    output = run_to_end(command, tmp_path).stdout
+    assert "Failed to connect to policy server" in output and "INVALID_ARGUMENT" in output
+    assert "observation.environment_state (not provided)" in output and "serve an image checkpoint" in output
+    assert "Refused the policy instructions" in server.text(offset) and server.process.poll() is None
+
+
+@pytest.mark.slow
+def test_a_client_without_a_server_says_so(server, tmp_path):
+    command = client(server, tmp_path, port=free_port())
+    output = run_to_end(command, tmp_path).stdout
+    assert "Failed to connect to policy server" in output and "Connection refused" in output
+
+
+@pytest.mark.slow
+def test_a_second_server_on_the_port_is_refused(server, tmp_path):
+    command = [str(BIN / "lerobot-pam-policy-server"), "--host=127.0.0.1", f"--port={server.port}"]
+    result = run_to_end(command, tmp_path)
+    assert result.returncode != 0
+    assert f"port {server.port} on 127.0.0.1 is in use" in result.stdout and server.process.poll() is None
