@@ -245,8 +245,10 @@ def test_train_then_eval_in_the_standard_aloha_env(recorded, tmp_path):
     # the env renders 480x640; the policy resizes to the dataset's 96x128. LeRobot's own `aloha` env is
     # made by LeRobot, before any PAM code runs, and the plugin sets nothing at import: on a headless
     # machine the user names the backend (README), as here.
+    # The data is 10 fps (--subsample 5) and LeRobot's `aloha` env runs at 50 Hz: the checkpoint refuses
+    # that rate unless told; this smoke test of the pipeline says so, and the warning names both rates.
     env = {**os.environ, "MUJOCO_GL": rendering.ensure_mujoco_gl() or "egl"}
-    run(
+    result = run(
         [
             str(BIN / "lerobot-eval"),
             f"--policy.path={checkpoint}",
@@ -257,9 +259,11 @@ def test_train_then_eval_in_the_standard_aloha_env(recorded, tmp_path):
             "--eval.batch_size=1",
             "--eval.use_async_envs=false",
             "--policy.device=cpu",
+            "--policy.allow_rate_mismatch=true",
             f"--output_dir={tmp_path / 'eval'}",
         ],
         env=env,
     )
+    assert "recorded at 10 fps, and lerobot-eval --env.type=aloha runs it at 50 fps" in result.stdout + result.stderr
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1 and 0.0 <= info["overall"]["avg_max_reward"] <= 4.0

@@ -142,3 +142,18 @@ def test_a_onednn_isa_cap_below_bf16_counts_as_no_native_bf16(monkeypatch):
     assert not precision.native_bf16()
     monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX512_CORE_AMX")
     assert precision.native_bf16()
+
+
+def test_camera_sizes_may_differ_from_the_training_data(tmp_path):
+    """An env renders at its own size and the policy resizes: only non-camera shapes must match."""
+    from lerobot_pam.compatibility import require_matching_features
+
+    (tmp_path / "config.json").write_text(
+        '{"input_features": {"observation.image": {"type": "VISUAL", "shape": [3, 96, 96]}}, "output_features": {}}'
+    )
+    namespace = {"__name__": "lerobot.policies.factory", "check": require_matching_features}
+    exec("def make_policy(cfg, env_cfg=None, rename_map=None):\n    check(cfg.dir, cfg)\n", namespace)
+    config = SimpleNamespace(dir=tmp_path, input_features={}, output_features={})
+    namespace["make_policy"](
+        config, env_cfg=PushtEnv(obs_type="pixels_agent_pos")
+    )  # renders 384 x 384: no error

@@ -19,7 +19,7 @@ from test_e2e import BIN, PIXELS, train
 from test_policy import tiny_config
 
 from lerobot_pam.checkpoints import shipped_checkpoint
-from lerobot_pam.remote_checks import require_free_port, require_robot_features
+from lerobot_pam.remote_checks import accepts_connections, require_free_port, require_robot_features
 
 RENAME = {"observation.images.top": "observation.image"}  # pusht_sim's camera -> the Push-T checkpoint's
 PUSHT_SIM = {"x.pos": float, "y.pos": float, "top": (96, 96, 3)}  # PushTSim.observation_features
@@ -147,20 +147,14 @@ def server(tmp_path_factory):
         work,
     )
     try:
-        wait_until(lambda: process.poll() is not None or accepts(port), 90, "the server to listen", [log])
+        wait_until(
+            lambda: process.poll() is not None or accepts_connections(port), 90, "the server to listen", [log]
+        )
         assert process.poll() is None, log.read_text()[-3000:]
         yield Server(process, port, log, sketch_log, checkpoint)
     finally:
         stop(process, signal.SIGTERM)
     assert "lerobot-pam-policy-server stopped." in log.read_text()
-
-
-def accepts(port: int) -> bool:
-    try:
-        socket.create_connection(("127.0.0.1", port), timeout=1).close()
-        return True
-    except OSError:
-        return False
 
 
 def client(

@@ -46,14 +46,21 @@ def saved_features(pretrained_dir: str | Path) -> dict[str, tuple[int, ...]] | N
 
 
 def env_features() -> dict[str, tuple[int, ...]]:
-    """Feature name -> shape of the env lerobot-eval is loading the policy for (after --rename_map), or {}."""
+    """Feature name -> shape of the env lerobot-eval is loading the policy for (after --rename_map), or {}.
+
+    Cameras are left out: an env renders at its own size and the policy resizes (`resize_shape`).
+    """
     env_cfg = caller_local(*MAKE_POLICY_FRAME)
     if env_cfg is None:
         return {}
+    from lerobot.configs.types import FeatureType
     from lerobot.envs import env_to_policy_features
 
     rename = caller_local(MAKE_POLICY_FRAME[0], MAKE_POLICY_FRAME[1], "rename_map") or {}
-    return {rename.get(name, name): tuple(f.shape) for name, f in env_to_policy_features(env_cfg).items()}
+    features = env_to_policy_features(env_cfg).items()
+    return {
+        rename.get(name, name): tuple(f.shape) for name, f in features if f.type is not FeatureType.VISUAL
+    }
 
 
 def require_matching_features(pretrained_dir: str | Path, config: Any) -> None:

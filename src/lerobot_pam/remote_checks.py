@@ -20,6 +20,15 @@ import socket
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 
+def accepts_connections(port: int, host: str = "127.0.0.1") -> bool:
+    """True once something listens on (host, port): a started server."""
+    try:
+        socket.create_connection((host, port), timeout=1).close()
+        return True
+    except OSError:
+        return False
+
+
 def require_free_port(host: str, port: int) -> None:
     """Exit with the fix if another process holds `host:port` (an address family absent here is skipped)."""
     for family, kind, proto, _, address in socket.getaddrinfo(host, port, type=socket.SOCK_STREAM):
