@@ -98,8 +98,8 @@ def require_matching_rate(config: Any) -> None:
         return
     message = (
         f"This PAM checkpoint was trained on data recorded at {trained:g} fps, and {rate.where} runs it at "
-        f"{rate.fps:g} fps: every action would span a different time than it was trained for (measured: the "
-        f"shipped 5 fps TransferCube PAM succeeds in 94% at 5 fps and 5% at 50 fps). Run it at {trained:g} fps "
+        f"{rate.fps:g} fps: every action would span a different time than it was trained for (the shipped "
+        f"5 fps TransferCube PAM succeeded in 94% of episodes at 5 fps and in 1 of 20 at 50 fps). Run it at {trained:g} fps "
         f"({rate.flag})"
     )
     if getattr(config, "allow_rate_mismatch", False):
