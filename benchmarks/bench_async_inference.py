@@ -44,6 +44,8 @@ from _common import make_parser, markdown_table, parse_ints, parse_list, write_j
 from bench_robot_loop import parse_sizes  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 from bench_rollout_rate import checkpoint, rollout  # noqa: E402
 
+from lerobot_pam.remote_checks import accepts_connections
+
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 RESULTS = REPO / "benchmarks" / "results" / "async_inference.json"
@@ -109,14 +111,6 @@ def intervals(summary: Path) -> dict:
     return {key: data[key] for key in ("interval_ms_median", "interval_ms_p90", "interval_ms_max")}
 
 
-def accepts(port: int) -> bool:
-    try:
-        socket.create_connection(("127.0.0.1", port), timeout=1).close()
-        return True
-    except OSError:
-        return False
-
-
 @contextmanager
 def policy_server(args, work: Path) -> Iterator[tuple[int, Path]]:
     """lerobot-pam-policy-server on a free loopback port for the duration of the block: (port, its log)."""
@@ -131,7 +125,7 @@ def policy_server(args, work: Path) -> Iterator[tuple[int, Path]]:
     ]
     server = launch(server_cmd, server_log, work, threads=args.threads)
     try:
-        wait_until(lambda: accepts(port), 120, "the policy server", server, server_log)
+        wait_until(lambda: accepts_connections(port), 120, "the policy server", server, server_log)
         yield port, server_log
     finally:
         stop(server, signal.SIGTERM)

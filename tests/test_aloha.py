@@ -264,6 +264,9 @@ def test_train_then_eval_in_the_standard_aloha_env(recorded, tmp_path):
         ],
         env=env,
     )
-    assert "recorded at 10 fps, and lerobot-eval --env.type=aloha runs it at 50 fps" in result.stdout + result.stderr
+    assert (
+        "recorded at 10 fps, and lerobot-eval --env.type=aloha runs it at 50 fps"
+        in result.stdout + result.stderr
+    )
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1 and 0.0 <= info["overall"]["avg_max_reward"] <= 4.0
