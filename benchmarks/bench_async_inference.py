@@ -44,6 +44,7 @@ from _common import make_parser, markdown_table, parse_ints, parse_list, write_j
 from bench_robot_loop import parse_sizes  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 from bench_rollout_rate import checkpoint, rollout  # noqa: E402
 
+from lerobot_pam.precision import cpu_name
 from lerobot_pam.remote_checks import accepts_connections
 
 REPO = Path(__file__).resolve().parents[1]
@@ -52,11 +53,6 @@ RESULTS = REPO / "benchmarks" / "results" / "async_inference.json"
 RENAME = '{"observation.images.top": "observation.image"}'
 CHUNK_MARKER = "PAM chunk for observation #"
 RUN_KEYS = ("achieved_hz", "actions", "interval_ms_median", "interval_ms_p90", "interval_ms_max")
-
-
-def cpu_name() -> str:
-    lines = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []
-    return next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "unknown")
 
 
 def free_port() -> int:

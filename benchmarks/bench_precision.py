@@ -37,7 +37,7 @@ from pathlib import Path
 
 from _common import make_parser, parse_ints, parse_list, write_json
 
-from lerobot_pam.precision import native_bf16
+from lerobot_pam.precision import cpu_name, native_bf16
 
 REPO = Path(__file__).resolve().parents[1]
 ZARR = REPO.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
@@ -474,14 +474,7 @@ def payoff(compile_s: float, saving_s: float, count: int, unit: str) -> dict:
 def environment(args) -> dict:
     import torch
 
-    cpu = next(
-        (
-            line.split(":", 1)[1].strip()
-            for line in Path("/proc/cpuinfo").read_text().splitlines()
-            if line.startswith("model name")
-        ),
-        platform.processor(),
-    )
+    cpu = cpu_name()
     return {
         "torch": torch.__version__,
         "cpu": cpu,

@@ -31,7 +31,6 @@ is less sensitive to other processes on the machine).
 from __future__ import annotations
 
 import os
-import platform
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -46,6 +45,7 @@ from lerobot.datasets.feature_utils import get_hf_features_from_features
 from lerobot.utils.constants import DEFAULT_FEATURES
 
 from lerobot_pam.fast_dataset import numeric_keys
+from lerobot_pam.precision import cpu_name
 from lerobot_pam.training_stats import episode_bounds, episode_rows, episode_stats
 
 REPO = Path(__file__).resolve().parents[1]
@@ -234,12 +234,6 @@ def per_episode_ms(seconds: dict, episodes: int, sample: int) -> dict[str, float
     counts = {"old_loop_sample": sample, "new_loop_sample": sample, "new_loop_all": episodes}
     counts |= {"old_selection_sample": sample, "new_selection_all": episodes}
     return {name: 1e3 * seconds[name] / count for name, count in counts.items()}
-
-
-def cpu_name() -> str:
-    lines = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []
-    model = (line.split(":", 1)[1].strip() for line in lines if line.startswith("model name"))
-    return next(model, platform.processor())
 
 
 def main() -> None:

@@ -76,6 +76,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # _common, also when imported by file path (tests)
 from _common import as_typed, make_parser, markdown_table, run_logged, write_json  # noqa: E402
 
+from lerobot_pam.precision import cpu_name as processor_name  # noqa: E402
 from lerobot_pam.precision import native_bf16  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -596,11 +597,7 @@ def record_meta(job: Job, args, keys: list[str]) -> None:
 
 def cpu_name() -> str:
     """The CPU model and core count: runs of one table may come from different machines (bf16 needs AMX)."""
-    lines = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []
-    model = next(
-        (line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "unknown CPU"
-    )
-    return f"{model}, {os.cpu_count()} cores"
+    return f"{processor_name()}, {os.cpu_count()} cores"
 
 
 def run_job(job: Job, args, split: dict) -> dict:
