@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from _common import make_parser, markdown_table, write_json
 
-from lerobot_pam.configuration_table import ConfigurationTable, training_anchors
+from lerobot_pam.joint_paths import ConfigurationTable, training_anchors
 from lerobot_pam.sketch import BatchedSketchFitter
 
 DEFAULT_ZARR = Path(__file__).resolve().parents[2] / "shared" / "data" / "pusht_cchi_v7_replay.zarr"

@@ -780,8 +780,8 @@ def sketch_error_of_checkpoint(
     """One and best-of-`samples` sketch error (pixels for Push-T) on every `stride`-th validation anchor."""
     import torch
 
-    from lerobot_pam.configuration_table import ConfigurationTable
     from lerobot_pam.intervention import observation_window, open_dataset, set_sampling
+    from lerobot_pam.joint_paths import ConfigurationTable
     from lerobot_pam.viz_common import load_policy
 
     policy, pre, _ = load_policy(checkpoint)

@@ -177,7 +177,7 @@ def test_recorded_dataset_schema_and_episode_boundaries(recorded, state_env):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_pam.aloha.record import run_episode
-    from lerobot_pam.configuration_table import ConfigurationTable
+    from lerobot_pam.joint_paths import ConfigurationTable
 
     info = json.loads((recorded / "meta" / "info.json").read_text())
     assert info["fps"] == 50 // SUBSAMPLE and info["robot_type"] == "aloha"

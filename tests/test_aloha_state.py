@@ -348,7 +348,7 @@ def test_state_dataset_schema_episodes_and_sketch_dims(recorded):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from lerobot_pam.aloha.record import run_state_episode
-    from lerobot_pam.configuration_table import ConfigurationTable
+    from lerobot_pam.joint_paths import ConfigurationTable
 
     info = json.loads((recorded / "meta" / "info.json").read_text())
     assert info["fps"] == 50 // REPEAT and info["robot_type"] == "aloha"

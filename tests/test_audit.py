@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from lerobot_pam.audit import audit_capacity, delta_step, main, recommend
-from lerobot_pam.configuration_table import ConfigurationTable, training_anchors
+from lerobot_pam.joint_paths import ConfigurationTable, training_anchors
 from lerobot_pam.sketch import decode_sketch, default_eps, fit_sketch, resample_path
 
 CLI = Path(sys.executable).with_name("lerobot-pam-audit")

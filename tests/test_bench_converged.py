@@ -247,7 +247,7 @@ def test_fresh_checkpoint_times_skips_stale_dirs_and_keeps_recorded_values():
 
 def test_true_sketch_paths_match_a_fitted_spline_decoded_like_the_policy():
     """The reference path and the policy's decoded sketch share the phase grid: a fit of the path itself is close."""
-    from lerobot_pam.configuration_table import ConfigurationTable
+    from lerobot_pam.joint_paths import ConfigurationTable
     from lerobot_pam.sketch import decode_sketch, fit_sketch
 
     t = np.linspace(0, 1, 80)

@@ -17,7 +17,7 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from test_policy import fake_batch, inference_obs, tiny_config
 
 from lerobot_pam.modeling_pam import PamPolicy
-from lerobot_pam.noise import CLEAN, DiffusionObjective
+from lerobot_pam.objectives import CLEAN, DiffusionObjective
 
 CASES = [("diffusion", "ddim"), ("diffusion", "ddpm"), ("flow", "euler")]
 LEADS = [0.0, 1 / 8, 1.0]

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, embedded_dataset_root
-from lerobot_pam.noise import DiffusionObjective
+from lerobot_pam.objectives import DiffusionObjective
 from lerobot_pam.sampler import discrete_schedule, staggered_sample
 
 BIN = Path(sys.executable).parent

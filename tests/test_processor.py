@@ -9,8 +9,8 @@ from lerobot.processor import PolicyProcessorPipeline
 from lerobot.utils.feature_utils import dataset_to_policy_features
 
 from lerobot_pam.configuration_pam import PamConfig
-from lerobot_pam.configuration_table import ConfigurationTable, training_anchors
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, embedded_dataset_root
+from lerobot_pam.joint_paths import ConfigurationTable, training_anchors
 from lerobot_pam.processor_pam import (
     CONFIGURATION,
     SKETCH_MAX,

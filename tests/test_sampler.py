@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from lerobot_pam.noise import DiffusionObjective
+from lerobot_pam.objectives import DiffusionObjective
 from lerobot_pam.sampler import continuous_schedule, discrete_schedule, lead_offset, staggered_sample
 
 LEADS_K16 = {0.0: 16, 1 / 16: 17, 1 / 8: 18, 1 / 4: 20, 1 / 2: 24, 1.0: 32}

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from lerobot_pam.configuration_table import ConfigurationTable, training_anchors
+from lerobot_pam.joint_paths import ConfigurationTable, training_anchors
 from lerobot_pam.sketch import DEFAULT_NUM_PHASE_SAMPLES, PARAMETERIZATIONS, BatchedSketchFitter, fit_operator
 
 DEFAULT_CANDIDATES = (4, 6, 8, 10, 12, 14, 16, 20, 24)

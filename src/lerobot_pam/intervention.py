@@ -127,7 +127,7 @@ def set_sampling(
     policy, sampler: str | None = None, num_inference_steps: int | None = None, lead: float | None = None
 ):
     """Change a loaded PAM policy's sampler / K / lead; rebuilds its objective and schedule."""
-    from lerobot_pam.noise import make_objective
+    from lerobot_pam.objectives import make_objective
 
     if sampler is not None:
         policy.config.sampler = sampler

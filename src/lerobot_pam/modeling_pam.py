@@ -27,7 +27,7 @@ from lerobot_pam.configuration_pam import PamConfig
 from lerobot_pam.denoiser import JointDenoiser
 from lerobot_pam.ema import ema_decay, make_average, update_average
 from lerobot_pam.finite import guard_optimizer_steps
-from lerobot_pam.noise import make_objective
+from lerobot_pam.objectives import make_objective
 from lerobot_pam.observation import ObservationEncoder
 from lerobot_pam.policy_guards import (
     UNREADABLE,

@@ -53,8 +53,8 @@ from lerobot.processor import (
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 
 from lerobot_pam.configuration_pam import PamConfig
-from lerobot_pam.configuration_table import ConfigurationTable, resolve_excluded_dims, training_anchors
 from lerobot_pam.finite import check_training_data_finite
+from lerobot_pam.joint_paths import ConfigurationTable, resolve_excluded_dims, training_anchors
 from lerobot_pam.run_context import training_config
 from lerobot_pam.sketch import BatchedSketchFitter, SketchNormalizer
 from lerobot_pam.training_checks import refuse_streaming, require_known_training_episodes

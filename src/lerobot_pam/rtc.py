@@ -86,7 +86,7 @@ class ActionPrefixGuide:
         self.start = start  # horizon position of the current step (n_obs_steps - 1)
 
     def __call__(self, action: Tensor, u_action: Tensor, level) -> Tensor:
-        """`level`: the action stream's level, a diffusion timestep or a flow gamma (noise.py)."""
+        """`level`: the action stream's level, a diffusion timestep or a flow gamma (objectives.py)."""
         x, u = action[:, self.start :], u_action[:, self.start :]
         if self.objective.discrete:
             guided = self._guide_epsilon(x, u, int(level))

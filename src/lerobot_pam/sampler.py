@@ -3,7 +3,7 @@
 A schedule is a precomputed list of `Call`s, one per network evaluation (NFE); each names the
 level at which the network reads each stream and the level each stream moves to (None: the
 stream is held; CLEAN: its last update, to the clean sample). A level is the objective's own
-coordinate, a diffusion timestep or a flow gamma (noise.py); the sampler never reads it. The
+coordinate, a diffusion timestep or a flow gamma (objectives.py); the sampler never reads it. The
 sampler is a loop over that list, hands each `Call` to `denoise`, and knows nothing of
 observations.
 
@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 from torch import Tensor
 
-from lerobot_pam.noise import CLEAN, Clean, Level
+from lerobot_pam.objectives import CLEAN, Clean, Level
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 
 import torch
 
-from lerobot_pam.noise import CLEAN, DiffusionObjective, FlowObjective
+from lerobot_pam.objectives import CLEAN, DiffusionObjective, FlowObjective
 
 
 def test_diffusion_corruption_and_epsilon_target():

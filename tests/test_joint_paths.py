@@ -10,7 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from lerobot_pam.configuration_table import ConfigurationTable, read_state_names, resolve_excluded_dims
+from lerobot_pam.joint_paths import ConfigurationTable, read_state_names, resolve_excluded_dims
 from lerobot_pam.sketch import default_eps
 
 EPISODE_LENGTHS = [4, 1, 6]  # includes a single-frame episode

@@ -1,0 +1,1 @@
+"""What the benchmark drivers share: statistics, results files, runs and reports. Nothing here measures."""
