@@ -48,27 +48,15 @@ from pathlib import Path
 
 from _common import as_typed, make_parser, markdown_table, write_json
 from bench_aloha import load_results, run_logged, say, update_results  # shared stage plumbing
+from harness.aloha import GYM_TASKS, PAPER, STAGES, stage_counts
+from harness.stats import wilson
+from harness.train_log import train_seconds
 
 from lerobot_pam.precision import cpu_name, native_bf16
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 ARMS: dict[str, list[str]] = {"pam": [], "action_only": ["--policy.use_sketch=false"]}
-GYM_TASKS = {"transfer_cube": "AlohaTransferCube-v0", "insertion": "AlohaInsertion-v0"}
-STAGES = {  # gym_aloha's reward stages, 0..4
-    "transfer_cube": ("none", "touched (1)", "lifted (2)", "transfer tried (3)", "transferred (4)"),
-    "insertion": ("none", "both touched (1)", "both grasped (2)", "peg meets socket (3)", "inserted (4)"),
-}
-PAPER = "47.5% -> 75.0% (action-only -> PAM, dual-UR3 real robot, paper Table 3)"
-
-
-def wilson(successes: int, n: int) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate."""
-    from scipy.stats import binomtest
-
-    interval = binomtest(successes, n).proportion_ci(confidence_level=0.95, method="wilson")
-    return float(interval.low), float(interval.high)
-
 
 # ----------------------------------------------------------------------------- data and audit
 
@@ -213,8 +201,15 @@ def eval_command(
 
 
 def evaluate(checkpoint: Path, out: Path, args, repeat: int, episodes: int, seed: int, log: Path) -> dict:
+    """`lerobot-eval` of `checkpoint` into `out` (skipped when `out` already holds this evaluation)."""
     info_path = out / "eval_info.json"
-    if not info_path.exists():
+    if info_path.exists():
+        cached = len(json.loads(info_path.read_text())["per_task"][0]["metrics"]["successes"])
+        if cached != episodes:
+            raise SystemExit(
+                f"{out} holds an evaluation on {cached} episodes, not {episodes}; move it away to re-evaluate."
+            )
+    else:
         say(
             f"evaluating {out.relative_to(args.work_dir / 'eval')} on {episodes} episodes (env seeds {seed}..{seed + episodes - 1})"
         )
@@ -239,7 +234,10 @@ def evaluate(checkpoint: Path, out: Path, args, repeat: int, episodes: int, seed
 
 
 def summary_row(result: dict) -> dict:
-    return {k: result[k] for k in ("pc_success", "wilson95", "avg_max_reward", "n_episodes")}
+    return {
+        k: result[k]
+        for k in ("pc_success", "wilson95", "avg_max_reward", "n_episodes", "successes", "max_rewards")
+    }
 
 
 # ----------------------------------------------------------------------------- pilot
@@ -322,7 +320,7 @@ def run_arm(arm: str, args, repeat: int, steps: int, num_control_points: int) ->
         curve[str(step)] = summary_row(
             evaluate(
                 checkpoint,
-                args.work_dir / "eval" / arm / f"{step:06d}",
+                args.work_dir / "eval" / arm / f"{step:06d}_n{args.curve_episodes}",
                 args,
                 repeat,
                 args.curve_episodes,
@@ -331,6 +329,9 @@ def run_arm(arm: str, args, repeat: int, steps: int, num_control_points: int) ->
             )
         )
     curve[str(steps)] = summary_row(result)
+    train_log = args.work_dir / f"{arm}.train.log"
+    for step, seconds in train_seconds(train_log, [int(s) for s in curve]).items():
+        curve[str(step)]["train_s"] = seconds
     if args.extra_eval_episodes:  # the final checkpoint on further initial conditions, paired between arms
         extra = evaluate(
             final,
@@ -408,13 +409,6 @@ def ship(args) -> None:
 
 
 # ----------------------------------------------------------------------------- report
-
-
-def stage_counts(max_rewards: list[float]) -> list[int]:
-    counts = [0] * 5
-    for reward in max_rewards:
-        counts[int(round(reward))] += 1
-    return counts
 
 
 def plot_report(results: dict, stem: Path) -> list[Path]:
@@ -543,6 +537,7 @@ def protocol(
     return {
         "task": f"gym_aloha {GYM_TASKS[args.task]} through --env.type=aloha_state (agent_pos 14 + object poses, no camera)",
         "task_key": args.task,
+        "seed": args.seed,
         "control": f"action_repeat k={repeat} ({50 // repeat} Hz), action_interpolation={args.interpolation}: each "
         f"action spans {repeat} physics steps; reward = max over them, success = any of them",
         "data": f"{data['episodes']} scripted IK-expert episodes (seeds {data['seeds'][0]}..{data['seeds'][-1]}, "
@@ -608,7 +603,12 @@ def main() -> None:
         "--checkpoints", type=int, default=5, help="evenly spaced checkpoints per run (learning curve)"
     )
     parser.add_argument("--eval-episodes", type=int, default=50)
-    parser.add_argument("--curve-episodes", type=int, default=20)
+    parser.add_argument(
+        "--curve-episodes",
+        type=int,
+        default=50,
+        help="episodes for each earlier checkpoint (the first of --eval-seed..)",
+    )
     parser.add_argument(
         "--extra-eval-episodes",
         type=int,

@@ -1,0 +1,61 @@
+"""Training time per checkpoint, read back from a `lerobot-train` log.
+
+A driver's stage log holds one or more runs of the trainer (`$ <command>` lines from
+`runs.run_logged`; a resumed run restarts from the last checkpoint it finds). LeRobot logs, every
+`log_freq` steps, the mean update and data time of the steps since its previous log line
+(`updt_s:... data_s:...`), and `Checkpoint policy after step N` at each save. The training time to
+reach a checkpoint is then the sum of `log_freq * (updt_s + data_s)` over the intervals that
+produced its steps: steps a run made after its last checkpoint and redid after a resume count
+once, from the run that kept them.
+
+A benchmark paused with SIGSTOP (to time something else on the same cores) shows as one interval
+many times slower than its neighbours; an interval over `PAUSE_FACTOR` times the log's median is
+counted at the median. Start-up (dataset load, statistics) and checkpoint writes are not in it:
+on the Insertion benchmark they added 2-3% to the measured wall time.
+"""
+
+from __future__ import annotations
+
+import re
+import statistics
+from pathlib import Path
+
+PAUSE_FACTOR = 3.0
+_INTERVAL = re.compile(r"updt_s:([0-9.]+) data_s:([0-9.]+)")
+_CHECKPOINT = re.compile(r"Checkpoint policy after step (\d+)")
+_LOG_FREQ = re.compile(r"--log_freq=(\d+)")
+
+
+def interval_times(log: Path) -> tuple[int, dict[int, float]]:
+    """(log_freq, {step at the end of an interval: mean seconds per step in it}); later runs win."""
+    log_freq, per_step = None, {}
+    step = last_checkpoint = 0
+    for line in log.read_text(errors="replace").replace("\r", "\n").splitlines():
+        if line.startswith("$ "):
+            step = last_checkpoint  # a (re)start begins after the last saved checkpoint
+            if log_freq is None and (found := _LOG_FREQ.search(line)):
+                log_freq = int(found.group(1))
+        elif found := _INTERVAL.search(line):
+            if log_freq is None:
+                raise ValueError(f"{log}: a step line precedes any command with --log_freq.")
+            step += log_freq
+            per_step[step] = float(found.group(1)) + float(found.group(2))
+        elif found := _CHECKPOINT.search(line):
+            last_checkpoint = int(found.group(1))
+    if log_freq is None or not per_step:
+        raise ValueError(f"{log} holds no lerobot-train step lines (was the run started with --log_freq?).")
+    return log_freq, per_step
+
+
+def train_seconds(log: Path, steps: list[int]) -> dict[int, float]:
+    """Training time (s) to reach each of `steps` (multiples of the log's --log_freq)."""
+    log_freq, per_step = interval_times(log)
+    median = statistics.median(per_step.values())
+    cumulative, total = {}, 0.0
+    for end in sorted(per_step):
+        total += log_freq * min(per_step[end], PAUSE_FACTOR * median)
+        cumulative[end] = total
+    missing = [s for s in steps if s not in cumulative]
+    if missing:
+        raise ValueError(f"{log} has no interval ending at steps {missing} (log_freq {log_freq}).")
+    return {s: round(cumulative[s], 1) for s in steps}
