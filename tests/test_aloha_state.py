@@ -399,11 +399,19 @@ def test_state_recorder_refuses_camera_options(tmp_path, capsys):
 
 
 def test_visualizer_routes_a_state_checkpoint_to_aloha_state(tmp_path):
-    from lerobot_pam.viz import _control_of, _env_type_of
+    from lerobot_pam.viz import _control_of, _env_type_of, _task_of
 
-    features = {"observation.state": {"shape": [14]}, "observation.environment_state": {"shape": [7]}}
+    for env_dim, task in [(7, "transfer_cube"), (14, "insertion")]:
+        features = {
+            "observation.state": {"shape": [14]},
+            "observation.environment_state": {"shape": [env_dim]},
+        }
+        (tmp_path / "config.json").write_text(json.dumps({"input_features": features}))
+        assert _env_type_of(tmp_path) == "aloha_state" and _task_of(tmp_path, "aloha_state") == task
+    features["observation.environment_state"]["shape"] = [9]
     (tmp_path / "config.json").write_text(json.dumps({"input_features": features}))
-    assert _env_type_of(tmp_path) == "aloha_state"
+    with pytest.raises(ValueError, match=r"shape \[9\].*pass --env.task"):
+        _task_of(tmp_path, "aloha_state")
     data = tmp_path / "data"
     (data / "meta").mkdir(parents=True)
     (data / "meta" / "info.json").write_text(json.dumps({"fps": 10}))

@@ -115,8 +115,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--env.task",
         dest="task",
-        default="insertion",
-        help="ALOHA: insertion or transfer_cube (or AlohaInsertion-v0, AlohaTransferCube-v0)",
+        default=None,
+        help="ALOHA: insertion or transfer_cube (or AlohaInsertion-v0, AlohaTransferCube-v0); default: "
+        "aloha_state: the task whose object state the checkpoint takes, aloha: insertion",
     )
     parser.add_argument(
         "--env.action_repeat",
@@ -150,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         from lerobot_pam.viz_aloha import record_aloha_rollout
 
         try:
-            task = task_name(args.task)
+            task = task_name(args.task) if args.task else _task_of(checkpoint, env_type)
         except ValueError as error:
             parser.error(str(error))
         repeat, interpolation = 1, "linear"
@@ -191,6 +192,26 @@ def _env_type_of(checkpoint: Path) -> str:
     if list(features.get("observation.state", {}).get("shape", [])) != [14]:
         return "pusht"
     return "aloha_state" if "observation.environment_state" in features else "aloha"
+
+
+def _task_of(checkpoint: Path, env_type: str) -> str:
+    """The ALOHA task a checkpoint was trained on, told by the size of its object state (aloha_state:
+    7 numbers, the cube's pose, for TransferCube; 14, the peg's and the socket's, for Insertion)."""
+    import json
+
+    from lerobot_pam.aloha.state_env import ENV_STATE_NAMES
+
+    if env_type != "aloha_state":
+        return "insertion"
+    features = json.loads((checkpoint / "config.json").read_text()).get("input_features", {})
+    shape = list(features.get("observation.environment_state", {}).get("shape", []))
+    tasks = [task for task, names in ENV_STATE_NAMES.items() if shape == [len(names)]]
+    if len(tasks) != 1:
+        raise ValueError(
+            f"{checkpoint} takes an observation.environment_state of shape {shape}, which is no ALOHA task's "
+            f"object state ({ {t: len(n) for t, n in ENV_STATE_NAMES.items()} }); pass --env.task."
+        )
+    return tasks[0]
 
 
 def _control_of(checkpoint: Path) -> tuple[int, str]:
