@@ -361,12 +361,15 @@ def run_arm(arm: str, args, repeat: int, steps: int, num_control_points: int) ->
 # ----------------------------------------------------------------------------- ship
 
 
-def first_command(log: Path) -> list[str]:
-    """The first command a stage log records (run_logged writes '$ <cmd>' before each run)."""
-    for line in log.read_text().splitlines():
-        if line.startswith("$ "):
-            return line[2:].split(" ")
-    raise SystemExit(f"{log} records no command; was the stage run by this driver?")
+def start_command(log: Path) -> list[str]:
+    """The command that started the run a stage log ends with: its last `$ <cmd>` line (run_logged writes
+    one before each run) that is not a `--resume=true`. An earlier start whose run was discarded before its
+    first checkpoint (the driver then starts afresh) is not it."""
+    commands = [line[2:].split(" ") for line in log.read_text().splitlines() if line.startswith("$ ")]
+    starts = [cmd for cmd in commands if "--resume=true" not in cmd]
+    if not starts:
+        raise SystemExit(f"{log} records no command that starts a run; was the stage run by this driver?")
+    return starts[-1]
 
 
 def ship(args) -> None:
@@ -385,7 +388,7 @@ def ship(args) -> None:
         write_json(
             dest / "reproduce.json",
             {
-                "train_command": as_typed(first_command(args.work_dir / f"{arm}.train.log"), REPO),
+                "train_command": as_typed(start_command(args.work_dir / f"{arm}.train.log"), REPO),
                 "eval_command": as_typed(
                     eval_command(
                         "lerobot-eval", dest, out, args, repeat, result["n_episodes"], result["first_seed"]

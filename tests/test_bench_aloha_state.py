@@ -94,8 +94,14 @@ def test_ship_exports_each_arm_with_the_commands_it_ran_and_its_episodes(tmp_pat
     assert reproduce["expected"]["successes"] == [True, False]
 
 
-def test_first_command_names_a_log_without_one(tmp_path):
+def test_start_command_is_the_last_fresh_start_of_the_log(tmp_path):
     log = tmp_path / "x.log"
     log.write_text("no commands here\n")
-    with pytest.raises(SystemExit, match="records no command"):
-        bench.first_command(log)
+    with pytest.raises(SystemExit, match="records no command that starts a run"):
+        bench.start_command(log)
+    log.write_text(
+        "$ lerobot-pam-train --policy.num_control_points=4 --steps=10\nkilled before a checkpoint\n"
+        "$ lerobot-pam-train --policy.num_control_points=12 --steps=10\n...\n"
+        "$ lerobot-pam-train --config_path=run/checkpoints/last/pretrained_model/train_config.json --resume=true\n"
+    )
+    assert bench.start_command(log) == ["lerobot-pam-train", "--policy.num_control_points=12", "--steps=10"]
