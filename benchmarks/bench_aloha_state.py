@@ -61,6 +61,10 @@ ARMS: dict[str, list[str]] = {"pam": [], "action_only": ["--policy.use_sketch=fa
 # ----------------------------------------------------------------------------- data and audit
 
 
+def heldout_root(args, repeat: int) -> Path:
+    return args.work_dir / f"heldout_k{repeat}"
+
+
 def data_root(args, repeat: int) -> Path:
     return args.work_dir / f"data_k{repeat}"
 
@@ -69,13 +73,15 @@ def repo_id(args, repeat: int) -> str:
     return f"local/aloha_state_{args.task}_k{repeat}"
 
 
-def ensure_data(args, repeat: int) -> dict:
-    root = data_root(args, repeat)
+def ensure_data(args, repeat: int, heldout: bool = False) -> dict:
+    """The training demonstrations (env seeds 0..), or with `heldout` the sketch error's (--heldout-seed..)."""
+    root = heldout_root(args, repeat) if heldout else data_root(args, repeat)
+    episodes, seed = (args.heldout_episodes, args.heldout_seed) if heldout else (args.episodes, 0)
     summary_path = root / "pam_recording.json"
     if summary_path.exists():
         summary = json.loads(summary_path.read_text())
         wanted = {
-            "episodes": args.episodes,
+            "episodes": episodes,
             "subsample": repeat,
             "obs_type": "state",
             "task": args.task,
@@ -84,21 +90,44 @@ def ensure_data(args, repeat: int) -> dict:
         if all(summary.get(k) == v for k, v in wanted.items()):
             return summary
         raise SystemExit(f"{root} holds a different recording ({summary}); choose another --work-dir.")
-    say(f"recording {args.episodes} {args.task} demonstrations at {50 // repeat} Hz (k={repeat}) to {root}")
+    say(f"recording {episodes} {args.task} demonstrations at {50 // repeat} Hz (k={repeat}) to {root}")
     cmd = [
         str(BIN / "lerobot-pam-record-aloha"),
         "--obs-type=state",
-        f"--repo-id={repo_id(args, repeat)}",
+        f"--repo-id={repo_id(args, repeat)}{'_heldout' if heldout else ''}",
         f"--root={root}",
-        f"--num-episodes={args.episodes}",
+        f"--num-episodes={episodes}",
         f"--task={args.task}",
-        "--seed=0",
+        f"--seed={seed}",
         f"--subsample={repeat}",
         f"--action-interpolation={args.interpolation}",
         "--overwrite",
     ]
-    run_logged(cmd, args.work_dir / f"record_k{repeat}.log", threads=1)
+    run_logged(cmd, args.work_dir / f"record_k{repeat}{'_heldout' if heldout else ''}.log", threads=1)
     return json.loads(summary_path.read_text())
+
+
+def sketch_errors(args, repeat: int) -> dict:
+    """One- and best-of-8 sketch error (radians, the 12 arm joints) of every PAM checkpoint on the held-out
+    demonstrations, cached per checkpoint under <work-dir>/sketch_error/."""
+    import torch
+    from harness.sketch_error import sketch_errors_of_run
+
+    ensure_data(args, repeat, heldout=True)
+    out = args.work_dir / "sketch_error" / "pam"
+    torch.set_num_threads(args.threads)
+    say(f"sketch error of every PAM checkpoint on {args.heldout_episodes} held-out demonstrations")
+    sketch_errors_of_run(
+        args.work_dir / "pam",
+        out,
+        root=heldout_root(args, repeat),
+        repo_id=f"{repo_id(args, repeat)}_heldout",
+        episodes=list(range(args.heldout_episodes)),
+        stride=args.sketch_stride,
+        samples=8,
+        lead=None,
+    )
+    return {str(int(p.stem)): json.loads(p.read_text()) for p in sorted(out.glob("*.json"))}
 
 
 def ensure_audit(args, repeat: int) -> dict:
@@ -350,6 +379,8 @@ def run_arm(arm: str, args, repeat: int, steps: int, num_control_points: int) ->
         wall_s=wall,
         checkpoint=str(final.relative_to(REPO) if final.is_relative_to(REPO) else final),
     )
+    if arm == "pam" and args.heldout_episodes:
+        result["sketch_error"] = sketch_errors(args, repeat)
     update_results(args.results, arms={arm: result})
     say(
         f"{arm}: {result['pc_success']:.1f}% success ({sum(result['successes'])}/{result['n_episodes']}, 95% "
@@ -557,6 +588,9 @@ def protocol(
         "eval": f"final: {args.eval_episodes} episodes, env seeds {args.eval_seed}..{args.eval_seed + args.eval_episodes - 1}; "
         f"earlier checkpoints: the first {args.curve_episodes}; {args.episode_seconds} s per episode; success = "
         "the env's reward 4 at any step; 95% Wilson intervals",
+        "sketch_error": f"every PAM checkpoint, {args.heldout_episodes} held-out expert demonstrations (env seeds "
+        f"{args.heldout_seed}..), every {args.sketch_stride}nd frame; DDIM-16 sketch vs the recorded remaining path "
+        "on 64 arc-length phases, RMSE in radians; one sample and the best of 8",
         "date": time.strftime("%Y-%m-%d"),
     }
 
@@ -619,6 +653,17 @@ def main() -> None:
         help="also evaluate the final checkpoint on this many further episodes (the verdict's)",
     )
     parser.add_argument("--extra-eval-seed", type=int, default=300000)
+    parser.add_argument(
+        "--heldout-episodes",
+        type=int,
+        default=20,
+        help="expert demonstrations recorded apart from the training data (env seeds --heldout-seed..) for "
+        "the sketch error of every PAM checkpoint; 0 skips it",
+    )
+    parser.add_argument("--heldout-seed", type=int, default=5000)
+    parser.add_argument(
+        "--sketch-stride", type=int, default=2, help="sketch error: every n-th frame an anchor"
+    )
     parser.add_argument("--eval-batch", type=int, default=10)
     parser.add_argument("--eval-seed", type=int, default=100000)
     parser.add_argument("--episode-seconds", type=int, default=8)
@@ -652,7 +697,7 @@ def main() -> None:
         args.episodes, args.repeats, args.pilot_budgets, args.pilot_episodes = 2, [5, 10], [5, 10], 2
         args.warmup, args.checkpoints, args.layers, args.dim, args.heads = 1, 5, 2, 64, 2
         args.inference_steps, args.batch_size, args.eval_episodes, args.curve_episodes = 4, 4, 2, 1
-        args.eval_batch, args.episode_seconds = 2, 1
+        args.eval_batch, args.episode_seconds, args.heldout_episodes = 2, 1, 2
     suffix = f"{args.task}_smoke" if args.smoke else args.task
     args.work_dir = args.work_dir or REPO / "bench_runs" / f"aloha_state_{suffix}"
     args.results = args.results or REPO / "benchmarks" / "results" / f"aloha_state_{suffix}.json"
