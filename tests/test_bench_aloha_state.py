@@ -105,3 +105,20 @@ def test_start_command_is_the_last_fresh_start_of_the_log(tmp_path):
         "$ lerobot-pam-train --config_path=run/checkpoints/last/pretrained_model/train_config.json --resume=true\n"
     )
     assert bench.start_command(log) == ["lerobot-pam-train", "--policy.num_control_points=12", "--steps=10"]
+
+
+SHIPPED_STATE = sorted((ROOT / "benchmarks" / "checkpoints").glob("aloha_state_*/*_k*"))
+
+
+@pytest.mark.parametrize("folder", SHIPPED_STATE, ids=[f"{p.parent.name}/{p.name}" for p in SHIPPED_STATE])
+def test_shipped_state_checkpoints_are_the_benchmark_rows_and_name_their_training(folder):
+    reproduce = json.loads((folder / "reproduce.json").read_text())
+    task, arm = folder.parent.name.removeprefix("aloha_state_"), folder.name.rsplit("_k", 1)[0]
+    row = json.loads((ROOT / "benchmarks" / "results" / f"aloha_state_{task}.json").read_text())["arms"][arm]
+    expected = reproduce["expected"]
+    assert (expected["successes"], expected["max_rewards"]) == (row["successes"], row["max_rewards"])
+    assert f"--policy.path={folder.relative_to(ROOT)}" in reproduce["eval_command"]
+    config = json.loads((folder / "config.json").read_text())
+    train = reproduce["train_command"]
+    assert f"--policy.num_control_points={config['num_control_points']}" in train
+    assert ("--policy.use_sketch=false" in train) == (not config["use_sketch"]) == (arm == "action_only")
