@@ -46,8 +46,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from _common import as_typed, make_parser, markdown_table, write_json
 from bench_aloha import load_results, run_logged, say, update_results  # shared stage plumbing
+from harness import as_typed, make_parser, markdown_table, write_json
 
 from lerobot_pam.precision import cpu_name, native_bf16
 

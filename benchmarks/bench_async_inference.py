@@ -40,9 +40,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
-from _common import make_parser, markdown_table, parse_ints, parse_list, write_json  # noqa: E402
-from bench_robot_loop import parse_sizes  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
-from bench_rollout_rate import checkpoint, rollout  # noqa: E402
+from bench_rollout_rate import checkpoint, rollout
+from harness import make_parser, markdown_table, parse_ints, parse_list, parse_sizes, write_json
 
 from lerobot_pam.precision import cpu_name
 from lerobot_pam.remote_checks import accepts_connections

@@ -26,8 +26,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import make_parser, markdown_table, write_json  # noqa: E402
 from bench_policy_cost import alternate, build, real_batch, replan_timer, train_step_timer  # noqa: E402
+from harness import make_parser, markdown_table, write_json  # noqa: E402
 
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, PIXELS, embedded_dataset_root  # noqa: E402
 

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 import torch
-from _common import make_parser, markdown_table, write_json
+from harness import make_parser, markdown_table, write_json
 from lerobot.configs.types import FeatureType
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.utils.feature_utils import dataset_to_policy_features

@@ -35,7 +35,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from _common import make_parser, parse_ints, parse_list, write_json
+from harness import make_parser, parse_ints, parse_list, write_json
 
 from lerobot_pam.precision import cpu_name, native_bf16
 

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 import torch
-from _common import make_parser, write_json
+from harness import make_parser, write_json
 from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset

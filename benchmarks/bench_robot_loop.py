@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import make_parser, markdown_table, write_json
+from harness import make_parser, markdown_table, parse_sizes, write_json
 
 RESULTS = Path(__file__).resolve().parent / "results" / "robot_loop.json"
 OBS_TYPES = {"keypoints": "environment_state_agent_pos", "image": "pixels_agent_pos"}
@@ -266,18 +266,6 @@ def policy_overrides(args) -> dict:
     if args.dim:
         overrides["dim_model"] = args.dim
     return overrides
-
-
-def parse_sizes(text: str | None) -> list[tuple[int | None, int | None]]:
-    """'8x256,4x128' -> [(8, 256), (4, 128)]; None -> PamConfig's size (or --layers)."""
-    if not text:
-        return [(None, None)]
-    try:
-        return [tuple(int(v) for v in size.lower().split("x")) for size in text.split(",")]
-    except ValueError as error:
-        raise SystemExit(
-            f"--sizes wants LAYERSxWIDTH items separated by commas (e.g. 8x256,4x128), got {text!r}."
-        ) from error
 
 
 def machine() -> dict:

@@ -25,8 +25,7 @@ import sys
 import time
 from pathlib import Path
 
-from _common import make_parser, write_json  # noqa: E402
-from bench_robot_loop import parse_sizes  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+from harness import make_parser, parse_sizes, write_json
 
 from lerobot_pam.sampler import lead_offset
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import make_parser, markdown_table, write_json
+from harness import make_parser, markdown_table, write_json
 
 from lerobot_pam.joint_paths import ConfigurationTable, training_anchors
 from lerobot_pam.sketch import BatchedSketchFitter

@@ -36,7 +36,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_precision as bp  # noqa: E402  (the model-only step and the dataset port)
-from _common import make_parser, markdown_table, parse_ints, parse_list, write_json  # noqa: E402
+from harness import make_parser, markdown_table, parse_ints, parse_list, write_json  # noqa: E402
 
 BIN = Path(sys.executable).parent
 CLIS = {"lerobot-train": "lerobot.scripts.lerobot_train", "lerobot-pam-train": "lerobot_pam.train"}

@@ -73,8 +73,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # _common, also when imported by file path (tests)
-from _common import as_typed, make_parser, markdown_table, run_logged, write_json  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # harness, also when imported by file path (tests)
+from harness import as_typed, make_parser, markdown_table, run_logged, write_json  # noqa: E402
 
 from lerobot_pam.precision import cpu_name as processor_name  # noqa: E402
 from lerobot_pam.precision import native_bf16  # noqa: E402

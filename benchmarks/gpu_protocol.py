@@ -49,7 +49,7 @@ import sys
 import time
 from pathlib import Path
 
-from _common import make_parser, write_json
+from harness import make_parser, write_json
 
 REPO = Path(__file__).resolve().parents[1]
 PIXELS = "pixels_agent_pos"

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from _common import make_parser, markdown_table, write_json
+from harness import make_parser, markdown_table, write_json
 from tqdm import tqdm
 
 from lerobot_pam.intervention import set_sampling

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))  # the driver imports its siblings (_common, bench_aloha)
+sys.path.insert(0, str(ROOT / "benchmarks"))  # the driver imports the harness and bench_aloha
 sys.path.insert(0, str(ROOT / "tests"))
 
 

@@ -1,0 +1,244 @@
+"""Stages as subprocesses: a CLI run into a log, training that resumes and times itself, checkpoints.
+
+A training run is a lerobot-train output dir plus `<run>.timing.json` beside it: the command that
+started it, one segment per invocation (start, the step it resumed from, end) and each checkpoint's
+time. A checkpoint's training wall time is the wall time of the checkpoint its segment resumed from
+plus (checkpoint mtime - segment start), so time lost after the last checkpoint of an interrupted
+segment is not counted.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import Future
+from pathlib import Path
+
+from .results import read_json, write_json
+
+REPO = Path(__file__).resolve().parents[2]
+BIN = Path(sys.executable).parent
+POLL_S = 10.0  # how often an evaluator waiting beside its trainer looks for the next checkpoint
+TIMING_LOCK = threading.RLock()  # a run's timing file: its trainer and an evaluator beside it
+RUN_LOCKS: dict[str, threading.Lock] = {}  # one trainer per run dir (an eval-only arm waits for its source)
+
+
+def say(message: str) -> None:
+    """A progress line with the time of day."""
+    print(f"[{time.strftime('%H:%M:%S')}] {message}", flush=True)
+
+
+def _die_with_parent() -> None:
+    """Linux prctl(PR_SET_PDEATHSIG, SIGTERM): a killed driver takes its stage along (no orphan on a run dir)."""
+    import ctypes
+    import signal
+
+    ctypes.CDLL(None).prctl(1, signal.SIGTERM)
+
+
+def run_logged(cmd: list[str], log: Path, threads: int) -> float:
+    """Run `cmd` from the repository root with `threads` torch threads, offline, appending its output to
+    `log`; returns its wall time in seconds. A failure raises, naming the program and the log."""
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": str(threads),
+        "MKL_NUM_THREADS": str(threads),
+        "WANDB_MODE": "disabled",
+        "HF_HUB_OFFLINE": "1",
+        "PYTHONWARNINGS": "ignore",
+    }
+    log.parent.mkdir(parents=True, exist_ok=True)
+    start = time.time()
+    with log.open("a") as handle:
+        handle.write(f"\n$ {' '.join(map(str, cmd))}\n")
+        handle.flush()
+        result = subprocess.run(
+            cmd, stdout=handle, stderr=subprocess.STDOUT, env=env, cwd=REPO, preexec_fn=_die_with_parent
+        )
+    if result.returncode != 0:
+        program = Path(cmd[1] if Path(cmd[0]).name.startswith("python") else cmd[0]).name
+        raise RuntimeError(f"{program} failed (exit {result.returncode}); see {log}")
+    return time.time() - start
+
+
+def first_command(log: Path) -> list[str]:
+    """The first command a stage log records (run_logged writes '$ <cmd>' before each run)."""
+    for line in log.read_text().splitlines():
+        if line.startswith("$ "):
+            return line[2:].split(" ")
+    raise SystemExit(f"{log} records no command; was the stage run by this driver?")
+
+
+def resolve_cli(name: str) -> str:
+    """The path of CLI `name`: next to this Python, else on PATH."""
+    path = BIN / name if (BIN / name).exists() else shutil.which(name)
+    if path is None:
+        hint = (
+            " (it lands with the training-throughput issue; until then pass --train-cli lerobot-train)"
+            if name == "lerobot-pam-train"
+            else ""
+        )
+        raise SystemExit(f"Training CLI {name!r} not found next to {sys.executable} or on PATH{hint}.")
+    return str(path)
+
+
+def lock_out_dir(out: Path, driver: str):
+    """One `driver` per work dir `out`: a second one would start a second trainer on the same run dir.
+    Returns the open lock file; the lock holds while it stays open."""
+    import fcntl
+
+    handle = (out / ".driver.lock").open("w")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        raise SystemExit(
+            f"Another {driver} is running on {out}; wait for it or pass another --out."
+        ) from None
+    return handle
+
+
+# ── Checkpoints ──────────────────────────────────────────────────────────────────────────
+
+
+def checkpoint_steps(steps: int, save_freq: int) -> list[int]:
+    """The steps lerobot-train saves at: every save_freq and always the last (train_utils.should_save_checkpoint)."""
+    saved = list(range(save_freq, steps + 1, save_freq))
+    return saved if saved and saved[-1] == steps else [*saved, steps]
+
+
+def last_complete_step(run_dir: Path) -> int:
+    """The newest checkpoint lerobot-train has finished: it moves `checkpoints/last` only after writing all of
+    one (model, processors, training state); -1 before the first."""
+    last = run_dir / "checkpoints" / "last"
+    return int(last.resolve().name) if last.exists() else -1
+
+
+def checkpoint_mtimes(run_dir: Path) -> dict[str, float]:
+    """Each finished checkpoint's step -> the mtime of its newest file."""
+    found, complete = {}, last_complete_step(run_dir)
+    for ckpt in (run_dir / "checkpoints").glob("[0-9]*"):
+        if int(ckpt.name) > complete:
+            continue  # still being written, or cut short by a kill
+        files = [p.stat().st_mtime for p in ckpt.rglob("*") if p.is_file()]
+        if files:
+            found[str(int(ckpt.name))] = max(files)
+    return found
+
+
+def wait_for_checkpoint(run_dir: Path, step: int, trainer: Future | None, poll_s: float = POLL_S) -> Path:
+    """The step's pretrained_model once lerobot-train has finished that checkpoint, waiting while `trainer`
+    runs (looking every `poll_s` seconds). No trainer: it must be on disk already."""
+    checkpoint = run_dir / "checkpoints" / f"{step:06d}"
+    while last_complete_step(run_dir) < step or not checkpoint.exists():
+        if trainer is None or trainer.done():
+            if trainer is not None:
+                trainer.result()  # the trainer's own error, if it failed
+            raise SystemExit(
+                f"{checkpoint} was never written: its run ended before step {step}. Rerun the same "
+                "command to resume it."
+            )
+        time.sleep(poll_s)
+    return checkpoint / "pretrained_model"
+
+
+# ── Training wall time (the timing file) ─────────────────────────────────────────────────
+
+
+def timing_path(run_dir: Path) -> Path:
+    """The timing file of a run: `<run>.timing.json` beside its output dir."""
+    return run_dir.parent / f"{run_dir.name}.timing.json"
+
+
+def fresh_checkpoint_times(recorded: dict, on_disk: dict, segment_start: float) -> dict:
+    """Add the checkpoints the latest segment wrote (mtime after its start) to `recorded`, keeping values
+    already there (a copied run dir gets new mtimes; the recorded ones stay right)."""
+    merged = dict(recorded)
+    for step, mtime in on_disk.items():
+        if mtime >= segment_start:
+            merged.setdefault(step, mtime)
+    return merged
+
+
+def record_checkpoints(run_dir: Path) -> dict:
+    """Add the checkpoints the run's latest segment has finished to its timing file; returns the timing."""
+    with TIMING_LOCK:
+        timing = read_json(timing_path(run_dir))
+        if timing["segments"]:
+            timing["checkpoints"] = fresh_checkpoint_times(
+                timing["checkpoints"], checkpoint_mtimes(run_dir), timing["segments"][-1]["start"]
+            )
+        write_json(timing_path(run_dir), timing)
+        return timing
+
+
+def train_wall_times(segments: list[dict], checkpoint_mtimes: dict) -> dict[int, float]:
+    """Cumulative training wall time at each checkpoint (see the module docstring)."""
+    walls: dict[int, float] = {0: 0.0}
+    starts = sorted(segments, key=lambda s: s["start"])
+    for step in sorted(int(s) for s in checkpoint_mtimes):
+        mtime = checkpoint_mtimes[str(step)]
+        producers = [seg for seg in starts if seg["start"] <= mtime]
+        if producers and producers[-1]["resume_step"] in walls:
+            segment = producers[-1]
+            walls[step] = walls[segment["resume_step"]] + mtime - segment["start"]
+    walls.pop(0)
+    return walls
+
+
+def check_resumable(run_dir: Path, command: list[str]) -> None:
+    """A run dir started with another command than `command` cannot be continued: say so up front."""
+    timing = read_json(timing_path(run_dir))
+    if timing is None:
+        if (run_dir / "checkpoints").exists():
+            raise SystemExit(
+                f"{run_dir} has checkpoints but no {timing_path(run_dir).name} (not started by this "
+                "script), so neither its command nor its wall times are known; pass a new --out."
+            )
+        return
+    if timing["command"] != command:
+        changed = sorted(set(timing["command"]) ^ set(command))
+        raise SystemExit(
+            f"{run_dir} was started with a different command (differs in {changed}). "
+            "Rerun with the original flags, or pass a new --out."
+        )
+
+
+def train_timed(run_dir: Path, steps: int, command: list[str], cli: str, threads: int) -> None:
+    """Train `run_dir` to `steps` with `command` (the `cli` lerobot-train), or resume it from checkpoints/last,
+    logging to `<run>.log` and timing each segment; done when the final checkpoint is there."""
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    with RUN_LOCKS.setdefault(str(run_dir), threading.Lock()):
+        final = run_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model" / "model.safetensors"
+        last = run_dir / "checkpoints" / "last"
+        if final.exists():
+            return
+        if not (last / "pretrained_model" / "train_config.json").exists():
+            if run_dir.exists():  # killed before its first checkpoint: nothing to resume
+                shutil.rmtree(run_dir)
+            cmd, resume_step = command, 0
+            write_json(timing_path(run_dir), {"command": cmd, "segments": [], "checkpoints": {}})
+        else:
+            cmd = [
+                cli,
+                f"--config_path={last / 'pretrained_model' / 'train_config.json'}",
+                "--resume=true",
+                "--policy.device=cpu",
+            ]
+            resume_step = json.loads((last / "training_state" / "training_step.json").read_text())["step"]
+        timing = record_checkpoints(run_dir)  # those of a segment whose driver was killed
+        # checkpoints past the resume point belong to a lost segment and will be written again
+        timing["checkpoints"] = {k: v for k, v in timing["checkpoints"].items() if int(k) <= resume_step}
+        timing["segments"].append({"start": time.time(), "resume_step": resume_step, "end": None})
+        write_json(timing_path(run_dir), timing)
+        try:
+            run_logged(cmd, run_dir.parent / f"{run_dir.name}.log", threads)
+        finally:
+            with TIMING_LOCK:
+                timing = record_checkpoints(run_dir)
+                timing["segments"][-1]["end"] = time.time()
+                write_json(timing_path(run_dir), timing)
