@@ -26,35 +26,18 @@ and every training run shares the machine with exactly one other single-threaded
     python benchmarks/converged_pusht.py --report                # tables + plots from the results
     python benchmarks/converged_pusht.py --ship                  # final checkpoints -> benchmarks/checkpoints/
 
-Defaults (the pilot's choice, BENCHMARKS.md): 4 x 128 decoder, batch 256, lr 3e-4 with 500
-warmup steps (Diffusion Policy's warmup), bf16 autocast, 150 epochs = 6,285 steps, 15 checkpoints
-(every 10 epochs). Carry a pilot's choice over
-with the same flags (e.g. --lr 3e-4 --dim 256). Outputs: <out>/<arm>_seed<s>/ (lerobot-train
-runs), <out>/evals/, <out>/sketch_error/, logs beside them; results in
-benchmarks/results/converged_pusht.json (runs, pilot, split, stages, summary) and
-converged_pusht_curve.png / converged_pusht_pilot.png.
+Defaults: 4 x 128 decoder, batch 256, lr 3e-4 with 500 warmup steps, 150 epochs, 15 checkpoints;
+--amp (bf16 autocast) is on only where the CPU has native bf16 (lerobot_pam.precision.native_bf16).
+Outputs: <out>/<arm>_seed<s>/ (lerobot-train runs, timed as harness.runs describes), <out>/evals/,
+<out>/sketch_error/, logs beside them; results in benchmarks/results/converged_pusht.json (runs,
+pilot, split, stages, summary) and converged_pusht_curve.png / _pilot.png / _ablations.png.
 
-bf16 autocast is fast only where the CPU has AMX (the Intel Xeon the main runs used). On a CPU
-without it (AVX2 only) a step took 10 s against 1.1-1.4 s in fp32, so --amp defaults to on only where
-the CPU has native bf16 (lerobot_pam.precision.native_bf16); each run's meta records its precision and CPU. --eval-during-training evaluates each checkpoint as soon as
-lerobot-train moves checkpoints/last onto it, beside the trainer (two processes per run, so use it
-with one run at a time on two cores): only the last checkpoint's evaluations are left when training
-ends. --from-shipped lets an eval-only arm (zero_lead, pam_rerun) evaluate the shipped final
-checkpoint of its source run when that run's directory is gone: one checkpoint, not five.
-pam_rerun evaluates PAM's checkpoints again, unchanged: run on the machine that ran zero_lead, it
-is zero_lead's same-machine reference (a 1-ulp difference in bf16 or fp32 rounding grows, through
-Push-T's contacts, into a different trajectory, so another CPU gives other per-episode values).
-
-Sketch error (sketch arms, not in --pilot): per checkpoint, the decoded DDIM-16 sketch against
-the true remaining path resampled by arc length onto the same 64 phases, RMSE over phases and
-dimensions (E_rec's convention, pixels on Push-T), median over every 4th anchor of the 4
-validation episodes (102 anchors), for one sample and the best of 8. Evaluation precision follows
-the checkpoint's use_amp (LeRobot evaluates with the precision it trained with).
-
-Training wall time per checkpoint: each `lerobot-train` segment's start time is recorded in
-<out>/<run>.timing.json; a checkpoint's wall time is the wall time of the checkpoint its segment
-resumed from plus (checkpoint mtime - segment start), so time lost after the last checkpoint of
-an interrupted segment is not counted.
+Eval-only arms train nothing: zero_lead evaluates PAM's checkpoints at lead 0, pam_rerun evaluates
+them again unchanged (zero_lead's reference on the machine that ran it). --from-shipped lets them
+evaluate the shipped final checkpoint of their source run when its directory is gone.
+--eval-during-training evaluates each checkpoint as soon as lerobot-train moves checkpoints/last onto
+it, beside the trainer. Sketch arms (not in --pilot) also get the sketch error of every checkpoint on
+the 4 validation episodes (harness.sketch_error; every 4th anchor, best of 8).
 """
 
 from __future__ import annotations
@@ -65,25 +48,51 @@ import math
 import os
 import shutil
 import sys
-import threading
-import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # harness, also when imported by file path (tests)
-from harness import as_typed, make_parser, markdown_table, run_logged, write_json  # noqa: E402
+from harness import as_typed, make_parser, markdown_table, parse_unique, read_json, set_result, write_json  # noqa: E402
+from harness.curves import (  # noqa: E402
+    LAST_K,
+    equal_time_rows,
+    per_episode,
+    plot_by_epoch,
+    plot_curves,
+    print_run_table,
+    print_sketch_errors,
+    print_stage_times,
+)
+from harness.pusht import OBS_TYPE, REPO_ID, ensure_pusht, episode_lengths  # noqa: E402
+from harness.report import fmt, pyplot, save_epoch_plot  # noqa: E402
+from harness.runs import (  # noqa: E402
+    BIN,
+    POLL_S,
+    REPO,
+    check_resumable,
+    checkpoint_mtimes,  # noqa: F401 (tests reach the run helpers through this module)
+    checkpoint_steps,
+    fresh_checkpoint_times,  # noqa: F401
+    last_complete_step,  # noqa: F401
+    lock_out_dir,
+    record_checkpoints,
+    resolve_cli,
+    run_logged,
+    timing_path,
+    train_timed,
+    train_wall_times,
+    wait_for_checkpoint,
+)
+from harness.ship import REPRODUCE_FILE, export_checkpoint, move_into_package  # noqa: E402
+from harness.sketch_error import path_rmse, sketch_errors_of_run, true_sketch_paths  # noqa: E402, F401
+from harness.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, bootstrap_ci, paired_difference  # noqa: E402
 
 from lerobot_pam.precision import cpu_name as processor_name  # noqa: E402
 from lerobot_pam.precision import native_bf16  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
-ZARR = REPO.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
-REPO_ID = "local/pusht_keypoints"
-OBS_TYPE = "environment_state_agent_pos"
 DROP_N_LAST_FRAMES = 7  # PamConfig.drop_n_last_frames (the default; the runs do not change it)
 
 ARMS: dict[str, list[str]] = {
@@ -98,8 +107,8 @@ ARMS: dict[str, list[str]] = {
 EVAL_ONLY_ARMS: dict[str, tuple[str, float | None]] = {"zero_lead": ("pam", 0.0), "pam_rerun": ("pam", None)}
 MAIN_ARMS = {"pam": "tab:orange", "action_only": "tab:blue"}
 SAMPLERS = {"ddim16": ("ddim", 16), "ddpm100": ("ddpm", 100)}
-LAST_K = 5
-BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED = 10_000, 0
+SHIP_DIR = REPO / "benchmarks" / "checkpoints" / "pusht_keypoints"
+PACKAGED = ("pam", 0)  # the run whose checkpoint ships inside the package (lerobot_pam.checkpoints)
 
 
 # ── Split (Diffusion Policy's, exactly) ───────────────────────────────────────────────────
@@ -191,12 +200,6 @@ def steps_for(epochs: float, anchors: int, batch: int) -> int:
     return max(1, math.ceil(epochs * anchors / batch))
 
 
-def checkpoint_steps(steps: int, save_freq: int) -> list[int]:
-    """The steps lerobot-train saves at: every save_freq and always the last (train_utils.should_save_checkpoint)."""
-    saved = list(range(save_freq, steps + 1, save_freq))
-    return saved if saved and saved[-1] == steps else [*saved, steps]
-
-
 GRID_KEYS = {"lr": float, "warmup": int, "dim": int, "layers": int, "heads": int, "batch": int}
 
 
@@ -216,117 +219,6 @@ def parse_grid(spec: str, base: Recipe) -> list[Recipe]:
     if not recipes:
         raise SystemExit("--pilot-grid is empty; give at least one cell, e.g. 'lr=1e-4;lr=3e-4'.")
     return recipes
-
-
-# ── Statistics ───────────────────────────────────────────────────────────────────────────
-
-
-def bootstrap_ci(
-    values: np.ndarray, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = BOOTSTRAP_SEED
-) -> tuple[float, float]:
-    """Percentile 95% interval of the mean, resampling the entries (initial conditions) with replacement."""
-    values = np.asarray(values, dtype=float)
-    indices = np.random.default_rng(seed).integers(0, len(values), size=(resamples, len(values)))
-    low, high = np.percentile(values[indices].mean(axis=1), [2.5, 97.5])
-    return float(low), float(high)
-
-
-def per_episode(curve: dict, steps: list[int], key: str = "max_rewards") -> np.ndarray:
-    """(len(steps), n_episodes) per-episode max rewards (or successes, as 0/1) at the given checkpoints."""
-    return np.array([curve[str(s)][key] for s in steps], dtype=float)
-
-
-def paired_difference(first: np.ndarray, second: np.ndarray) -> dict:
-    """Mean of first - second over initial conditions (paired), with its bootstrap 95% interval."""
-    diff = np.asarray(first, dtype=float) - np.asarray(second, dtype=float)
-    low, high = bootstrap_ci(diff)
-    return {"mean": float(diff.mean()), "ci95": [low, high], "n": int(diff.size)}
-
-
-def train_wall_times(segments: list[dict], checkpoint_mtimes: dict) -> dict[int, float]:
-    """Cumulative training wall time at each checkpoint (see the module docstring)."""
-    walls: dict[int, float] = {0: 0.0}
-    starts = sorted(segments, key=lambda s: s["start"])
-    for step in sorted(int(s) for s in checkpoint_mtimes):
-        mtime = checkpoint_mtimes[str(step)]
-        producers = [seg for seg in starts if seg["start"] <= mtime]
-        if producers and producers[-1]["resume_step"] in walls:
-            segment = producers[-1]
-            walls[step] = walls[segment["resume_step"]] + mtime - segment["start"]
-    walls.pop(0)
-    return walls
-
-
-# ── Subprocesses, files ──────────────────────────────────────────────────────────────────
-
-
-RESULTS_LOCK = threading.Lock()  # jobs finish in parallel threads; one read-modify-write at a time
-TIMING_LOCK = (
-    threading.RLock()
-)  # a run's timing file: its trainer and, with --eval-during-training, its evaluator
-RUN_LOCKS: dict[str, threading.Lock] = {}  # one trainer per run dir (zero_lead waits for the pam run)
-
-
-def read_json(path: Path, default=None):
-    return json.loads(path.read_text()) if path.exists() else default
-
-
-def update_results(path: Path, keys: list[str], value) -> None:
-    with RESULTS_LOCK:
-        results = read_json(path, {})
-        node = results
-        for key in keys[:-1]:
-            node = node.setdefault(key, {})
-        node[keys[-1]] = value
-        write_json(path, results)
-
-
-def lock_out_dir(out: Path):
-    """One driver per --out: a second one would start a second trainer on the same run dir."""
-    import fcntl
-
-    handle = (out / ".driver.lock").open("w")
-    try:
-        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        raise SystemExit(
-            f"Another converged_pusht.py is running on {out}; wait for it or pass another --out."
-        ) from None
-    return handle
-
-
-def resolve_cli(name: str) -> str:
-    path = BIN / name if (BIN / name).exists() else shutil.which(name)
-    if path is None:
-        hint = (
-            " (it lands with the training-throughput issue; until then pass --train-cli lerobot-train)"
-            if name == "lerobot-pam-train"
-            else ""
-        )
-        raise SystemExit(f"Training CLI {name!r} not found next to {sys.executable} or on PATH{hint}.")
-    return str(path)
-
-
-def ensure_dataset(root: Path) -> float | None:
-    """Port keypoint Push-T into `root` if absent; returns the port's wall time (None when already there)."""
-    if (root / "meta" / "info.json").exists():
-        return None
-    from lerobot_pam.datasets import port_pusht
-
-    if not ZARR.exists():
-        raise SystemExit(f"Need the Push-T zarr at {ZARR} (or an already ported dataset at {root}).")
-    start = time.time()
-    port_pusht(ZARR, REPO_ID, root, obs_type=OBS_TYPE)
-    return time.time() - start
-
-
-def episode_lengths(root: Path) -> list[int]:
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-
-    meta = LeRobotDatasetMetadata(REPO_ID, root=root)
-    episodes = meta.episodes
-    order = np.argsort(episodes["episode_index"])
-    return [int(episodes["length"][i]) for i in order]
 
 
 # ── One run: train, then evaluate every checkpoint ──────────────────────────────────────
@@ -353,7 +245,7 @@ class Job:
 
     @property
     def timing_path(self) -> Path:
-        return self.run_dir.parent / f"{self.run_dir.name}.timing.json"
+        return timing_path(self.run_dir)
 
 
 def train_command(job: Job, args, split: dict) -> list[str]:
@@ -387,97 +279,8 @@ def train_command(job: Job, args, split: dict) -> list[str]:
     ]
 
 
-def check_resumable(job: Job, args, split: dict) -> None:
-    """A run dir started with another command (recipe, split, arm, CLI) cannot be continued: say so up front."""
-    timing = read_json(job.timing_path)
-    if timing is None:
-        if (job.run_dir / "checkpoints").exists():
-            raise SystemExit(
-                f"{job.run_dir} has checkpoints but no {job.timing_path.name} (not started by this "
-                "script), so neither its command nor its wall times are known; pass a new --out."
-            )
-        return
-    wanted = train_command(job, args, split)
-    if timing["command"] != wanted:
-        changed = sorted(set(timing["command"]) ^ set(wanted))
-        raise SystemExit(
-            f"{job.run_dir} was started with a different command (differs in {changed}). "
-            "Rerun with the original flags, or pass a new --out."
-        )
-
-
-def last_complete_step(run_dir: Path) -> int:
-    """The newest checkpoint lerobot-train has finished: it moves `checkpoints/last` only after writing all of
-    one (model, processors, training state); -1 before the first."""
-    last = run_dir / "checkpoints" / "last"
-    return int(last.resolve().name) if last.exists() else -1
-
-
-def checkpoint_mtimes(run_dir: Path) -> dict[str, float]:
-    found, complete = {}, last_complete_step(run_dir)
-    for ckpt in (run_dir / "checkpoints").glob("[0-9]*"):
-        if int(ckpt.name) > complete:
-            continue  # still being written, or cut short by a kill
-        files = [p.stat().st_mtime for p in ckpt.rglob("*") if p.is_file()]
-        if files:
-            found[str(int(ckpt.name))] = max(files)
-    return found
-
-
-def fresh_checkpoint_times(recorded: dict, on_disk: dict, segment_start: float) -> dict:
-    """Add the checkpoints the latest segment wrote (mtime after its start) to `recorded`, keeping values
-    already there (a copied run dir gets new mtimes; the recorded ones stay right)."""
-    merged = dict(recorded)
-    for step, mtime in on_disk.items():
-        if mtime >= segment_start:
-            merged.setdefault(step, mtime)
-    return merged
-
-
-def record_checkpoints(job: Job) -> dict:
-    with TIMING_LOCK:
-        timing = read_json(job.timing_path)
-        if timing["segments"]:
-            timing["checkpoints"] = fresh_checkpoint_times(
-                timing["checkpoints"], checkpoint_mtimes(job.run_dir), timing["segments"][-1]["start"]
-            )
-        write_json(job.timing_path, timing)
-        return timing
-
-
 def train(job: Job, args, split: dict) -> None:
-    job.run_dir.parent.mkdir(parents=True, exist_ok=True)
-    with RUN_LOCKS.setdefault(str(job.run_dir), threading.Lock()):
-        final = job.run_dir / "checkpoints" / f"{job.steps:06d}" / "pretrained_model" / "model.safetensors"
-        last = job.run_dir / "checkpoints" / "last"
-        if final.exists():
-            return
-        if not (last / "pretrained_model" / "train_config.json").exists():
-            if job.run_dir.exists():  # killed before its first checkpoint: nothing to resume
-                shutil.rmtree(job.run_dir)
-            cmd, resume_step = train_command(job, args, split), 0
-            write_json(job.timing_path, {"command": cmd, "segments": [], "checkpoints": {}})
-        else:
-            cmd = [
-                args.train_cli_path,
-                f"--config_path={last / 'pretrained_model' / 'train_config.json'}",
-                "--resume=true",
-                "--policy.device=cpu",
-            ]
-            resume_step = json.loads((last / "training_state" / "training_step.json").read_text())["step"]
-        timing = record_checkpoints(job)  # those of a segment whose driver was killed
-        # checkpoints past the resume point belong to a lost segment and will be written again
-        timing["checkpoints"] = {k: v for k, v in timing["checkpoints"].items() if int(k) <= resume_step}
-        segment = {"start": time.time(), "resume_step": resume_step, "end": None}
-        timing["segments"].append(segment)
-        write_json(job.timing_path, timing)
-        try:
-            run_logged(cmd, job.run_dir.parent / f"{job.run_dir.name}.log", args.threads)
-        finally:
-            with TIMING_LOCK:
-                timing = record_checkpoints(job)
-                timing["segments"][-1]["end"] = time.time()
-                write_json(job.timing_path, timing)
+    train_timed(job.run_dir, job.steps, train_command(job, args, split), args.train_cli_path, args.threads)
 
 
 def eval_spec(job: Job, args, sampler: str) -> tuple[str, list[str]]:
@@ -540,25 +343,6 @@ def eval_record(info: dict, wall_s: float | None, first_seed: int) -> dict:
     }
 
 
-POLL_S = 10.0  # how often an evaluator waiting beside its trainer looks for the next checkpoint
-
-
-def wait_for_checkpoint(run_dir: Path, step: int, trainer: Future | None) -> Path:
-    """The step's pretrained_model once lerobot-train has finished that checkpoint, waiting while `trainer`
-    runs. No trainer: it must be on disk already."""
-    checkpoint = run_dir / "checkpoints" / f"{step:06d}"
-    while last_complete_step(run_dir) < step or not checkpoint.exists():
-        if trainer is None or trainer.done():
-            if trainer is not None:
-                trainer.result()  # the trainer's own error, if it failed
-            raise SystemExit(
-                f"{checkpoint} was never written: its run ended before step {step}. Rerun the same "
-                "command to resume it."
-            )
-        time.sleep(POLL_S)
-    return checkpoint / "pretrained_model"
-
-
 def shipped_source(job: Job) -> Path:
     """The shipped final checkpoint an eval-only job evaluates in place of its lost source run (--from-shipped)."""
     shipped = SHIP_DIR / f"{job.trained_arm}_seed{job.seed}"
@@ -580,7 +364,7 @@ def record_meta(job: Job, args, keys: list[str]) -> None:
     """The run's recipe and its training wall time at each checkpoint written so far."""
     timing = read_json(job.timing_path)
     walls = train_wall_times(timing["segments"], timing["checkpoints"])
-    update_results(
+    set_result(
         args.results,
         [*keys, "meta"],
         {
@@ -610,7 +394,7 @@ def run_job(job: Job, args, split: dict) -> dict:
             job
         )  # the source run is gone: its final checkpoint, evaluated, nothing trained
         source = read_json(args.results, {}).get("runs", {}).get(job.trained_arm, {}).get(str(job.seed), {})
-        update_results(
+        set_result(
             args.results,
             [*keys, "meta"],
             {**source.get("meta", {}), "eval_cpu": cpu_name(), "source": str(shipped.relative_to(REPO))},
@@ -622,9 +406,9 @@ def run_job(job: Job, args, split: dict) -> dict:
             train(job, args, split)
 
         def written(step: int) -> Path:
-            checkpoint = wait_for_checkpoint(job.run_dir, step, trainer)
+            checkpoint = wait_for_checkpoint(job.run_dir, step, trainer, POLL_S)
             if trainer is not None:  # the trainer itself records its checkpoints only when it ends
-                record_checkpoints(job)
+                record_checkpoints(job.run_dir)
             record_meta(job, args, keys)
             return checkpoint
 
@@ -632,16 +416,12 @@ def run_job(job: Job, args, split: dict) -> dict:
         if trainer is not None:
             trainer.result()  # raises if training failed after its last checkpoint
     record_meta(job, args, keys)
-    if (
-        args.sketch_error
-        and ARMS.get(job.arm) is not None
-        and "--policy.use_sketch=false" not in ARMS[job.arm]
-        and not args.pilot
-    ):
+    sketch_arm = job.arm in ARMS and "--policy.use_sketch=false" not in ARMS[job.arm]
+    if args.sketch_error and sketch_arm and not args.pilot:
         previous = read_json(args.results, {})
         for key in [*keys, "sketch_error"]:
             previous = (previous or {}).get(key)
-        update_results(args.results, [*keys, "sketch_error"], sketch_errors(job, args, previous))
+        set_result(args.results, [*keys, "sketch_error"], sketch_errors(job, args, previous))
     return curve
 
 
@@ -654,207 +434,19 @@ def evaluate_checkpoints(job: Job, args, keys: list[str], steps: list[int], loca
     for step in steps:
         checkpoint = locate(step)
         curve[str(step)] = evaluate(checkpoint, evals / tag / f"{step:06d}", flags, args, log)
-        update_results(args.results, [*keys, "ddim16"], curve)
+        set_result(args.results, [*keys, "ddim16"], curve)
     if job.ddpm:
         tag, flags = eval_spec(job, args, "ddpm100")
         record = evaluate(checkpoint, evals / tag / f"{step:06d}", flags, args, log)
-        update_results(args.results, [*keys, "ddpm100"], {"step": step, **record})
+        set_result(args.results, [*keys, "ddpm100"], {"step": step, **record})
     return curve
 
 
-# ── Ship: each run's final checkpoint, exported, with the commands behind its row ─────────
-
-SHIP_DIR = REPO / "benchmarks" / "checkpoints" / "pusht_keypoints"
-PACKAGED = ("pam", 0)  # the run whose checkpoint ships inside the package (lerobot_pam.checkpoints)
-REPRODUCE_FILE = "reproduce.json"
-
-
-def ship_run(job: Job, args, results: dict) -> Path | None:
-    """Export `job`'s final checkpoint to SHIP_DIR/<arm>_seed<s> with reproduce.json; None if not evaluated yet."""
-    from lerobot_pam.export import export
-
-    record = results.get("runs", {}).get(job.arm, {}).get(str(job.seed), {})
-    final = record.get("ddim16", {}).get(str(job.steps))
-    if final is None:
-        return None
-    dest = SHIP_DIR / f"{job.arm}_seed{job.seed}"
-    if dest.is_symlink():  # the packaged run: its files live inside the package (see ship)
-        dest.unlink()
-    elif dest.exists():
-        shutil.rmtree(dest)
-    export(job.run_dir / "checkpoints" / f"{job.steps:06d}" / "pretrained_model", dest)
-    rows = {"ddim16": final}
-    if "ddpm100" in record:
-        rows["ddpm100"] = {k: v for k, v in record["ddpm100"].items() if k != "step"}
-    shown = dest.relative_to(REPO)
-    reproduce = {
-        "run": f"runs/{job.arm}/seed {job.seed}",
-        "step": job.steps,
-        "recipe": asdict(job.recipe),
-        "measured_on": record.get("meta", {}).get(
-            "cpu"
-        ),  # the expected values replay exactly on this CPU kind
-        "train_command": as_typed(read_json(job.timing_path)["command"], REPO),
-        "rows": {
-            sampler: {
-                "eval_command": as_typed(
-                    eval_command(
-                        "lerobot-eval",
-                        shown,
-                        f"outputs/eval/{dest.name}_{sampler}",
-                        eval_spec(job, args, sampler)[1],
-                        args,
-                    ),
-                    REPO,
-                ),
-                "expected": {
-                    k: row[k]
-                    for k in (
-                        "avg_max_reward",
-                        "pc_success",
-                        "n",
-                        "first_env_seed",
-                        "max_rewards",
-                        "successes",
-                    )
-                },
-            }
-            for sampler, row in rows.items()
-        },
-    }
-    write_json(dest / REPRODUCE_FILE, reproduce)
-    return dest
-
-
-def ship(args, split: dict) -> None:
-    import lerobot_pam.checkpoints as packaged
-
-    shipped = {}
-    for job in make_jobs(args, split):
-        if job.arm in EVAL_ONLY_ARMS:
-            continue
-        dest = ship_run(job, args, read_json(args.results, {}))
-        print(
-            f"{job.arm} seed {job.seed}: "
-            + (f"shipped to {dest.relative_to(REPO)}" if dest else "not evaluated yet")
-        )
-        shipped[(job.arm, job.seed)] = dest
-    if shipped.get(PACKAGED):  # one copy in the tree: the package's, and a link to it where the commands look
-        inside = packaged.HERE / packaged.CONVERGED_PUSHT
-        if inside.exists():
-            shutil.rmtree(inside)
-        shutil.move(shipped[PACKAGED], inside)
-        shipped[PACKAGED].symlink_to(
-            os.path.relpath(inside, shipped[PACKAGED].parent), target_is_directory=True
-        )
-        print(
-            f"{PACKAGED[0]} seed {PACKAGED[1]} ships inside the package: {inside.relative_to(REPO)}, linked from "
-            f"{shipped[PACKAGED].relative_to(REPO)}"
-        )
-
-
-# ── Sketch error against the true remaining path (validation episodes) ──────────────────
-
-
-def path_rmse(predicted: np.ndarray, true: np.ndarray) -> np.ndarray:
-    """(S, B, P, d) vs (B, P, d) -> (S, B): RMSE over phases and dimensions, E_rec's convention."""
-    return np.sqrt(((predicted - true[None]) ** 2).mean(axis=(-2, -1)))
-
-
-def true_sketch_paths(table, anchors: np.ndarray, num_phases: int) -> tuple[np.ndarray, np.ndarray]:
-    """Remaining paths resampled by arc length onto `num_phases` phases, absolute (B, P, d); kept mask (B,)."""
-    from lerobot_pam.sketch import resample_path
-
-    paths, lengths = table.remaining_paths(anchors)
-    resampled = [
-        resample_path(p[:n].numpy(), num_phases, eps=table.eps) for p, n in zip(paths, lengths.tolist())
-    ]
-    kept = np.array([r is not None for r in resampled])
-    true = np.stack([r + p[0].numpy() for r, p in zip(resampled, paths) if r is not None])
-    return true, kept
-
-
-def sketch_error_of_checkpoint(
-    checkpoint: Path, data_root: Path, split: dict, stride: int, samples: int, lead: float
-) -> dict:
-    """One and best-of-`samples` sketch error (pixels for Push-T) on every `stride`-th validation anchor."""
-    import torch
-
-    from lerobot_pam.intervention import observation_window, open_dataset, set_sampling
-    from lerobot_pam.joint_paths import ConfigurationTable
-    from lerobot_pam.viz_common import load_policy
-
-    policy, pre, _ = load_policy(checkpoint)
-    config = policy.config
-    if not config.use_sketch:
-        raise SystemExit(f"{checkpoint} has no sketch (use_sketch=false); its sketch error is undefined.")
-    set_sampling(policy, "ddim", 16, lead)
-    dataset, keys = open_dataset(REPO_ID, data_root, config)
-    episodes = dataset.meta.episodes
-    bounds = {
-        int(e): (int(a), int(b))
-        for e, a, b in zip(
-            episodes["episode_index"], episodes["dataset_from_index"], episodes["dataset_to_index"]
-        )
-    }
-    anchors = np.concatenate(
-        [np.arange(bounds[e][0], bounds[e][1] - config.drop_n_last_frames, stride) for e in split["val"]]
-    )
-    table = ConfigurationTable.from_dataset(
-        data_root,
-        config.sketch_state_key,
-        config.sketch_exclude_dims,
-        config.sketch_state_names,
-        training_episodes=split["train"],
-    )
-    true, kept = true_sketch_paths(table, anchors, 64)
-    windows = [observation_window(dataset, int(i), keys) for i in anchors[kept]]
-    batch = pre({k: torch.cat([w[k] for w in windows]) for k in keys})
-    predicted = []
-    for sample in range(samples):
-        policy.reset()
-        generator = torch.Generator().manual_seed(sample)
-        _, path = policy.predict_action_chunk(batch, return_sketch=True, generator=generator)  # (B, P, d)
-        predicted.append(path.float().numpy())
-    predicted = np.stack(predicted)
-    if predicted.shape[2] != true.shape[1]:
-        raise RuntimeError(f"Decoded sketch has {predicted.shape[2]} phases, the reference {true.shape[1]}.")
-    errors = path_rmse(predicted, true)  # (S, B)
-    return {
-        "anchors": int(kept.sum()),
-        "degenerate": int((~kept).sum()),
-        "samples": samples,
-        "stride": stride,
-        "single_median": float(np.median(errors[0])),
-        "single_mean": float(errors[0].mean()),
-        f"best_of_{samples}_median": float(np.median(errors.min(0))),
-        f"best_of_{samples}_mean": float(errors.min(0).mean()),
-    }
-
-
-def sketch_error_main(args, split: dict) -> None:
-    """Subprocess mode: every checkpoint of --sketch-error-run, one JSON per checkpoint under --sketch-error-out."""
-    out = args.sketch_error_out
-    out.mkdir(parents=True, exist_ok=True)
-    for ckpt in sorted((args.sketch_error_run / "checkpoints").glob("[0-9]*")):
-        target = out / f"{ckpt.name}.json"
-        if not target.exists():
-            start = time.time()
-            result = sketch_error_of_checkpoint(
-                ckpt / "pretrained_model",
-                args.data_root,
-                split,
-                args.sketch_stride,
-                args.sketch_samples,
-                args.eval_lead,
-            )
-            write_json(target, {"step": int(ckpt.name), **result, "wall_s": time.time() - start})
-
-
 def sketch_errors(job: Job, args, previous: dict | None = None) -> dict:
-    """Sketch error of every checkpoint (cached per checkpoint). Its wall time is the sum of the checkpoints' own
-    times, so a rerun that finds them all cached keeps the time they took; files written before per-checkpoint
-    times were kept fall back to the previously recorded total, or this run's time when it computed any."""
+    """Sketch error of every checkpoint (cached per checkpoint, computed in a subprocess of this driver). Its
+    wall time is the sum of the checkpoints' own times, so a rerun that finds them all cached keeps the time
+    they took; files written before per-checkpoint times were kept fall back to the previously recorded
+    total, or this run's time when it computed any."""
     out = job.run_dir.parent / "sketch_error" / f"{job.trained_arm}_seed{job.seed}_lead{args.eval_lead:g}"
     cached = {p.name for p in out.glob("*.json")}
     cmd = [
@@ -882,37 +474,73 @@ def sketch_errors(job: Job, args, previous: dict | None = None) -> dict:
     return {"wall_s": wall, "checkpoints": checkpoints}
 
 
-# ── Report ───────────────────────────────────────────────────────────────────────────────
+# ── Ship: each run's final checkpoint, exported, with the commands behind its row ─────────
 
 
-def steady_seconds_per_step(walls: dict) -> float | None:
-    """Training seconds per step between the first and the last checkpoint (start-up left out)."""
-    steps = sorted(int(s) for s in walls)
-    if len(steps) < 2:
+def ship_run(job: Job, args, results: dict) -> Path | None:
+    """Export `job`'s final checkpoint to SHIP_DIR/<arm>_seed<s> with reproduce.json; None if not evaluated yet."""
+    record = results.get("runs", {}).get(job.arm, {}).get(str(job.seed), {})
+    final = record.get("ddim16", {}).get(str(job.steps))
+    if final is None:
         return None
-    return (walls[str(steps[-1])] - walls[str(steps[0])]) / (steps[-1] - steps[0])
-
-
-def summarize(run: dict) -> dict:
-    curve = run["ddim16"]
-    steps = sorted(int(s) for s in curve)
-    best = max(steps, key=lambda s: curve[str(s)]["avg_max_reward"])
-    last = steps[-LAST_K:]
-    walls = run["meta"]["train_wall_s"]
-    final = str(run["meta"]["steps"])
-    return {
-        "max": curve[str(best)]["avg_max_reward"],
-        "max_step": best,
-        f"last{LAST_K}_mean": float(np.mean([curve[str(s)]["avg_max_reward"] for s in last])),
-        f"last{LAST_K}_success": float(np.mean([curve[str(s)]["pc_success"] for s in last])),
-        "last": curve[str(steps[-1])]["avg_max_reward"],
-        "last_step": steps[-1],
-        "checkpoints": len(steps),
-        "complete": steps[-1] == run["meta"]["steps"],
-        "train_wall_s": walls.get(final),
-        "s_per_step": steady_seconds_per_step(walls),
-        "ddpm100": (run.get("ddpm100") or {}).get("avg_max_reward"),
+    dest = SHIP_DIR / f"{job.arm}_seed{job.seed}"
+    rows = {"ddim16": final}
+    if "ddpm100" in record:
+        rows["ddpm100"] = {k: v for k, v in record["ddpm100"].items() if k != "step"}
+    shown = dest.relative_to(REPO)
+    expected = ("avg_max_reward", "pc_success", "n", "first_env_seed", "max_rewards", "successes")
+    reproduce = {
+        "run": f"runs/{job.arm}/seed {job.seed}",
+        "step": job.steps,
+        "recipe": asdict(job.recipe),
+        "measured_on": record.get("meta", {}).get(
+            "cpu"
+        ),  # the expected values replay exactly on this CPU kind
+        "train_command": as_typed(read_json(job.timing_path)["command"], REPO),
+        "rows": {
+            sampler: {
+                "eval_command": as_typed(
+                    eval_command(
+                        "lerobot-eval",
+                        shown,
+                        f"outputs/eval/{dest.name}_{sampler}",
+                        eval_spec(job, args, sampler)[1],
+                        args,
+                    ),
+                    REPO,
+                ),
+                "expected": {k: row[k] for k in expected},
+            }
+            for sampler, row in rows.items()
+        },
     }
+    pretrained = job.run_dir / "checkpoints" / f"{job.steps:06d}" / "pretrained_model"
+    return export_checkpoint(pretrained, dest, reproduce)
+
+
+def ship(args, split: dict) -> None:
+    import lerobot_pam.checkpoints as packaged
+
+    shipped = {}
+    for job in make_jobs(args, split):
+        if job.arm in EVAL_ONLY_ARMS:
+            continue
+        dest = ship_run(job, args, read_json(args.results, {}))
+        print(
+            f"{job.arm} seed {job.seed}: "
+            + (f"shipped to {dest.relative_to(REPO)}" if dest else "not evaluated yet")
+        )
+        shipped[(job.arm, job.seed)] = dest
+    if shipped.get(PACKAGED):  # one copy in the tree: the package's, and a link to it where the commands look
+        inside = packaged.HERE / packaged.CONVERGED_PUSHT
+        move_into_package(shipped[PACKAGED], inside)
+        print(
+            f"{PACKAGED[0]} seed {PACKAGED[1]} ships inside the package: {inside.relative_to(REPO)}, linked from "
+            f"{shipped[PACKAGED].relative_to(REPO)}"
+        )
+
+
+# ── Report ───────────────────────────────────────────────────────────────────────────────
 
 
 def paired_rows(runs: dict) -> dict:
@@ -939,11 +567,15 @@ def paired_rows(runs: dict) -> dict:
         for kind, (first, second) in per_arm.items():
             pooled[kind].append(first - second)
     if len(pooled["last5"]) > 1:
-        rows["pooled"] = {
-            kind: {**paired_difference(np.mean(diffs, axis=0), 0.0), "seeds": len(diffs)}
-            for kind, diffs in pooled.items()
-        }
+        rows["pooled"] = {kind: pooled_difference(diffs) for kind, diffs in pooled.items()}
     return rows
+
+
+def pooled_difference(diffs: list[np.ndarray]) -> dict:
+    """The per-episode differences averaged over the seeds, with the bootstrap 95% interval of their mean."""
+    mean = np.mean(diffs, axis=0)
+    low, high = bootstrap_ci(mean)
+    return {"mean": float(mean.mean()), "ci95": [low, high], "n": int(mean.size), "seeds": len(diffs)}
 
 
 PAPER_TABLE5 = {
@@ -1035,27 +667,16 @@ def print_ablations(rows: dict, seed: int = 0) -> None:
 
 
 def plot_ablations(runs: dict, anchors: int, path: Path, seed: int = 0) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = pyplot().subplots(figsize=(7, 4))
     others = iter(["tab:green", "tab:red", "tab:purple", "tab:brown"])  # main arms keep their colours
     for arm, name in VARIANT_NAMES.items():
         color = MAIN_ARMS.get("pam" if arm in EVAL_ONLY_ARMS else arm) or next(others)
         run = runs.get(arm, {}).get(str(seed))
         if not (run and run.get("ddim16")):
             continue
-        curve, batch = run["ddim16"], run["meta"]["recipe"]["batch"]
-        steps = sorted(int(s) for s in curve)
-        ax.plot(
-            [s * batch / anchors for s in steps],
-            [curve[str(s)]["avg_max_reward"] for s in steps],
-            ":" if arm in EVAL_ONLY_ARMS else "-",
-            marker="x" if arm == "pam_rerun" else ".",
-            color=color,
-            label=name,
+        style = ":" if arm in EVAL_ONLY_ARMS else "-"
+        plot_by_epoch(
+            ax, run, anchors, style, marker="x" if arm == "pam_rerun" else ".", color=color, label=name
         )
     save_epoch_plot(
         fig,
@@ -1067,62 +688,13 @@ def plot_ablations(runs: dict, anchors: int, path: Path, seed: int = 0) -> None:
     )
 
 
-def save_epoch_plot(fig, ax, path: Path, ylabel: str, title: str, legend_size: int) -> None:
-    """Label a coverage-vs-epoch axis, save the figure at `path` and close it."""
-    import matplotlib.pyplot as plt
-
-    ax.set_xlabel("epoch")
-    ax.set_ylabel(ylabel)
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=legend_size)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    print(f"\nplot: {path}")
-
-
-def fmt(value, spec=".3f") -> str:
-    return "-" if value is None else format(value, spec)
-
-
-def print_run_table(title: str, runs: dict) -> dict:
-    print(f"\n### {title}\n")
-    header = [
-        "arm",
-        "seed",
-        "ckpts",
-        "max (step)",
-        f"mean last {LAST_K}",
-        f"success last {LAST_K}",
-        "last",
-        "DDPM-100 last",
-        "train h",
-        "s/step",
-    ]
-    summary, rows = {}, []
-    for arm, seeds in runs.items():
+def plot_pilot(runs: dict, anchors: int, path: Path) -> None:
+    fig, ax = pyplot().subplots(figsize=(7, 4))
+    for label, seeds in runs.items():
         for seed, run in sorted(seeds.items()):
-            if not run.get("ddim16"):
-                continue
-            s = summary.setdefault(arm, {})[seed] = summarize(run)
-            hours = None if s["train_wall_s"] is None else s["train_wall_s"] / 3600
-            rows.append(
-                [
-                    arm,
-                    seed,
-                    f"{s['checkpoints']}{'' if s['complete'] else ' (running)'}",
-                    f"{s['max']:.3f} ({s['max_step']})",
-                    f"{s[f'last{LAST_K}_mean']:.3f}",
-                    f"{s[f'last{LAST_K}_success']:.0f}%",
-                    f"{s['last']:.3f}",
-                    fmt(s["ddpm100"]),
-                    fmt(hours, ".2f"),
-                    fmt(s["s_per_step"], ".2f"),
-                ]
-            )
-    print("\n".join(markdown_table(header, "llrrrrrrrr", rows)))
-    return summary
+            style = "-" if label.startswith("pam") else "--"
+            plot_by_epoch(ax, run, anchors, style, marker=".", label=f"{label} seed {seed}")
+    save_epoch_plot(fig, ax, path, "coverage (avg max reward, DDIM-16)", "Recipe pilot", 6)
 
 
 def print_paired(rows: dict) -> None:
@@ -1151,147 +723,6 @@ def print_paired(rows: dict) -> None:
     )
 
 
-def equal_time_rows(runs: dict) -> dict:
-    """PAM's coverage at the last checkpoint it reached within action-only's total training wall time."""
-    rows = {}
-    for seed in sorted(set(runs.get("pam", {})) & set(runs.get("action_only", {}))):
-        pam, base = runs["pam"][seed], runs["action_only"][seed]
-        budget = base["meta"]["train_wall_s"].get(str(base["meta"]["steps"]))
-        within = [
-            int(s)
-            for s, w in pam["meta"]["train_wall_s"].items()
-            if budget and w <= budget and s in pam["ddim16"]
-        ]
-        if budget and within:
-            step = max(within)
-            rows[seed] = {
-                "wall_s": budget,
-                "pam_step": step,
-                "pam": pam["ddim16"][str(step)]["avg_max_reward"],
-                "action_only": base["ddim16"][str(base["meta"]["steps"])]["avg_max_reward"]
-                if str(base["meta"]["steps"]) in base["ddim16"]
-                else None,
-            }
-    return rows
-
-
-def plot_curves(runs: dict, anchors: int, path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (by_step, by_time) = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
-    for arm, seeds in runs.items():
-        color = MAIN_ARMS.get(arm)
-        if color is None:
-            continue
-        for (seed, run), style in zip(sorted(seeds.items()), ["-", "--", ":", "-."]):
-            curve, walls = run.get("ddim16", {}), run["meta"]["train_wall_s"]
-            steps = sorted(int(s) for s in curve)
-            cover = [curve[str(s)]["avg_max_reward"] for s in steps]
-            label = f"{arm} seed {seed}"
-            by_step.plot(steps, cover, style, color=color, marker=".", label=label)
-            timed = [(walls[str(s)] / 3600, c) for s, c in zip(steps, cover) if str(s) in walls]
-            if timed:
-                by_time.plot(*zip(*timed), style, color=color, marker=".", label=label)
-    batch = next((r["meta"]["recipe"]["batch"] for seeds in runs.values() for r in seeds.values()), None)
-    if batch:
-        top = by_step.secondary_xaxis(
-            "top", functions=(lambda s: s * batch / anchors, lambda e: e * anchors / batch)
-        )
-        top.set_xlabel("epoch")
-    by_step.set_xlabel("training step")
-    by_time.set_xlabel("training wall time (h, one thread, two runs side by side)")
-    episodes = next(
-        (c["n"] for seeds in runs.values() for r in seeds.values() for c in r.get("ddim16", {}).values()), 0
-    )
-    by_step.set_ylabel(f"coverage (avg max reward)\n{episodes} episodes, DDIM-16, lead 1/8")
-    for ax in (by_step, by_time):
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    print(f"\nplot: {path}")
-
-
-def print_sketch_errors(runs: dict) -> None:
-    """Median sketch RMSE (E_rec's convention, pixels) per checkpoint: one sample and the best of several."""
-    rows = [
-        (arm, seed, run["sketch_error"])
-        for arm, seeds in runs.items()
-        for seed, run in sorted(seeds.items())
-        if run.get("sketch_error")
-    ]
-    if not rows:
-        return
-    print(
-        "\n### Sketch error vs the true remaining path, validation episodes (median RMSE over anchors, px; "
-        "B-spline floor E_rec = 3.2 px, delta_step = 8 px)\n"
-    )
-    cells = []
-    for arm, seed, errors in rows:
-        for step, e in sorted(errors["checkpoints"].items(), key=lambda kv: int(kv[0])):
-            k = e["samples"]
-            cells.append(
-                [
-                    arm,
-                    seed,
-                    step,
-                    e["anchors"],
-                    f"{e['single_median']:.1f}",
-                    f"{e[f'best_of_{k}_median']:.1f} (K={k})",
-                ]
-            )
-    print(
-        "\n".join(
-            markdown_table(["arm", "seed", "step", "anchors", "one sample", "best of K"], "llrrrr", cells)
-        )
-    )
-
-
-def print_stage_times(results: dict) -> None:
-    print("\n### Stage wall times\n")
-    print(f"port: {fmt(results.get('stages', {}).get('port_s'), '.0f')} s")
-    header = [
-        "group",
-        "arm",
-        "seed",
-        "train segments (s)",
-        "train total h",
-        "evals",
-        "eval total h",
-        "sketch error h",
-    ]
-    rows = []
-    groups = [("main", results.get("runs", {}))] + [
-        (f"pilot {k}", v) for k, v in results.get("pilot", {}).items()
-    ]
-    for group, runs in groups:
-        for arm, seeds in runs.items():
-            for seed, run in sorted(seeds.items()):
-                segs = [s["end"] - s["start"] for s in run["meta"]["train_segments"] if s.get("end")]
-                if arm in EVAL_ONLY_ARMS:  # trains nothing: its checkpoints are the source arm's
-                    segs = []
-                evals = [r["eval_s"] for r in run.get("ddim16", {}).values() if r.get("eval_s")]
-                evals += [run["ddpm100"]["eval_s"]] if run.get("ddpm100", {}).get("eval_s") else []
-                rows.append(
-                    [
-                        group,
-                        arm,
-                        seed,
-                        ", ".join(f"{s:.0f}" for s in segs),
-                        f"{sum(segs) / 3600:.2f}",
-                        len(evals),
-                        f"{sum(evals) / 3600:.2f}",
-                        fmt((run.get("sketch_error") or {}).get("wall_s", 0) / 3600, ".2f"),
-                    ]
-                )
-    print("\n" + "\n".join(markdown_table(header, "llllrrrr", rows)))
-
-
 def report(args) -> None:
     results = read_json(args.results)
     if results is None:
@@ -1313,7 +744,7 @@ def report(args) -> None:
         summary["paired"] = paired_rows(runs)
         if summary["paired"]:
             print_paired(summary["paired"])
-        summary["equal_time"] = equal_time_rows(runs)
+        summary["equal_time"] = equal_time_rows(runs, "pam", "action_only")
         for seed, row in summary["equal_time"].items():
             print(
                 f"\nequal time, seed {seed}: within action-only's {row['wall_s'] / 3600:.2f} h PAM reached step "
@@ -1324,54 +755,29 @@ def report(args) -> None:
             anchors,
             args.results.with_name(args.results.stem + "_curve.png"),
             "Push-T keypoints, DP split (90 episodes), converged CPU protocol",
+            MAIN_ARMS,
+            "training wall time (h, one thread, two runs side by side)",
         )
         summary["ablations"] = ablation_rows(runs)
         if set(summary["ablations"]) - set(MAIN_ARMS):
             print_ablations(summary["ablations"])
             plot_ablations(runs, anchors, args.results.with_name(args.results.stem + "_ablations.png"))
-    print_sketch_errors(runs)
-    print_stage_times(results)
-    update_results(args.results, ["summary"], summary)
-
-
-def plot_pilot(runs: dict, anchors: int, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for label, seeds in runs.items():
-        for seed, run in sorted(seeds.items()):
-            curve, batch = run.get("ddim16", {}), run["meta"]["recipe"]["batch"]
-            steps = sorted(int(s) for s in curve)
-            ax.plot(
-                [s * batch / anchors for s in steps],
-                [curve[str(s)]["avg_max_reward"] for s in steps],
-                "-" if label.startswith("pam") else "--",
-                marker=".",
-                label=f"{label} seed {seed}",
-            )
-    save_epoch_plot(fig, ax, path, "coverage (avg max reward, DDIM-16)", "Recipe pilot", 6)
+    print_sketch_errors(
+        runs,
+        "Sketch error vs the true remaining path, validation episodes (median RMSE over anchors, px; "
+        "B-spline floor E_rec = 3.2 px, delta_step = 8 px)",
+    )
+    print_stage_times(results, set(EVAL_ONLY_ARMS))
+    set_result(args.results, ["summary"], summary)
 
 
 # ── Main ─────────────────────────────────────────────────────────────────────────────────
 
 
-def parse_list(spec: str, what: str, cast=str) -> list:
-    try:
-        items = [cast(x.strip()) for x in spec.split(",") if x.strip()]
-    except ValueError as error:
-        raise SystemExit(f"Bad --{what} {spec!r}: {error}.") from None
-    if not items or len(items) != len(set(items)):
-        raise SystemExit(f"--{what} {spec!r} must be a non-empty comma-separated list without repeats.")
-    return items
-
-
 def parse_job_list(spec: str) -> list[tuple[str, int]]:
     """'pam:1,auxiliary_only:0' -> [("pam", 1), ("auxiliary_only", 0)], in the order given."""
     pairs = []
-    for item in parse_list(spec, "jobs"):
+    for item in parse_unique(spec, "jobs"):
         arm, sep, seed = item.partition(":")
         if not sep or not seed.strip().lstrip("-").isdigit():
             raise SystemExit(f"Bad --jobs item {item!r}: write ARM:SEED, e.g. pam:1.")
@@ -1380,8 +786,8 @@ def parse_job_list(spec: str) -> list[tuple[str, int]]:
 
 
 def parse_arms_and_seeds(args) -> tuple[list[str], list[int]]:
-    seeds = parse_list(args.seeds, "seeds", int)
-    arms = parse_list(args.arms, "arms")
+    seeds = parse_unique(args.seeds, "seeds", int)
+    arms = parse_unique(args.arms, "arms")
     if getattr(args, "jobs", None):
         if args.pilot:
             raise SystemExit("--jobs is for the main runs and ablations; --pilot takes --arms.")
@@ -1560,14 +966,24 @@ def main(argv: list[str] | None = None) -> None:
     if small:
         raise SystemExit(f"{', '.join(small)} must be >= 1.")
     parse_arms_and_seeds(args)  # before any porting or training
-    if args.sketch_error_run is not None:
-        lengths = episode_lengths(args.data_root)
-        return sketch_error_main(
-            args, dp_split(lengths, args.split_seed, args.val_ratio, args.max_train_episodes)
+    if args.sketch_error_run is not None:  # the subprocess of sketch_errors
+        split = dp_split(
+            episode_lengths(args.data_root), args.split_seed, args.val_ratio, args.max_train_episodes
+        )
+        return sketch_errors_of_run(
+            args.sketch_error_run,
+            args.sketch_error_out,
+            root=args.data_root,
+            repo_id=REPO_ID,
+            episodes=split["val"],
+            stride=args.sketch_stride,
+            samples=args.sketch_samples,
+            lead=args.eval_lead,
+            training_episodes=split["train"],
         )
     args.train_cli_path = resolve_cli(args.train_cli)
     args.data_root, args.out = args.data_root.resolve(), args.out.resolve()
-    port_s = ensure_dataset(args.data_root)
+    port_s = ensure_pusht(args.data_root)
     split = dp_split(
         episode_lengths(args.data_root), args.split_seed, args.val_ratio, args.max_train_episodes
     )
@@ -1575,14 +991,14 @@ def main(argv: list[str] | None = None) -> None:
         return ship(args, split)
     jobs = make_jobs(args, split)
     for job in jobs:
-        check_resumable(job, args, split)
+        check_resumable(job.run_dir, train_command(job, args, split))
     args.out.mkdir(parents=True, exist_ok=True)
-    lock = lock_out_dir(args.out)  # noqa: F841 (held until exit)
+    lock = lock_out_dir(args.out, "converged_pusht.py")  # noqa: F841 (held until exit)
     args.results.parent.mkdir(parents=True, exist_ok=True)
     if port_s is not None:
-        update_results(args.results, ["stages", "port_s"], port_s)
-    update_results(args.results, ["split"], split)
-    update_results(args.results, ["protocol"], protocol(args, split))
+        set_result(args.results, ["stages", "port_s"], port_s)
+    set_result(args.results, ["split"], split)
+    set_result(args.results, ["protocol"], protocol(args, split))
     print(
         f"split: val {split['val']}, {len(split['train'])} train episodes, {split['frames']} frames, "
         f"{split['anchors']} anchors; {len(jobs)} jobs, {jobs[0].steps} steps each (save every {jobs[0].save_freq})",
