@@ -35,10 +35,11 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench_precision as bp  # noqa: E402  (the model-only step and the dataset port)
-from harness import make_parser, markdown_table, parse_ints, parse_list, write_json  # noqa: E402
+from harness import make_parser, markdown_table, parse_ints, parse_list, write_json
+from harness.model_step import environment, load_meta, model_step_times
+from harness.pusht import DATA_ROOT, ensure_pusht
+from harness.runs import BIN, REPO
 
-BIN = Path(sys.executable).parent
 CLIS = {"lerobot-train": "lerobot.scripts.lerobot_train", "lerobot-pam-train": "lerobot_pam.train"}
 LOG_LINE = re.compile(
     r"step:\s*(?P<step>[\d.]+[KMB]?)\s.*?updt_s:\s*(?P<updt>[\d.]+)\s+data_s:\s*(?P<data>[\d.]+)"
@@ -134,8 +135,8 @@ def run_cell(args, cli: str, batch_size: int, precision: str, workdir: Path) -> 
 
 
 def model_only(args, batch_size: int) -> dict:
-    meta = bp.load_meta(args.data_root)
-    return bp.model_step_times(meta, args.data_root, args, batch_size, args.precisions, args.model_steps)
+    meta = load_meta(args.data_root)
+    return model_step_times(meta, args.data_root, args, batch_size, args.precisions, args.model_steps)
 
 
 def table(results: dict, args) -> str:
@@ -161,7 +162,7 @@ def table(results: dict, args) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     p = make_parser(__doc__)
-    p.add_argument("--data-root", type=Path, default=bp.DEFAULT_ROOT)
+    p.add_argument("--data-root", type=Path, default=DATA_ROOT)
     p.add_argument("--layers", type=int, default=4)
     p.add_argument("--dim", type=int, default=128)
     p.add_argument("--heads", type=int, default=4)
@@ -187,7 +188,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--time-batches", type=int, default=4, help="distinct batches cycled by the model-only step"
     )
     p.add_argument("--workdir", type=Path, default=None, help="run folders and logs (default: a temp dir)")
-    p.add_argument("--output", type=Path, default=bp.RESULTS / "training_throughput.json")
+    p.add_argument(
+        "--output", type=Path, default=REPO / "benchmarks" / "results" / "training_throughput.json"
+    )
     return p
 
 
@@ -201,7 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     torch.set_num_threads(args.threads)
-    bp.ensure_dataset(args.data_root)
+    ensure_pusht(args.data_root)
     workdir = args.workdir or Path(tempfile.mkdtemp(prefix="pam_throughput_"))
     workdir.mkdir(parents=True, exist_ok=True)
     results: dict = {}
@@ -223,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{cell['ratio_to_model_only']:.2f}x model-only"
         )
     out = {
-        "environment": bp.environment(args),
+        "environment": environment(args),
         "args": {k: str(v) for k, v in vars(args).items()},
         "method": "median over timed steps of data_s + updt_s from lerobot-train's per-step log lines (--log_freq=1)",
         "results": results,

@@ -11,6 +11,7 @@ REPO = Path(__file__).resolve().parents[2]
 ZARR = REPO.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
 REPO_ID = "local/pusht_keypoints"
 OBS_TYPE = "environment_state_agent_pos"
+DATA_ROOT = REPO / "data" / "pusht_keypoints"  # the full port the model-only timings read
 
 
 def ensure_pusht(root: Path) -> float | None:
