@@ -26,8 +26,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_policy_cost import alternate, build, real_batch, replan_timer, train_step_timer  # noqa: E402
-from harness import make_parser, markdown_table, write_json  # noqa: E402
+from harness import make_parser, markdown_table, write_json
+from harness.policy_cost import alternate, build_pam, real_batch, replan_timer, train_step_timer
 
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, PIXELS, embedded_dataset_root  # noqa: E402
 
@@ -74,12 +74,12 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    pam = build(
+    pam = build_pam(
         PIXELS, True, horizon=HORIZON, n_action_steps=N_ACTION_STEPS, num_inference_steps=INFERENCE_STEPS
     )
     arms = {
         "pam": pam,
-        "action_only": build(
+        "action_only": build_pam(
             PIXELS, False, horizon=HORIZON, n_action_steps=N_ACTION_STEPS, num_inference_steps=INFERENCE_STEPS
         ),
         "diffusion": build_diffusion(pam[0]),

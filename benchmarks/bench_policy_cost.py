@@ -20,73 +20,9 @@ from pathlib import Path
 
 import torch
 from harness import make_parser, markdown_table, write_json
-from lerobot.configs.types import FeatureType
-from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-from lerobot.utils.feature_utils import dataset_to_policy_features
+from harness.policy_cost import alternate, build_pam, real_batch, replan_timer, train_step_timer
 
-from lerobot_pam.configuration_pam import PamConfig
-from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, PIXELS, embedded_dataset_root
-from lerobot_pam.modeling_pam import PamPolicy
-from lerobot_pam.processor_pam import make_pam_pre_post_processors
-
-
-def build(obs_type: str, use_sketch: bool, **overrides):
-    meta = LeRobotDatasetMetadata(EMBEDDED_REPO_IDS[obs_type], root=embedded_dataset_root(obs_type))
-    features = dataset_to_policy_features(meta.features)
-    config = PamConfig(
-        input_features={k: f for k, f in features.items() if f.type is not FeatureType.ACTION},
-        output_features={k: f for k, f in features.items() if f.type is FeatureType.ACTION},
-        device="cpu",
-        use_sketch=use_sketch,
-        **overrides,
-    )
-    config.set_dataset_feature_metadata(meta.features)
-    policy = PamPolicy(config)
-    pre, _ = make_pam_pre_post_processors(config, dataset_stats=meta.stats, dataset_meta=meta)
-    return config, policy, pre
-
-
-def real_batch(obs_type: str, config: PamConfig, batch_size: int) -> dict:
-    fps = 10
-    delta = {k: [i / fps for i in config.observation_delta_indices] for k in config.input_features}
-    delta["action"] = [i / fps for i in config.action_delta_indices]
-    dataset = LeRobotDataset(
-        EMBEDDED_REPO_IDS[obs_type], root=embedded_dataset_root(obs_type), delta_timestamps=delta
-    )
-    loader = torch.utils.data.DataLoader(
-        dataset, batch_size=batch_size, shuffle=True, generator=torch.Generator().manual_seed(0)
-    )
-    return next(iter(loader))
-
-
-def train_step_timer(policy, pre, batch):
-    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-4)
-    policy.train()
-
-    def step() -> float:
-        start = time.perf_counter()
-        loss, _ = policy.forward(pre(dict(batch)))
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        policy.update()
-        return time.perf_counter() - start
-
-    return step
-
-
-def replan_timer(policy, pre, frame):
-    policy.eval()
-    observation = pre({k: v for k, v in frame.items() if k.startswith("observation.")})
-
-    def replan() -> float:
-        policy.reset()
-        start = time.perf_counter()
-        with torch.inference_mode():
-            policy.select_action(dict(observation))
-        return time.perf_counter() - start
-
-    return replan
+from lerobot_pam.datasets import KEYPOINTS, PIXELS
 
 
 def breakdown(policy, pre, frame, repeats: int) -> dict:
@@ -124,19 +60,8 @@ def breakdown(policy, pre, frame, repeats: int) -> dict:
     }
 
 
-def alternate(timers: dict, repeats: int, warmup: int = 2) -> dict:
-    for _ in range(warmup):
-        for timer in timers.values():
-            timer()
-    samples = {name: [] for name in timers}
-    for _ in range(repeats):
-        for name, timer in timers.items():
-            samples[name].append(timer())
-    return {name: statistics.median(values) for name, values in samples.items()}
-
-
 def bench_obs_type(obs_type: str, train_repeats: int, replan_repeats: int, batch_size: int) -> dict:
-    arms = {"pam": build(obs_type, True), "action_only": build(obs_type, False)}
+    arms = {"pam": build_pam(obs_type, True), "action_only": build_pam(obs_type, False)}
     batch = real_batch(obs_type, arms["pam"][0], batch_size)
     frame = {k: v[:1, -1] for k, v in batch.items() if k.startswith("observation.")}  # one current frame
     train = alternate({n: train_step_timer(p, pre, batch) for n, (_, p, pre) in arms.items()}, train_repeats)
