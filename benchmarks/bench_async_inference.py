@@ -2,12 +2,12 @@
 the server's latency per chunk, against `lerobot-rollout` sync and RTC on the same checkpoint and robot.
 
 For each backbone size (--sizes) this trains, or reuses, the PAM image checkpoint of
-bench_rollout_rate.py (one step on the embedded Push-T images: timing does not depend on the
+harness.rollout (one step on the embedded Push-T images: timing does not depend on the
 weights) and runs each configuration --repeats times, interleaved, for --duration seconds each,
 exactly as a user would (a row is the median of its runs):
 
     sync, rtc:  lerobot-rollout --inference.type={sync,rtc} --robot.type=pusht_sim --fps=10 ...
-                (bench_rollout_rate.rollout, unchanged)
+                (harness.rollout.rollout, unchanged)
     async:      lerobot-pam-policy-server --host=127.0.0.1 --port=<free> --fps=10 --rename_map=...
                 python -m lerobot.async_inference.robot_client --robot.type=pusht_sim --policy_type=pam \
                     --actions_per_chunk={8,15} --chunk_size_threshold=0.5 --fps=10 ...
@@ -40,8 +40,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
-from bench_rollout_rate import checkpoint, rollout
 from harness import make_parser, markdown_table, parse_ints, parse_list, parse_sizes, write_json
+from harness.rollout import image_checkpoint, rollout
 
 from lerobot_pam.precision import cpu_name
 from lerobot_pam.remote_checks import accepts_connections
@@ -198,7 +198,7 @@ def summarize(size: str, mode: str, actions_per_chunk: int | None, runs: list[di
 def rows_for(size: tuple[int, int], args, log: Path) -> list[dict]:
     """Every configuration on one checkpoint, the repeats interleaved (a load change hits all alike)."""
     layers, width = size
-    ckpt = checkpoint(layers, width, args.work_dir, log)
+    ckpt = image_checkpoint(layers, width, args.work_dir, log)
     configs = [(mode, None) for mode in args.modes if mode != "async"]
     configs += [("async", chunk) for chunk in args.actions_per_chunk] if "async" in args.modes else []
     runs = {config: [] for config in configs}

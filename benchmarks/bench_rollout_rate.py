@@ -18,100 +18,19 @@ PAM's defaults otherwise: K = 16 DDIM steps, lead 1/8 (NFE 18), 8 actions per re
 
 from __future__ import annotations
 
-import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 from harness import make_parser, parse_sizes, write_json
+from harness.rollout import image_checkpoint, rollout
 
 from lerobot_pam.sampler import lead_offset
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 RESULTS = REPO / "benchmarks" / "results" / "rollout_rate.json"
-PIXELS_ROOT = REPO / "src" / "lerobot_pam" / "datasets" / "embedded" / "pusht_pixels"
-
-
-def run(cmd: list[str], log: Path, threads: int) -> None:
-    env = {
-        **os.environ,
-        "OMP_NUM_THREADS": str(threads),
-        "MKL_NUM_THREADS": str(threads),
-        "WANDB_MODE": "disabled",
-        "HF_HUB_OFFLINE": "1",
-        "PYTHONWARNINGS": "ignore",
-    }
-    with log.open("a") as handle:
-        handle.write(f"\n$ {' '.join(cmd)}\n")
-        handle.flush()
-        done = subprocess.run(cmd, stdout=handle, stderr=subprocess.STDOUT, env=env, cwd=REPO)
-    if done.returncode != 0:
-        raise SystemExit(f"{cmd[0]} failed (exit {done.returncode}); see {log}")
-
-
-def checkpoint(layers: int, width: int, work: Path, log: Path) -> Path:
-    """A PAM image checkpoint of the given size (one training step on the embedded data)."""
-    out = work / f"ckpt_{layers}x{width}"
-    path = out / "checkpoints" / "000001" / "pretrained_model"
-    if not path.exists():
-        run(
-            [
-                str(BIN / "lerobot-train"),
-                "--dataset.repo_id=lerobot_pam/pusht_embedded_pixels",
-                f"--dataset.root={PIXELS_ROOT}",
-                "--policy.type=pam",
-                "--policy.device=cpu",
-                "--policy.push_to_hub=false",
-                f"--policy.n_layers={layers}",
-                f"--policy.dim_model={width}",
-                "--steps=1",
-                "--batch_size=2",
-                "--save_freq=1",
-                "--env_eval_freq=0",
-                "--num_workers=0",
-                f"--output_dir={out}",
-                "--wandb.enable=false",
-            ],
-            log,
-            threads=2,
-        )
-    return path
-
-
-def rollout(ckpt: Path, mode: str, steps: int, args, summary: Path, log: Path) -> dict:
-    summary.unlink(missing_ok=True)
-    cmd = [
-        str(BIN / "lerobot-rollout"),
-        "--strategy.type=base",
-        f"--inference.type={mode}",
-        f"--policy.path={ckpt}",
-        "--policy.device=cpu",
-        "--robot.type=pusht_sim",
-        f"--fps={args.fps:g}",
-        "--play_sounds=false",
-        '--rename_map={"observation.images.top": "observation.image"}',
-        "--return_to_initial_position=false",
-        f"--duration={args.duration:g}",
-        f"--robot.summary_path={summary}",
-        f"--policy.num_inference_steps={steps}",
-    ]
-    if mode == "rtc":
-        cmd += [
-            f"--inference.rtc.execution_horizon={args.rtc_execution_horizon}",
-            f"--inference.queue_threshold={args.rtc_queue_threshold}",
-        ]
-    start = time.perf_counter()
-    run(cmd, log, threads=args.threads)
-    data = json.loads(summary.read_text())
-    return {
-        "achieved_hz": data["achieved_hz"],
-        "actions": data["actions"],
-        "wall_s": time.perf_counter() - start,
-        "command": " ".join(cmd),
-    }
 
 
 def main() -> None:
@@ -136,7 +55,7 @@ def main() -> None:
     load = os.getloadavg()[0]
     rows = []
     for layers, width in sizes:
-        ckpt = checkpoint(layers, width, args.work_dir, log)
+        ckpt = image_checkpoint(layers, width, args.work_dir, log)
         for steps in (int(k) for k in args.inference_steps.split(",")):
             for mode in args.modes.split(","):
                 summary = args.work_dir / f"summary_{layers}x{width}_k{steps}_{mode}.json"
