@@ -18,18 +18,14 @@ shared_time, zero_lead (zero_lead reuses the pam checkpoints and evaluates them 
 from __future__ import annotations
 
 import json
-import sys
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from harness import make_parser, markdown_table, run_logged, write_json
-
-REPO = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
-ZARR = REPO.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
-OBS_TYPE = "environment_state_agent_pos"
+from harness import load_results, make_parser, markdown_table, run_logged, write_json
+from harness.pusht import OBS_TYPE, ensure_pusht
+from harness.results import RESULTS_LOCK
+from harness.runs import BIN, REPO, resume_command
 
 ARMS: dict[str, list[str]] = {
     "pam": [],
@@ -54,41 +50,27 @@ def backbone_flags(args) -> list[str]:
     ]
 
 
-def ensure_dataset(root: Path) -> None:
-    if (root / "meta" / "info.json").exists():
-        return
-    from lerobot_pam.datasets import port_pusht
-
-    if not ZARR.exists():
-        raise SystemExit(f"Need the Push-T zarr at {ZARR} (or an already ported dataset at {root}).")
-    port_pusht(ZARR, "local/pusht_keypoints", root, obs_type=OBS_TYPE)
-
-
 def train(arm: str, seed: int, args, run_dir: Path) -> None:
     final = run_dir / "checkpoints" / f"{args.steps:06d}"
     if final.exists():
         return
-    last = run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-    if last.exists():
-        cmd = [str(BIN / "lerobot-train"), f"--config_path={last}", "--resume=true", "--policy.device=cpu"]
-    else:
-        cmd = [
-            str(BIN / "lerobot-train"),
-            "--dataset.repo_id=local/pusht_keypoints",
-            f"--dataset.root={args.data_root}",
-            "--policy.type=pam",
-            *backbone_flags(args),
-            *ARMS[arm],
-            f"--steps={args.steps}",
-            f"--batch_size={args.batch_size}",
-            f"--save_freq={args.save_freq}",
-            "--env_eval_freq=0",
-            "--log_freq=100",
-            "--num_workers=0",
-            f"--seed={seed}",
-            f"--output_dir={run_dir}",
-            "--wandb.enable=false",
-        ]
+    cmd = resume_command(run_dir, str(BIN / "lerobot-train")) or [
+        str(BIN / "lerobot-train"),
+        "--dataset.repo_id=local/pusht_keypoints",
+        f"--dataset.root={args.data_root}",
+        "--policy.type=pam",
+        *backbone_flags(args),
+        *ARMS[arm],
+        f"--steps={args.steps}",
+        f"--batch_size={args.batch_size}",
+        f"--save_freq={args.save_freq}",
+        "--env_eval_freq=0",
+        "--log_freq=100",
+        "--num_workers=0",
+        f"--seed={seed}",
+        f"--output_dir={run_dir}",
+        "--wandb.enable=false",
+    ]
     run_logged(cmd, run_dir.parent / f"{run_dir.name}.log", args.threads)
 
 
@@ -130,20 +112,12 @@ def run_one(arm: str, seed: int, args) -> dict:
     return curve
 
 
-RESULTS_LOCK = threading.Lock()  # runs finish in parallel threads; one read-modify-write at a time
-
-
 def save_result(args, arm: str, seed: int, curve: dict) -> None:
     with RESULTS_LOCK:
-        _merge_result(args, arm, seed, curve)
-
-
-def _merge_result(args, arm: str, seed: int, curve: dict) -> None:
-    path = args.results
-    results = json.loads(path.read_text()) if path.exists() else {}
-    results.setdefault("protocol", protocol(args))
-    results.setdefault("runs", {}).setdefault(arm, {})[str(seed)] = {str(k): v for k, v in curve.items()}
-    write_json(path, results)
+        results = load_results(args.results)
+        results.setdefault("protocol", protocol(args))
+        results.setdefault("runs", {}).setdefault(arm, {})[str(seed)] = {str(k): v for k, v in curve.items()}
+        write_json(args.results, results)
 
 
 def protocol(args) -> dict:
@@ -272,7 +246,7 @@ def main() -> None:
     if args.report:
         return report(args)
     args.out.mkdir(parents=True, exist_ok=True)
-    ensure_dataset(args.data_root)
+    ensure_pusht(args.data_root)
     jobs = [(arm, int(seed)) for seed in args.seeds.split(",") for arm in args.arms.split(",")]
     unknown = [arm for arm, _ in jobs if arm not in ARMS and arm not in EVAL_ONLY_ARMS]
     if unknown:

@@ -111,6 +111,14 @@ def checkpoint_steps(steps: int, save_freq: int) -> list[int]:
     return saved if saved and saved[-1] == steps else [*saved, steps]
 
 
+def resume_command(run_dir: Path, cli: str) -> list[str] | None:
+    """`cli` (lerobot-train or a wrapper) resuming `run_dir` from checkpoints/last; None before its first."""
+    config = run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    if not config.exists():
+        return None
+    return [cli, f"--config_path={config}", "--resume=true", "--policy.device=cpu"]
+
+
 def last_complete_step(run_dir: Path) -> int:
     """The newest checkpoint lerobot-train has finished: it moves `checkpoints/last` only after writing all of
     one (model, processors, training state); -1 before the first."""
@@ -214,22 +222,17 @@ def train_timed(run_dir: Path, steps: int, command: list[str], cli: str, threads
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     with RUN_LOCKS.setdefault(str(run_dir), threading.Lock()):
         final = run_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model" / "model.safetensors"
-        last = run_dir / "checkpoints" / "last"
         if final.exists():
             return
-        if not (last / "pretrained_model" / "train_config.json").exists():
+        cmd = resume_command(run_dir, cli)
+        if cmd is None:
             if run_dir.exists():  # killed before its first checkpoint: nothing to resume
                 shutil.rmtree(run_dir)
             cmd, resume_step = command, 0
             write_json(timing_path(run_dir), {"command": cmd, "segments": [], "checkpoints": {}})
         else:
-            cmd = [
-                cli,
-                f"--config_path={last / 'pretrained_model' / 'train_config.json'}",
-                "--resume=true",
-                "--policy.device=cpu",
-            ]
-            resume_step = json.loads((last / "training_state" / "training_step.json").read_text())["step"]
+            state = run_dir / "checkpoints" / "last" / "training_state" / "training_step.json"
+            resume_step = json.loads(state.read_text())["step"]
         timing = record_checkpoints(run_dir)  # those of a segment whose driver was killed
         # checkpoints past the resume point belong to a lost segment and will be written again
         timing["checkpoints"] = {k: v for k, v in timing["checkpoints"].items() if int(k) <= resume_step}
