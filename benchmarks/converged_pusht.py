@@ -43,10 +43,8 @@ the 4 validation episodes (harness.sketch_error; every 4th anchor, best of 8).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import shutil
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
@@ -55,7 +53,15 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # harness, also when imported by file path (tests)
-from harness import as_typed, make_parser, markdown_table, parse_unique, read_json, set_result, write_json  # noqa: E402
+from harness import (  # noqa: E402
+    as_typed,
+    make_parser,
+    markdown_table,
+    parse_unique,
+    read_json,
+    set_result,
+    write_json,  # noqa: F401 (tests/test_bench_converged.py reaches these harness helpers through the driver)
+)
 from harness.curves import (  # noqa: E402
     LAST_K,
     equal_time_rows,
@@ -66,6 +72,7 @@ from harness.curves import (  # noqa: E402
     print_sketch_errors,
     print_stage_times,
 )
+from harness.evals import cached_eval, eval_record  # noqa: E402
 from harness.pusht import OBS_TYPE, REPO_ID, ensure_pusht, episode_lengths  # noqa: E402
 from harness.report import fmt, pyplot, save_epoch_plot  # noqa: E402
 from harness.runs import (  # noqa: E402
@@ -73,7 +80,7 @@ from harness.runs import (  # noqa: E402
     POLL_S,
     REPO,
     check_resumable,
-    checkpoint_mtimes,  # noqa: F401 (tests reach the run helpers through this module)
+    checkpoint_mtimes,  # noqa: F401 (tested through the driver, as write_json)
     checkpoint_steps,
     fresh_checkpoint_times,  # noqa: F401
     last_complete_step,  # noqa: F401
@@ -87,7 +94,12 @@ from harness.runs import (  # noqa: E402
     wait_for_checkpoint,
 )
 from harness.ship import REPRODUCE_FILE, export_checkpoint, move_into_package  # noqa: E402
-from harness.sketch_error import path_rmse, sketch_errors_of_run, true_sketch_paths  # noqa: E402, F401
+from harness.sketch_error import (  # noqa: E402
+    collected,
+    path_rmse,  # noqa: F401 (tested through the driver, as write_json)
+    sketch_errors_of_run,
+    true_sketch_paths,  # noqa: F401
+)
 from harness.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, bootstrap_ci, paired_difference  # noqa: E402
 
 from lerobot_pam.precision import cpu_name as processor_name  # noqa: E402
@@ -315,32 +327,8 @@ def eval_command(cli: str, checkpoint: Path | str, out: Path | str, flags: list[
 
 
 def evaluate(checkpoint: Path, out: Path, flags: list[str], args, log: Path) -> dict:
-    info_path, stage_path = out / "eval_info.json", out / "stage.json"
-    if not info_path.exists():
-        if out.exists():
-            shutil.rmtree(out)
-        wall = run_logged(
-            eval_command(str(BIN / "lerobot-eval"), checkpoint, out, flags, args), log, args.threads
-        )
-        write_json(stage_path, {"wall_s": wall})
-    info = json.loads(info_path.read_text())
-    return eval_record(info, read_json(stage_path, {}).get("wall_s"), args.eval_seed)
-
-
-def eval_record(info: dict, wall_s: float | None, first_seed: int) -> dict:
-    """Coverage, success and the per-episode values (episode i has env seed first_seed + i) of eval_info.json."""
-    (task,) = info["per_task"]  # Push-T has one task
-    metrics, overall = task["metrics"], info["overall"]
-    return {
-        "avg_max_reward": overall["avg_max_reward"],
-        "pc_success": overall["pc_success"],
-        "n": overall["n_episodes"],
-        "max_rewards": [float(v) for v in metrics["max_rewards"]],
-        "successes": [bool(v) for v in metrics["successes"]],
-        "first_env_seed": first_seed,
-        "eval_s": wall_s if wall_s is not None else overall.get("eval_s"),
-        "rollout_s": overall.get("eval_s"),  # inside lerobot-eval, without its start-up
-    }
+    cmd = eval_command(str(BIN / "lerobot-eval"), checkpoint, out, flags, args)
+    return eval_record(*cached_eval(cmd, out, log, args.threads), args.eval_seed)
 
 
 def shipped_source(job: Job) -> Path:
@@ -443,10 +431,8 @@ def evaluate_checkpoints(job: Job, args, keys: list[str], steps: list[int], loca
 
 
 def sketch_errors(job: Job, args, previous: dict | None = None) -> dict:
-    """Sketch error of every checkpoint (cached per checkpoint, computed in a subprocess of this driver). Its
-    wall time is the sum of the checkpoints' own times, so a rerun that finds them all cached keeps the time
-    they took; files written before per-checkpoint times were kept fall back to the previously recorded
-    total, or this run's time when it computed any."""
+    """Sketch error of every checkpoint of the job's run, computed in a subprocess of this driver (the
+    hidden --sketch-error-run mode), cached per checkpoint; its wall time as harness.sketch_error.collected."""
     out = job.run_dir.parent / "sketch_error" / f"{job.trained_arm}_seed{job.seed}_lead{args.eval_lead:g}"
     cached = {p.name for p in out.glob("*.json")}
     cmd = [
@@ -465,13 +451,7 @@ def sketch_errors(job: Job, args, previous: dict | None = None) -> dict:
         f"--max-train-episodes={args.max_train_episodes}",
     ]
     wall = run_logged(cmd, job.run_dir.parent / f"{job.trained_arm}_seed{job.seed}.sketch.log", args.threads)
-    files = sorted(out.glob("*.json"))
-    checkpoints = {str(int(p.stem)): read_json(p) for p in files}
-    if all("wall_s" in c for c in checkpoints.values()):
-        wall = sum(c["wall_s"] for c in checkpoints.values())
-    elif {p.name for p in files} <= cached and (previous or {}).get("wall_s"):
-        wall = previous["wall_s"]
-    return {"wall_s": wall, "checkpoints": checkpoints}
+    return collected(out, cached, wall, previous)
 
 
 # ── Ship: each run's final checkpoint, exported, with the commands behind its row ─────────

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .results import write_json
+from .results import read_json, write_json
 
 PHASES = 64
 
@@ -116,3 +116,17 @@ def sketch_errors_of_run(run_dir: Path, out: Path, **kwargs) -> None:
             start = time.time()
             result = sketch_error_of_checkpoint(ckpt / "pretrained_model", **kwargs)
             write_json(target, {"step": int(ckpt.name), **result, "wall_s": time.time() - start})
+
+
+def collected(out: Path, cached: set[str], wall: float, previous: dict | None) -> dict:
+    """The per-checkpoint results under `out` and their wall time: the sum of the checkpoints' own times, so a
+    rerun that finds them all cached keeps the time they took; files written before per-checkpoint times
+    were kept fall back to the `previous` record's total when nothing new was computed (none of the files
+    is outside `cached`, the names there before this run), else to this run's `wall`."""
+    files = sorted(out.glob("*.json"))
+    checkpoints = {str(int(p.stem)): read_json(p) for p in files}
+    if all("wall_s" in c for c in checkpoints.values()):
+        wall = sum(c["wall_s"] for c in checkpoints.values())
+    elif {p.name for p in files} <= cached and (previous or {}).get("wall_s"):
+        wall = previous["wall_s"]
+    return {"wall_s": wall, "checkpoints": checkpoints}
