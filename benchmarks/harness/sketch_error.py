@@ -60,7 +60,8 @@ def sketch_error_of_checkpoint(
     training_episodes: list[int] | None = None,
 ) -> dict:
     """One and best-of-`samples` sketch error on every `stride`-th anchor of the held-out `episodes` of the
-    dataset at `root`; `training_episodes` are those the checkpoint's sketch table was built from."""
+    dataset at `root`; the reference paths' resampling tolerance eps comes from `training_episodes` (None:
+    every episode)."""
     import torch
 
     from lerobot_pam.intervention import observation_window, open_dataset, set_sampling
