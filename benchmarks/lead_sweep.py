@@ -20,7 +20,6 @@ skipped. Writes benchmarks/results/lead_sweep.json and lead_sweep.md (the table)
 
 from __future__ import annotations
 
-import json
 import statistics
 import time
 from fractions import Fraction
@@ -28,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from harness import make_parser, markdown_table, write_json
+from harness import fmt, load_results, make_parser, markdown_table, write_json
+from harness.evals import Rollouts
 from tqdm import tqdm
 
 from lerobot_pam.intervention import set_sampling
@@ -99,60 +99,6 @@ def lead_label(lead: float) -> str:
     return str(Fraction(lead).limit_denominator(64))
 
 
-class Rollouts:
-    """Push-T vector envs as lerobot-eval builds them, and episodes run with LeRobot's `rollout`."""
-
-    def __init__(self, policy, pre, post, obs_type: str, max_steps: int):
-        from lerobot.envs.configs import PushtEnv
-        from lerobot.envs.factory import make_env_pre_post_processors
-
-        self.policy, self.pre, self.post = policy, pre, post
-        self.env_cfg = PushtEnv(obs_type=obs_type, episode_length=max_steps)
-        self.env_pre, self.env_post = make_env_pre_post_processors(self.env_cfg, policy.config)
-        self.envs = {}
-
-    def env(self, num: int):
-        from lerobot.envs.factory import make_env
-
-        if num not in self.envs:
-            self.envs[num] = next(
-                iter(make_env(self.env_cfg, n_envs=num, use_async_envs=False)[self.env_cfg.type].values())
-            )
-        return self.envs[num]
-
-    def run(self, seeds: list[int]) -> tuple[list[float], list[bool]]:
-        """(max reward, success) per episode, masked after the first done exactly as lerobot-eval does."""
-        from lerobot.scripts.lerobot_eval import rollout
-
-        with torch.no_grad():
-            data = rollout(
-                self.env(len(seeds)),
-                self.policy,
-                self.env_pre,
-                self.env_post,
-                self.pre,
-                self.post,
-                seeds=seeds,
-            )
-        steps = data["done"].shape[1]
-        done_at = torch.argmax(data["done"].to(int), dim=1)
-        mask = (torch.arange(steps)[None] <= (done_at + 1)[:, None]).int()
-        max_reward = (data["reward"] * mask).max(dim=1).values
-        success = (data["success"] * mask).any(dim=1)
-        return max_reward.tolist(), success.tolist()
-
-    def first_observation(self, seed: int) -> dict:
-        """One preprocessed observation (batch 1), for the latency measurement."""
-        from lerobot.envs.utils import preprocess_observation
-
-        observation, _ = self.env(1).reset(seed=[seed])
-        return self.pre(self.env_pre(preprocess_observation(observation)))
-
-    def close(self) -> None:
-        for env in self.envs.values():
-            env.close()
-
-
 def measure_latency(policy, observation: dict, schedules: dict, repeats: int, warmup: int = 2) -> dict:
     """Median ms of one action chunk (encoder + NFE calls) at batch 1, leads interleaved ABCABC."""
     samples = {lead: [] for lead in schedules}
@@ -210,7 +156,6 @@ def markdown(rows: list[dict], meta: dict) -> str:
         f"{meta['env_seeds']}) x sampler seeds {meta['sampler_seeds']} | {meta['machine']}",
         "",
     ]
-    fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
 
     def coverage(r: dict) -> str:
         std = f" ± {r['coverage_std']:.3f}" if r["coverage_std"] is not None else ""
@@ -292,7 +237,7 @@ def main() -> None:
         "noise_pairing": "initial action + sketch noise from "
         "torch.Generator(SeedSequence([sampler_seed, env_seed, decision_step]))",
     }
-    previous = json.loads(args.output.read_text()) if args.output.exists() else {}
+    previous = load_results(args.output)
     cells = previous.get("cells", {}) if previous.get("protocol") == protocol else {}
     machine = f"{args.device}, {torch.get_num_threads()} torch threads"
 

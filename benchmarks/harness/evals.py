@@ -1,4 +1,5 @@
-"""lerobot-eval runs: one per output dir, skipped when its eval_info.json is there, and what they measured."""
+"""Evaluation episodes: lerobot-eval runs (one per output dir, skipped when its eval_info.json is there) and
+what they measured, or the same rollouts in process (Rollouts, Push-T)."""
 
 from __future__ import annotations
 
@@ -36,3 +37,58 @@ def eval_record(info: dict, wall_s: float | None, first_seed: int) -> dict:
         "eval_s": wall_s if wall_s is not None else overall.get("eval_s"),
         "rollout_s": overall.get("eval_s"),  # inside lerobot-eval, without its start-up
     }
+
+
+class Rollouts:
+    """Push-T vector envs as lerobot-eval builds them, and episodes run with LeRobot's `rollout`."""
+
+    def __init__(self, policy, pre, post, obs_type: str, max_steps: int):
+        from lerobot.envs.configs import PushtEnv
+        from lerobot.envs.factory import make_env_pre_post_processors
+
+        self.policy, self.pre, self.post = policy, pre, post
+        self.env_cfg = PushtEnv(obs_type=obs_type, episode_length=max_steps)
+        self.env_pre, self.env_post = make_env_pre_post_processors(self.env_cfg, policy.config)
+        self.envs = {}
+
+    def env(self, num: int):
+        from lerobot.envs.factory import make_env
+
+        if num not in self.envs:
+            self.envs[num] = next(
+                iter(make_env(self.env_cfg, n_envs=num, use_async_envs=False)[self.env_cfg.type].values())
+            )
+        return self.envs[num]
+
+    def run(self, seeds: list[int]) -> tuple[list[float], list[bool]]:
+        """(max reward, success) per episode, masked after the first done exactly as lerobot-eval does."""
+        import torch
+        from lerobot.scripts.lerobot_eval import rollout
+
+        with torch.no_grad():
+            data = rollout(
+                self.env(len(seeds)),
+                self.policy,
+                self.env_pre,
+                self.env_post,
+                self.pre,
+                self.post,
+                seeds=seeds,
+            )
+        steps = data["done"].shape[1]
+        done_at = torch.argmax(data["done"].to(int), dim=1)
+        mask = (torch.arange(steps)[None] <= (done_at + 1)[:, None]).int()
+        max_reward = (data["reward"] * mask).max(dim=1).values
+        success = (data["success"] * mask).any(dim=1)
+        return max_reward.tolist(), success.tolist()
+
+    def first_observation(self, seed: int) -> dict:
+        """One preprocessed observation (batch 1), for the latency measurement."""
+        from lerobot.envs.utils import preprocess_observation
+
+        observation, _ = self.env(1).reset(seed=[seed])
+        return self.pre(self.env_pre(preprocess_observation(observation)))
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()

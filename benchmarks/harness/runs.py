@@ -66,14 +66,6 @@ def run_logged(cmd: list[str], log: Path, threads: int) -> float:
     return time.time() - start
 
 
-def first_command(log: Path) -> list[str]:
-    """The first command a stage log records (run_logged writes '$ <cmd>' before each run)."""
-    for line in log.read_text().splitlines():
-        if line.startswith("$ "):
-            return line[2:].split(" ")
-    raise SystemExit(f"{log} records no command; was the stage run by this driver?")
-
-
 def resolve_cli(name: str) -> str:
     """The path of CLI `name`: next to this Python, else on PATH."""
     path = BIN / name if (BIN / name).exists() else shutil.which(name)
