@@ -59,15 +59,18 @@ from harness import (  # noqa: E402
     markdown_table,
     parse_unique,
     read_json,
+    require_positive,
     set_result,
     write_json,  # noqa: F401 (tests/test_bench_converged.py reaches these harness helpers through the driver)
 )
 from harness.curves import (  # noqa: E402
     LAST_K,
     equal_time_rows,
+    paired_rows,
     per_episode,
     plot_by_epoch,
     plot_curves,
+    print_paired,
     print_run_table,
     print_sketch_errors,
     print_stage_times,
@@ -100,7 +103,10 @@ from harness.sketch_error import (  # noqa: E402
     sketch_errors_of_run,
     true_sketch_paths,  # noqa: F401
 )
-from harness.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, bootstrap_ci, paired_difference  # noqa: E402
+from harness.stats import (  # noqa: E402
+    bootstrap_ci,  # noqa: F401 (tested through the driver, as write_json)
+    paired_difference,
+)
 
 from lerobot_pam.precision import cpu_name as processor_name  # noqa: E402
 from lerobot_pam.precision import native_bf16  # noqa: E402
@@ -523,41 +529,6 @@ def ship(args, split: dict) -> None:
 # ── Report ───────────────────────────────────────────────────────────────────────────────
 
 
-def paired_rows(runs: dict) -> dict:
-    """PAM - action-only over the initial conditions, per seed and pooled over seeds (per-episode seed mean)."""
-    rows, pooled = {}, {"last5": [], "last": [], "success_last5": []}
-    for seed in sorted(set(runs.get("pam", {})) & set(runs.get("action_only", {}))):
-        pam, base = runs["pam"][seed]["ddim16"], runs["action_only"][seed]["ddim16"]
-        common = sorted(set(map(int, pam)) & set(map(int, base)))
-        if not common:
-            continue
-        last5 = common[-LAST_K:]
-        per_arm = {
-            "last5": (per_episode(pam, last5).mean(0), per_episode(base, last5).mean(0)),
-            "last": (per_episode(pam, common[-1:])[0], per_episode(base, common[-1:])[0]),
-            "success_last5": (
-                per_episode(pam, last5, "successes").mean(0),
-                per_episode(base, last5, "successes").mean(0),
-            ),
-        }
-        rows[seed] = {
-            kind: {**paired_difference(*values), "steps": common[-1:] if kind == "last" else last5}
-            for kind, values in per_arm.items()
-        }
-        for kind, (first, second) in per_arm.items():
-            pooled[kind].append(first - second)
-    if len(pooled["last5"]) > 1:
-        rows["pooled"] = {kind: pooled_difference(diffs) for kind, diffs in pooled.items()}
-    return rows
-
-
-def pooled_difference(diffs: list[np.ndarray]) -> dict:
-    """The per-episode differences averaged over the seeds, with the bootstrap 95% interval of their mean."""
-    mean = np.mean(diffs, axis=0)
-    low, high = bootstrap_ci(mean)
-    return {"mean": float(mean.mean()), "ci95": [low, high], "n": int(mean.size), "seeds": len(diffs)}
-
-
 PAPER_TABLE5 = {
     "zero_lead": "0.79 ± 0.02",
     "action_only": "0.69 ± 0.07",
@@ -677,32 +648,6 @@ def plot_pilot(runs: dict, anchors: int, path: Path) -> None:
     save_epoch_plot(fig, ax, path, "coverage (avg max reward, DDIM-16)", "Recipe pilot", 6)
 
 
-def print_paired(rows: dict) -> None:
-    print(
-        f"\n### Paired difference PAM - action-only over the initial conditions (bootstrap 95%, "
-        f"{BOOTSTRAP_RESAMPLES} resamples, seed {BOOTSTRAP_SEED})\n"
-    )
-    header = [
-        "seed",
-        f"coverage: mean of last {LAST_K} checkpoints",
-        "coverage: last checkpoint",
-        f"success rate: mean of last {LAST_K}",
-    ]
-    cells = [
-        [seed]
-        + [
-            f"{row[k]['mean']:+.3f} [{row[k]['ci95'][0]:+.3f}, {row[k]['ci95'][1]:+.3f}]"
-            for k in ("last5", "last", "success_last5")
-        ]
-        for seed, row in rows.items()
-    ]
-    print("\n".join(markdown_table(header, "lrrr", cells)))
-    print(
-        "\nThe interval resamples the initial conditions only (checkpoints and training seeds held fixed); "
-        "'pooled' averages each episode's difference over the seeds first."
-    )
-
-
 def report(args) -> None:
     results = read_json(args.results)
     if results is None:
@@ -723,7 +668,7 @@ def report(args) -> None:
         )
         summary["paired"] = paired_rows(runs)
         if summary["paired"]:
-            print_paired(summary["paired"])
+            print_paired(summary["paired"], "PAM - action-only")
         summary["equal_time"] = equal_time_rows(runs, "pam", "action_only")
         for seed, row in summary["equal_time"].items():
             print(
@@ -931,20 +876,18 @@ def main(argv: list[str] | None = None) -> None:
         return report(args)
     if args.eval_batch > args.eval_episodes or args.eval_episodes < 1:
         raise SystemExit("--eval-batch must be <= --eval-episodes, and --eval-episodes >= 1.")
-    small = [
-        f"--{name.replace('_', '-')}"
-        for name in (
+    require_positive(
+        args,
+        [
             "checkpoints",
             "pilot_checkpoints",
             "sketch_samples",
             "sketch_stride",
             "parallel",
             "threads",
-        )
-        if getattr(args, name) < 1
-    ] + (["--save-freq"] if args.save_freq is not None and args.save_freq < 1 else [])
-    if small:
-        raise SystemExit(f"{', '.join(small)} must be >= 1.")
+            "save_freq",
+        ],
+    )
     parse_arms_and_seeds(args)  # before any porting or training
     if args.sketch_error_run is not None:  # the subprocess of sketch_errors
         split = dp_split(

@@ -4,7 +4,7 @@ Drivers run as `python benchmarks/<name>.py`, so benchmarks/ is on sys.path and 
 `from harness import ...` (the names below) or a module of it (`from harness.sketch_error import ...`).
 """
 
-from .cli import as_typed, make_parser, parse_ints, parse_list, parse_sizes, parse_unique
+from .cli import as_typed, make_parser, parse_ints, parse_list, parse_sizes, parse_unique, require_positive
 from .report import fmt, markdown_table, stage_counts
 from .results import load_results, read_json, set_result, update_results, write_json
 from .runs import checkpoint_steps, run_logged, say
@@ -22,6 +22,7 @@ __all__ = [
     "parse_sizes",
     "parse_unique",
     "read_json",
+    "require_positive",
     "run_logged",
     "say",
     "set_result",

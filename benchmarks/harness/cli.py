@@ -48,6 +48,15 @@ def parse_sizes(text: str | None) -> list[tuple[int | None, int | None]]:
         ) from error
 
 
+def require_positive(args, names: list[str]) -> None:
+    """Exit naming each flag among the dests `names` set below 1 (unset ones, None, pass)."""
+    small = [
+        f"--{n.replace('_', '-')}" for n in names if getattr(args, n) is not None and getattr(args, n) < 1
+    ]
+    if small:
+        raise SystemExit(f"{', '.join(small)} must be >= 1.")
+
+
 def as_typed(cmd: list[str], root: Path = REPO) -> str:
     """A command as a user types it from the repository `root`: root-relative paths, CLIs by name."""
     return shlex.join(map(str, cmd)).replace(f"{Path(sys.executable).parent}/", "").replace(f"{root}/", "")

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .report import fmt, markdown_table, pyplot, save_figure
+from .stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, bootstrap_ci, paired_difference
 
 CURVE, FINAL = "ddim16", "ddpm100"
 LAST_K = 5  # the curve's end: the mean of its last checkpoints is steadier than the last one
@@ -103,24 +104,87 @@ def equal_time_rows(runs: dict, first: str, second: str) -> dict:
     """Per seed, `first`'s coverage at the last checkpoint it reached within `second`'s total training time."""
     rows = {}
     for seed in sorted(set(runs.get(first, {})) & set(runs.get(second, {}))):
-        pam, base = runs[first][seed], runs[second][seed]
-        budget = base["meta"]["train_wall_s"].get(str(base["meta"]["steps"]))
+        ours, theirs = runs[first][seed], runs[second][seed]
+        budget = theirs["meta"]["train_wall_s"].get(str(theirs["meta"]["steps"]))
         within = [
             int(s)
-            for s, w in pam["meta"]["train_wall_s"].items()
-            if budget and w <= budget and s in pam[CURVE]
+            for s, w in ours["meta"]["train_wall_s"].items()
+            if budget and w <= budget and s in ours[CURVE]
         ]
         if budget and within:
             step = max(within)
             rows[seed] = {
                 "wall_s": budget,
                 f"{first}_step": step,
-                first: pam[CURVE][str(step)]["avg_max_reward"],
-                second: base[CURVE][str(base["meta"]["steps"])]["avg_max_reward"]
-                if str(base["meta"]["steps"]) in base[CURVE]
+                first: ours[CURVE][str(step)]["avg_max_reward"],
+                second: theirs[CURVE][str(theirs["meta"]["steps"])]["avg_max_reward"]
+                if str(theirs["meta"]["steps"]) in theirs[CURVE]
                 else None,
             }
     return rows
+
+
+def paired_rows(runs: dict, first: str = "pam", second: str = "action_only") -> dict:
+    """`first` - `second` over the initial conditions at their last K and last common checkpoints (coverage,
+    success), per seed and pooled over seeds (pooled_difference)."""
+    rows, pooled = {}, {"last5": [], "last": [], "success_last5": []}
+    for seed in sorted(set(runs.get(first, {})) & set(runs.get(second, {}))):
+        ours, theirs = runs[first][seed][CURVE], runs[second][seed][CURVE]
+        common = sorted(set(map(int, ours)) & set(map(int, theirs)))
+        if not common:
+            continue
+        last5 = common[-LAST_K:]
+        per_arm = {
+            "last5": (per_episode(ours, last5).mean(0), per_episode(theirs, last5).mean(0)),
+            "last": (per_episode(ours, common[-1:])[0], per_episode(theirs, common[-1:])[0]),
+            "success_last5": (
+                per_episode(ours, last5, "successes").mean(0),
+                per_episode(theirs, last5, "successes").mean(0),
+            ),
+        }
+        rows[seed] = {
+            kind: {**paired_difference(*values), "steps": common[-1:] if kind == "last" else last5}
+            for kind, values in per_arm.items()
+        }
+        for kind, (mine, other) in per_arm.items():
+            pooled[kind].append(mine - other)
+    if len(pooled["last5"]) > 1:
+        rows["pooled"] = {kind: pooled_difference(diffs) for kind, diffs in pooled.items()}
+    return rows
+
+
+def pooled_difference(diffs: list[np.ndarray]) -> dict:
+    """The per-episode differences averaged over the seeds, with the bootstrap 95% interval of their mean."""
+    mean = np.mean(diffs, axis=0)
+    low, high = bootstrap_ci(mean)
+    return {"mean": float(mean.mean()), "ci95": [low, high], "n": int(mean.size), "seeds": len(diffs)}
+
+
+def print_paired(rows: dict, title: str) -> None:
+    """paired_rows as a table; `title` names the difference (e.g. "PAM - action-only")."""
+    print(
+        f"\n### Paired difference {title} over the initial conditions (bootstrap 95%, "
+        f"{BOOTSTRAP_RESAMPLES} resamples, seed {BOOTSTRAP_SEED})\n"
+    )
+    header = [
+        "seed",
+        f"coverage: mean of last {LAST_K} checkpoints",
+        "coverage: last checkpoint",
+        f"success rate: mean of last {LAST_K}",
+    ]
+    cells = [
+        [seed]
+        + [
+            f"{row[k]['mean']:+.3f} [{row[k]['ci95'][0]:+.3f}, {row[k]['ci95'][1]:+.3f}]"
+            for k in ("last5", "last", "success_last5")
+        ]
+        for seed, row in rows.items()
+    ]
+    print("\n".join(markdown_table(header, "lrrr", cells)))
+    print(
+        "\nThe interval resamples the initial conditions only (checkpoints and training seeds held fixed); "
+        "'pooled' averages each episode's difference over the seeds first."
+    )
 
 
 def plot_by_epoch(ax, run: dict, anchors: int, style: str, **kwargs) -> None:
