@@ -46,10 +46,19 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from _common import as_typed, make_parser, markdown_table, write_json
-from bench_aloha import load_results, run_logged, say, update_results  # shared stage plumbing
-from harness.aloha import GYM_TASKS, PAPER, STAGES, stage_counts
-from harness.stats import wilson
+from harness import (
+    as_typed,
+    load_results,
+    make_parser,
+    markdown_table,
+    run_logged,
+    say,
+    stage_counts,
+    update_results,
+    wilson,
+    write_json,
+)
+from harness.aloha import GYM_TASKS, PAPER, STAGES
 from harness.train_log import train_seconds
 
 from lerobot_pam.precision import cpu_name, native_bf16

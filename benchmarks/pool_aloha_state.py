@@ -25,9 +25,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from _common import make_parser, markdown_table, write_json
-from harness.aloha import GYM_TASKS, PAPER, STAGES, stage_counts
-from harness.stats import mcnemar_exact, paired_difference, stratified_paired_difference, wilson
+from harness import make_parser, markdown_table, stage_counts, wilson, write_json
+from harness.aloha import GYM_TASKS, PAPER, STAGES
+from harness.stats import mcnemar_exact, paired_difference, stratified_paired_difference
 
 ARMS = ("pam", "action_only")
 VARYING = {"seed", "train", "date", "cpu", "pilot"}  # protocol keys that may differ between seeds
