@@ -26,43 +26,27 @@ from __future__ import annotations
 
 import json
 import sys
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from harness import make_parser, markdown_table, run_logged, write_json
+from harness import (
+    load_results,
+    make_parser,
+    markdown_table,
+    run_logged,
+    say,
+    stage_counts,
+    update_results,
+)
+from harness.aloha import STAGES as TASK_STAGES
+
+STAGES = TASK_STAGES["transfer_cube"]  # gym_aloha TransferCube's reward stages
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 ARMS: dict[str, list[str]] = {"pam": [], "action_only": ["--policy.use_sketch=false"]}
 REPO_ID = "local/aloha_transfer_cube_bench"
-
-
-def say(message: str) -> None:
-    print(f"[{time.strftime('%H:%M:%S')}] {message}", flush=True)
-
-
-# ----------------------------------------------------------------------------- results file
-
-
-def load_results(path: Path) -> dict:
-    return json.loads(path.read_text()) if path.exists() else {}
-
-
-RESULTS_LOCK = threading.Lock()  # the arms' threads update one results file
-
-
-def update_results(path: Path, **entries) -> dict:
-    with RESULTS_LOCK:
-        results = load_results(path)
-        for key, value in entries.items():
-            if isinstance(value, dict) and isinstance(results.get(key), dict):
-                results[key].update(value)
-            else:
-                results[key] = value
-        write_json(path, results)
-    return results
 
 
 # ----------------------------------------------------------------------------- stages
@@ -209,23 +193,6 @@ def run_arm(arm: str, args, num_control_points: int) -> dict:
 
 
 # ----------------------------------------------------------------------------- report
-
-
-STAGES = (
-    "none",
-    "touched (1)",
-    "lifted (2)",
-    "transfer tried (3)",
-    "transferred (4)",
-)  # TransferCube's reward
-
-
-def stage_counts(max_rewards: list[float]) -> list[int]:
-    """Episodes whose highest reward was 0, 1, 2, 3, 4 (gym_aloha TransferCube's stages)."""
-    counts = [0] * len(STAGES)
-    for reward in max_rewards:
-        counts[int(round(reward))] += 1
-    return counts
 
 
 def plot_stages(arms: dict[str, dict], path: Path) -> None:
