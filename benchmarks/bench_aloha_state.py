@@ -48,6 +48,7 @@ from pathlib import Path
 
 from harness import (
     as_typed,
+    checkpoint_steps,
     load_results,
     make_parser,
     markdown_table,
@@ -56,9 +57,10 @@ from harness import (
     stage_counts,
     update_results,
     wilson,
-    write_json,
 )
 from harness.aloha import GYM_TASKS, PAPER, STAGES
+from harness.runs import resume_command
+from harness.ship import export_checkpoint
 from harness.train_log import train_seconds
 
 from lerobot_pam.precision import cpu_name, native_bf16
@@ -175,20 +177,15 @@ def policy_flags(args, num_control_points: int) -> list[str]:
     ]
 
 
-def checkpoint_steps(steps: int, count: int) -> list[int]:
-    """`count` evenly spaced checkpoint steps ending at `steps` (lerobot-train saves every save_freq)."""
-    save_freq = max(1, steps // count)
-    return list(range(save_freq, steps + 1, save_freq)) + ([] if steps % save_freq == 0 else [steps])
-
-
 def train(run_dir: Path, arm: str, args, repeat: int, steps: int, num_control_points: int, log: Path) -> Path:
     final = run_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model"
     if final.exists():
         return final
-    last = run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
-    if last.exists():
-        say(f"{run_dir.name}: resuming training from step {last.parent.parent.resolve().name}")
-        cmd = [str(BIN / args.train_cli), f"--config_path={last}", "--resume=true", "--policy.device=cpu"]
+    cmd = resume_command(run_dir, str(BIN / args.train_cli))
+    if cmd is not None:
+        say(
+            f"{run_dir.name}: resuming training from step {(run_dir / 'checkpoints' / 'last').resolve().name}"
+        )
     else:
         if (
             run_dir.exists()
@@ -353,7 +350,7 @@ def run_arm(arm: str, args, repeat: int, steps: int, num_control_points: int) ->
         args.work_dir / f"{arm}.eval.log",
     )
     curve = {}
-    for step in checkpoint_steps(steps, args.checkpoints)[:-1]:
+    for step in checkpoint_steps(steps, max(1, steps // args.checkpoints))[:-1]:
         checkpoint = run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
         curve[str(step)] = summary_row(
             evaluate(
@@ -414,19 +411,15 @@ def start_command(log: Path) -> list[str]:
 
 def ship(args) -> None:
     """Each evaluated arm's final checkpoint, exported (EMA only), with its commands and per-episode results."""
-    from lerobot_pam.export import export
-
     results = load_results(args.results)
     chosen = results.get("pilot", {}).get("chosen") or {"repeat": args.repeat}
     repeat = chosen["repeat"]
     for arm, result in results.get("arms", {}).items():
         dest = REPO / "benchmarks" / "checkpoints" / f"aloha_state_{args.task}" / f"{arm}_k{repeat}"
-        if dest.exists():
-            shutil.rmtree(dest)
-        export(REPO / result["checkpoint"], dest)
         out = f"outputs/eval/aloha_state_{args.task}_{arm}"
-        write_json(
-            dest / "reproduce.json",
+        export_checkpoint(
+            REPO / result["checkpoint"],
+            dest,
             {
                 "train_command": as_typed(start_command(args.work_dir / f"{arm}.train.log"), REPO),
                 "eval_command": as_typed(
