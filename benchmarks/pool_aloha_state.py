@@ -214,6 +214,30 @@ def print_tables(runs: list[dict], rows: list[dict], pooled: dict, verdict: dict
     )
 
 
+def sketch_errors(runs: list[dict]) -> dict:
+    """{step: {seed: (one-sample median, best-of-8 median)}} of the PAM runs that measured it (radians)."""
+    table: dict = {}
+    for run in runs:
+        for step, error in run["arms"]["pam"].get("sketch_error", {}).items():
+            table.setdefault(step, {})[run["protocol"]["seed"]] = (
+                error["single_median"],
+                error["best_of_8_median"],
+            )
+    return dict(sorted(table.items(), key=lambda item: int(item[0])))
+
+
+def print_sketch_errors(table: dict, runs: list[dict]) -> None:
+    if not table:
+        return
+    seeds = [run["protocol"]["seed"] for run in runs]
+    print("\nsketch error on held-out demonstrations, median over anchors (rad): one sample / best of 8")
+    rows = [
+        [f"{int(step):,}", *(f"{cells[s][0]:.4f} / {cells[s][1]:.4f}" if s in cells else "-" for s in seeds)]
+        for step, cells in table.items()
+    ]
+    print("\n".join(markdown_table(["step", *(f"seed {s}" for s in seeds)], "l" + "r" * len(seeds), rows)))
+
+
 def plot(runs: list[dict], pooled: dict, stem: Path) -> list[Path]:
     import matplotlib
 
@@ -276,12 +300,19 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True, help="the pooled JSON; figures beside it")
     args = parser.parse_args()
     runs = load_seeds(args.results)
-    rows, pooled, verdict = per_seed_rows(runs), pooled_arms(runs), paired(runs)
+    rows, pooled, verdict, errors = per_seed_rows(runs), pooled_arms(runs), paired(runs), sketch_errors(runs)
     write_json(
         args.out,
-        {"inputs": [str(p) for p in args.results], "per_seed": rows, "pooled": pooled, "paired": verdict},
+        {
+            "inputs": [str(p) for p in args.results],
+            "per_seed": rows,
+            "pooled": pooled,
+            "paired": verdict,
+            "sketch_error": errors,
+        },
     )
     print_tables(runs, rows, pooled, verdict)
+    print_sketch_errors(errors, runs)
     for figure in plot(runs, pooled, args.out.with_suffix("")):
         print(f"figure: {figure}")
 

@@ -51,6 +51,11 @@ def test_pooled_verdict_is_paired_per_seed_and_weighs_seeds_equally(tmp_path):
     pooled = pool.pooled_arms(runs)["pam"]["extra"]
     assert (pooled["successes"], pooled["n"], pooled["stages"]) == (5, 10, [0, 0, 0, 5, 5])
     assert pool.plot(runs, pool.pooled_arms(runs), tmp_path / "pooled")[0].exists()
+    runs[1]["arms"]["pam"]["sketch_error"] = {
+        "3200": {"single_median": 0.02, "best_of_8_median": 0.01},
+        "800": {"single_median": 0.09, "best_of_8_median": 0.05},
+    }
+    assert pool.sketch_errors(runs) == {"800": {2: (0.09, 0.05)}, "3200": {2: (0.02, 0.01)}}  # by step
 
 
 def test_pooling_refuses_other_protocols_and_repeated_seeds(tmp_path):
