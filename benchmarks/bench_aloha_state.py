@@ -40,26 +40,27 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from harness import (
+    add_flags,
     as_typed,
     checkpoint_steps,
     load_results,
     make_parser,
-    markdown_table,
+    parse_ints,
     run_logged,
     say,
-    stage_counts,
     update_results,
-    wilson,
 )
-from harness.aloha import GYM_TASKS, PAPER, STAGES
-from harness.runs import resume_command
+from harness.aloha import GYM_TASKS, ensure_audit, ensure_recording
+from harness.aloha_report import report_state
+from harness.evals import finished_eval, success_record, success_summary
+from harness.results import add_stage_wall
+from harness.runs import start_command, train_resumable
 from harness.ship import export_checkpoint
 from harness.train_log import train_seconds
 
@@ -68,6 +69,7 @@ from lerobot_pam.precision import cpu_name, native_bf16
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 ARMS: dict[str, list[str]] = {"pam": [], "action_only": ["--policy.use_sketch=false"]}
+SHIPPED_KEYS = ("pc_success", "wilson95", "n_episodes", "first_seed", "successes", "max_rewards")
 
 # ----------------------------------------------------------------------------- data and audit
 
@@ -88,24 +90,18 @@ def ensure_data(args, repeat: int, heldout: bool = False) -> dict:
     """The training demonstrations (env seeds 0..), or with `heldout` the sketch error's (--heldout-seed..)."""
     root = heldout_root(args, repeat) if heldout else data_root(args, repeat)
     episodes, seed = (args.heldout_episodes, args.heldout_seed) if heldout else (args.episodes, 0)
-    summary_path = root / "pam_recording.json"
-    if summary_path.exists():
-        summary = json.loads(summary_path.read_text())
-        wanted = {
-            "episodes": episodes,
-            "subsample": repeat,
-            "obs_type": "state",
-            "task": args.task,
-            "action_interpolation": args.interpolation,
-        }
-        if all(summary.get(k) == v for k, v in wanted.items()):
-            return summary
-        raise SystemExit(f"{root} holds a different recording ({summary}); choose another --work-dir.")
-    say(f"recording {episodes} {args.task} demonstrations at {50 // repeat} Hz (k={repeat}) to {root}")
+    tag = "_heldout" if heldout else ""
+    wanted = {
+        "episodes": episodes,
+        "subsample": repeat,
+        "obs_type": "state",
+        "task": args.task,
+        "action_interpolation": args.interpolation,
+    }
     cmd = [
         str(BIN / "lerobot-pam-record-aloha"),
         "--obs-type=state",
-        f"--repo-id={repo_id(args, repeat)}{'_heldout' if heldout else ''}",
+        f"--repo-id={repo_id(args, repeat)}{tag}",
         f"--root={root}",
         f"--num-episodes={episodes}",
         f"--task={args.task}",
@@ -114,8 +110,8 @@ def ensure_data(args, repeat: int, heldout: bool = False) -> dict:
         f"--action-interpolation={args.interpolation}",
         "--overwrite",
     ]
-    run_logged(cmd, args.work_dir / f"record_k{repeat}{'_heldout' if heldout else ''}.log", threads=1)
-    return json.loads(summary_path.read_text())
+    message = f"recording {episodes} {args.task} demonstrations at {50 // repeat} Hz (k={repeat}) to {root}"
+    return ensure_recording(root, wanted, cmd, message, args.work_dir / f"record_k{repeat}{tag}.log", 1)
 
 
 def sketch_errors(args, repeat: int) -> dict:
@@ -141,18 +137,10 @@ def sketch_errors(args, repeat: int) -> dict:
     return {str(int(p.stem)): json.loads(p.read_text()) for p in sorted(out.glob("*.json"))}
 
 
-def ensure_audit(args, repeat: int) -> dict:
-    path = args.work_dir / f"audit_k{repeat}" / "audit.json"
-    if not path.exists():
-        say(f"sketch capacity audit (k={repeat})")
-        cmd = [
-            str(BIN / "lerobot-pam-audit"),
-            f"--dataset.root={data_root(args, repeat)}",
-            "--num-control-points=4,6,8,10,12,16,20,24",
-            f"--output-dir={path.parent}",
-        ]
-        run_logged(cmd, args.work_dir / f"audit_k{repeat}.log", threads=1)
-    return json.loads(path.read_text())
+def audit(args, repeat: int) -> dict:
+    """The sketch capacity audit of the k=`repeat` recording."""
+    out, log = args.work_dir / f"audit_k{repeat}", args.work_dir / f"audit_k{repeat}.log"
+    return ensure_audit(data_root(args, repeat), out, f"sketch capacity audit (k={repeat})", log, 1)
 
 
 def control_points(args, audit: dict) -> int:
@@ -177,39 +165,28 @@ def policy_flags(args, num_control_points: int) -> list[str]:
     ]
 
 
-def train(run_dir: Path, arm: str, args, repeat: int, steps: int, num_control_points: int, log: Path) -> Path:
-    final = run_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model"
-    if final.exists():
-        return final
-    cmd = resume_command(run_dir, str(BIN / args.train_cli))
-    if cmd is not None:
-        say(
-            f"{run_dir.name}: resuming training from step {(run_dir / 'checkpoints' / 'last').resolve().name}"
-        )
-    else:
-        if (
-            run_dir.exists()
-        ):  # interrupted before its first checkpoint: lerobot-train refuses an existing output dir
-            shutil.rmtree(run_dir)
-        say(f"{run_dir.name}: training {steps} steps")
-        cmd = [
-            str(BIN / args.train_cli),
-            f"--dataset.repo_id={repo_id(args, repeat)}",
-            f"--dataset.root={data_root(args, repeat)}",
-            *policy_flags(args, num_control_points),
-            *ARMS[arm],
-            f"--steps={steps}",
-            f"--batch_size={args.batch_size}",
-            f"--save_freq={max(1, steps // args.checkpoints)}",
-            "--env_eval_freq=0",
-            f"--log_freq={max(1, min(200, steps // 10))}",
-            "--num_workers=0",
-            f"--seed={args.seed}",
-            f"--output_dir={run_dir}",
-            "--wandb.enable=false",
-        ]
-    run_logged(cmd, log, args.threads)
-    return final
+def train(args, name: str, arm: str, repeat: int, steps: int, num_control_points: int) -> Path:
+    """The final checkpoint of run <work-dir>/<name>: `arm` trained on the k=`repeat` data for `steps` steps
+    (resumed if interrupted), logged to <work-dir>/<name>.train.log."""
+    run_dir = args.work_dir / name
+    fresh = [
+        str(BIN / args.train_cli),
+        f"--dataset.repo_id={repo_id(args, repeat)}",
+        f"--dataset.root={data_root(args, repeat)}",
+        *policy_flags(args, num_control_points),
+        *ARMS[arm],
+        f"--steps={steps}",
+        f"--batch_size={args.batch_size}",
+        f"--save_freq={max(1, steps // args.checkpoints)}",
+        "--env_eval_freq=0",
+        f"--log_freq={max(1, min(200, steps // 10))}",
+        "--num_workers=0",
+        f"--seed={args.seed}",
+        f"--output_dir={run_dir}",
+        "--wandb.enable=false",
+    ]
+    log = args.work_dir / f"{name}.train.log"
+    return train_resumable(run_dir, steps, str(BIN / args.train_cli), fresh, log, args.threads)
 
 
 def eval_command(
@@ -235,44 +212,17 @@ def eval_command(
     ]
 
 
-def evaluate(checkpoint: Path, out: Path, args, repeat: int, episodes: int, seed: int, log: Path) -> dict:
-    """`lerobot-eval` of `checkpoint` into `out` (skipped when `out` already holds this evaluation)."""
-    info_path = out / "eval_info.json"
-    if info_path.exists():
-        cached = len(json.loads(info_path.read_text())["per_task"][0]["metrics"]["successes"])
-        if cached != episodes:
-            raise SystemExit(
-                f"{out} holds an evaluation on {cached} episodes, not {episodes}; move it away to re-evaluate."
-            )
-    else:
-        say(
-            f"evaluating {out.relative_to(args.work_dir / 'eval')} on {episodes} episodes (env seeds {seed}..{seed + episodes - 1})"
-        )
-        run_logged(
-            eval_command(str(BIN / "lerobot-eval"), checkpoint, out, args, repeat, episodes, seed),
-            log,
-            args.threads,
-        )
-    info = json.loads(info_path.read_text())
-    metrics = info["per_task"][0]["metrics"]
-    successes = [bool(s) for s in metrics["successes"]]
-    low, high = wilson(sum(successes), len(successes))
-    return {
-        "successes": successes,
-        "max_rewards": metrics["max_rewards"],
-        "n_episodes": len(successes),
-        "pc_success": 100.0 * sum(successes) / len(successes),
-        "wilson95": [round(low, 4), round(high, 4)],
-        "avg_max_reward": sum(metrics["max_rewards"]) / len(successes),
-        "first_seed": seed,
-    }
-
-
-def summary_row(result: dict) -> dict:
-    return {
-        k: result[k]
-        for k in ("pc_success", "wilson95", "avg_max_reward", "n_episodes", "successes", "max_rewards")
-    }
+def evaluate(args, repeat: int, run: str, checkpoint: Path, out: str, episodes: int, seed: int) -> dict:
+    """`lerobot-eval` of `checkpoint` into <work-dir>/eval/<out>, logged to <work-dir>/<run>.eval.log
+    (skipped when the folder already holds this evaluation)."""
+    out_dir = args.work_dir / "eval" / out
+    info = finished_eval(out_dir, episodes)
+    if info is None:
+        say(f"evaluating {out} on {episodes} episodes (env seeds {seed}..{seed + episodes - 1})")
+        command = eval_command(str(BIN / "lerobot-eval"), checkpoint, out_dir, args, repeat, episodes, seed)
+        run_logged(command, args.work_dir / f"{run}.eval.log", args.threads)
+        info = json.loads((out_dir / "eval_info.json").read_text())
+    return success_record(info, seed)
 
 
 # ----------------------------------------------------------------------------- pilot
@@ -287,29 +237,16 @@ def pilot(args, audits: dict[int, dict]) -> dict:
         def one(repeat: int, budget: int = budget) -> tuple[int, dict]:
             name = f"pilot_k{repeat}_s{budget}"
             checkpoint = train(
-                args.work_dir / name,
-                "action_only",
-                args,
-                repeat,
-                budget,
-                control_points(args, audits[repeat]),
-                args.work_dir / f"{name}.train.log",
+                args, name, "action_only", repeat, budget, control_points(args, audits[repeat])
             )
-            result = evaluate(
-                checkpoint,
-                args.work_dir / "eval" / name,
-                args,
-                repeat,
-                args.pilot_episodes,
-                args.pilot_seed,
-                args.work_dir / f"{name}.eval.log",
+            return repeat, evaluate(
+                args, repeat, name, checkpoint, name, args.pilot_episodes, args.pilot_seed
             )
-            return repeat, result
 
         with ThreadPoolExecutor(max_workers=min(args.parallel, len(args.repeats))) as pool:
             scored = dict(pool.map(one, args.repeats))
         for repeat, result in scored.items():
-            runs[f"k{repeat}_s{budget}"] = {"repeat": repeat, "steps": budget, **summary_row(result)}
+            runs[f"k{repeat}_s{budget}"] = {"repeat": repeat, "steps": budget, **success_summary(result)}
             say(
                 f"pilot k={repeat} ({50 // repeat} Hz), {budget} steps: action-only {result['pc_success']:.0f}% success"
             )
@@ -332,54 +269,31 @@ def pilot(args, audits: dict[int, dict]) -> dict:
 
 
 def run_arm(arm: str, args, repeat: int, steps: int, num_control_points: int) -> dict:
+    """Train `arm`, evaluate its final and earlier checkpoints (and the extra episodes), record it."""
     run_dir = args.work_dir / arm
-    previous = load_results(args.results).get("arms", {}).get(arm, {})
-    wall = dict(previous.get("wall_s", {}))
+    wall = dict(load_results(args.results).get("arms", {}).get(arm, {}).get("wall_s", {}))
     start = time.time()
-    final = train(run_dir, arm, args, repeat, steps, num_control_points, args.work_dir / f"{arm}.train.log")
-    if time.time() - start > 5:
-        wall["train"] = wall.get("train", 0) + round(time.time() - start)
+    final = train(args, arm, arm, repeat, steps, num_control_points)
+    add_stage_wall(wall, "train", start)
     start = time.time()
-    result = evaluate(
-        final,
-        args.work_dir / "eval" / arm / "final",
-        args,
-        repeat,
-        args.eval_episodes,
-        args.eval_seed,
-        args.work_dir / f"{arm}.eval.log",
-    )
+
+    def evaluate_arm(checkpoint: Path, out: str, episodes: int, seed: int) -> dict:
+        return evaluate(args, repeat, arm, checkpoint, f"{arm}/{out}", episodes, seed)
+
+    result = evaluate_arm(final, "final", args.eval_episodes, args.eval_seed)
     curve = {}
     for step in checkpoint_steps(steps, max(1, steps // args.checkpoints))[:-1]:
         checkpoint = run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
-        curve[str(step)] = summary_row(
-            evaluate(
-                checkpoint,
-                args.work_dir / "eval" / arm / f"{step:06d}_n{args.curve_episodes}",
-                args,
-                repeat,
-                args.curve_episodes,
-                args.eval_seed,
-                args.work_dir / f"{arm}.eval.log",
-            )
-        )
-    curve[str(steps)] = summary_row(result)
+        out = f"{step:06d}_n{args.curve_episodes}"
+        curve[str(step)] = success_summary(evaluate_arm(checkpoint, out, args.curve_episodes, args.eval_seed))
+    curve[str(steps)] = success_summary(result)
     train_log = args.work_dir / f"{arm}.train.log"
     for step, seconds in train_seconds(train_log, [int(s) for s in curve]).items():
         curve[str(step)]["train_s"] = seconds
     if args.extra_eval_episodes:  # the final checkpoint on further initial conditions, paired between arms
-        extra = evaluate(
-            final,
-            args.work_dir / "eval" / arm / f"final_seed{args.extra_eval_seed}",
-            args,
-            repeat,
-            args.extra_eval_episodes,
-            args.extra_eval_seed,
-            args.work_dir / f"{arm}.eval.log",
-        )
-        result["extra_eval"] = extra
-    if time.time() - start > 5:
-        wall["eval"] = wall.get("eval", 0) + round(time.time() - start)
+        out = f"final_seed{args.extra_eval_seed}"
+        result["extra_eval"] = evaluate_arm(final, out, args.extra_eval_episodes, args.extra_eval_seed)
+    add_stage_wall(wall, "eval", start)
     result.update(
         curve=curve,
         wall_s=wall,
@@ -396,17 +310,6 @@ def run_arm(arm: str, args, repeat: int, steps: int, num_control_points: int) ->
 
 
 # ----------------------------------------------------------------------------- ship
-
-
-def start_command(log: Path) -> list[str]:
-    """The command that started the run a stage log ends with: its last `$ <cmd>` line (run_logged writes
-    one before each run) that is not a `--resume=true`. An earlier start whose run was discarded before its
-    first checkpoint (the driver then starts afresh) is not it."""
-    commands = [line[2:].split(" ") for line in log.read_text().splitlines() if line.startswith("$ ")]
-    starts = [cmd for cmd in commands if "--resume=true" not in cmd]
-    if not starts:
-        raise SystemExit(f"{log} records no command that starts a run; was the stage run by this driver?")
-    return starts[-1]
 
 
 def ship(args) -> None:
@@ -428,143 +331,13 @@ def ship(args) -> None:
                     ),
                     REPO,
                 ),
-                "expected": {
-                    k: result[k]
-                    for k in (
-                        "pc_success",
-                        "wilson95",
-                        "n_episodes",
-                        "first_seed",
-                        "successes",
-                        "max_rewards",
-                    )
-                },
+                "expected": {k: result[k] for k in SHIPPED_KEYS},
             },
         )
         say(f"{arm}: shipped to {dest.relative_to(REPO)}")
 
 
-# ----------------------------------------------------------------------------- report
-
-
-def plot_report(results: dict, stem: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    task, arms = results["protocol"]["task_key"], results["arms"]
-    stages = STAGES[task]
-    fig, ax = plt.subplots(figsize=(7, 3.4))
-    width = 0.8 / max(1, len(arms))
-    for i, (arm, result) in enumerate(arms.items()):
-        xs = [stage + (i - (len(arms) - 1) / 2) * width for stage in range(len(stages))]
-        ax.bar(
-            xs,
-            stage_counts(result["max_rewards"]),
-            width,
-            label=f"{arm} ({result['pc_success']:.0f}% success)",
-        )
-    ax.set_xticks(range(len(stages)), [label.replace(" (", "\n(") for label in stages])
-    ax.yaxis.get_major_locator().set_params(integer=True)
-    ax.set_ylabel("episodes")
-    ax.set_title(f"{GYM_TASKS[task]} (object state): furthest stage per evaluation episode")
-    ax.legend()
-    fig.tight_layout()
-    histogram = stem.with_name(stem.name + "_stages.png")
-    fig.savefig(histogram, dpi=120)
-    plt.close(fig)
-
-    fig, ax = plt.subplots(figsize=(7, 3.6))
-    for arm, result in arms.items():
-        steps = sorted(int(s) for s in result["curve"])
-        rates = [result["curve"][str(s)]["pc_success"] for s in steps]
-        low = [100 * result["curve"][str(s)]["wilson95"][0] for s in steps]
-        high = [100 * result["curve"][str(s)]["wilson95"][1] for s in steps]
-        (line,) = ax.plot(steps, rates, marker="o", label=arm)
-        ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15)
-    ax.set_xlabel("training step")
-    ax.set_ylabel("success (%)")
-    ax.set_ylim(0, 100)
-    ax.set_title("Learning curves (band: 95% Wilson; earlier points on fewer episodes)")
-    ax.legend()
-    fig.tight_layout()
-    curves = stem.with_name(stem.name + "_curve.png")
-    fig.savefig(curves, dpi=120)
-    plt.close(fig)
-    return [histogram, curves]
-
-
-def report(path: Path) -> None:
-    results = load_results(path)
-    if not results:
-        raise SystemExit(f"No results at {path} yet.")
-    print(json.dumps(results.get("protocol", {}), indent=2))
-    if "pilot" in results:
-        print("\npilot (action-only):", json.dumps(results["pilot"].get("chosen", {})))
-        for name, run in results["pilot"].get("runs", {}).items():
-            print(f"  {name}: {run['pc_success']:.0f}% of {run['n_episodes']}")
-    arms = results.get("arms", {})
-    if not arms:
-        return
-    task = results["protocol"]["task_key"]
-    header = [
-        "arm",
-        "success",
-        "95% CI (Wilson)",
-        "episodes",
-        "avg max reward (0-4)",
-        "episodes per furthest stage 0/1/2/3/4",
-        "train wall",
-        "eval wall",
-    ]
-    print()
-    print(
-        "\n".join(
-            markdown_table(
-                header,
-                "lrrrrlrr",
-                [
-                    [
-                        arm,
-                        f"{r['pc_success']:.1f}% ({sum(r['successes'])}/{r['n_episodes']})",
-                        f"{100 * r['wilson95'][0]:.1f}-{100 * r['wilson95'][1]:.1f}%",
-                        r["n_episodes"],
-                        f"{r['avg_max_reward']:.2f}",
-                        "/".join(map(str, stage_counts(r["max_rewards"]))),
-                        f"{r.get('wall_s', {}).get('train', 0) / 60:.0f} min",
-                        f"{r.get('wall_s', {}).get('eval', 0) / 60:.0f} min",
-                    ]
-                    for arm, r in arms.items()
-                ],
-            )
-        )
-    )
-    print(f"\nstages: {', '.join(f'{i} = {s}' for i, s in enumerate(STAGES[task]))}; paper: {PAPER}")
-    steps = sorted({int(s) for r in arms.values() for s in r["curve"]})
-    print("\nlearning curves (success %):")
-    print(
-        "\n".join(
-            markdown_table(
-                ["arm", *(f"step {s}" for s in steps)],
-                "l" + "r" * len(steps),
-                [
-                    [
-                        arm,
-                        *(
-                            f"{r['curve'][str(s)]['pc_success']:.0f}% of {r['curve'][str(s)]['n_episodes']}"
-                            if str(s) in r["curve"]
-                            else "-"
-                            for s in steps
-                        ),
-                    ]
-                    for arm, r in arms.items()
-                ],
-            )
-        )
-    )
-    for figure in plot_report(results, path.with_suffix("")):
-        print(f"figure: {figure.relative_to(REPO) if figure.is_relative_to(REPO) else figure}")
+# ----------------------------------------------------------------------------- protocol and command line
 
 
 def protocol(
@@ -597,26 +370,22 @@ def protocol(
     }
 
 
-def parse_ints(text: str) -> list[int]:
-    return [int(part) for part in text.split(",") if part.strip()]
-
-
-def main() -> None:
+def parse_args() -> argparse.Namespace:
+    """The command line, with --smoke's sizes and the task's default work dir and results file."""
     parser = make_parser(__doc__)
     parser.add_argument("--task", choices=sorted(GYM_TASKS), default="transfer_cube")
     parser.add_argument("--work-dir", type=Path, default=None, help="default bench_runs/aloha_state_<task>")
     parser.add_argument(
         "--results", type=Path, default=None, help="default benchmarks/results/aloha_state_<task>.json"
     )
-    parser.add_argument("--episodes", type=int, default=50)
+    add_flags(parser, int, episodes=50)
     parser.add_argument(
         "--repeats", type=parse_ints, default=[5, 10], help="pilot: candidate action repeats k"
     )
     parser.add_argument(
         "--pilot-budgets", type=parse_ints, default=[4000, 8000, 16000], help="pilot: steps, tried in order"
     )
-    parser.add_argument("--pilot-episodes", type=int, default=20)
-    parser.add_argument("--pilot-seed", type=int, default=200000)
+    add_flags(parser, int, pilot_episodes=20, pilot_seed=200000)
     parser.add_argument("--target", type=float, default=0.5, help="pilot: action-only success to reach")
     parser.add_argument(
         "--interpolation",
@@ -630,18 +399,13 @@ def main() -> None:
     parser.add_argument(
         "--num-control-points", type=int, default=None, help="default: the audit's recommendation"
     )
-    parser.add_argument("--layers", type=int, default=4)
-    parser.add_argument("--dim", type=int, default=128)
-    parser.add_argument("--heads", type=int, default=4)
-    parser.add_argument("--inference-steps", type=int, default=16)
-    parser.add_argument("--batch-size", type=int, default=64)
-    parser.add_argument("--lr", type=float, default=1e-4)
-    parser.add_argument("--warmup", type=int, default=500)
-    parser.add_argument("--seed", type=int, default=1000)
+    add_flags(parser, int, layers=4, dim=128, heads=4, inference_steps=16, batch_size=64)
+    add_flags(parser, float, lr=1e-4)
+    add_flags(parser, int, warmup=500, seed=1000)
     parser.add_argument(
         "--checkpoints", type=int, default=5, help="evenly spaced checkpoints per run (learning curve)"
     )
-    parser.add_argument("--eval-episodes", type=int, default=50)
+    add_flags(parser, int, eval_episodes=50)
     parser.add_argument(
         "--curve-episodes",
         type=int,
@@ -654,7 +418,7 @@ def main() -> None:
         default=0,
         help="also evaluate the final checkpoint on this many further episodes (the verdict's)",
     )
-    parser.add_argument("--extra-eval-seed", type=int, default=300000)
+    add_flags(parser, int, extra_eval_seed=300000)
     parser.add_argument(
         "--heldout-episodes",
         type=int,
@@ -662,13 +426,11 @@ def main() -> None:
         help="expert demonstrations recorded apart from the training data (env seeds --heldout-seed..) for "
         "the sketch error of every PAM checkpoint; 0 skips it",
     )
-    parser.add_argument("--heldout-seed", type=int, default=5000)
+    add_flags(parser, int, heldout_seed=5000)
     parser.add_argument(
         "--sketch-stride", type=int, default=2, help="sketch error: every n-th frame an anchor"
     )
-    parser.add_argument("--eval-batch", type=int, default=10)
-    parser.add_argument("--eval-seed", type=int, default=100000)
-    parser.add_argument("--episode-seconds", type=int, default=8)
+    add_flags(parser, int, eval_batch=10, eval_seed=100000, episode_seconds=8)
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
     parser.add_argument(
         "--amp",
@@ -703,10 +465,20 @@ def main() -> None:
     suffix = f"{args.task}_smoke" if args.smoke else args.task
     args.work_dir = args.work_dir or REPO / "bench_runs" / f"aloha_state_{suffix}"
     args.results = args.results or REPO / "benchmarks" / "results" / f"aloha_state_{suffix}.json"
-    if args.report:
-        return report(args.results)
-    if args.ship:
-        return ship(args)
+    return args
+
+
+def audit_summary(audit: dict) -> dict:
+    """The results' record of one audit: its delta step, recommendation and error per M."""
+    return {
+        "delta_step": audit["delta_step"],
+        "recommended": audit["recommended_num_control_points"],
+        "rows": {str(r["num_control_points"]): round(r["normalized_error"], 4) for r in audit["candidates"]},
+    }
+
+
+def run(args) -> None:
+    """All stages (each resumes where it stopped), then the report."""
     arms = args.arms.split(",")
     unknown = [arm for arm in arms if arm not in ARMS]
     if unknown:
@@ -719,20 +491,8 @@ def main() -> None:
     start = time.time()
     repeats = [args.repeat] if args.repeat is not None else args.repeats
     datas = {k: ensure_data(args, k) for k in repeats}
-    audits = {k: ensure_audit(args, k) for k in repeats}
-    update_results(
-        args.results,
-        audit={
-            f"k{k}": {
-                "delta_step": a["delta_step"],
-                "recommended": a["recommended_num_control_points"],
-                "rows": {
-                    str(r["num_control_points"]): round(r["normalized_error"], 4) for r in a["candidates"]
-                },
-            }
-            for k, a in audits.items()
-        },
-    )
+    audits = {k: audit(args, k) for k in repeats}
+    update_results(args.results, audit={f"k{k}": audit_summary(a) for k, a in audits.items()})
     choice = None
     if args.repeat is None:
         choice = pilot(args, audits)
@@ -748,7 +508,16 @@ def main() -> None:
         for future in futures:
             future.result()
     update_results(args.results, wall_s_last_invocation=round(time.time() - start))
-    report(args.results)
+    report_state(args.results)
+
+
+def main() -> None:
+    args = parse_args()
+    if args.report:
+        return report_state(args.results)
+    if args.ship:
+        return ship(args)
+    run(args)
 
 
 if __name__ == "__main__":

@@ -4,13 +4,23 @@ Drivers run as `python benchmarks/<name>.py`, so benchmarks/ is on sys.path and 
 `from harness import ...` (the names below) or a module of it (`from harness.sketch_error import ...`).
 """
 
-from .cli import as_typed, make_parser, parse_ints, parse_list, parse_sizes, parse_unique, require_positive
+from .cli import (
+    add_flags,
+    as_typed,
+    make_parser,
+    parse_ints,
+    parse_list,
+    parse_sizes,
+    parse_unique,
+    require_positive,
+)
 from .report import fmt, markdown_table, stage_counts
 from .results import load_results, read_json, set_result, update_results, write_json
 from .runs import checkpoint_steps, run_logged, say
 from .stats import wilson
 
 __all__ = [
+    "add_flags",
     "as_typed",
     "checkpoint_steps",
     "fmt",

@@ -15,6 +15,13 @@ def make_parser(doc: str | None) -> argparse.ArgumentParser:
     return argparse.ArgumentParser(description=(doc or "").split("\n\n")[0])
 
 
+def add_flags(parser: argparse.ArgumentParser, type=None, **defaults) -> None:
+    """Add a flag `--<name>` (underscores as hyphens) per keyword, in their order: of `type`, with the
+    keyword's value as its default and no help text."""
+    for name, default in defaults.items():
+        parser.add_argument(f"--{name.replace('_', '-')}", type=type, default=default)
+
+
 def parse_ints(text: str) -> list[int]:
     """An argparse `type`: '64,256' -> [64, 256] (empty items skipped)."""
     return [int(item) for item in text.split(",") if item]

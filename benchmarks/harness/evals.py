@@ -9,6 +9,9 @@ from pathlib import Path
 
 from .results import read_json, write_json
 from .runs import run_logged
+from .stats import wilson
+
+SUMMARY_KEYS = ("pc_success", "wilson95", "avg_max_reward", "n_episodes", "successes", "max_rewards")
 
 
 def cached_eval(cmd: list[str], out: Path, log: Path, threads: int) -> tuple[dict, float | None]:
@@ -37,6 +40,41 @@ def eval_record(info: dict, wall_s: float | None, first_seed: int) -> dict:
         "eval_s": wall_s if wall_s is not None else overall.get("eval_s"),
         "rollout_s": overall.get("eval_s"),  # inside lerobot-eval, without its start-up
     }
+
+
+def finished_eval(out: Path, episodes: int) -> dict | None:
+    """The eval_info.json in `out`, None before its evaluation; one on another number of episodes than
+    `episodes` exits (move it away to re-evaluate)."""
+    info = read_json(out / "eval_info.json")
+    if info is not None:
+        cached = len(info["per_task"][0]["metrics"]["successes"])
+        if cached != episodes:
+            raise SystemExit(
+                f"{out} holds an evaluation on {cached} episodes, not {episodes}; move it away to re-evaluate."
+            )
+    return info
+
+
+def success_record(info: dict, first_seed: int) -> dict:
+    """The per-episode successes and max rewards of a one-task eval_info.json (episode i has env seed
+    first_seed + i), the success rate with its 95% Wilson interval and the mean max reward."""
+    metrics = info["per_task"][0]["metrics"]
+    successes = [bool(s) for s in metrics["successes"]]
+    low, high = wilson(sum(successes), len(successes))
+    return {
+        "successes": successes,
+        "max_rewards": metrics["max_rewards"],
+        "n_episodes": len(successes),
+        "pc_success": 100.0 * sum(successes) / len(successes),
+        "wilson95": [round(low, 4), round(high, 4)],
+        "avg_max_reward": sum(metrics["max_rewards"]) / len(successes),
+        "first_seed": first_seed,
+    }
+
+
+def success_summary(record: dict) -> dict:
+    """A success_record without its first seed: a learning-curve point or a pilot run."""
+    return {key: record[key] for key in SUMMARY_KEYS}
 
 
 class Rollouts:

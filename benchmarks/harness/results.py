@@ -1,9 +1,10 @@
-"""Results files: JSON written atomically, read back, and updated in place by parallel stages."""
+"""Results files: JSON written atomically, read back, updated in place by parallel stages; stage wall times."""
 
 from __future__ import annotations
 
 import json
 import threading
+import time
 from pathlib import Path
 
 RESULTS_LOCK = threading.Lock()  # stages finish in parallel threads; one read-modify-write at a time
@@ -51,3 +52,10 @@ def set_result(path: Path, keys: list[str], value) -> None:
             node = node.setdefault(key, {})
         node[keys[-1]] = value
         write_json(path, results)
+
+
+def add_stage_wall(wall: dict, stage: str, start: float) -> None:
+    """Add the seconds since `start` (rounded) to wall[stage], the stage's time summed over the invocations
+    that ran it; under 5 s it was found done, not run, and counts nothing."""
+    if time.time() - start > 5:
+        wall[stage] = wall.get(stage, 0) + round(time.time() - start)

@@ -111,6 +111,38 @@ def resume_command(run_dir: Path, cli: str) -> list[str] | None:
     return [cli, f"--config_path={config}", "--resume=true", "--policy.device=cpu"]
 
 
+def train_resumable(run_dir: Path, steps: int, cli: str, fresh: list[str], log: Path, threads: int) -> Path:
+    """The final pretrained_model of `run_dir`, training it first: resumed from checkpoints/last with `cli`,
+    else (after removing a run killed before its first checkpoint: lerobot-train refuses an existing output
+    dir) started with the command `fresh`; output appended to `log`."""
+    final = run_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model"
+    if final.exists():
+        return final
+    cmd = resume_command(run_dir, cli)
+    if cmd is not None:
+        say(
+            f"{run_dir.name}: resuming training from step {(run_dir / 'checkpoints' / 'last').resolve().name}"
+        )
+    else:
+        if run_dir.exists():
+            shutil.rmtree(run_dir)
+        say(f"{run_dir.name}: training {steps} steps")
+        cmd = fresh
+    run_logged(cmd, log, threads)
+    return final
+
+
+def start_command(log: Path) -> list[str]:
+    """The command that started the run a stage log ends with: its last `$ <cmd>` line (run_logged writes
+    one before each run) that is not a `--resume=true`. An earlier start whose run was discarded before its
+    first checkpoint (the driver then starts afresh) is not it."""
+    commands = [line[2:].split(" ") for line in log.read_text().splitlines() if line.startswith("$ ")]
+    starts = [cmd for cmd in commands if "--resume=true" not in cmd]
+    if not starts:
+        raise SystemExit(f"{log} records no command that starts a run; was the stage run by this driver?")
+    return starts[-1]
+
+
 def last_complete_step(run_dir: Path) -> int:
     """The newest checkpoint lerobot-train has finished: it moves `checkpoints/last` only after writing all of
     one (model, processors, training state); -1 before the first."""

@@ -1,0 +1,142 @@
+"""The ALOHA drivers' reports: per arm, success (with its 95% Wilson interval), episodes per furthest reward
+stage, wall times and learning curves, as markdown tables and figures beside the results file."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .aloha import GYM_TASKS, PAPER, STAGES
+from .report import markdown_table, pyplot, stage_counts
+from .results import load_results
+from .runs import REPO
+
+
+def shown(path: Path) -> Path:
+    """`path` relative to the repository when it is inside it."""
+    return path.relative_to(REPO) if path.is_relative_to(REPO) else path
+
+
+def wall_minutes(result: dict, stage: str) -> str:
+    """A table cell: the arm's summed wall time of `stage` in minutes."""
+    return f"{result.get('wall_s', {}).get(stage, 0) / 60:.0f} min"
+
+
+def stages_legend(task: str) -> str:
+    """The task's reward stages by number, and the paper's result."""
+    return f"stages: {', '.join(f'{i} = {s}' for i, s in enumerate(STAGES[task]))}; paper: {PAPER}"
+
+
+def plot_stages(arms: dict[str, dict], stages: tuple[str, ...], title: str, path: Path) -> Path:
+    """Grouped bars at `path`: per arm, how many evaluation episodes got furthest to each stage."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7, 3.4))
+    width = 0.8 / max(1, len(arms))
+    for i, (arm, result) in enumerate(arms.items()):
+        xs = [stage + (i - (len(arms) - 1) / 2) * width for stage in range(len(stages))]
+        ax.bar(
+            xs,
+            stage_counts(result["max_rewards"]),
+            width,
+            label=f"{arm} ({result['pc_success']:.0f}% success)",
+        )
+    ax.set_xticks(range(len(stages)), [label.replace(" (", "\n(") for label in stages])
+    ax.yaxis.get_major_locator().set_params(integer=True)
+    ax.set_ylabel("episodes")
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_learning_curves(arms: dict[str, dict], path: Path) -> Path:
+    """Success per checkpoint of each arm at `path`, with its 95% Wilson band."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    for arm, result in arms.items():
+        steps = sorted(int(s) for s in result["curve"])
+        rates = [result["curve"][str(s)]["pc_success"] for s in steps]
+        low = [100 * result["curve"][str(s)]["wilson95"][0] for s in steps]
+        high = [100 * result["curve"][str(s)]["wilson95"][1] for s in steps]
+        (line,) = ax.plot(steps, rates, marker="o", label=arm)
+        ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15)
+    ax.set_xlabel("training step")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title("Learning curves (band: 95% Wilson; earlier points on fewer episodes)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def success_table(arms: dict[str, dict]) -> list[str]:
+    """Per arm: success with its Wilson interval, mean max reward, episodes per stage, wall times."""
+    header = [
+        "arm",
+        "success",
+        "95% CI (Wilson)",
+        "episodes",
+        "avg max reward (0-4)",
+        "episodes per furthest stage 0/1/2/3/4",
+        "train wall",
+        "eval wall",
+    ]
+    rows = [
+        [
+            arm,
+            f"{r['pc_success']:.1f}% ({sum(r['successes'])}/{r['n_episodes']})",
+            f"{100 * r['wilson95'][0]:.1f}-{100 * r['wilson95'][1]:.1f}%",
+            r["n_episodes"],
+            f"{r['avg_max_reward']:.2f}",
+            "/".join(map(str, stage_counts(r["max_rewards"]))),
+            wall_minutes(r, "train"),
+            wall_minutes(r, "eval"),
+        ]
+        for arm, r in arms.items()
+    ]
+    return markdown_table(header, "lrrrrlrr", rows)
+
+
+def curve_table(arms: dict[str, dict]) -> list[str]:
+    """Per arm, success at every checkpoint step any arm was evaluated at ("-" where it was not)."""
+    steps = sorted({int(s) for r in arms.values() for s in r["curve"]})
+
+    def cell(curve: dict, step: int) -> str:
+        point = curve.get(str(step))
+        return "-" if point is None else f"{point['pc_success']:.0f}% of {point['n_episodes']}"
+
+    rows = [[arm, *(cell(r["curve"], s) for s in steps)] for arm, r in arms.items()]
+    return markdown_table(["arm", *(f"step {s}" for s in steps)], "l" + "r" * len(steps), rows)
+
+
+def report_state(path: Path) -> None:
+    """Print bench_aloha_state's results at `path` (protocol, pilot, the arms' tables) and write its stage
+    histogram and learning curves beside it."""
+    results = load_results(path)
+    if not results:
+        raise SystemExit(f"No results at {path} yet.")
+    print(json.dumps(results.get("protocol", {}), indent=2))
+    if "pilot" in results:
+        print("\npilot (action-only):", json.dumps(results["pilot"].get("chosen", {})))
+        for name, run in results["pilot"].get("runs", {}).items():
+            print(f"  {name}: {run['pc_success']:.0f}% of {run['n_episodes']}")
+    arms = results.get("arms", {})
+    if not arms:
+        return
+    task = results["protocol"]["task_key"]
+    print()
+    print("\n".join(success_table(arms)))
+    print(f"\n{stages_legend(task)}")
+    print("\nlearning curves (success %):")
+    print("\n".join(curve_table(arms)))
+    stem = path.with_suffix("")
+    title = f"{GYM_TASKS[task]} (object state): furthest stage per evaluation episode"
+    for figure in (
+        plot_stages(arms, STAGES[task], title, stem.with_name(stem.name + "_stages.png")),
+        plot_learning_curves(arms, stem.with_name(stem.name + "_curve.png")),
+    ):
+        print(f"figure: {shown(figure)}")
