@@ -40,6 +40,8 @@ from harness import (
     update_results,
 )
 from harness.aloha import STAGES as TASK_STAGES
+from harness.aloha import ensure_audit, ensure_recording
+from harness.aloha_report import plot_stages, shown, wall_minutes
 
 STAGES = TASK_STAGES["transfer_cube"]  # gym_aloha TransferCube's reward stages
 
@@ -53,15 +55,9 @@ REPO_ID = "local/aloha_transfer_cube_bench"
 
 
 def ensure_data(args) -> dict:
+    """The TransferCube demonstrations (env seeds 0..) with the top camera at --image-size."""
     root = args.work_dir / "data"
-    summary_path = root / "pam_recording.json"
-    if summary_path.exists():
-        summary = json.loads(summary_path.read_text())
-        wanted = {"episodes": args.episodes, "image_size": list(args.image_size), "fps": 50}
-        if all(summary.get(k) == v for k, v in wanted.items()):
-            return summary
-        raise SystemExit(f"{root} holds a different recording ({summary}); choose another --work-dir.")
-    say(f"recording {args.episodes} TransferCube demonstrations to {root}")
+    wanted = {"episodes": args.episodes, "image_size": list(args.image_size), "fps": 50}
     cmd = [
         str(BIN / "lerobot-pam-record-aloha"),
         f"--repo-id={REPO_ID}",
@@ -73,22 +69,8 @@ def ensure_data(args) -> dict:
         f"--image-size={args.image_size[0]}x{args.image_size[1]}",
         "--overwrite",
     ]
-    run_logged(cmd, args.work_dir / "record.log", threads=2)
-    return json.loads(summary_path.read_text())
-
-
-def ensure_audit(args) -> dict:
-    path = args.work_dir / "audit" / "audit.json"
-    if not path.exists():
-        say("sketch capacity audit")
-        cmd = [
-            str(BIN / "lerobot-pam-audit"),
-            f"--dataset.root={args.work_dir / 'data'}",
-            "--num-control-points=4,6,8,10,12,16,20,24",
-            f"--output-dir={path.parent}",
-        ]
-        run_logged(cmd, args.work_dir / "audit.log", threads=2)
-    return json.loads(path.read_text())
+    message = f"recording {args.episodes} TransferCube demonstrations to {root}"
+    return ensure_recording(root, wanted, cmd, message, args.work_dir / "record.log", threads=2)
 
 
 def policy_flags(args, num_control_points: int) -> list[str]:
@@ -195,29 +177,6 @@ def run_arm(arm: str, args, num_control_points: int) -> dict:
 # ----------------------------------------------------------------------------- report
 
 
-def plot_stages(arms: dict[str, dict], path: Path) -> None:
-    """Grouped bars: per arm, how many evaluation episodes got furthest to each stage."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 3.4))
-    width = 0.8 / max(1, len(arms))
-    for i, (arm, result) in enumerate(arms.items()):
-        counts = stage_counts(result["max_rewards"])
-        xs = [stage + (i - (len(arms) - 1) / 2) * width for stage in range(len(STAGES))]
-        ax.bar(xs, counts, width, label=f"{arm} ({result['pc_success']:.0f}% success)")
-    ax.set_xticks(range(len(STAGES)), [label.replace(" (", "\n(") for label in STAGES])
-    ax.yaxis.get_major_locator().set_params(integer=True)
-    ax.set_ylabel("episodes")
-    ax.set_title("TransferCube: furthest stage reached per evaluation episode")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
 def report(path: Path) -> None:
     results = load_results(path)
     if not results:
@@ -247,8 +206,8 @@ def report(path: Path) -> None:
                         result["n_episodes"],
                         f"{result['avg_max_reward']:.2f}",
                         "/".join(map(str, stage_counts(result["max_rewards"]))),
-                        f"{result.get('wall_s', {}).get('train', 0) / 60:.0f} min",
-                        f"{result.get('wall_s', {}).get('eval', 0) / 60:.0f} min",
+                        wall_minutes(result, "train"),
+                        wall_minutes(result, "eval"),
                     ]
                     for arm, result in arms.items()
                 ],
@@ -257,8 +216,8 @@ def report(path: Path) -> None:
     )
     if arms:
         figure = path.with_name(path.stem + "_stages.png")
-        plot_stages(arms, figure)
-        print(f"\nfigure: {figure.relative_to(REPO) if figure.is_relative_to(REPO) else figure}")
+        plot_stages(arms, STAGES, "TransferCube: furthest stage reached per evaluation episode", figure)
+        print(f"\nfigure: {shown(figure)}")
 
 
 def protocol(args, num_control_points: int, data: dict) -> dict:
@@ -341,7 +300,13 @@ def main() -> None:
     args.work_dir.mkdir(parents=True, exist_ok=True)
     start = time.time()
     data = ensure_data(args)
-    audit = ensure_audit(args)
+    audit = ensure_audit(
+        args.work_dir / "data",
+        args.work_dir / "audit",
+        "sketch capacity audit",
+        args.work_dir / "audit.log",
+        2,
+    )
     num_control_points = args.num_control_points or audit["recommended_num_control_points"] or 12
     update_results(
         args.results,
