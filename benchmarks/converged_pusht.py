@@ -61,7 +61,6 @@ from harness import (  # noqa: E402
     read_json,
     require_positive,
     set_result,
-    write_json,  # noqa: F401 (tests/test_bench_converged.py reaches these harness helpers through the driver)
 )
 from harness.curves import (  # noqa: E402
     LAST_K,
@@ -76,17 +75,21 @@ from harness.curves import (  # noqa: E402
     print_stage_times,
 )
 from harness.evals import cached_eval, eval_record  # noqa: E402
-from harness.pusht import OBS_TYPE, REPO_ID, ensure_pusht, episode_lengths  # noqa: E402
+from harness.pusht import (  # noqa: E402
+    DROP_N_LAST_FRAMES,
+    OBS_TYPE,
+    REPO_ID,
+    dp_split,
+    ensure_pusht,
+    episode_lengths,
+)
 from harness.report import fmt, pyplot, save_epoch_plot  # noqa: E402
 from harness.runs import (  # noqa: E402
     BIN,
     POLL_S,
     REPO,
     check_resumable,
-    checkpoint_mtimes,  # noqa: F401 (tested through the driver, as write_json)
     checkpoint_steps,
-    fresh_checkpoint_times,  # noqa: F401
-    last_complete_step,  # noqa: F401
     lock_out_dir,
     record_checkpoints,
     resolve_cli,
@@ -97,21 +100,11 @@ from harness.runs import (  # noqa: E402
     wait_for_checkpoint,
 )
 from harness.ship import REPRODUCE_FILE, export_checkpoint, move_into_package  # noqa: E402
-from harness.sketch_error import (  # noqa: E402
-    collected,
-    path_rmse,  # noqa: F401 (tested through the driver, as write_json)
-    sketch_errors_of_run,
-    true_sketch_paths,  # noqa: F401
-)
-from harness.stats import (  # noqa: E402
-    bootstrap_ci,  # noqa: F401 (tested through the driver, as write_json)
-    paired_difference,
-)
+from harness.sketch_error import collected, sketch_errors_of_run  # noqa: E402
+from harness.stats import paired_difference  # noqa: E402
 
 from lerobot_pam.precision import cpu_name as processor_name  # noqa: E402
 from lerobot_pam.precision import native_bf16  # noqa: E402
-
-DROP_N_LAST_FRAMES = 7  # PamConfig.drop_n_last_frames (the default; the runs do not change it)
 
 ARMS: dict[str, list[str]] = {
     "pam": [],
@@ -127,54 +120,6 @@ MAIN_ARMS = {"pam": "tab:orange", "action_only": "tab:blue"}
 SAMPLERS = {"ddim16": ("ddim", 16), "ddpm100": ("ddpm", 100)}
 SHIP_DIR = REPO / "benchmarks" / "checkpoints" / "pusht_keypoints"
 PACKAGED = ("pam", 0)  # the run whose checkpoint ships inside the package (lerobot_pam.checkpoints)
-
-
-# ── Split (Diffusion Policy's, exactly) ───────────────────────────────────────────────────
-
-
-def dp_val_mask(n_episodes: int, val_ratio: float, seed: int) -> np.ndarray:
-    """diffusion_policy.common.sampler.get_val_mask."""
-    val_mask = np.zeros(n_episodes, dtype=bool)
-    if val_ratio <= 0:
-        return val_mask
-    n_val = min(max(1, round(n_episodes * val_ratio)), n_episodes - 1)
-    val_mask[np.random.default_rng(seed=seed).choice(n_episodes, size=n_val, replace=False)] = True
-    return val_mask
-
-
-def dp_downsample_mask(mask: np.ndarray, max_n: int | None, seed: int) -> np.ndarray:
-    """diffusion_policy.common.sampler.downsample_mask."""
-    if max_n is None or mask.sum() <= max_n:
-        return mask
-    current = np.nonzero(mask)[0]
-    chosen = current[np.random.default_rng(seed=seed).choice(len(current), size=int(max_n), replace=False)]
-    train_mask = np.zeros_like(mask)
-    train_mask[chosen] = True
-    return train_mask
-
-
-def dp_split(lengths: list[int], seed: int, val_ratio: float, max_train_episodes: int | None) -> dict:
-    """Train/val episode indices, frames and anchors of Chi et al.'s split (PushTLowdimDataset)."""
-    n = len(lengths)
-    if not 0 <= val_ratio < 1:
-        raise SystemExit(f"--val-ratio must lie in [0, 1), got {val_ratio}.")
-    val_mask = dp_val_mask(n, val_ratio, seed)
-    if max_train_episodes is not None and not 1 <= max_train_episodes <= n - val_mask.sum():
-        raise SystemExit(
-            f"--max-train-episodes must lie in [1, {n - val_mask.sum()}] for {n} episodes with "
-            f"val_ratio {val_ratio}, got {max_train_episodes}."
-        )
-    train = np.nonzero(dp_downsample_mask(~val_mask, max_train_episodes, seed))[0].tolist()
-    lengths_arr = np.asarray(lengths)
-    return {
-        "seed": seed,
-        "val_ratio": val_ratio,
-        "max_train_episodes": max_train_episodes,
-        "val": np.nonzero(val_mask)[0].tolist(),
-        "train": train,
-        "frames": int(lengths_arr[train].sum()),
-        "anchors": int(np.maximum(lengths_arr[train] - DROP_N_LAST_FRAMES, 0).sum()),
-    }
 
 
 # ── Recipe and schedule ──────────────────────────────────────────────────────────────────

@@ -25,23 +25,37 @@ def _load():
     return module
 
 
-bench = _load()
+bench = _load()  # puts benchmarks/ on sys.path: the harness it runs on
+from harness.curves import paired_rows  # noqa: E402
+from harness.evals import eval_record  # noqa: E402
+from harness.pusht import DROP_N_LAST_FRAMES, dp_split, dp_val_mask  # noqa: E402
+from harness.results import read_json, write_json  # noqa: E402
+from harness.runs import (  # noqa: E402
+    checkpoint_mtimes,
+    checkpoint_steps,
+    fresh_checkpoint_times,
+    last_complete_step,
+    train_wall_times,
+    wait_for_checkpoint,
+)
+from harness.sketch_error import path_rmse, true_sketch_paths  # noqa: E402
+from harness.stats import bootstrap_ci  # noqa: E402
 
 
 def test_dp_val_mask_on_206_episodes_gives_chi_et_al_validation_episodes():
-    assert np.nonzero(bench.dp_val_mask(206, 0.02, 42))[0].tolist() == [18, 90, 134, 157]
+    assert np.nonzero(dp_val_mask(206, 0.02, 42))[0].tolist() == [18, 90, 134, 157]
 
 
 def test_dp_split_keeps_val_out_and_sorts_train():
-    split = bench.dp_split([20] * 206, seed=42, val_ratio=0.02, max_train_episodes=90)
+    split = dp_split([20] * 206, seed=42, val_ratio=0.02, max_train_episodes=90)
     assert len(split["train"]) == 90 and split["train"] == sorted(split["train"])
     assert not set(split["train"]) & set(split["val"])
-    assert split["frames"] == 90 * 20 and split["anchors"] == 90 * (20 - bench.DROP_N_LAST_FRAMES)
+    assert split["frames"] == 90 * 20 and split["anchors"] == 90 * (20 - DROP_N_LAST_FRAMES)
 
 
 def test_dp_split_rejects_too_many_train_episodes():
     with pytest.raises(SystemExit, match="max-train-episodes"):
-        bench.dp_split([20] * 10, seed=42, val_ratio=0.2, max_train_episodes=9)
+        dp_split([20] * 10, seed=42, val_ratio=0.2, max_train_episodes=9)
 
 
 @pytest.mark.full_data
@@ -51,15 +65,15 @@ def test_dp_split_on_real_pusht_frames_and_anchors():
     import zarr
 
     ends = np.asarray(zarr.open(str(ZARR), mode="r")["meta/episode_ends"][:])
-    split = bench.dp_split(np.diff(np.concatenate([[0], ends])).tolist(), 42, 0.02, 90)
+    split = dp_split(np.diff(np.concatenate([[0], ends])).tolist(), 42, 0.02, 90)
     assert split["val"] == [18, 90, 134, 157]
     assert (split["frames"], split["anchors"]) == (11356, 10726)
 
 
 def test_steps_and_checkpoints():
     assert bench.steps_for(200, 10726, 256) == 8380
-    assert bench.checkpoint_steps(8380, 419) == [419 * k for k in range(1, 21)]
-    assert bench.checkpoint_steps(7, 2) == [2, 4, 6, 7]
+    assert checkpoint_steps(8380, 419) == [419 * k for k in range(1, 21)]
+    assert checkpoint_steps(7, 2) == [2, 4, 6, 7]
 
 
 def test_parse_grid_overrides_base_and_rejects_unknown_keys():
@@ -117,15 +131,15 @@ def test_train_wall_times_across_an_interrupted_segment():
     # segment 1 starts at t=100, writes step 10 at 130 and step 20 at 160, then dies at 190;
     # segment 2 resumes from step 20 at t=1000 and writes step 30 at 1025.
     segments = [{"start": 100.0, "resume_step": 0}, {"start": 1000.0, "resume_step": 20}]
-    walls = bench.train_wall_times(segments, {"10": 130.0, "20": 160.0, "30": 1025.0})
+    walls = train_wall_times(segments, {"10": 130.0, "20": 160.0, "30": 1025.0})
     assert walls == {10: 30.0, 20: 60.0, 30: 85.0}
 
 
 def test_bootstrap_ci_brackets_the_mean_and_is_reproducible():
     values = np.random.default_rng(1).normal(0.1, 0.2, size=50)
-    low, high = bench.bootstrap_ci(values)
-    assert low < values.mean() < high and (low, high) == bench.bootstrap_ci(values)
-    assert bench.bootstrap_ci(np.full(50, 0.3)) == pytest.approx((0.3, 0.3))
+    low, high = bootstrap_ci(values)
+    assert low < values.mean() < high and (low, high) == bootstrap_ci(values)
+    assert bootstrap_ci(np.full(50, 0.3)) == pytest.approx((0.3, 0.3))
 
 
 def test_paired_rows_pairs_episodes_and_pools_seeds():
@@ -142,14 +156,14 @@ def test_paired_rows_pairs_episodes_and_pools_seeds():
         "pam": {"0": run({s: [0.5, 0.9] for s in steps}), "1": run({s: [0.4, 0.8] for s in steps})},
         "action_only": {"0": run({s: [0.3, 0.9] for s in steps}), "1": run({s: [0.4, 0.6] for s in steps})},
     }
-    rows = bench.paired_rows(runs)
+    rows = paired_rows(runs)
     assert rows["0"]["last5"]["mean"] == pytest.approx(0.1) and rows["0"]["last5"]["steps"] == [2, 3, 4, 5, 6]
     assert rows["1"]["last"]["mean"] == pytest.approx(0.1)
     assert rows["pooled"]["last5"]["mean"] == pytest.approx(0.1) and rows["pooled"]["last5"]["seeds"] == 2
     # success: seed 0 ties (both succeed on episode 2 only), seed 1 none vs none -> 0; pooled 0
     assert rows["0"]["success_last5"]["mean"] == 0.0 and rows["1"]["success_last5"]["mean"] == 0.0
     runs["pam"]["1"] = run({s: [0.4, 0.9] for s in steps})  # PAM now succeeds on episode 2 of seed 1
-    assert bench.paired_rows(runs)["1"]["success_last5"]["mean"] == pytest.approx(0.5)
+    assert paired_rows(runs)["1"]["success_last5"]["mean"] == pytest.approx(0.5)
 
 
 def test_ablation_rows_take_the_last_five_checkpoints_and_pair_each_variant_with_pam():
@@ -203,20 +217,18 @@ def test_sketch_error_wall_time_survives_a_rerun_that_finds_everything_cached(tm
     )
     out = tmp_path / "sketch_error" / "pam_seed0_lead0.125"
     out.mkdir(parents=True)
-    bench.write_json(
-        out / "000005.json", {"step": 5, "single_median": 50.0}
-    )  # legacy: no per-checkpoint time
+    write_json(out / "000005.json", {"step": 5, "single_median": 50.0})  # legacy: no per-checkpoint time
     monkeypatch.setattr(bench, "run_logged", lambda cmd, log, threads: 2.0)  # every checkpoint already cached
     assert bench.sketch_errors(job, args, previous={"wall_s": 300.0})["wall_s"] == 300.0
 
     def compute(cmd, log, threads):  # a new checkpoint gets computed, with its own time
-        bench.write_json(out / "000010.json", {"step": 10, "single_median": 40.0, "wall_s": 120.0})
+        write_json(out / "000010.json", {"step": 10, "single_median": 40.0, "wall_s": 120.0})
         return 125.0
 
     monkeypatch.setattr(bench, "run_logged", compute)
     result = bench.sketch_errors(job, args, previous={"wall_s": 300.0})
     assert result["wall_s"] == 125.0 and sorted(result["checkpoints"]) == ["10", "5"]
-    bench.write_json(out / "000005.json", {"step": 5, "single_median": 50.0, "wall_s": 200.0})
+    write_json(out / "000005.json", {"step": 5, "single_median": 50.0, "wall_s": 200.0})
     monkeypatch.setattr(bench, "run_logged", lambda cmd, log, threads: 1.0)
     assert bench.sketch_errors(job, args, previous={"wall_s": 999.0})["wall_s"] == 320.0
 
@@ -232,7 +244,7 @@ def test_eval_record_reads_lerobot_eval_per_episode_values():
         ],
         "overall": {"avg_max_reward": 0.6, "pc_success": 50.0, "n_episodes": 2, "eval_s": 9.0},
     }
-    record = bench.eval_record(info, None, 100000)
+    record = eval_record(info, None, 100000)
     assert record["max_rewards"] == [0.2, 1.0] and record["successes"] == [False, True]
     assert record["eval_s"] == 9.0 and record["first_env_seed"] == 100000
 
@@ -241,7 +253,7 @@ def test_fresh_checkpoint_times_skips_stale_dirs_and_keeps_recorded_values():
     # step 6 on disk is a stale leftover (written before the segment started at t=500);
     # step 4 was recorded at t=300 and has since been copied (disk mtime 900).
     on_disk = {"4": 900.0, "6": 400.0, "8": 620.0}
-    merged = bench.fresh_checkpoint_times({"4": 300.0}, on_disk, segment_start=500.0)
+    merged = fresh_checkpoint_times({"4": 300.0}, on_disk, segment_start=500.0)
     assert merged == {"4": 300.0, "8": 620.0}
 
 
@@ -254,15 +266,15 @@ def test_true_sketch_paths_match_a_fitted_spline_decoded_like_the_policy():
     states = np.stack([200 + 150 * np.cos(3 * t), 250 + 120 * np.sin(2 * t)], axis=1)  # (80, 2) pixels
     table = ConfigurationTable.from_arrays(states, np.zeros(80, dtype=int))
     anchors = np.array([0, 20, 50])
-    true, kept = bench.true_sketch_paths(table, anchors, 64)
+    true, kept = true_sketch_paths(table, anchors, 64)
     assert kept.all() and true.shape == (3, 64, 2)
     np.testing.assert_allclose(true[:, 0], states[anchors])  # each path starts at the current configuration
     fitted = np.stack(
         [decode_sketch(fit_sketch(states[a:], 12, eps=table.eps), 64) + states[a] for a in anchors]
     )
-    errors = bench.path_rmse(fitted[None], true)  # (1, 3)
+    errors = path_rmse(fitted[None], true)  # (1, 3)
     assert errors.max() < 1.0
-    assert bench.path_rmse(fitted[None] + 10.0, true).min() == pytest.approx(10.0, abs=1.0)
+    assert path_rmse(fitted[None] + 10.0, true).min() == pytest.approx(10.0, abs=1.0)
 
 
 def test_ship_run_exports_the_final_checkpoint_with_its_commands_and_expected_numbers(tmp_path, monkeypatch):
@@ -328,17 +340,17 @@ def _checkpoint(run_dir: Path, step: int, link: bool = True) -> Path:
 def test_a_checkpoint_counts_once_lerobot_train_moves_last_onto_it(tmp_path):
     from concurrent.futures import Future
 
-    assert bench.last_complete_step(tmp_path) == -1
+    assert last_complete_step(tmp_path) == -1
     done = _checkpoint(tmp_path, 2)
     _checkpoint(tmp_path, 4, link=False)  # still being written
-    assert bench.last_complete_step(tmp_path) == 2 and sorted(bench.checkpoint_mtimes(tmp_path)) == ["2"]
-    assert bench.wait_for_checkpoint(tmp_path, 2, None) == done
+    assert last_complete_step(tmp_path) == 2 and sorted(checkpoint_mtimes(tmp_path)) == ["2"]
+    assert wait_for_checkpoint(tmp_path, 2, None) == done
     with pytest.raises(SystemExit, match="never written.*Rerun the same command"):
-        bench.wait_for_checkpoint(tmp_path, 4, None)  # no trainer to wait for
+        wait_for_checkpoint(tmp_path, 4, None)  # no trainer to wait for
     failed = Future()
     failed.set_exception(RuntimeError("lerobot-train exited with 1"))
     with pytest.raises(RuntimeError, match="exited with 1"):
-        bench.wait_for_checkpoint(tmp_path, 4, failed)  # the trainer's own error, not a timeout
+        wait_for_checkpoint(tmp_path, 4, failed)  # the trainer's own error, not a timeout
 
 
 def test_eval_during_training_evaluates_each_checkpoint_as_the_trainer_writes_it(tmp_path, monkeypatch):
@@ -350,7 +362,7 @@ def test_eval_during_training_evaluates_each_checkpoint_as_the_trainer_writes_it
     seen = []
 
     def train(job, args, split):  # writes checkpoint 2, waits until it was evaluated, then writes 4
-        bench.write_json(
+        write_json(
             job.timing_path,
             {"command": [], "segments": [{"start": 0.0, "resume_step": 0, "end": None}], "checkpoints": {}},
         )
@@ -386,7 +398,7 @@ def test_eval_during_training_evaluates_each_checkpoint_as_the_trainer_writes_it
         "000004",
     ]  # DDIM-16 at each, then DDPM-100 on the last
     assert seen[-1][1].startswith("ddpm100") and seen[0][1].startswith("ddim16_lead0.125")
-    meta = bench.read_json(args.results)["runs"]["bidirectional"]["0"]["meta"]
+    meta = read_json(args.results)["runs"]["bidirectional"]["0"]["meta"]
     assert meta["steps"] == 4 and set(meta["train_wall_s"]) == {"2", "4"} and meta["amp_bf16"] is False
     assert meta["cpu"].endswith(" cores")
 
@@ -417,7 +429,7 @@ def test_from_shipped_evaluates_the_shipped_final_checkpoint_and_trains_nothing(
         sketch_error=True,
         pilot=False,
     )
-    bench.write_json(
+    write_json(
         args.results, {"runs": {"pam": {"0": {"meta": {"steps": 6285, "train_wall_s": {"6285": 9.0}}}}}}
     )
     assert list(bench.run_job(job, args, {})) == ["6285"]
@@ -426,7 +438,7 @@ def test_from_shipped_evaluates_the_shipped_final_checkpoint_and_trains_nothing(
         (shipped, "ddpm100_lead0_ep50_seed100000"),
     ]
     assert all("--policy.sketch_lead=0.0" in f for _, _, f in seen)
-    meta = bench.read_json(args.results)["runs"]["zero_lead"]["0"]["meta"]
+    meta = read_json(args.results)["runs"]["zero_lead"]["0"]["meta"]
     assert meta["source"] == "benchmarks/checkpoints/pusht_keypoints/pam_seed0" and meta["train_wall_s"] == {
         "6285": 9.0
     }
