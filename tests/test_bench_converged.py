@@ -26,6 +26,7 @@ def _load():
 
 
 bench = _load()  # puts benchmarks/ on sys.path: the harness it runs on
+from harness.converged_report import ablation_rows  # noqa: E402
 from harness.curves import paired_rows  # noqa: E402
 from harness.evals import eval_record  # noqa: E402
 from harness.pusht import DROP_N_LAST_FRAMES, dp_split, dp_val_mask  # noqa: E402
@@ -180,7 +181,7 @@ def test_ablation_rows_take_the_last_five_checkpoints_and_pair_each_variant_with
         "auxiliary_only": {"0": run({s: [0.5, 0.5 + 0.1 * (s % 2)] for s in steps})},
         "bidirectional": {"1": run({s: [0.1, 0.1] for s in steps})},
     }  # another seed: not in seed 0's table
-    rows = bench.ablation_rows(runs, seed=0)
+    rows = ablation_rows(runs, seed=0)
     assert list(rows) == ["pam", "auxiliary_only"]
     aux = rows["auxiliary_only"]
     assert aux["steps"] == [3, 4, 5, 6, 7] and aux["last5_mean"] == pytest.approx(0.53)
@@ -190,11 +191,9 @@ def test_ablation_rows_take_the_last_five_checkpoints_and_pair_each_variant_with
     assert rows["pam"]["ddpm100_last"] == 0.75
     # zero_lead on the final checkpoint only, evaluated on another machine: paired with pam_rerun (same machine)
     runs["zero_lead"] = {"0": run({7: [0.9, 0.7]})}
-    assert bench.ablation_rows(runs)["zero_lead"]["vs_pam"]["mean"] == pytest.approx(
-        0.8 - 0.7
-    )  # no rerun: vs pam
+    assert ablation_rows(runs)["zero_lead"]["vs_pam"]["mean"] == pytest.approx(0.8 - 0.7)  # no rerun: vs pam
     runs["pam_rerun"] = {"0": run({7: [0.7, 0.5]})}
-    zero = bench.ablation_rows(runs)["zero_lead"]
+    zero = ablation_rows(runs)["zero_lead"]
     assert (
         zero["steps"] == [7]
         and zero["reference"] == "pam_rerun"
