@@ -52,6 +52,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # harness, also when imported by file path (tests)
 from harness import (  # noqa: E402
+    add_flags,
     as_typed,
     make_parser,
     parse_unique,
@@ -69,6 +70,7 @@ from harness.pusht import (  # noqa: E402
     ensure_pusht,
     episode_lengths,
 )
+from harness.recipe import Recipe, parse_grid, steps_for  # noqa: E402
 from harness.runs import (  # noqa: E402
     BIN,
     POLL_S,
@@ -104,68 +106,6 @@ MAIN_ARMS = {"pam": "tab:orange", "action_only": "tab:blue"}
 SAMPLERS = {"ddim16": ("ddim", 16), "ddpm100": ("ddpm", 100)}
 SHIP_DIR = REPO / "benchmarks" / "checkpoints" / "pusht_keypoints"
 PACKAGED = ("pam", 0)  # the run whose checkpoint ships inside the package (lerobot_pam.checkpoints)
-
-
-# ── Recipe and schedule ──────────────────────────────────────────────────────────────────
-
-
-@dataclass(frozen=True)
-class Recipe:
-    layers: int = 4
-    dim: int = 128
-    heads: int = 4
-    batch: int = 256
-    lr: float = 3e-4
-    warmup: int = 500
-    epochs: float = 150.0
-
-    @property
-    def name(self) -> str:
-        return f"{self.layers}x{self.dim}_b{self.batch}_lr{self.lr:g}_w{self.warmup}_e{self.epochs:g}"
-
-    def validate(self) -> None:
-        problems = [
-            msg
-            for bad, msg in [
-                (self.layers < 1 or self.dim < 1 or self.heads < 1, "layers, dim and heads must be >= 1"),
-                (
-                    self.dim % max(self.heads, 1) != 0,
-                    f"dim {self.dim} must be divisible by heads {self.heads}",
-                ),
-                (self.batch < 1, "batch size must be >= 1"),
-                (not self.lr > 0, "lr must be > 0"),
-                (self.warmup < 0, "warmup must be >= 0"),
-                (not self.epochs > 0, "epochs must be > 0"),
-            ]
-            if bad
-        ]
-        if problems:
-            raise SystemExit(f"Bad recipe {asdict(self)}: " + "; ".join(problems) + ".")
-
-
-def steps_for(epochs: float, anchors: int, batch: int) -> int:
-    return max(1, math.ceil(epochs * anchors / batch))
-
-
-GRID_KEYS = {"lr": float, "warmup": int, "dim": int, "layers": int, "heads": int, "batch": int}
-
-
-def parse_grid(spec: str, base: Recipe) -> list[Recipe]:
-    """'lr=1e-4;lr=3e-4,dim=256' -> one Recipe per ';'-separated cell, overriding `base`."""
-    recipes = []
-    for cell in filter(None, (c.strip() for c in spec.split(";"))):
-        overrides = {}
-        for item in cell.split(","):
-            key, sep, value = item.partition("=")
-            if not sep or key.strip() not in GRID_KEYS:
-                raise SystemExit(
-                    f"Bad --pilot-grid cell {cell!r}: use key=value pairs with keys {list(GRID_KEYS)}."
-                )
-            overrides[key.strip()] = GRID_KEYS[key.strip()](value)
-        recipes.append(replace(base, **overrides))
-    if not recipes:
-        raise SystemExit("--pilot-grid is empty; give at least one cell, e.g. 'lr=1e-4;lr=3e-4'.")
-    return recipes
 
 
 # ── One run: train, then evaluate every checkpoint ──────────────────────────────────────
@@ -534,7 +474,8 @@ def protocol(args, split: dict) -> dict:
     }  # precision and machine are per run: runs/<arm>/<seed>/meta
 
 
-def main(argv: list[str] | None = None) -> None:
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """The command line; --amp defaults to the CPU's native bf16."""
     parser = make_parser(__doc__)
     parser.add_argument("--arms", default="pam,action_only", help=f"of {list(ARMS) + list(EVAL_ONLY_ARMS)}")
     parser.add_argument("--seeds", default="0,1", help="training seeds")
@@ -544,10 +485,7 @@ def main(argv: list[str] | None = None) -> None:
         help="explicit ARM:SEED list, run in this order (instead of --arms x --seeds), e.g. "
         "pam:1,action_only:1,auxiliary_only:0: a free worker picks up the next one",
     )
-    parser.add_argument("--layers", type=int, default=4)
-    parser.add_argument("--dim", type=int, default=128)
-    parser.add_argument("--heads", type=int, default=4)
-    parser.add_argument("--batch-size", type=int, default=256)
+    add_flags(parser, int, layers=4, dim=128, heads=4, batch_size=256)
     parser.add_argument(
         "--lr", type=float, default=3e-4, help="--policy.optimizer_lr (3e-4: the pilot's choice)"
     )
@@ -572,15 +510,11 @@ def main(argv: list[str] | None = None) -> None:
         default="lr=1e-4;lr=3e-4;lr=3e-4,dim=256",
         help="';'-separated cells of key=value overrides (lr, warmup, dim, layers, heads, batch)",
     )
-    parser.add_argument("--pilot-epochs", type=float, default=40.0)
-    parser.add_argument("--pilot-checkpoints", type=int, default=4)
-    parser.add_argument("--split-seed", type=int, default=42)
-    parser.add_argument("--val-ratio", type=float, default=0.02)
-    parser.add_argument("--max-train-episodes", type=int, default=90)
-    parser.add_argument("--eval-episodes", type=int, default=50)
-    parser.add_argument("--eval-batch", type=int, default=10)
-    parser.add_argument("--eval-seed", type=int, default=100000)
-    parser.add_argument("--eval-lead", type=float, default=0.125)
+    add_flags(parser, float, pilot_epochs=40.0)
+    add_flags(parser, int, pilot_checkpoints=4, split_seed=42)
+    add_flags(parser, float, val_ratio=0.02)
+    add_flags(parser, int, max_train_episodes=90, eval_episodes=50, eval_batch=10, eval_seed=100000)
+    add_flags(parser, float, eval_lead=0.125)
     parser.add_argument(
         "--eval-episode-length", type=int, default=None, help="shorter episodes (smoke tests only)"
     )
@@ -631,8 +565,11 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.amp is None:
         args.amp = native_bf16()
-    if args.report:
-        return report(args.results, MAIN_ARMS, set(EVAL_ONLY_ARMS))
+    return args
+
+
+def check_args(args) -> None:
+    """Exit on flags that cannot run, before any porting or training."""
     if args.eval_batch > args.eval_episodes or args.eval_episodes < 1:
         raise SystemExit("--eval-batch must be <= --eval-episodes, and --eval-episodes >= 1.")
     require_positive(
@@ -647,30 +584,32 @@ def main(argv: list[str] | None = None) -> None:
             "save_freq",
         ],
     )
-    parse_arms_and_seeds(args)  # before any porting or training
-    if args.sketch_error_run is not None:  # the subprocess of sketch_errors
-        split = dp_split(
-            episode_lengths(args.data_root), args.split_seed, args.val_ratio, args.max_train_episodes
-        )
-        return sketch_errors_of_run(
-            args.sketch_error_run,
-            args.sketch_error_out,
-            root=args.data_root,
-            repo_id=REPO_ID,
-            episodes=split["val"],
-            stride=args.sketch_stride,
-            samples=args.sketch_samples,
-            lead=args.eval_lead,
-            training_episodes=split["train"],
-        )
-    args.train_cli_path = resolve_cli(args.train_cli)
-    args.data_root, args.out = args.data_root.resolve(), args.out.resolve()
-    port_s = ensure_pusht(args.data_root)
-    split = dp_split(
-        episode_lengths(args.data_root), args.split_seed, args.val_ratio, args.max_train_episodes
+    parse_arms_and_seeds(args)
+
+
+def split_of(args) -> dict:
+    """The --split-seed/--val-ratio/--max-train-episodes split of the port at --data-root."""
+    return dp_split(episode_lengths(args.data_root), args.split_seed, args.val_ratio, args.max_train_episodes)
+
+
+def sketch_error_run(args) -> None:
+    """The subprocess of sketch_errors: the sketch error of every checkpoint of --sketch-error-run."""
+    split = split_of(args)
+    sketch_errors_of_run(
+        args.sketch_error_run,
+        args.sketch_error_out,
+        root=args.data_root,
+        repo_id=REPO_ID,
+        episodes=split["val"],
+        stride=args.sketch_stride,
+        samples=args.sketch_samples,
+        lead=args.eval_lead,
+        training_episodes=split["train"],
     )
-    if args.ship:
-        return ship(args, split)
+
+
+def run(args, split: dict, port_s: float | None) -> None:
+    """Every job, --parallel at a time (each resumes where it stopped), then the report."""
     jobs = make_jobs(args, split)
     for job in jobs:
         check_resumable(job.run_dir, train_command(job, args, split))
@@ -696,6 +635,22 @@ def main(argv: list[str] | None = None) -> None:
                 flush=True,
             )
     report(args.results, MAIN_ARMS, set(EVAL_ONLY_ARMS))
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    if args.report:
+        return report(args.results, MAIN_ARMS, set(EVAL_ONLY_ARMS))
+    check_args(args)
+    if args.sketch_error_run is not None:
+        return sketch_error_run(args)
+    args.train_cli_path = resolve_cli(args.train_cli)
+    args.data_root, args.out = args.data_root.resolve(), args.out.resolve()
+    port_s = ensure_pusht(args.data_root)
+    split = split_of(args)
+    if args.ship:
+        return ship(args, split)
+    run(args, split, port_s)
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ from harness.converged_report import ablation_rows  # noqa: E402
 from harness.curves import paired_rows  # noqa: E402
 from harness.evals import eval_record  # noqa: E402
 from harness.pusht import DROP_N_LAST_FRAMES, dp_split, dp_val_mask  # noqa: E402
+from harness.recipe import Recipe, parse_grid, steps_for  # noqa: E402
 from harness.results import read_json, write_json  # noqa: E402
 from harness.runs import (  # noqa: E402
     checkpoint_mtimes,
@@ -72,17 +73,17 @@ def test_dp_split_on_real_pusht_frames_and_anchors():
 
 
 def test_steps_and_checkpoints():
-    assert bench.steps_for(200, 10726, 256) == 8380
+    assert steps_for(200, 10726, 256) == 8380
     assert checkpoint_steps(8380, 419) == [419 * k for k in range(1, 21)]
     assert checkpoint_steps(7, 2) == [2, 4, 6, 7]
 
 
 def test_parse_grid_overrides_base_and_rejects_unknown_keys():
-    base = bench.Recipe()
-    cells = bench.parse_grid("lr=3e-4;lr=3e-4,dim=256", base)
+    base = Recipe()
+    cells = parse_grid("lr=3e-4;lr=3e-4,dim=256", base)
     assert [(r.lr, r.dim, r.layers) for r in cells] == [(3e-4, 128, 4), (3e-4, 256, 4)]
     with pytest.raises(SystemExit, match="keys"):
-        bench.parse_grid("width=256", base)
+        parse_grid("width=256", base)
 
 
 def _job_args(**overrides):
@@ -203,7 +204,7 @@ def test_ablation_rows_take_the_last_five_checkpoints_and_pair_each_variant_with
 
 def test_sketch_error_wall_time_survives_a_rerun_that_finds_everything_cached(tmp_path, monkeypatch):
     run_dir = tmp_path / "pam_seed0"
-    job = bench.Job("pam", 0, bench.Recipe(), ("runs",), run_dir, 10, 5, ddpm=False)
+    job = bench.Job("pam", 0, Recipe(), ("runs",), run_dir, 10, 5, ddpm=False)
     args = argparse.Namespace(
         eval_lead=0.125,
         data_root=tmp_path,
@@ -287,7 +288,7 @@ def test_ship_run_exports_the_final_checkpoint_with_its_commands_and_expected_nu
     monkeypatch.setattr(bench, "SHIP_DIR", tmp_path / "shipped")
     monkeypatch.setattr(bench, "REPO", tmp_path)
     run_dir = tmp_path / "runs" / "pam_seed0"
-    job = bench.Job("pam", 0, bench.Recipe(), ("runs",), run_dir, steps=4, save_freq=2, ddpm=True)
+    job = bench.Job("pam", 0, Recipe(), ("runs",), run_dir, steps=4, save_freq=2, ddpm=True)
     trained_checkpoint(run_dir / "checkpoints" / "000004" / "pretrained_model")
     (run_dir.parent / "pam_seed0.timing.json").write_text(
         json.dumps({"command": [f"{bench.BIN}/lerobot-pam-train", f"--output_dir={run_dir}", "--steps=4"]})
@@ -356,7 +357,7 @@ def test_eval_during_training_evaluates_each_checkpoint_as_the_trainer_writes_it
     import threading
 
     run_dir = tmp_path / "bidirectional_seed0"
-    job = bench.Job("bidirectional", 0, bench.Recipe(), ("runs",), run_dir, steps=4, save_freq=2, ddpm=True)
+    job = bench.Job("bidirectional", 0, Recipe(), ("runs",), run_dir, steps=4, save_freq=2, ddpm=True)
     release = {step: threading.Event() for step in (2, 4)}
     seen = []
 
@@ -404,7 +405,7 @@ def test_eval_during_training_evaluates_each_checkpoint_as_the_trainer_writes_it
 
 def test_from_shipped_evaluates_the_shipped_final_checkpoint_and_trains_nothing(tmp_path, monkeypatch):
     shipped = ROOT / "benchmarks" / "checkpoints" / "pusht_keypoints" / "pam_seed0"
-    recipe = bench.Recipe(4, 128, 4, 256, 3e-4, 500, 150.0)
+    recipe = Recipe(4, 128, 4, 256, 3e-4, 500, 150.0)
     job = bench.Job(
         "zero_lead", 0, recipe, ("runs",), tmp_path / "pam_seed0", steps=6285, save_freq=419, ddpm=True
     )
@@ -456,7 +457,7 @@ def test_ship_keeps_one_copy_of_the_packaged_run_and_links_to_it(tmp_path, monke
     monkeypatch.setattr(bench, "REPO", tmp_path)
     monkeypatch.setattr(packaged, "HERE", tmp_path / "package")
     job = bench.Job(
-        "pam", 0, bench.Recipe(), ("runs",), tmp_path / "runs" / "pam_seed0", steps=4, save_freq=2, ddpm=False
+        "pam", 0, Recipe(), ("runs",), tmp_path / "runs" / "pam_seed0", steps=4, save_freq=2, ddpm=False
     )
     monkeypatch.setattr(bench, "make_jobs", lambda args, split: [job])
 
