@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 from harness import make_parser, parse_ints, parse_list, write_json
+from harness.loss_gap import gap_report, plot_loss_gap, smooth
 from harness.model_step import (
     compile_policy,
     environment,
@@ -98,77 +99,6 @@ def loss_curves(meta, root: Path, args) -> dict:
                 values.append(arm.policy.forward(batch)[0].item())
         scores[precision] = sum(values) / len(values)
     return {"losses": losses, "heldout_fp32_loss": scores}
-
-
-def curve_report(curves: dict, window: int) -> dict:
-    fp32, bf16 = curves["losses"]["fp32"], curves["losses"]["bf16"]
-    window = min(window, len(fp32))
-    tail32, tail16 = fp32[-window:], bf16[-window:]
-    diffs = [b - a for a, b in zip(tail32, tail16)]
-    mean32, mean16 = statistics.fmean(tail32), statistics.fmean(tail16)
-    sem = statistics.stdev(diffs) / math.sqrt(len(diffs)) if len(diffs) > 1 else float("nan")
-    held = curves["heldout_fp32_loss"]
-    return {
-        "final_window_steps": window,
-        "final_window_mean_loss": {"fp32": mean32, "bf16": mean16},
-        "relative_gap": (mean16 - mean32) / mean32,
-        "paired_diff_mean": statistics.fmean(diffs),
-        "paired_diff_sem": sem,
-        "heldout_fp32_loss": held,
-        "heldout_relative_gap": (held["bf16"] - held["fp32"]) / held["fp32"],
-    }
-
-
-def smooth(values: list[float], window: int) -> list[float]:
-    out, total = [], 0.0
-    for i, v in enumerate(values):
-        total += v
-        if i >= window:
-            total -= values[i - window]
-        out.append(total / min(i + 1, window))
-    return out
-
-
-def plot_curves(curves: dict, report: dict, window: int, path: Path, batch_size: int) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (top, bottom) = plt.subplots(
-        2, 1, figsize=(7, 6), sharex=True, gridspec_kw={"height_ratios": [3, 1.3]}
-    )
-    styles = {
-        "fp32": ("tab:blue", 4.0, "-"),
-        "bf16": ("tab:orange", 1.5, "--"),
-    }  # bf16 drawn over a wide fp32 line
-    for precision, losses in curves["losses"].items():
-        steps = range(1, len(losses) + 1)
-        color, width, dash = styles[precision]
-        top.plot(steps, losses, color=color, alpha=0.2, lw=0.8)
-        top.plot(
-            steps,
-            smooth(losses, window),
-            color=color,
-            lw=width,
-            ls=dash,
-            label=f"{precision} (mean of last {report['final_window_steps']}: "
-            f"{report['final_window_mean_loss'][precision]:.4f})",
-        )
-    top.set_yscale("log")
-    top.set_ylabel("training loss (Eq. 5)")
-    top.set_title(f"PAM 4x128, keypoint Push-T, batch {batch_size}: fp32 vs bf16 autocast")
-    top.legend(fontsize=8)
-    top.grid(alpha=0.3)
-    diff = [b - a for a, b in zip(curves["losses"]["fp32"], curves["losses"]["bf16"])]
-    bottom.plot(range(1, len(diff) + 1), smooth(diff, window), color="tab:gray", lw=1.5)
-    bottom.axhline(0, color="black", lw=0.6)
-    bottom.set_ylabel("bf16 - fp32\n(smoothed)")
-    bottom.set_xlabel("training step (same batches and noise in both)")
-    bottom.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def compile_training(meta, root: Path, args, precision: str) -> dict:
@@ -355,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.replot:
         saved = json.loads(args.output.read_text())["loss_curve"]
-        plot_curves(saved, saved, saved["smoothing_window"], args.plot, saved["batch_size"])
+        plot_loss_gap(saved, saved, saved["smoothing_window"], args.plot, saved["batch_size"])
         print(f"plot: {args.plot}")
         return 0
     if len(args.time_steps) == 1:
@@ -387,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.curve_steps > 0:
         curves = loss_curves(meta, args.data_root, args)
-        report = curve_report(curves, args.final_window)
+        report = gap_report(curves, args.final_window)
         out["loss_curve"] = {
             "batch_size": args.curve_batch,
             "steps": args.curve_steps,
@@ -397,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
             "smoothed": {p: smooth(v, args.smooth) for p, v in curves["losses"].items()},
         }
         args.plot.parent.mkdir(parents=True, exist_ok=True)
-        plot_curves(curves, report, args.smooth, args.plot, args.curve_batch)
+        plot_loss_gap(curves, report, args.smooth, args.plot, args.curve_batch)
         print(
             f"(b) final {report['final_window_steps']} steps: fp32 {report['final_window_mean_loss']['fp32']:.4f},"
             f" bf16 {report['final_window_mean_loss']['bf16']:.4f}, gap {report['relative_gap'] * 100:+.2f}%;"
