@@ -55,6 +55,7 @@ from harness import (  # noqa: E402
     add_flags,
     as_typed,
     make_parser,
+    parse_arm_seeds,
     parse_unique,
     read_json,
     require_positive,
@@ -395,18 +396,7 @@ def ship(args, split: dict) -> None:
         )
 
 
-# ── Main ─────────────────────────────────────────────────────────────────────────────────
-
-
-def parse_job_list(spec: str) -> list[tuple[str, int]]:
-    """'pam:1,auxiliary_only:0' -> [("pam", 1), ("auxiliary_only", 0)], in the order given."""
-    pairs = []
-    for item in parse_unique(spec, "jobs"):
-        arm, sep, seed = item.partition(":")
-        if not sep or not seed.strip().lstrip("-").isdigit():
-            raise SystemExit(f"Bad --jobs item {item!r}: write ARM:SEED, e.g. pam:1.")
-        pairs.append((arm.strip(), int(seed)))
-    return pairs
+# ── Jobs, protocol and command line ───────────────────────────────────────────────────────
 
 
 def parse_arms_and_seeds(args) -> tuple[list[str], list[int]]:
@@ -415,7 +405,7 @@ def parse_arms_and_seeds(args) -> tuple[list[str], list[int]]:
     if getattr(args, "jobs", None):
         if args.pilot:
             raise SystemExit("--jobs is for the main runs and ablations; --pilot takes --arms.")
-        pairs = parse_job_list(args.jobs)
+        pairs = parse_arm_seeds(args.jobs, "jobs")
         arms, seeds = list(dict.fromkeys(a for a, _ in pairs)), list(dict.fromkeys(s for _, s in pairs))
     unknown = [a for a in arms if a not in ARMS and a not in EVAL_ONLY_ARMS]
     if unknown:
@@ -443,7 +433,11 @@ def make_jobs(args, split: dict) -> list[Job]:
             count = len(checkpoint_steps(steps, save_freq))
             print(f"warning: {count} checkpoints per run; the protocol asks for >= 10.")
         ordered = sorted(arms, key=lambda a: (a in EVAL_ONLY_ARMS, a != "pam"))  # trainers first, PAM leading
-        pairs = parse_job_list(args.jobs) if args.jobs else [(arm, seed) for seed in seeds for arm in ordered]
+        pairs = (
+            parse_arm_seeds(args.jobs, "jobs")
+            if args.jobs
+            else [(arm, seed) for seed in seeds for arm in ordered]
+        )
         for arm, seed in pairs:
             trained = EVAL_ONLY_ARMS.get(arm, (arm, None))[0]
             jobs.append(

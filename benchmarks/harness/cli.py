@@ -43,6 +43,18 @@ def parse_unique(spec: str, what: str, cast=str) -> list:
     return items
 
 
+def parse_arm_seeds(spec: str, what: str) -> list[tuple[str, int]]:
+    """'pam:1,auxiliary_only:0' -> [("pam", 1), ("auxiliary_only", 0)], in the order given; a repeat or an
+    item that is not ARM:SEED exits naming the flag --`what`."""
+    pairs = []
+    for item in parse_unique(spec, what):
+        arm, sep, seed = item.partition(":")
+        if not sep or not seed.strip().lstrip("-").isdigit():
+            raise SystemExit(f"Bad --{what} item {item!r}: write ARM:SEED, e.g. pam:1.")
+        pairs.append((arm.strip(), int(seed)))
+    return pairs
+
+
 def parse_sizes(text: str | None) -> list[tuple[int | None, int | None]]:
     """'8x256,4x128' -> [(8, 256), (4, 128)]; None -> PamConfig's size (or --layers)."""
     if not text:
