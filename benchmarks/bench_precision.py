@@ -228,6 +228,72 @@ def payoff(compile_s: float, saving_s: float, count: int, unit: str) -> dict:
     }
 
 
+def step_times(meta, args) -> dict:
+    """(a) per batch size: fp32 and bf16 step times and the speedup, printed as they come."""
+    rows = {}
+    for size, steps in zip(args.batch_sizes, args.time_steps):
+        row = model_step_times(meta, args.data_root, args, size, ["fp32", "bf16"], steps)
+        row["bf16_speedup"] = row["fp32"]["median_s"] / row["bf16"]["median_s"]
+        rows[f"batch_{size}"] = row
+        print(
+            f"(a) batch {size}: fp32 {row['fp32']['median_s'] * 1e3:.0f} ms, bf16 {row['bf16']['median_s'] * 1e3:.0f} ms,"
+            f" speedup {row['bf16_speedup']:.2f}x",
+            flush=True,
+        )
+    return rows
+
+
+def loss_curve(meta, args) -> dict:
+    """(b) both loss curves and their gap, with the figure at --plot."""
+    curves = loss_curves(meta, args.data_root, args)
+    report = gap_report(curves, args.final_window)
+    row = {
+        "batch_size": args.curve_batch,
+        "steps": args.curve_steps,
+        **report,
+        "smoothing_window": args.smooth,
+        "losses": curves["losses"],
+        "smoothed": {p: smooth(v, args.smooth) for p, v in curves["losses"].items()},
+    }
+    args.plot.parent.mkdir(parents=True, exist_ok=True)
+    plot_loss_gap(curves, report, args.smooth, args.plot, args.curve_batch)
+    print(
+        f"(b) final {report['final_window_steps']} steps: fp32 {report['final_window_mean_loss']['fp32']:.4f},"
+        f" bf16 {report['final_window_mean_loss']['bf16']:.4f}, gap {report['relative_gap'] * 100:+.2f}%;"
+        f" held-out fp32 score gap {report['heldout_relative_gap'] * 100:+.2f}%  plot: {args.plot}",
+        flush=True,
+    )
+    return row
+
+
+def compile_training_rows(meta, args) -> dict:
+    """(c) training, per --compile-precisions entry, printed as they come."""
+    rows = {}
+    for precision in args.compile_precisions:
+        row = rows[precision] = compile_training(meta, args.data_root, args, precision)
+        print(
+            f"(c) train {precision} b{args.compile_batch}: compile {row['compile_s']:.0f} s, eager "
+            f"{row['eager']['median_s'] * 1e3:.0f} ms, compiled {row['compiled']['median_s'] * 1e3:.0f} ms "
+            f"({row['speedup']:.2f}x), break-even {fmt_count(row['break_even_steps'])} steps",
+            flush=True,
+        )
+    return rows
+
+
+def compile_inference_rows(meta, args) -> dict:
+    """(c) inference, per batch size, printed."""
+    rows = compile_inference(meta, args.data_root, args)
+    for name, row in rows.items():
+        if isinstance(row, dict):
+            print(
+                f"(c) infer {name}: compile {row['compile_s']:.0f} s, eager {row['eager']['median_s'] * 1e3:.1f} ms,"
+                f" compiled {row['compiled']['median_s'] * 1e3:.1f} ms ({row['speedup']:.2f}x),"
+                f" net over a {args.eval_episodes}-episode eval {row[f'net_saving_s_over_{row["replans_in_eval"]}_replans']:.0f} s",
+                flush=True,
+            )
+    return rows
+
+
 # ----------------------------------------------------------------------------------------- main
 
 
@@ -304,57 +370,12 @@ def main(argv: list[str] | None = None) -> int:
     out = {"environment": environment(args), "args": {k: str(v) for k, v in vars(args).items()}}
     wall = time.perf_counter()
 
-    out["step_time"] = {}
-    for size, steps in zip(args.batch_sizes, args.time_steps):
-        row = model_step_times(meta, args.data_root, args, size, ["fp32", "bf16"], steps)
-        row["bf16_speedup"] = row["fp32"]["median_s"] / row["bf16"]["median_s"]
-        out["step_time"][f"batch_{size}"] = row
-        print(
-            f"(a) batch {size}: fp32 {row['fp32']['median_s'] * 1e3:.0f} ms, bf16 {row['bf16']['median_s'] * 1e3:.0f} ms,"
-            f" speedup {row['bf16_speedup']:.2f}x",
-            flush=True,
-        )
-
+    out["step_time"] = step_times(meta, args)
     if args.curve_steps > 0:
-        curves = loss_curves(meta, args.data_root, args)
-        report = gap_report(curves, args.final_window)
-        out["loss_curve"] = {
-            "batch_size": args.curve_batch,
-            "steps": args.curve_steps,
-            **report,
-            "smoothing_window": args.smooth,
-            "losses": curves["losses"],
-            "smoothed": {p: smooth(v, args.smooth) for p, v in curves["losses"].items()},
-        }
-        args.plot.parent.mkdir(parents=True, exist_ok=True)
-        plot_loss_gap(curves, report, args.smooth, args.plot, args.curve_batch)
-        print(
-            f"(b) final {report['final_window_steps']} steps: fp32 {report['final_window_mean_loss']['fp32']:.4f},"
-            f" bf16 {report['final_window_mean_loss']['bf16']:.4f}, gap {report['relative_gap'] * 100:+.2f}%;"
-            f" held-out fp32 score gap {report['heldout_relative_gap'] * 100:+.2f}%  plot: {args.plot}",
-            flush=True,
-        )
-
+        out["loss_curve"] = loss_curve(meta, args)
     if not args.skip_compile:
-        out["compile_training"] = {}
-        for precision in args.compile_precisions:
-            row = compile_training(meta, args.data_root, args, precision)
-            out["compile_training"][precision] = row
-            print(
-                f"(c) train {precision} b{args.compile_batch}: compile {row['compile_s']:.0f} s, eager "
-                f"{row['eager']['median_s'] * 1e3:.0f} ms, compiled {row['compiled']['median_s'] * 1e3:.0f} ms "
-                f"({row['speedup']:.2f}x), break-even {fmt_count(row['break_even_steps'])} steps",
-                flush=True,
-            )
-        out["compile_inference"] = compile_inference(meta, args.data_root, args)
-        for name, row in out["compile_inference"].items():
-            if isinstance(row, dict):
-                print(
-                    f"(c) infer {name}: compile {row['compile_s']:.0f} s, eager {row['eager']['median_s'] * 1e3:.1f} ms,"
-                    f" compiled {row['compiled']['median_s'] * 1e3:.1f} ms ({row['speedup']:.2f}x),"
-                    f" net over a {args.eval_episodes}-episode eval {row[f'net_saving_s_over_{row["replans_in_eval"]}_replans']:.0f} s",
-                    flush=True,
-                )
+        out["compile_training"] = compile_training_rows(meta, args)
+        out["compile_inference"] = compile_inference_rows(meta, args)
     out["wall_s"] = time.perf_counter() - wall
     write_json(args.output, out)
     print(f"wrote {args.output} ({out['wall_s']:.0f} s)")
