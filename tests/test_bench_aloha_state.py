@@ -122,3 +122,38 @@ def test_shipped_state_checkpoints_are_the_benchmark_rows_and_name_their_trainin
     train = reproduce["train_command"]
     assert f"--policy.num_control_points={config['num_control_points']}" in train
     assert ("--policy.use_sketch=false" in train) == (not config["use_sketch"]) == (arm == "action_only")
+
+
+def test_an_evaluation_on_other_episodes_is_not_reused_and_its_record_has_a_wilson_interval(tmp_path):
+    from harness.evals import finished_eval, success_record, success_summary
+    from harness.results import write_json
+
+    assert finished_eval(tmp_path, 2) is None
+    metrics = {"successes": [True, False], "max_rewards": [4.0, 1.0]}
+    write_json(tmp_path / "eval_info.json", {"per_task": [{"metrics": metrics}]})
+    with pytest.raises(SystemExit, match="holds an evaluation on 2 episodes, not 3"):
+        finished_eval(tmp_path, 3)
+    record = success_record(finished_eval(tmp_path, 2), first_seed=100000)
+    assert (record["pc_success"], record["avg_max_reward"], record["first_seed"]) == (50.0, 2.5, 100000)
+    assert record["wilson95"][0] < 0.5 < record["wilson95"][1]
+    assert "first_seed" not in success_summary(record)
+
+
+def test_training_resumes_from_the_last_checkpoint_else_starts_afresh(tmp_path, monkeypatch):
+    import harness.runs as runs
+
+    commands = []
+    monkeypatch.setattr(runs, "run_logged", lambda cmd, log, threads: commands.append(cmd))
+    run = tmp_path / "pam"
+    (run / "stale").mkdir(parents=True)  # killed before its first checkpoint
+    final = runs.train_resumable(run, 10, "train", ["train", "--fresh"], tmp_path / "log", 1)
+    assert commands == [["train", "--fresh"]] and not run.exists()
+    config = run / "checkpoints" / "000004" / "pretrained_model" / "train_config.json"
+    config.parent.mkdir(parents=True)
+    config.write_text("{}")
+    (run / "checkpoints" / "last").symlink_to("000004")
+    runs.train_resumable(run, 10, "train", ["train", "--fresh"], tmp_path / "log", 1)
+    assert commands[-1][0] == "train" and "--resume=true" in commands[-1]
+    final.mkdir(parents=True)
+    runs.train_resumable(run, 10, "train", ["train", "--fresh"], tmp_path / "log", 1)
+    assert len(commands) == 2  # done: nothing run
