@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 from harness import make_parser, parse_ints, parse_list, write_json
+from harness.loss_gap import gap_report, plot_loss_gap, smooth
 from harness.model_step import (
     compile_policy,
     environment,
@@ -98,77 +99,6 @@ def loss_curves(meta, root: Path, args) -> dict:
                 values.append(arm.policy.forward(batch)[0].item())
         scores[precision] = sum(values) / len(values)
     return {"losses": losses, "heldout_fp32_loss": scores}
-
-
-def curve_report(curves: dict, window: int) -> dict:
-    fp32, bf16 = curves["losses"]["fp32"], curves["losses"]["bf16"]
-    window = min(window, len(fp32))
-    tail32, tail16 = fp32[-window:], bf16[-window:]
-    diffs = [b - a for a, b in zip(tail32, tail16)]
-    mean32, mean16 = statistics.fmean(tail32), statistics.fmean(tail16)
-    sem = statistics.stdev(diffs) / math.sqrt(len(diffs)) if len(diffs) > 1 else float("nan")
-    held = curves["heldout_fp32_loss"]
-    return {
-        "final_window_steps": window,
-        "final_window_mean_loss": {"fp32": mean32, "bf16": mean16},
-        "relative_gap": (mean16 - mean32) / mean32,
-        "paired_diff_mean": statistics.fmean(diffs),
-        "paired_diff_sem": sem,
-        "heldout_fp32_loss": held,
-        "heldout_relative_gap": (held["bf16"] - held["fp32"]) / held["fp32"],
-    }
-
-
-def smooth(values: list[float], window: int) -> list[float]:
-    out, total = [], 0.0
-    for i, v in enumerate(values):
-        total += v
-        if i >= window:
-            total -= values[i - window]
-        out.append(total / min(i + 1, window))
-    return out
-
-
-def plot_curves(curves: dict, report: dict, window: int, path: Path, batch_size: int) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (top, bottom) = plt.subplots(
-        2, 1, figsize=(7, 6), sharex=True, gridspec_kw={"height_ratios": [3, 1.3]}
-    )
-    styles = {
-        "fp32": ("tab:blue", 4.0, "-"),
-        "bf16": ("tab:orange", 1.5, "--"),
-    }  # bf16 drawn over a wide fp32 line
-    for precision, losses in curves["losses"].items():
-        steps = range(1, len(losses) + 1)
-        color, width, dash = styles[precision]
-        top.plot(steps, losses, color=color, alpha=0.2, lw=0.8)
-        top.plot(
-            steps,
-            smooth(losses, window),
-            color=color,
-            lw=width,
-            ls=dash,
-            label=f"{precision} (mean of last {report['final_window_steps']}: "
-            f"{report['final_window_mean_loss'][precision]:.4f})",
-        )
-    top.set_yscale("log")
-    top.set_ylabel("training loss (Eq. 5)")
-    top.set_title(f"PAM 4x128, keypoint Push-T, batch {batch_size}: fp32 vs bf16 autocast")
-    top.legend(fontsize=8)
-    top.grid(alpha=0.3)
-    diff = [b - a for a, b in zip(curves["losses"]["fp32"], curves["losses"]["bf16"])]
-    bottom.plot(range(1, len(diff) + 1), smooth(diff, window), color="tab:gray", lw=1.5)
-    bottom.axhline(0, color="black", lw=0.6)
-    bottom.set_ylabel("bf16 - fp32\n(smoothed)")
-    bottom.set_xlabel("training step (same batches and noise in both)")
-    bottom.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def compile_training(meta, root: Path, args, precision: str) -> dict:
@@ -298,6 +228,72 @@ def payoff(compile_s: float, saving_s: float, count: int, unit: str) -> dict:
     }
 
 
+def step_times(meta, args) -> dict:
+    """(a) per batch size: fp32 and bf16 step times and the speedup, printed as they come."""
+    rows = {}
+    for size, steps in zip(args.batch_sizes, args.time_steps):
+        row = model_step_times(meta, args.data_root, args, size, ["fp32", "bf16"], steps)
+        row["bf16_speedup"] = row["fp32"]["median_s"] / row["bf16"]["median_s"]
+        rows[f"batch_{size}"] = row
+        print(
+            f"(a) batch {size}: fp32 {row['fp32']['median_s'] * 1e3:.0f} ms, bf16 {row['bf16']['median_s'] * 1e3:.0f} ms,"
+            f" speedup {row['bf16_speedup']:.2f}x",
+            flush=True,
+        )
+    return rows
+
+
+def loss_curve(meta, args) -> dict:
+    """(b) both loss curves and their gap, with the figure at --plot."""
+    curves = loss_curves(meta, args.data_root, args)
+    report = gap_report(curves, args.final_window)
+    row = {
+        "batch_size": args.curve_batch,
+        "steps": args.curve_steps,
+        **report,
+        "smoothing_window": args.smooth,
+        "losses": curves["losses"],
+        "smoothed": {p: smooth(v, args.smooth) for p, v in curves["losses"].items()},
+    }
+    args.plot.parent.mkdir(parents=True, exist_ok=True)
+    plot_loss_gap(curves, report, args.smooth, args.plot, args.curve_batch)
+    print(
+        f"(b) final {report['final_window_steps']} steps: fp32 {report['final_window_mean_loss']['fp32']:.4f},"
+        f" bf16 {report['final_window_mean_loss']['bf16']:.4f}, gap {report['relative_gap'] * 100:+.2f}%;"
+        f" held-out fp32 score gap {report['heldout_relative_gap'] * 100:+.2f}%  plot: {args.plot}",
+        flush=True,
+    )
+    return row
+
+
+def compile_training_rows(meta, args) -> dict:
+    """(c) training, per --compile-precisions entry, printed as they come."""
+    rows = {}
+    for precision in args.compile_precisions:
+        row = rows[precision] = compile_training(meta, args.data_root, args, precision)
+        print(
+            f"(c) train {precision} b{args.compile_batch}: compile {row['compile_s']:.0f} s, eager "
+            f"{row['eager']['median_s'] * 1e3:.0f} ms, compiled {row['compiled']['median_s'] * 1e3:.0f} ms "
+            f"({row['speedup']:.2f}x), break-even {fmt_count(row['break_even_steps'])} steps",
+            flush=True,
+        )
+    return rows
+
+
+def compile_inference_rows(meta, args) -> dict:
+    """(c) inference, per batch size, printed."""
+    rows = compile_inference(meta, args.data_root, args)
+    for name, row in rows.items():
+        if isinstance(row, dict):
+            print(
+                f"(c) infer {name}: compile {row['compile_s']:.0f} s, eager {row['eager']['median_s'] * 1e3:.1f} ms,"
+                f" compiled {row['compiled']['median_s'] * 1e3:.1f} ms ({row['speedup']:.2f}x),"
+                f" net over a {args.eval_episodes}-episode eval {row[f'net_saving_s_over_{row["replans_in_eval"]}_replans']:.0f} s",
+                flush=True,
+            )
+    return rows
+
+
 # ----------------------------------------------------------------------------------------- main
 
 
@@ -355,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.replot:
         saved = json.loads(args.output.read_text())["loss_curve"]
-        plot_curves(saved, saved, saved["smoothing_window"], args.plot, saved["batch_size"])
+        plot_loss_gap(saved, saved, saved["smoothing_window"], args.plot, saved["batch_size"])
         print(f"plot: {args.plot}")
         return 0
     if len(args.time_steps) == 1:
@@ -374,57 +370,12 @@ def main(argv: list[str] | None = None) -> int:
     out = {"environment": environment(args), "args": {k: str(v) for k, v in vars(args).items()}}
     wall = time.perf_counter()
 
-    out["step_time"] = {}
-    for size, steps in zip(args.batch_sizes, args.time_steps):
-        row = model_step_times(meta, args.data_root, args, size, ["fp32", "bf16"], steps)
-        row["bf16_speedup"] = row["fp32"]["median_s"] / row["bf16"]["median_s"]
-        out["step_time"][f"batch_{size}"] = row
-        print(
-            f"(a) batch {size}: fp32 {row['fp32']['median_s'] * 1e3:.0f} ms, bf16 {row['bf16']['median_s'] * 1e3:.0f} ms,"
-            f" speedup {row['bf16_speedup']:.2f}x",
-            flush=True,
-        )
-
+    out["step_time"] = step_times(meta, args)
     if args.curve_steps > 0:
-        curves = loss_curves(meta, args.data_root, args)
-        report = curve_report(curves, args.final_window)
-        out["loss_curve"] = {
-            "batch_size": args.curve_batch,
-            "steps": args.curve_steps,
-            **report,
-            "smoothing_window": args.smooth,
-            "losses": curves["losses"],
-            "smoothed": {p: smooth(v, args.smooth) for p, v in curves["losses"].items()},
-        }
-        args.plot.parent.mkdir(parents=True, exist_ok=True)
-        plot_curves(curves, report, args.smooth, args.plot, args.curve_batch)
-        print(
-            f"(b) final {report['final_window_steps']} steps: fp32 {report['final_window_mean_loss']['fp32']:.4f},"
-            f" bf16 {report['final_window_mean_loss']['bf16']:.4f}, gap {report['relative_gap'] * 100:+.2f}%;"
-            f" held-out fp32 score gap {report['heldout_relative_gap'] * 100:+.2f}%  plot: {args.plot}",
-            flush=True,
-        )
-
+        out["loss_curve"] = loss_curve(meta, args)
     if not args.skip_compile:
-        out["compile_training"] = {}
-        for precision in args.compile_precisions:
-            row = compile_training(meta, args.data_root, args, precision)
-            out["compile_training"][precision] = row
-            print(
-                f"(c) train {precision} b{args.compile_batch}: compile {row['compile_s']:.0f} s, eager "
-                f"{row['eager']['median_s'] * 1e3:.0f} ms, compiled {row['compiled']['median_s'] * 1e3:.0f} ms "
-                f"({row['speedup']:.2f}x), break-even {fmt_count(row['break_even_steps'])} steps",
-                flush=True,
-            )
-        out["compile_inference"] = compile_inference(meta, args.data_root, args)
-        for name, row in out["compile_inference"].items():
-            if isinstance(row, dict):
-                print(
-                    f"(c) infer {name}: compile {row['compile_s']:.0f} s, eager {row['eager']['median_s'] * 1e3:.1f} ms,"
-                    f" compiled {row['compiled']['median_s'] * 1e3:.1f} ms ({row['speedup']:.2f}x),"
-                    f" net over a {args.eval_episodes}-episode eval {row[f'net_saving_s_over_{row["replans_in_eval"]}_replans']:.0f} s",
-                    flush=True,
-                )
+        out["compile_training"] = compile_training_rows(meta, args)
+        out["compile_inference"] = compile_inference_rows(meta, args)
     out["wall_s"] = time.perf_counter() - wall
     write_json(args.output, out)
     print(f"wrote {args.output} ({out['wall_s']:.0f} s)")

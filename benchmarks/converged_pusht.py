@@ -50,43 +50,34 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # harness, also when imported by file path (tests)
 from harness import (  # noqa: E402
+    add_flags,
     as_typed,
     make_parser,
-    markdown_table,
+    parse_arm_seeds,
     parse_unique,
     read_json,
     require_positive,
     set_result,
-    write_json,  # noqa: F401 (tests/test_bench_converged.py reaches these harness helpers through the driver)
 )
-from harness.curves import (  # noqa: E402
-    LAST_K,
-    equal_time_rows,
-    paired_rows,
-    per_episode,
-    plot_by_epoch,
-    plot_curves,
-    print_paired,
-    print_run_table,
-    print_sketch_errors,
-    print_stage_times,
-)
+from harness.converged_report import report  # noqa: E402
 from harness.evals import cached_eval, eval_record  # noqa: E402
-from harness.pusht import OBS_TYPE, REPO_ID, ensure_pusht, episode_lengths  # noqa: E402
-from harness.report import fmt, pyplot, save_epoch_plot  # noqa: E402
+from harness.pusht import (  # noqa: E402
+    DROP_N_LAST_FRAMES,
+    OBS_TYPE,
+    REPO_ID,
+    dp_split,
+    ensure_pusht,
+    episode_lengths,
+)
+from harness.recipe import Recipe, parse_grid, steps_for  # noqa: E402
 from harness.runs import (  # noqa: E402
     BIN,
     POLL_S,
     REPO,
     check_resumable,
-    checkpoint_mtimes,  # noqa: F401 (tested through the driver, as write_json)
     checkpoint_steps,
-    fresh_checkpoint_times,  # noqa: F401
-    last_complete_step,  # noqa: F401
     lock_out_dir,
     record_checkpoints,
     resolve_cli,
@@ -97,21 +88,10 @@ from harness.runs import (  # noqa: E402
     wait_for_checkpoint,
 )
 from harness.ship import REPRODUCE_FILE, export_checkpoint, move_into_package  # noqa: E402
-from harness.sketch_error import (  # noqa: E402
-    collected,
-    path_rmse,  # noqa: F401 (tested through the driver, as write_json)
-    sketch_errors_of_run,
-    true_sketch_paths,  # noqa: F401
-)
-from harness.stats import (  # noqa: E402
-    bootstrap_ci,  # noqa: F401 (tested through the driver, as write_json)
-    paired_difference,
-)
+from harness.sketch_error import collected, sketch_errors_of_run  # noqa: E402
 
 from lerobot_pam.precision import cpu_name as processor_name  # noqa: E402
 from lerobot_pam.precision import native_bf16  # noqa: E402
-
-DROP_N_LAST_FRAMES = 7  # PamConfig.drop_n_last_frames (the default; the runs do not change it)
 
 ARMS: dict[str, list[str]] = {
     "pam": [],
@@ -127,116 +107,6 @@ MAIN_ARMS = {"pam": "tab:orange", "action_only": "tab:blue"}
 SAMPLERS = {"ddim16": ("ddim", 16), "ddpm100": ("ddpm", 100)}
 SHIP_DIR = REPO / "benchmarks" / "checkpoints" / "pusht_keypoints"
 PACKAGED = ("pam", 0)  # the run whose checkpoint ships inside the package (lerobot_pam.checkpoints)
-
-
-# ── Split (Diffusion Policy's, exactly) ───────────────────────────────────────────────────
-
-
-def dp_val_mask(n_episodes: int, val_ratio: float, seed: int) -> np.ndarray:
-    """diffusion_policy.common.sampler.get_val_mask."""
-    val_mask = np.zeros(n_episodes, dtype=bool)
-    if val_ratio <= 0:
-        return val_mask
-    n_val = min(max(1, round(n_episodes * val_ratio)), n_episodes - 1)
-    val_mask[np.random.default_rng(seed=seed).choice(n_episodes, size=n_val, replace=False)] = True
-    return val_mask
-
-
-def dp_downsample_mask(mask: np.ndarray, max_n: int | None, seed: int) -> np.ndarray:
-    """diffusion_policy.common.sampler.downsample_mask."""
-    if max_n is None or mask.sum() <= max_n:
-        return mask
-    current = np.nonzero(mask)[0]
-    chosen = current[np.random.default_rng(seed=seed).choice(len(current), size=int(max_n), replace=False)]
-    train_mask = np.zeros_like(mask)
-    train_mask[chosen] = True
-    return train_mask
-
-
-def dp_split(lengths: list[int], seed: int, val_ratio: float, max_train_episodes: int | None) -> dict:
-    """Train/val episode indices, frames and anchors of Chi et al.'s split (PushTLowdimDataset)."""
-    n = len(lengths)
-    if not 0 <= val_ratio < 1:
-        raise SystemExit(f"--val-ratio must lie in [0, 1), got {val_ratio}.")
-    val_mask = dp_val_mask(n, val_ratio, seed)
-    if max_train_episodes is not None and not 1 <= max_train_episodes <= n - val_mask.sum():
-        raise SystemExit(
-            f"--max-train-episodes must lie in [1, {n - val_mask.sum()}] for {n} episodes with "
-            f"val_ratio {val_ratio}, got {max_train_episodes}."
-        )
-    train = np.nonzero(dp_downsample_mask(~val_mask, max_train_episodes, seed))[0].tolist()
-    lengths_arr = np.asarray(lengths)
-    return {
-        "seed": seed,
-        "val_ratio": val_ratio,
-        "max_train_episodes": max_train_episodes,
-        "val": np.nonzero(val_mask)[0].tolist(),
-        "train": train,
-        "frames": int(lengths_arr[train].sum()),
-        "anchors": int(np.maximum(lengths_arr[train] - DROP_N_LAST_FRAMES, 0).sum()),
-    }
-
-
-# ── Recipe and schedule ──────────────────────────────────────────────────────────────────
-
-
-@dataclass(frozen=True)
-class Recipe:
-    layers: int = 4
-    dim: int = 128
-    heads: int = 4
-    batch: int = 256
-    lr: float = 3e-4
-    warmup: int = 500
-    epochs: float = 150.0
-
-    @property
-    def name(self) -> str:
-        return f"{self.layers}x{self.dim}_b{self.batch}_lr{self.lr:g}_w{self.warmup}_e{self.epochs:g}"
-
-    def validate(self) -> None:
-        problems = [
-            msg
-            for bad, msg in [
-                (self.layers < 1 or self.dim < 1 or self.heads < 1, "layers, dim and heads must be >= 1"),
-                (
-                    self.dim % max(self.heads, 1) != 0,
-                    f"dim {self.dim} must be divisible by heads {self.heads}",
-                ),
-                (self.batch < 1, "batch size must be >= 1"),
-                (not self.lr > 0, "lr must be > 0"),
-                (self.warmup < 0, "warmup must be >= 0"),
-                (not self.epochs > 0, "epochs must be > 0"),
-            ]
-            if bad
-        ]
-        if problems:
-            raise SystemExit(f"Bad recipe {asdict(self)}: " + "; ".join(problems) + ".")
-
-
-def steps_for(epochs: float, anchors: int, batch: int) -> int:
-    return max(1, math.ceil(epochs * anchors / batch))
-
-
-GRID_KEYS = {"lr": float, "warmup": int, "dim": int, "layers": int, "heads": int, "batch": int}
-
-
-def parse_grid(spec: str, base: Recipe) -> list[Recipe]:
-    """'lr=1e-4;lr=3e-4,dim=256' -> one Recipe per ';'-separated cell, overriding `base`."""
-    recipes = []
-    for cell in filter(None, (c.strip() for c in spec.split(";"))):
-        overrides = {}
-        for item in cell.split(","):
-            key, sep, value = item.partition("=")
-            if not sep or key.strip() not in GRID_KEYS:
-                raise SystemExit(
-                    f"Bad --pilot-grid cell {cell!r}: use key=value pairs with keys {list(GRID_KEYS)}."
-                )
-            overrides[key.strip()] = GRID_KEYS[key.strip()](value)
-        recipes.append(replace(base, **overrides))
-    if not recipes:
-        raise SystemExit("--pilot-grid is empty; give at least one cell, e.g. 'lr=1e-4;lr=3e-4'.")
-    return recipes
 
 
 # ── One run: train, then evaluate every checkpoint ──────────────────────────────────────
@@ -526,188 +396,7 @@ def ship(args, split: dict) -> None:
         )
 
 
-# ── Report ───────────────────────────────────────────────────────────────────────────────
-
-
-PAPER_TABLE5 = {
-    "zero_lead": "0.79 ± 0.02",
-    "action_only": "0.69 ± 0.07",
-    "auxiliary_only": "0.75 ± 0.04",
-    "bidirectional": "0.72 ± 0.06",
-}  # image Push-T, DDPM-100 at zero lead, last ten checkpoints
-VARIANT_NAMES = {
-    "pam": "PAM, lead 1/8",
-    "pam_rerun": "PAM, lead 1/8, evaluated again",
-    "zero_lead": "PAM, zero lead",
-    "action_only": "action-only backbone",
-    "auxiliary_only": "auxiliary sketch only",
-    "bidirectional": "bidirectional attention",
-    "sketch_weight_1": "sketch-loss weight 1.0",
-}
-
-
-def ablation_rows(runs: dict, seed: int = 0) -> dict:
-    """Table 5 at one training seed: each variant's last-5 coverage (mean ± std over those checkpoints, the
-    paper's convention) and its paired difference from PAM over the initial conditions (same checkpoints' steps).
-    zero_lead pairs with pam_rerun where there is one: the same checkpoints evaluated on zero_lead's machine."""
-
-    def curve_of(arm: str) -> dict | None:
-        return (runs.get(arm, {}).get(str(seed)) or {}).get("ddim16")
-
-    rows = {}
-    for arm in VARIANT_NAMES:
-        curve = curve_of(arm)
-        if not curve:
-            continue
-        reference = "pam_rerun" if arm == "zero_lead" and curve_of("pam_rerun") else "pam"
-        pam = curve_of(reference)
-        steps = sorted(map(int, curve))[-LAST_K:]
-        cover = [curve[str(s)]["avg_max_reward"] for s in steps]
-        row = {
-            "steps": steps,
-            "last5_mean": float(np.mean(cover)),
-            "last5_std": float(np.std(cover)),
-            "success_last5": float(np.mean([curve[str(s)]["pc_success"] for s in steps])),
-            "ddpm100_last": (runs[arm][str(seed)].get("ddpm100") or {}).get("avg_max_reward"),
-        }
-        if pam and arm != reference and all(str(s) in pam for s in steps):
-            row["vs_pam"] = paired_difference(
-                per_episode(curve, steps).mean(0), per_episode(pam, steps).mean(0)
-            )
-            row["reference"] = reference
-        rows[arm] = row
-    return rows
-
-
-def print_ablations(rows: dict, seed: int = 0) -> None:
-    print(f"\n### Ablations (Table 5), training seed {seed}: coverage over the last {LAST_K} checkpoints\n")
-    header = [
-        "variant",
-        f"coverage, last {LAST_K} (mean ± std)",
-        f"success, last {LAST_K}",
-        "paired Δ vs PAM lead 1/8 [95%]",
-        "DDPM-100, last",
-        "paper (image Push-T)",
-    ]
-    cells = []
-    for arm, row in rows.items():
-        delta = row.get("vs_pam")
-        cover = f"{row['last5_mean']:.3f} ± {row['last5_std']:.3f}"
-        if len(row["steps"]) < LAST_K:  # e.g. zero_lead --from-shipped: the final checkpoint alone
-            cover = (
-                f"{row['last5_mean']:.3f} (step {row['steps'][-1]} only)"
-                if len(row["steps"]) == 1
-                else f"{cover} ({len(row['steps'])} checkpoints)"
-            )
-        cells.append(
-            [
-                VARIANT_NAMES[arm],
-                cover,
-                f"{row['success_last5']:.1f}%",
-                "-"
-                if delta is None
-                else f"{delta['mean']:+.3f} [{delta['ci95'][0]:+.3f}, {delta['ci95'][1]:+.3f}]"
-                + (
-                    f" (vs {VARIANT_NAMES[row['reference']]})" if row.get("reference", "pam") != "pam" else ""
-                ),
-                fmt(row["ddpm100_last"]),
-                PAPER_TABLE5.get(arm, "-"),
-            ]
-        )
-    print("\n".join(markdown_table(header, "lrrrrr", cells)))
-
-
-def plot_ablations(runs: dict, anchors: int, path: Path, seed: int = 0) -> None:
-    fig, ax = pyplot().subplots(figsize=(7, 4))
-    others = iter(["tab:green", "tab:red", "tab:purple", "tab:brown"])  # main arms keep their colours
-    for arm, name in VARIANT_NAMES.items():
-        color = MAIN_ARMS.get("pam" if arm in EVAL_ONLY_ARMS else arm) or next(others)
-        run = runs.get(arm, {}).get(str(seed))
-        if not (run and run.get("ddim16")):
-            continue
-        style = ":" if arm in EVAL_ONLY_ARMS else "-"
-        plot_by_epoch(
-            ax, run, anchors, style, marker="x" if arm == "pam_rerun" else ".", color=color, label=name
-        )
-    save_epoch_plot(
-        fig,
-        ax,
-        path,
-        "coverage, 50 episodes, DDIM-16",
-        f"Push-T keypoints, ablations at training seed {seed}",
-        8,
-    )
-
-
-def plot_pilot(runs: dict, anchors: int, path: Path) -> None:
-    fig, ax = pyplot().subplots(figsize=(7, 4))
-    for label, seeds in runs.items():
-        for seed, run in sorted(seeds.items()):
-            style = "-" if label.startswith("pam") else "--"
-            plot_by_epoch(ax, run, anchors, style, marker=".", label=f"{label} seed {seed}")
-    save_epoch_plot(fig, ax, path, "coverage (avg max reward, DDIM-16)", "Recipe pilot", 6)
-
-
-def report(args) -> None:
-    results = read_json(args.results)
-    if results is None:
-        raise SystemExit(f"No results at {args.results}; run the benchmark first.")
-    anchors = results["split"]["anchors"]
-    summary = {"last_k": LAST_K}
-    for name, runs in results.get("pilot", {}).items():
-        summary.setdefault("pilot", {})[name] = print_run_table(f"Pilot {name}", runs)
-    if results.get("pilot"):
-        pilot_runs = {
-            f"{arm} {name}": seeds for name, runs in results["pilot"].items() for arm, seeds in runs.items()
-        }
-        plot_pilot(pilot_runs, anchors, args.results.with_name(args.results.stem + "_pilot.png"))
-    runs = results.get("runs", {})
-    if runs:
-        summary["runs"] = print_run_table(
-            "Main runs and ablations (DDIM K=16, lead 1/8; zero_lead at lead 0)", runs
-        )
-        summary["paired"] = paired_rows(runs)
-        if summary["paired"]:
-            print_paired(summary["paired"], "PAM - action-only")
-        summary["equal_time"] = equal_time_rows(runs, "pam", "action_only")
-        for seed, row in summary["equal_time"].items():
-            print(
-                f"\nequal time, seed {seed}: within action-only's {row['wall_s'] / 3600:.2f} h PAM reached step "
-                f"{row['pam_step']}, coverage {row['pam']:.3f} vs action-only's final {fmt(row['action_only'])}"
-            )
-        plot_curves(
-            runs,
-            anchors,
-            args.results.with_name(args.results.stem + "_curve.png"),
-            "Push-T keypoints, DP split (90 episodes), converged CPU protocol",
-            MAIN_ARMS,
-            "training wall time (h, one thread, two runs side by side)",
-        )
-        summary["ablations"] = ablation_rows(runs)
-        if set(summary["ablations"]) - set(MAIN_ARMS):
-            print_ablations(summary["ablations"])
-            plot_ablations(runs, anchors, args.results.with_name(args.results.stem + "_ablations.png"))
-    print_sketch_errors(
-        runs,
-        "Sketch error vs the true remaining path, validation episodes (median RMSE over anchors, px; "
-        "B-spline floor E_rec = 3.2 px, delta_step = 8 px)",
-    )
-    print_stage_times(results, set(EVAL_ONLY_ARMS))
-    set_result(args.results, ["summary"], summary)
-
-
-# ── Main ─────────────────────────────────────────────────────────────────────────────────
-
-
-def parse_job_list(spec: str) -> list[tuple[str, int]]:
-    """'pam:1,auxiliary_only:0' -> [("pam", 1), ("auxiliary_only", 0)], in the order given."""
-    pairs = []
-    for item in parse_unique(spec, "jobs"):
-        arm, sep, seed = item.partition(":")
-        if not sep or not seed.strip().lstrip("-").isdigit():
-            raise SystemExit(f"Bad --jobs item {item!r}: write ARM:SEED, e.g. pam:1.")
-        pairs.append((arm.strip(), int(seed)))
-    return pairs
+# ── Jobs, protocol and command line ───────────────────────────────────────────────────────
 
 
 def parse_arms_and_seeds(args) -> tuple[list[str], list[int]]:
@@ -716,7 +405,7 @@ def parse_arms_and_seeds(args) -> tuple[list[str], list[int]]:
     if getattr(args, "jobs", None):
         if args.pilot:
             raise SystemExit("--jobs is for the main runs and ablations; --pilot takes --arms.")
-        pairs = parse_job_list(args.jobs)
+        pairs = parse_arm_seeds(args.jobs, "jobs")
         arms, seeds = list(dict.fromkeys(a for a, _ in pairs)), list(dict.fromkeys(s for _, s in pairs))
     unknown = [a for a in arms if a not in ARMS and a not in EVAL_ONLY_ARMS]
     if unknown:
@@ -744,7 +433,11 @@ def make_jobs(args, split: dict) -> list[Job]:
             count = len(checkpoint_steps(steps, save_freq))
             print(f"warning: {count} checkpoints per run; the protocol asks for >= 10.")
         ordered = sorted(arms, key=lambda a: (a in EVAL_ONLY_ARMS, a != "pam"))  # trainers first, PAM leading
-        pairs = parse_job_list(args.jobs) if args.jobs else [(arm, seed) for seed in seeds for arm in ordered]
+        pairs = (
+            parse_arm_seeds(args.jobs, "jobs")
+            if args.jobs
+            else [(arm, seed) for seed in seeds for arm in ordered]
+        )
         for arm, seed in pairs:
             trained = EVAL_ONLY_ARMS.get(arm, (arm, None))[0]
             jobs.append(
@@ -775,7 +468,8 @@ def protocol(args, split: dict) -> dict:
     }  # precision and machine are per run: runs/<arm>/<seed>/meta
 
 
-def main(argv: list[str] | None = None) -> None:
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """The command line; --amp defaults to the CPU's native bf16."""
     parser = make_parser(__doc__)
     parser.add_argument("--arms", default="pam,action_only", help=f"of {list(ARMS) + list(EVAL_ONLY_ARMS)}")
     parser.add_argument("--seeds", default="0,1", help="training seeds")
@@ -785,10 +479,7 @@ def main(argv: list[str] | None = None) -> None:
         help="explicit ARM:SEED list, run in this order (instead of --arms x --seeds), e.g. "
         "pam:1,action_only:1,auxiliary_only:0: a free worker picks up the next one",
     )
-    parser.add_argument("--layers", type=int, default=4)
-    parser.add_argument("--dim", type=int, default=128)
-    parser.add_argument("--heads", type=int, default=4)
-    parser.add_argument("--batch-size", type=int, default=256)
+    add_flags(parser, int, layers=4, dim=128, heads=4, batch_size=256)
     parser.add_argument(
         "--lr", type=float, default=3e-4, help="--policy.optimizer_lr (3e-4: the pilot's choice)"
     )
@@ -813,15 +504,11 @@ def main(argv: list[str] | None = None) -> None:
         default="lr=1e-4;lr=3e-4;lr=3e-4,dim=256",
         help="';'-separated cells of key=value overrides (lr, warmup, dim, layers, heads, batch)",
     )
-    parser.add_argument("--pilot-epochs", type=float, default=40.0)
-    parser.add_argument("--pilot-checkpoints", type=int, default=4)
-    parser.add_argument("--split-seed", type=int, default=42)
-    parser.add_argument("--val-ratio", type=float, default=0.02)
-    parser.add_argument("--max-train-episodes", type=int, default=90)
-    parser.add_argument("--eval-episodes", type=int, default=50)
-    parser.add_argument("--eval-batch", type=int, default=10)
-    parser.add_argument("--eval-seed", type=int, default=100000)
-    parser.add_argument("--eval-lead", type=float, default=0.125)
+    add_flags(parser, float, pilot_epochs=40.0)
+    add_flags(parser, int, pilot_checkpoints=4, split_seed=42)
+    add_flags(parser, float, val_ratio=0.02)
+    add_flags(parser, int, max_train_episodes=90, eval_episodes=50, eval_batch=10, eval_seed=100000)
+    add_flags(parser, float, eval_lead=0.125)
     parser.add_argument(
         "--eval-episode-length", type=int, default=None, help="shorter episodes (smoke tests only)"
     )
@@ -872,8 +559,11 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.amp is None:
         args.amp = native_bf16()
-    if args.report:
-        return report(args)
+    return args
+
+
+def check_args(args) -> None:
+    """Exit on flags that cannot run, before any porting or training."""
     if args.eval_batch > args.eval_episodes or args.eval_episodes < 1:
         raise SystemExit("--eval-batch must be <= --eval-episodes, and --eval-episodes >= 1.")
     require_positive(
@@ -888,30 +578,32 @@ def main(argv: list[str] | None = None) -> None:
             "save_freq",
         ],
     )
-    parse_arms_and_seeds(args)  # before any porting or training
-    if args.sketch_error_run is not None:  # the subprocess of sketch_errors
-        split = dp_split(
-            episode_lengths(args.data_root), args.split_seed, args.val_ratio, args.max_train_episodes
-        )
-        return sketch_errors_of_run(
-            args.sketch_error_run,
-            args.sketch_error_out,
-            root=args.data_root,
-            repo_id=REPO_ID,
-            episodes=split["val"],
-            stride=args.sketch_stride,
-            samples=args.sketch_samples,
-            lead=args.eval_lead,
-            training_episodes=split["train"],
-        )
-    args.train_cli_path = resolve_cli(args.train_cli)
-    args.data_root, args.out = args.data_root.resolve(), args.out.resolve()
-    port_s = ensure_pusht(args.data_root)
-    split = dp_split(
-        episode_lengths(args.data_root), args.split_seed, args.val_ratio, args.max_train_episodes
+    parse_arms_and_seeds(args)
+
+
+def split_of(args) -> dict:
+    """The --split-seed/--val-ratio/--max-train-episodes split of the port at --data-root."""
+    return dp_split(episode_lengths(args.data_root), args.split_seed, args.val_ratio, args.max_train_episodes)
+
+
+def sketch_error_run(args) -> None:
+    """The subprocess of sketch_errors: the sketch error of every checkpoint of --sketch-error-run."""
+    split = split_of(args)
+    sketch_errors_of_run(
+        args.sketch_error_run,
+        args.sketch_error_out,
+        root=args.data_root,
+        repo_id=REPO_ID,
+        episodes=split["val"],
+        stride=args.sketch_stride,
+        samples=args.sketch_samples,
+        lead=args.eval_lead,
+        training_episodes=split["train"],
     )
-    if args.ship:
-        return ship(args, split)
+
+
+def run(args, split: dict, port_s: float | None) -> None:
+    """Every job, --parallel at a time (each resumes where it stopped), then the report."""
     jobs = make_jobs(args, split)
     for job in jobs:
         check_resumable(job.run_dir, train_command(job, args, split))
@@ -936,7 +628,23 @@ def main(argv: list[str] | None = None) -> None:
                 + ", ".join(f"{s}: {v['avg_max_reward']:.3f}" for s, v in curve.items()),
                 flush=True,
             )
-    report(args)
+    report(args.results, MAIN_ARMS, set(EVAL_ONLY_ARMS))
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    if args.report:
+        return report(args.results, MAIN_ARMS, set(EVAL_ONLY_ARMS))
+    check_args(args)
+    if args.sketch_error_run is not None:
+        return sketch_error_run(args)
+    args.train_cli_path = resolve_cli(args.train_cli)
+    args.data_root, args.out = args.data_root.resolve(), args.out.resolve()
+    port_s = ensure_pusht(args.data_root)
+    split = split_of(args)
+    if args.ship:
+        return ship(args, split)
+    run(args, split, port_s)
 
 
 if __name__ == "__main__":

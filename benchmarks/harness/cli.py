@@ -15,6 +15,13 @@ def make_parser(doc: str | None) -> argparse.ArgumentParser:
     return argparse.ArgumentParser(description=(doc or "").split("\n\n")[0])
 
 
+def add_flags(parser: argparse.ArgumentParser, type=None, **defaults) -> None:
+    """Add a flag `--<name>` (underscores as hyphens) per keyword, in their order: of `type`, with the
+    keyword's value as its default and no help text."""
+    for name, default in defaults.items():
+        parser.add_argument(f"--{name.replace('_', '-')}", type=type, default=default)
+
+
 def parse_ints(text: str) -> list[int]:
     """An argparse `type`: '64,256' -> [64, 256] (empty items skipped)."""
     return [int(item) for item in text.split(",") if item]
@@ -34,6 +41,18 @@ def parse_unique(spec: str, what: str, cast=str) -> list:
     if not items or len(items) != len(set(items)):
         raise SystemExit(f"--{what} {spec!r} must be a non-empty comma-separated list without repeats.")
     return items
+
+
+def parse_arm_seeds(spec: str, what: str) -> list[tuple[str, int]]:
+    """'pam:1,auxiliary_only:0' -> [("pam", 1), ("auxiliary_only", 0)], in the order given; a repeat or an
+    item that is not ARM:SEED exits naming the flag --`what`."""
+    pairs = []
+    for item in parse_unique(spec, what):
+        arm, sep, seed = item.partition(":")
+        if not sep or not seed.strip().lstrip("-").isdigit():
+            raise SystemExit(f"Bad --{what} item {item!r}: write ARM:SEED, e.g. pam:1.")
+        pairs.append((arm.strip(), int(seed)))
+    return pairs
 
 
 def parse_sizes(text: str | None) -> list[tuple[int | None, int | None]]:
