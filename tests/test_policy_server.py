@@ -83,8 +83,9 @@ def launch(cmd: list[str], log: Path, cwd: Path) -> subprocess.Popen:
         return subprocess.Popen(cmd, stdout=handle, stderr=subprocess.STDOUT, env=ENV, cwd=cwd)
 
 
-def stop(process: subprocess.Popen, sig: int = signal.SIGINT, timeout: float = 30) -> int:
-    """Signal `process` and wait for it; kill it if it has not exited within `timeout` seconds."""
+def stop(process: subprocess.Popen, sig: int = signal.SIGINT, timeout: float = 90) -> int:
+    """Signal `process` and wait for it; kill it if it has not exited within `timeout` seconds (the client's
+    shutdown took over 30 s once on 2 cores shared with four training and evaluation processes)."""
     if process.poll() is None:
         process.send_signal(sig)
     try:
