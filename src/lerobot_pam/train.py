@@ -24,11 +24,19 @@ The LeRobot version is checked first: the reader uses internals of the supported
 
 Run it like ``lerobot-train``: ``lerobot-pam-train --policy.type=pam --dataset.repo_id=... ...``,
 or under accelerate: ``accelerate launch -m lerobot_pam.train ...``.
+
+One flag value is added: ``--policy.use_amp=auto`` becomes ``true`` where autocast pays (a CUDA device,
+or a CPU with native bf16: AMX or AVX512-BF16) and ``false`` elsewhere (an AVX2-only CPU, where bf16 is
+emulated and a step about 10x slower), before LeRobot parses the command line. The shipped CPU recipe
+(``lerobot_pam/recipes``) is meant to run with it.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import sys
+from pathlib import Path
 from unittest.mock import patch
 
 from lerobot.configs.train import TrainPipelineConfig
@@ -37,6 +45,7 @@ from lerobot.scripts import lerobot_train
 
 from lerobot_pam.compatibility import require_supported_lerobot
 from lerobot_pam.fast_dataset import FastLeRobotDataset
+from lerobot_pam.precision import cpu_name, native_bf16
 from lerobot_pam.training_checks import refuse_streaming
 from lerobot_pam.training_stats import use_training_episode_stats
 
@@ -52,8 +61,48 @@ def make_train_eval_datasets(cfg: TrainPipelineConfig):
     return train_dataset, eval_dataset
 
 
+def _flag_value(argv: list[str], flag: str) -> tuple[int, str] | None:
+    """(index, value) of the last ``--flag=value`` or ``--flag value`` in `argv`; None when absent."""
+    for i in range(len(argv) - 1, -1, -1):
+        if argv[i].startswith(f"{flag}="):
+            return i, argv[i].split("=", 1)[1]
+        if argv[i] == flag and i + 1 < len(argv):
+            return i, argv[i + 1]
+    return None
+
+
+def _training_device(argv: list[str]) -> str:
+    """The device the run will use: --policy.device, else the --config_path file's, else LeRobot's pick."""
+    found = _flag_value(argv, "--policy.device")
+    if found is not None:
+        return found[1]
+    config = _flag_value(argv, "--config_path")
+    if config is not None and Path(config[1]).is_file():
+        device = json.loads(Path(config[1]).read_text()).get("policy", {}).get("device")
+        if device:
+            return device
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def resolve_auto_amp(argv: list[str]) -> list[str]:
+    """`argv` with ``--policy.use_amp=auto`` replaced by true (CUDA, or a CPU with native bf16) or false."""
+    found = _flag_value(argv, "--policy.use_amp")
+    if found is None or found[1].lower() != "auto":
+        return argv
+    index, _ = found
+    device = _training_device(argv)
+    use_amp = native_bf16() if device == "cpu" else device.startswith("cuda")
+    why = f"{cpu_name()}, native bf16: {native_bf16()}" if device == "cpu" else f"device {device}"
+    logging.getLogger("lerobot_pam").warning(f"--policy.use_amp=auto -> {str(use_amp).lower()} ({why}).")
+    resolved = [*argv[:index], f"--policy.use_amp={str(use_amp).lower()}"]
+    return resolved + argv[index + (1 if "=" in argv[index] else 2) :]
+
+
 def main() -> None:
     require_supported_lerobot()
+    sys.argv = resolve_auto_amp(sys.argv)
     with patch.object(lerobot_train, "make_train_eval_datasets", make_train_eval_datasets):
         lerobot_train.main()
 

@@ -1,0 +1,23 @@
+"""Training recipes shipped with the package: ``lerobot-train --config_path`` files.
+
+``pusht_keypoints_cpu_hour.json``: keypoint Push-T (``lerobot-pam-port-pusht --obs-type
+environment_state_agent_pos --root data/pusht_keypoints``) on Diffusion Policy's 90-episode training
+split, 4 x 128 PAM, batch 256, lr 3e-4 with 500 warm-up steps and a cosine decay over 4,000 steps
+(about 95 epochs), the training step compiled, a checkpoint every 500 steps. Run it with
+``--policy.use_amp=auto`` (bf16 where the CPU has native bf16, fp32 elsewhere) and ``--output_dir``;
+add ``--policy.use_sketch=false`` for the action-only arm. What it reaches in how long on which CPU:
+BENCHMARKS.md, "Push-T within an hour on a 2-core CPU".
+"""
+
+from pathlib import Path
+
+RECIPES = Path(__file__).resolve().parent
+
+
+def recipe_path(name: str) -> Path:
+    """The path of the shipped recipe `name` (without ``.json``); an unknown name lists the shipped ones."""
+    path = RECIPES / f"{name}.json"
+    if not path.exists():
+        shipped = sorted(p.stem for p in RECIPES.glob("*.json"))
+        raise FileNotFoundError(f"No shipped recipe {name!r}; the package ships {shipped}.")
+    return path
