@@ -41,7 +41,7 @@ from harness.runs import (
     train_wall_times,
 )
 from harness.stats import mcnemar_exact, paired_difference, wilson
-from harness.train_log import interval_times
+from harness.train_log import INTERVAL
 
 from lerobot_pam.precision import cpu_flags, cpu_name, native_bf16
 
@@ -105,10 +105,13 @@ def eval_command(checkpoint: Path, out: Path, args) -> list[str]:
 
 
 def seconds_per_step(run_dir: Path) -> float:
-    """Median seconds per step over the run's log intervals after the first (which holds the compile)."""
-    _, per_step = interval_times(run_dir.parent / f"{run_dir.name}.log")
-    steady = [seconds for step, seconds in sorted(per_step.items())[1:]]
-    return statistics.median(steady)
+    """Median seconds per step over the run's log intervals after the first (which holds the compile).
+    The recipe sets --log_freq in its file, not on the command line, so the intervals are read directly."""
+    log = (run_dir.parent / f"{run_dir.name}.log").read_text(errors="replace").replace("\r", "\n")
+    per_step = [float(u) + float(d) for u, d in INTERVAL.findall(log)]
+    if len(per_step) < 2:
+        raise SystemExit(f"{run_dir.name}.log holds fewer than two step lines; was the run trained?")
+    return statistics.median(per_step[1:])
 
 
 def run_arm(arm: str, args, cli: str) -> None:

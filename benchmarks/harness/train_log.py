@@ -21,7 +21,7 @@ import statistics
 from pathlib import Path
 
 PAUSE_FACTOR = 3.0
-_INTERVAL = re.compile(r"updt_s:([0-9.]+) data_s:([0-9.]+)")
+INTERVAL = re.compile(r"updt_s:([0-9.]+) data_s:([0-9.]+)")
 _CHECKPOINT = re.compile(r"Checkpoint policy after step (\d+)")
 _LOG_FREQ = re.compile(r"--log_freq=(\d+)")
 
@@ -35,7 +35,7 @@ def interval_times(log: Path) -> tuple[int, dict[int, float]]:
             step = last_checkpoint  # a (re)start begins after the last saved checkpoint
             if log_freq is None and (found := _LOG_FREQ.search(line)):
                 log_freq = int(found.group(1))
-        elif found := _INTERVAL.search(line):
+        elif found := INTERVAL.search(line):
             if log_freq is None:
                 raise ValueError(f"{log}: a step line precedes any command with --log_freq.")
             step += log_freq
