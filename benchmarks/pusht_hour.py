@@ -81,6 +81,13 @@ def resolved_precision(precision: str) -> str:
     return ("bf16" if native_bf16() else "fp32") if precision == "auto" else precision
 
 
+def recipe_tag() -> str:
+    """The recipe's data and length, e.g. "206ep_7000steps": a changed recipe gets new run dirs and rows."""
+    spec = recipe()
+    episodes = len(spec["dataset"].get("episodes") or []) or "all"
+    return f"{episodes}ep_{spec['steps']}steps"
+
+
 def cpu_tag() -> str:
     """A short name of the CPU kind: its bf16 units, and a oneDNN ISA cap where one is set."""
     flags = cpu_flags()
@@ -117,8 +124,8 @@ def seconds_per_step(run_dir: Path) -> float:
 def run_arm(arm: str, args, cli: str) -> None:
     """Train one arm with the README command (resuming), evaluate each checkpoint, record the run."""
     precision = resolved_precision(args.precision)
-    key = f"{cpu_tag()}/{precision}/{arm}"
-    run_dir = args.out / f"{cpu_tag()}_{precision}_{arm}"
+    key = f"{recipe_tag()}/{cpu_tag()}/{precision}/{arm}"
+    run_dir = args.out / f"{recipe_tag()}_{cpu_tag()}_{precision}_{arm}"
     steps, save_freq = args.steps or recipe()["steps"], args.save_freq or recipe()["save_freq"]
     extra = [f"--steps={steps}", f"--save_freq={save_freq}", "--log_freq=1"] if args.steps else []
     command = train_command(cli, arm, args.precision, run_dir, extra)
@@ -135,6 +142,8 @@ def run_arm(arm: str, args, cli: str) -> None:
         "threads": args.threads,
         "command": as_typed(command),
         "recipe": str(RECIPE),
+        "recipe_tag": recipe_tag(),
+        "recipe_spec": recipe(),
         "train_wall_s": round(walls[steps], 1),
         "s_per_step": round(seconds_per_step(run_dir), 4),
         "checkpoints": {},
@@ -305,6 +314,8 @@ def main() -> None:
         args.results,
         protocol={
             "recipe": str(RECIPE),
+            "recipe_tag": recipe_tag(),
+            "recipe_spec": recipe(),
             "readme_command": readme_command("pam"),
             "eval": f"{args.eval_episodes} episodes, env seeds {args.eval_seed}-{args.eval_seed + args.eval_episodes - 1}, "
             f"batch {args.eval_batch}, the checkpoint's sampler",
