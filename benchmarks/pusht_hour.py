@@ -4,7 +4,7 @@ Each run is the README's command, ``lerobot-pam-train --config_path=src/lerobot_
 pusht_keypoints_cpu_hour.json --policy.use_amp=auto --output_dir=...`` (the action-only arm adds
 ``--policy.use_sketch=false``), and owns the machine's cores: nothing else runs beside it. A checkpoint's
 training wall time runs from the command's start (imports, data load, statistics and compile included)
-to the checkpoint on disk. After training, every checkpoint (every 500 steps) is evaluated with
+to the checkpoint on disk. After training, every checkpoint (every 1,000 steps) is evaluated with
 ``lerobot-eval`` on 200 initial conditions, env seeds 300000-300199, with the recipe's sampler (DDIM-16,
 lead 1/8), paired between arms.
 
@@ -82,7 +82,8 @@ def resolved_precision(precision: str) -> str:
 
 
 def recipe_tag() -> str:
-    """The recipe's data and length, e.g. "206ep_7000steps": a changed recipe gets new run dirs and rows."""
+    """The recipe's data and length, e.g. "allep_7000steps" (all episodes): a changed recipe gets new run
+    dirs and rows."""
     spec = recipe()
     episodes = len(spec["dataset"].get("episodes") or []) or "all"
     return f"{episodes}ep_{spec['steps']}steps"

@@ -1,9 +1,9 @@
 """Training recipes shipped with the package: ``lerobot-train --config_path`` files.
 
 ``pusht_keypoints_cpu_hour.json``: keypoint Push-T (``lerobot-pam-port-pusht --obs-type
-environment_state_agent_pos --root data/pusht_keypoints``) on Diffusion Policy's 90-episode training
-split, 4 x 128 PAM, batch 256, lr 3e-4 with 500 warm-up steps and a cosine decay over 4,000 steps
-(about 95 epochs), the training step compiled, a checkpoint every 500 steps. Run it with
+environment_state_agent_pos --root data/pusht_keypoints``), all 206 demonstrations, 4 x 128 PAM,
+batch 256, lr 3e-4 with 500 warm-up steps and a cosine decay over 7,000 steps (about 75 epochs),
+the training step compiled, a checkpoint every 1,000 steps. Run it with
 ``--policy.use_amp=auto`` (bf16 where the CPU has native bf16, fp32 elsewhere) and ``--output_dir``;
 add ``--policy.use_sketch=false`` for the action-only arm. What it reaches in how long on which CPU:
 BENCHMARKS.md, "Push-T within an hour on a 2-core CPU".
