@@ -190,6 +190,7 @@ def run_table(runs: dict) -> list[str]:
         low, high = wilson(sum(final["successes"]), final["n"])
         rows.append(
             [
+                run.get("recipe_tag", "-"),
                 run["cpu"] + f" ({run['cpu_tag']})",
                 run["precision"],
                 run["arm"],
@@ -204,10 +205,10 @@ def run_table(runs: dict) -> list[str]:
             ]
         )
     header = [
-        "CPU", "precision", "arm", "s/step", "min to 0.85", "coverage at 60 min", "success at 60 min (%)",
+        "recipe", "CPU", "precision", "arm", "s/step", "min to 0.85", "coverage at 60 min", "success at 60 min (%)",
         "train min", "final coverage", "final success % [95%]", "final eval min",
     ]  # fmt: skip
-    return markdown_table(header, "lllrrrrrrrr", rows)
+    return markdown_table(header, "llllrrrrrrrr", rows)
 
 
 def paired_rows(runs: dict) -> list[str]:
@@ -222,14 +223,24 @@ def paired_rows(runs: dict) -> list[str]:
         test = mcnemar_exact(np.array(pam["successes"]), np.array(ao["successes"]))
         rows.append(
             [
-                f"{run['cpu_tag']} {run['precision']}",
+                kind_of(run),
                 f"{cov['mean']:+.3f} [{cov['ci95'][0]:+.3f}, {cov['ci95'][1]:+.3f}]",
                 f"{100 * win['mean']:+.1f} [{100 * win['ci95'][0]:+.1f}, {100 * win['ci95'][1]:+.1f}]",
                 f"{test['p']:.2f} ({test['first_only']} vs {test['second_only']})",
             ]
         )
-    header = ["CPU, precision", "coverage PAM - AO [95%]", "success PAM - AO, points [95%]", "McNemar p"]
+    header = [
+        "recipe, CPU, precision",
+        "coverage PAM - AO [95%]",
+        "success PAM - AO, points [95%]",
+        "McNemar p",
+    ]
     return markdown_table(header, "lrrr", rows)
+
+
+def kind_of(run: dict) -> str:
+    """Recipe, CPU kind and precision of a run: one line style each."""
+    return f"{run.get('recipe_tag', '-')}, {run['cpu_tag']} {run['precision']}"
 
 
 def plot(runs: dict, path: Path) -> None:
@@ -237,9 +248,9 @@ def plot(runs: dict, path: Path) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     colors = {"pam": "tab:blue", "action_only": "tab:orange"}
     styles = ["-", "--", ":", "-."]
-    kinds = sorted({f"{r['cpu_tag']} {r['precision']}" for r in runs.values()})
+    kinds = sorted({kind_of(r) for r in runs.values()})
     for run in runs.values():
-        kind = f"{run['cpu_tag']} {run['precision']}"
+        kind = kind_of(run)
         points = sorted(((int(s), c) for s, c in run["checkpoints"].items()), key=lambda p: p[0])
         minutes = [c["train_wall_s"] / 60 for _, c in points]
         label = f"{'PAM' if run['arm'] == 'pam' else 'action-only'}, {kind}"

@@ -150,3 +150,17 @@ def test_the_report_pairs_the_arms_and_draws_the_figure(tmp_path):
     results.write_text(json.dumps({"runs": runs}))
     hour.report(results)
     assert (tmp_path / "pusht_hour.png").stat().st_size > 10_000
+
+
+def test_the_shipped_recipe_checkpoint_is_its_benchmark_row():
+    from lerobot_pam.modeling_pam import PamPolicy
+
+    folder = ROOT / "benchmarks" / "checkpoints" / "pusht_keypoints_cpu_hour" / "pam"
+    reproduce = json.loads((folder / "reproduce.json").read_text())
+    results = json.loads((ROOT / "benchmarks" / "results" / "pusht_hour.json").read_text())
+    row = results["runs"][reproduce["run"]]["checkpoints"][str(reproduce["step"])]
+    assert reproduce["expected"]["max_rewards"] == row["max_rewards"] and row["avg_max_reward"] >= hour.TARGET
+    assert f"--policy.path={folder.relative_to(ROOT)}" in reproduce["eval_command"]
+    assert hour.readme_command("pam") == reproduce["train_command"]
+    policy = PamPolicy.from_pretrained(folder)
+    assert policy.average is None and policy.config.use_sketch
