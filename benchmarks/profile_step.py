@@ -40,6 +40,9 @@ from harness.report import markdown_table
 from harness.results import write_json
 from harness.runs import REPO
 
+BACKBONE = (4, 128, 4, 500)  # the recipe's layers, width, heads and warm-up steps
+SCHEDULE_STEPS = 4000  # the LR schedule's length: it sets only the LR value, not the timings
+
 PARTS = {  # denoiser module attribute (per block or on the denoiser) -> part
     "self_attention": "self-attention",
     "cross_attention": "cross-attention",
@@ -159,12 +162,12 @@ def optimizer_variants(meta, args, repeats: int = 30) -> dict:
     median seconds, and the largest parameter difference from the default after `repeats` equal steps."""
     import torch
 
-    config = make_policy(meta, 4, 128, 4, 500, args.seed).config
+    config = make_policy(meta, *BACKBONE, args.seed).config
     grads = None
     result = {}
     finals = {}
     for name, kwargs in OPTIMIZERS.items():
-        policy = make_policy(meta, 4, 128, 4, 500, args.seed)
+        policy = make_policy(meta, *BACKBONE, args.seed)
         params = [p for p in policy.parameters() if p.requires_grad]
         if grads is None:
             generator = torch.Generator().manual_seed(args.seed)
@@ -194,7 +197,7 @@ def optimizer_variants(meta, args, repeats: int = 30) -> dict:
 
 def compiled_step_s(precision: str, batches: list[dict], meta, args) -> float:
     """Median step of the same policy with its denoiser compiled (the recipe's compile_training)."""
-    compiled = TrainStep(make_policy(meta, 4, 128, 4, 500, args.seed), precision, 4000)
+    compiled = TrainStep(make_policy(meta, *BACKBONE, args.seed), precision, SCHEDULE_STEPS)
     compile_policy(compiled.policy, "denoiser", training=True)
     for batch in batches[: args.warmup]:
         compiled(batch)
@@ -203,7 +206,7 @@ def compiled_step_s(precision: str, batches: list[dict], meta, args) -> float:
 
 def profile(precision: str, batches: list[dict], meta, args) -> dict:
     """Phases, parts, FLOPs and the compiled step of one precision."""
-    step = TrainStep(make_policy(meta, 4, 128, 4, 500, args.seed), precision, 4000)
+    step = TrainStep(make_policy(meta, *BACKBONE, args.seed), precision, SCHEDULE_STEPS)
     for batch in batches[: args.warmup]:
         step(batch)
     timer = PartTimer(step.policy.model.denoiser)
@@ -279,7 +282,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     meta = load_meta(args.data_root)
-    reference = make_policy(meta, 4, 128, 4, 500, args.seed)
+    reference = make_policy(meta, *BACKBONE, args.seed)
     batches = load_batches(
         args.data_root,
         meta,

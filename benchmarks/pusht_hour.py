@@ -43,7 +43,7 @@ from harness.runs import (
 from harness.stats import mcnemar_exact, paired_difference, wilson
 from harness.train_log import INTERVAL
 
-from lerobot_pam.precision import cpu_flags, cpu_name, native_bf16
+from lerobot_pam.precision import autocast_pays, cpu_flags, cpu_name
 
 RECIPE = Path("src/lerobot_pam/recipes/pusht_keypoints_cpu_hour.json")  # relative to the repository root
 DATA_ROOT = REPO / "data" / "pusht_keypoints"  # the recipe's --dataset.root
@@ -77,8 +77,8 @@ def readme_command(arm: str) -> str:
 
 
 def resolved_precision(precision: str) -> str:
-    """What `--policy.use_amp=auto` picks on this CPU (lerobot_pam.train.resolve_auto_amp's rule for cpu)."""
-    return ("bf16" if native_bf16() else "fp32") if precision == "auto" else precision
+    """What `--policy.use_amp=auto` picks on this CPU (the rule lerobot-pam-train applies)."""
+    return ("bf16" if autocast_pays("cpu") else "fp32") if precision == "auto" else precision
 
 
 def recipe_tag() -> str:

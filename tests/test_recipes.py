@@ -12,7 +12,7 @@ import draccus
 import pytest
 
 import lerobot_policy_pam  # noqa: F401 (registers --policy.type=pam)
-from lerobot_pam import train
+from lerobot_pam import precision, train
 from lerobot_pam.recipes import recipe_path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -68,7 +68,7 @@ def test_an_unknown_recipe_names_the_shipped_ones():
 
 @pytest.mark.parametrize("native", [True, False])
 def test_auto_amp_follows_the_cpus_bf16_units(monkeypatch, native):
-    monkeypatch.setattr(train, "native_bf16", lambda: native)
+    monkeypatch.setattr(precision, "native_bf16", lambda: native)
     argv = ["lerobot-pam-train", "--policy.device=cpu", "--policy.use_amp=auto", "--steps=3"]
     assert train.resolve_auto_amp(argv) == [
         "lerobot-pam-train",
@@ -79,7 +79,7 @@ def test_auto_amp_follows_the_cpus_bf16_units(monkeypatch, native):
 
 
 def test_auto_amp_reads_the_device_from_the_config_file(monkeypatch, tmp_path):
-    monkeypatch.setattr(train, "native_bf16", lambda: False)
+    monkeypatch.setattr(precision, "native_bf16", lambda: False)
     config = tmp_path / "recipe.json"
     config.write_text(json.dumps({"policy": {"type": "pam", "device": "cuda"}}))
     argv = ["x", f"--config_path={config}", "--policy.use_amp", "auto"]
@@ -88,7 +88,7 @@ def test_auto_amp_reads_the_device_from_the_config_file(monkeypatch, tmp_path):
 
 
 def test_explicit_amp_values_pass_through_untouched(monkeypatch):
-    monkeypatch.setattr(train, "native_bf16", lambda: True)
+    monkeypatch.setattr(precision, "native_bf16", lambda: True)
     for argv in (["x", "--policy.use_amp=false"], ["x", "--policy.use_amp=true"], ["x", "--steps=1"]):
         assert train.resolve_auto_amp(argv) == argv
 

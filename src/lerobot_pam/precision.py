@@ -59,6 +59,12 @@ def native_bf16() -> bool:
     return any(probe is not None and bool(probe()) for probe in probes)
 
 
+def autocast_pays(device: str) -> bool:
+    """Whether training under autocast pays on `device`: CUDA, or a CPU with native bf16 (not MPS, not an
+    AVX2-only CPU). The rule of ``lerobot-pam-train --policy.use_amp=auto``."""
+    return native_bf16() if device == "cpu" else device.startswith("cuda")
+
+
 def warn_if_slow_bf16(use_amp: bool, device: str | None) -> bool:
     """Warn (and return True) when bf16 autocast is asked for on a CPU without native bf16."""
     if not use_amp or (device or "cpu") != "cpu" or native_bf16():

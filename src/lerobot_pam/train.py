@@ -45,7 +45,7 @@ from lerobot.scripts import lerobot_train
 
 from lerobot_pam.compatibility import require_supported_lerobot
 from lerobot_pam.fast_dataset import FastLeRobotDataset
-from lerobot_pam.precision import cpu_name, native_bf16
+from lerobot_pam.precision import autocast_pays, cpu_name, native_bf16
 from lerobot_pam.training_checks import refuse_streaming
 from lerobot_pam.training_stats import use_training_episode_stats
 
@@ -93,7 +93,7 @@ def resolve_auto_amp(argv: list[str]) -> list[str]:
         return argv
     index, _ = found
     device = _training_device(argv)
-    use_amp = native_bf16() if device == "cpu" else device.startswith("cuda")
+    use_amp = autocast_pays(device)
     why = f"{cpu_name()}, native bf16: {native_bf16()}" if device == "cpu" else f"device {device}"
     logging.getLogger("lerobot_pam").warning(f"--policy.use_amp=auto -> {str(use_amp).lower()} ({why}).")
     resolved = [*argv[:index], f"--policy.use_amp={str(use_amp).lower()}"]
