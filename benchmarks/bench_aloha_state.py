@@ -365,7 +365,9 @@ def protocol(
         "the env's reward 4 at any step; 95% Wilson intervals",
         "sketch_error": f"every PAM checkpoint, {args.heldout_episodes} held-out expert demonstrations (env seeds "
         f"{args.heldout_seed}..), every {args.sketch_stride}nd frame; DDIM-16 sketch vs the recorded remaining path "
-        "on 64 arc-length phases, RMSE in radians; one sample and the best of 8",
+        "on 64 arc-length phases, RMSE in radians; one sample and the best of 8"
+        if args.heldout_episodes
+        else "not measured (--heldout-episodes 0)",
         "date": time.strftime("%Y-%m-%d"),
     }
 

@@ -71,6 +71,7 @@ from harness.pusht import (  # noqa: E402
     ensure_pusht,
     episode_lengths,
 )
+from harness.pusht import eval_command as pusht_eval_command  # noqa: E402
 from harness.recipe import Recipe, parse_grid, steps_for  # noqa: E402
 from harness.runs import (  # noqa: E402
     BIN,
@@ -188,16 +189,7 @@ def eval_spec(job: Job, args, sampler: str) -> tuple[str, list[str]]:
 
 def eval_command(cli: str, checkpoint: Path | str, out: Path | str, flags: list[str], args) -> list[str]:
     return [
-        cli,
-        f"--policy.path={checkpoint}",
-        "--policy.device=cpu",
-        "--env.type=pusht",
-        f"--env.obs_type={OBS_TYPE}",
-        f"--eval.n_episodes={args.eval_episodes}",
-        f"--eval.batch_size={args.eval_batch}",
-        "--eval.use_async_envs=false",
-        f"--seed={args.eval_seed}",
-        f"--output_dir={out}",
+        *pusht_eval_command(cli, checkpoint, out, args.eval_episodes, args.eval_batch, args.eval_seed),
         *flags,
     ]
 

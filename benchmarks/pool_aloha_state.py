@@ -37,15 +37,16 @@ SETS = {
 }
 
 
-def load_seeds(paths: list[Path]) -> list[dict]:
-    """The results files, checked to share one protocol and to hold both arms' final evaluations."""
+def load_seeds(paths: list[Path], varying: set[str] = VARYING) -> list[dict]:
+    """The results files, checked to share one protocol (all keys but `varying`) and to hold both arms'
+    final evaluations."""
     runs = [json.loads(p.read_text()) for p in paths]
     reference = runs[0]["protocol"]
     for path, run in zip(paths, runs):
         differing = sorted(
             k
             for k in set(reference) | set(run["protocol"])
-            if k not in VARYING and run["protocol"].get(k) != reference.get(k)
+            if k not in varying and run["protocol"].get(k) != reference.get(k)
         )
         if differing:
             raise SystemExit(

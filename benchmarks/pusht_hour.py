@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from harness.cli import as_typed, make_parser, parse_list
 from harness.evals import cached_eval, eval_record
-from harness.pusht import ensure_pusht
+from harness.pusht import ensure_pusht, eval_command
 from harness.report import fmt, markdown_table, pyplot, save_figure
 from harness.results import load_results, read_json, set_result, update_results
 from harness.runs import (
@@ -97,21 +97,6 @@ def cpu_tag() -> str:
     return f"{tag}_capped_{cap.lower()}" if cap else tag
 
 
-def eval_command(checkpoint: Path, out: Path, args) -> list[str]:
-    return [
-        str(BIN / "lerobot-eval"),
-        f"--policy.path={checkpoint}",
-        "--policy.device=cpu",
-        "--env.type=pusht",
-        "--env.obs_type=environment_state_agent_pos",
-        f"--eval.n_episodes={args.eval_episodes}",
-        f"--eval.batch_size={args.eval_batch}",
-        "--eval.use_async_envs=false",
-        f"--seed={args.eval_seed}",
-        f"--output_dir={out}",
-    ]
-
-
 def seconds_per_step(run_dir: Path) -> float:
     """Median seconds per step over the run's log intervals after the first (which holds the compile).
     The recipe sets --log_freq in its file, not on the command line, so the intervals are read directly."""
@@ -154,7 +139,17 @@ def run_arm(arm: str, args, cli: str) -> None:
         out = args.out / "evals" / run_dir.name / f"{step:06d}_n{args.eval_episodes}_s{args.eval_seed}"
         say(f"{key}: evaluating step {step} on {args.eval_episodes} episodes")
         info, wall = cached_eval(
-            eval_command(checkpoint, out, args), out, out.parent / "eval.log", args.threads
+            eval_command(
+                str(BIN / "lerobot-eval"),
+                checkpoint,
+                out,
+                args.eval_episodes,
+                args.eval_batch,
+                args.eval_seed,
+            ),
+            out,
+            out.parent / "eval.log",
+            args.threads,
         )
         record["checkpoints"][str(step)] = {
             "train_wall_s": round(walls[step], 1),

@@ -16,6 +16,25 @@ DATA_ROOT = REPO / "data" / "pusht_keypoints"  # the full port the model-only ti
 DROP_N_LAST_FRAMES = 7  # PamConfig.drop_n_last_frames (the default; the runs do not change it)
 
 
+def eval_command(
+    cli: str, checkpoint: Path | str, out: Path | str, episodes: int, batch: int, seed: int
+) -> list[str]:
+    """`lerobot-eval` of a keypoint Push-T checkpoint on `episodes` initial conditions, env seeds seed.., with
+    the checkpoint's own sampler, `batch` envs at a time (synchronous: lerobot-eval needs it for batch > 1)."""
+    return [
+        cli,
+        f"--policy.path={checkpoint}",
+        "--policy.device=cpu",
+        "--env.type=pusht",
+        f"--env.obs_type={OBS_TYPE}",
+        f"--eval.n_episodes={episodes}",
+        f"--eval.batch_size={batch}",
+        "--eval.use_async_envs=false",
+        f"--seed={seed}",
+        f"--output_dir={out}",
+    ]
+
+
 def ensure_pusht(root: Path) -> float | None:
     """Port keypoint Push-T into `root` if absent; returns the port's wall time (None when already there)."""
     if (root / "meta" / "info.json").exists():

@@ -1,0 +1,338 @@
+"""Horizon sweep (issue 22): does the sketch pay more as an episode takes more action chunks?
+
+A cell is (task, control rate k, training seed): gym_aloha TransferCube or Insertion with object state,
+recorded and controlled at k physics steps per action (50/k Hz), so an 8-s episode is 400/k control
+steps and 50/k executed chunks of 8 actions (k = 2, 5, 10: 25, 10 and 5 chunks). The chunk (2 obs / 16
+predicted / 8 executed), the backbone (4 x 128), the optimizer and M = 12 are the same in every cell.
+Each cell is one `bench_aloha_state.py` run of both arms, PAM and action-only, side by side:
+
+  - data: 50 scripted expert episodes recorded at that k (env seeds 0..49);
+  - budget: **equal optimizer steps** at every k, for both arms: the step count the task's pilot chose
+    (TransferCube 4,000 at k = 10; Insertion 8,000 at k = 5), batch 64. Every cell then costs the
+    same training compute and draws the same number of samples from the same 50 demonstrations;
+    equal epochs would give k = 2 five times the steps of k = 10 and mix the horizon with the compute;
+  - M = 12 at every k, checked by each cell's audit (E_rec(12) / delta_step below 1; the reference
+    delta_step shrinks with k, so the check is hardest at k = 2);
+  - evaluation: every checkpoint (5) on 50 episodes, env seeds 100000-100049, and the final one on
+    200 more, env seeds 300000-300199, the same initial conditions for both arms (paired).
+
+Cells already measured by the same protocol are read where they are (Insertion at k = 5, issue 21's
+three seeds). The rest run one after the other, in --cells' order; each resumes where it stopped
+(bench_aloha_state.py skips what is on disk), so rerunning the same command continues the sweep.
+
+    nohup .venv/bin/python benchmarks/horizon_sweep.py > bench_runs/horizon_sweep.log 2>&1 &
+    .venv/bin/python benchmarks/horizon_sweep.py --report     # table, benchmarks/results/horizon_sweep.{json,png}
+    .venv/bin/python benchmarks/horizon_sweep.py --list       # every cell, its command and whether it is done
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from harness import make_parser, markdown_table, say, write_json
+from harness.aloha import GYM_TASKS
+from harness.cli import as_typed
+from harness.report import pyplot, save_figure
+from harness.results import read_json
+from harness.runs import run_logged
+from pool_aloha_state import VARYING, load_seeds, paired, pooled_arms
+
+REPO = Path(__file__).resolve().parents[1]
+STEPS = {"transfer_cube": 4000, "insertion": 8000}  # equal optimizer steps at every k (the pilots' budgets)
+REPEATS, SEEDS = (2, 5, 10), (1000, 1001)
+NUM_CONTROL_POINTS, EPISODE_STEPS, EXECUTED = 12, 400, 8  # M; physics steps per episode (8 s); n_action_steps
+MEASURED = {  # cells of this protocol measured before the sweep (issue 21)
+    ("insertion", 5, 1000): "benchmarks/results/aloha_state_insertion.json",
+    ("insertion", 5, 1001): "benchmarks/results/aloha_state_insertion_seed1001.json",
+    ("insertion", 5, 1002): "benchmarks/results/aloha_state_insertion_seed1002.json",
+}
+DEFAULT_ORDER = (  # seed 1000 first, the widest contrast (k = 2 against 10) first within it
+    *(f"{task}:{k}:1000" for task in STEPS for k in (2, 10, 5)),
+    *(f"{task}:{k}:1001" for task in STEPS for k in (2, 10, 5)),
+)
+ARMS = ("pam", "action_only")
+# Seeds of a cell may come from different sessions' machines: bf16 autocast where the CPU has native bf16,
+# fp32 elsewhere (bench_aloha_state.py's default), with the CPU and the date recorded per seed.
+SEED_VARYING = VARYING | {"precision"}
+SUMMARY = REPO / "benchmarks" / "results" / "horizon_sweep.json"
+
+
+@dataclass(frozen=True)
+class Cell:
+    task: str
+    repeat: int
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.task}_k{self.repeat}_seed{self.seed}"
+
+    @property
+    def chunks(self) -> float:
+        """Executed chunks per episode."""
+        return EPISODE_STEPS / self.repeat / EXECUTED
+
+
+def parse_cell(text: str) -> Cell:
+    """'transfer_cube:2:1000' -> Cell; anything else exits, naming the form."""
+    parts = text.split(":")
+    if len(parts) != 3 or parts[0] not in STEPS or not parts[1].isdigit() or not parts[2].isdigit():
+        raise SystemExit(
+            f"Bad cell {text!r}: write TASK:K:SEED with TASK in {sorted(STEPS)}, e.g. insertion:2:1000."
+        )
+    return Cell(parts[0], int(parts[1]), int(parts[2]))
+
+
+def results_path(cell: Cell) -> Path:
+    return REPO / MEASURED.get(
+        (cell.task, cell.repeat, cell.seed), f"benchmarks/results/horizon/{cell.name}.json"
+    )
+
+
+def is_done(results: dict | None) -> bool:
+    """Both arms hold a final evaluation on the 200 further episodes and a learning curve of 5 checkpoints."""
+    arms = (results or {}).get("arms", {})
+    return all("extra_eval" in arms.get(a, {}) and len(arms[a].get("curve", {})) >= 5 for a in ARMS)
+
+
+def cell_command(cell: Cell, work_root: Path) -> list[str]:
+    """The bench_aloha_state.py command that measures `cell` (both arms)."""
+    return [
+        sys.executable,
+        str(REPO / "benchmarks" / "bench_aloha_state.py"),
+        f"--task={cell.task}",
+        f"--repeats={cell.repeat}",
+        f"--repeat={cell.repeat}",
+        f"--steps={STEPS[cell.task]}",
+        f"--seed={cell.seed}",
+        f"--num-control-points={NUM_CONTROL_POINTS}",
+        "--curve-episodes=50",
+        "--extra-eval-episodes=200",
+        "--heldout-episodes=0",
+        f"--work-dir={work_root / cell.name}",
+        f"--results={results_path(cell)}",
+    ]
+
+
+def run_cells(cells: list[Cell], work_root: Path) -> None:
+    """Run every cell not done yet, one after the other; a failed cell stops the sweep, naming its log."""
+    for i, cell in enumerate(cells, 1):
+        if is_done(read_json(results_path(cell))):
+            say(f"[{i}/{len(cells)}] {cell.name}: done ({results_path(cell).relative_to(REPO)})")
+            continue
+        say(f"[{i}/{len(cells)}] {cell.name}: {cell.chunks:g} chunks per episode, {STEPS[cell.task]} steps")
+        run_logged(cell_command(cell, work_root), work_root / f"{cell.name}.log", threads=1)
+        say(f"[{i}/{len(cells)}] {cell.name}: finished; commit {results_path(cell).relative_to(REPO)}")
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def summarize(task: str, repeat: int, runs: list[dict]) -> dict:
+    """One (task, k) row: pooled success per arm, the paired PAM - action-only difference, costs and audit."""
+    pooled, verdict = pooled_arms(runs), paired(runs)
+    audit = runs[0].get("audit", {}).get(f"k{repeat}", {})
+    walls = [
+        max(sum(r["arms"][a]["wall_s"].values()) for a in ARMS)
+        for r in runs
+        if all("wall_s" in r["arms"][a] for a in ARMS)
+    ]
+    return {
+        "task": task,
+        "repeat": repeat,
+        "chunks_per_episode": EPISODE_STEPS / repeat / EXECUTED,
+        "seeds": [r["protocol"]["seed"] for r in runs],
+        "machines": [f"{r['protocol'].get('cpu', '?')}, {r['protocol'].get('precision', '?')}" for r in runs],
+        "steps": STEPS[task],
+        "arms": pooled,
+        "paired": verdict,
+        "train_min": {
+            a: [
+                r["arms"][a]["curve"][max(r["arms"][a]["curve"], key=int)].get("train_s", 0) / 60
+                for r in runs
+            ]
+            for a in ARMS
+        },
+        "cell_wall_min": [w / 60 for w in walls],
+        "delta_step": audit.get("delta_step"),
+        "normalized_error_m12": audit.get("rows", {}).get(str(NUM_CONTROL_POINTS)),
+        "curves": {a: {str(r["protocol"]["seed"]): r["arms"][a]["curve"] for r in runs} for a in ARMS},
+    }
+
+
+def collect(cells: list[Cell]) -> list[dict]:
+    """The rows of every (task, k) with at least one finished seed."""
+    rows = []
+    for task in STEPS:
+        for repeat in sorted({c.repeat for c in cells if c.task == task}, reverse=True):
+            paths = sorted({results_path(c) for c in cells if (c.task, c.repeat) == (task, repeat)})
+            done = [p for p in paths if is_done(read_json(p))]
+            if done:
+                rows.append(summarize(task, repeat, load_seeds(done, SEED_VARYING)))
+    return rows
+
+
+def rate(arm: dict) -> str:
+    return f"{100 * arm['successes'] / arm['n']:.1f} [{100 * arm['wilson95'][0]:.0f}, {100 * arm['wilson95'][1]:.0f}]"
+
+
+def print_table(rows: list[dict]) -> None:
+    header = [
+        "task",
+        "k (Hz)",
+        "chunks / episode",
+        "seeds",
+        "E_rec(12)/delta_step",
+        "PAM success % (200 x seeds)",
+        "action-only success %",
+        "PAM - AO, points [95%]",
+        "McNemar p",
+        "avg max reward PAM / AO",
+        "success on the 50: PAM / AO",
+        "train min PAM / AO",
+        "cell wall min",
+    ]
+    table = []
+    for row in rows:
+        extra, test, diff = (row["arms"][a]["extra"] for a in ARMS), row["arms"], row["paired"]["extra"]
+        pam, ao = extra
+        d, m = diff["pooled_success"], diff["pooled_mcnemar"]
+        table.append(
+            [
+                GYM_TASKS[row["task"]],
+                f"{row['repeat']} ({50 // row['repeat']})",
+                f"{row['chunks_per_episode']:g}",
+                ",".join(map(str, row["seeds"])),
+                fmt_or_dash(row["normalized_error_m12"], ".2f"),
+                rate(pam),
+                rate(ao),
+                f"{100 * d['mean']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]",
+                f"{m['p']:.2f} ({m['first_only']} vs {m['second_only']})",
+                f"{pam['avg_max_reward']:.2f} / {ao['avg_max_reward']:.2f}",
+                f"{test['pam']['test']['seed_mean_pc']:.0f} / {test['action_only']['test']['seed_mean_pc']:.0f}",
+                " / ".join(f"{np.median(row['train_min'][a]):.0f}" for a in ARMS),
+                ", ".join(f"{w:.0f}" for w in row["cell_wall_min"]) or "-",
+            ]
+        )
+    print("\n".join(markdown_table(header, "llrlr" + "r" * (len(header) - 5), table)))
+    for row in rows:
+        machines = "; ".join(f"seed {s}: {m}" for s, m in zip(row["seeds"], row["machines"]))
+        print(f"- {GYM_TASKS[row['task']]} k = {row['repeat']}: {machines}")
+
+
+def fmt_or_dash(value, spec: str) -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    """Top: final success (200 x seeds, Wilson 95%) against chunks per episode; bottom: PAM - action-only
+    (paired, bootstrap 95%); one column per task."""
+    plt = pyplot()
+    tasks = [t for t in STEPS if any(r["task"] == t for r in rows)]
+    fig, axes = plt.subplots(2, len(tasks), figsize=(5.2 * len(tasks), 6.4), squeeze=False, sharex=True)
+    colors = {"pam": "tab:blue", "action_only": "tab:orange"}
+    for col, task in enumerate(tasks):
+        mine = sorted((r for r in rows if r["task"] == task), key=lambda r: r["chunks_per_episode"])
+        x = np.array([r["chunks_per_episode"] for r in mine])
+        for i, arm in enumerate(ARMS):
+            cells = [r["arms"][arm]["extra"] for r in mine]
+            y = np.array([100 * c["successes"] / c["n"] for c in cells])
+            err = np.array(
+                [[y[j] - 100 * c["wilson95"][0], 100 * c["wilson95"][1] - y[j]] for j, c in enumerate(cells)]
+            ).T
+            axes[0, col].errorbar(
+                x * (1 + 0.03 * (i - 0.5)), y, yerr=err, fmt="o-", capsize=3, color=colors[arm], label=arm
+            )
+        diffs = [r["paired"]["extra"]["pooled_success"] for r in mine]
+        d = np.array([100 * v["mean"] for v in diffs])
+        err = np.array(
+            [[d[j] - 100 * v["ci95"][0], 100 * v["ci95"][1] - d[j]] for j, v in enumerate(diffs)]
+        ).T
+        axes[1, col].errorbar(x, d, yerr=err, fmt="s-", capsize=3, color="tab:green")
+        axes[1, col].axhline(0, color="gray", lw=0.8)
+        seeds = sorted({len(r["seeds"]) for r in mine})
+        axes[0, col].set_title(f"{GYM_TASKS[task]} ({'/'.join(map(str, seeds))} seed(s) per point)")
+        axes[0, col].set_ylim(0, 100)
+        axes[0, col].set_ylabel("success (%), env seeds 300000..")
+        axes[1, col].set_ylabel("PAM - action-only (points)")
+        axes[1, col].set_xlabel("executed chunks per episode (k = 10, 5, 2)")
+        axes[1, col].set_xscale("log")
+        axes[1, col].set_xticks(x, [f"{v:g}" for v in x])
+        axes[0, col].legend()
+    save_figure(fig, path)
+
+
+def plot_curves(rows: list[dict], path: Path) -> None:
+    """Success on the 50 episodes against training step, one panel per (task, k), every seed."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(rows), figsize=(3.4 * len(rows), 3.2), squeeze=False, sharey=True)
+    colors = {"pam": "tab:blue", "action_only": "tab:orange"}
+    for ax, row in zip(axes[0], rows):
+        for arm in ARMS:
+            for seed, curve in row["curves"][arm].items():
+                steps = sorted(curve, key=int)
+                ax.plot(
+                    [int(s) for s in steps],
+                    [curve[s]["pc_success"] for s in steps],
+                    "o-",
+                    ms=3,
+                    color=colors[arm],
+                    alpha=0.75,
+                    label=f"{arm} {seed}",
+                )
+        ax.set_title(
+            f"{GYM_TASKS[row['task']].removeprefix('Aloha').removesuffix('-v0')}, k = {row['repeat']}",
+            fontsize=9,
+        )
+        ax.set_xlabel("training step")
+        ax.set_ylim(0, 100)
+    axes[0, 0].set_ylabel("success (%), 50 episodes")
+    axes[0, 0].legend(fontsize=6)
+    save_figure(fig, path)
+
+
+def report(cells: list[Cell], summary: Path) -> None:
+    rows = collect(cells)
+    if not rows:
+        raise SystemExit("No cell is finished yet; run the sweep first (see --list).")
+    write_json(summary, {"rows": rows, "steps": STEPS, "num_control_points": NUM_CONTROL_POINTS})
+    print_table(rows)
+    plot(rows, summary.with_suffix(".png"))
+    plot_curves(rows, summary.with_name(summary.stem + "_curves.png"))
+
+
+def main() -> None:
+    parser = make_parser(__doc__)
+    parser.add_argument(
+        "--cells",
+        default=",".join(DEFAULT_ORDER),
+        help="TASK:K:SEED items, run in this order (default: seed 1000's cells, then seed 1001's)",
+    )
+    parser.add_argument("--work-root", type=Path, default=REPO / "bench_runs" / "horizon")
+    parser.add_argument("--summary", type=Path, default=SUMMARY)
+    parser.add_argument("--report", action="store_true", help="only the table and the figures")
+    parser.add_argument("--list", action="store_true", help="only print each cell, its state and its command")
+    args = parser.parse_args()
+    cells = [parse_cell(item) for item in args.cells.split(",") if item]
+    if len(set(cells)) != len(cells):
+        raise SystemExit(f"--cells repeats a cell: {args.cells}")
+    report_cells = cells + [Cell(*key) for key in MEASURED if Cell(*key) not in cells]
+    if args.list:
+        for cell in report_cells:
+            state = "done" if is_done(read_json(results_path(cell))) else "to run"
+            where = results_path(cell).relative_to(REPO)
+            how = (
+                f"measured in issue 21: {where}" if (cell.task, cell.repeat, cell.seed) in MEASURED else None
+            )
+            print(f"{cell.name}: {state}\n    {how or as_typed(cell_command(cell, args.work_root))}")
+        return
+    if not args.report:
+        run_cells(cells, args.work_root)
+    report(report_cells, args.summary)
+
+
+if __name__ == "__main__":
+    main()

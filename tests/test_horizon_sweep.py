@@ -1,0 +1,96 @@
+"""The horizon sweep's driver (benchmarks/horizon_sweep.py): its cells, their commands and the report."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))  # the driver imports the harness as a sibling
+
+import horizon_sweep as sweep  # noqa: E402
+
+
+def test_cells_parse_and_refuse_bad_items():
+    assert sweep.parse_cell("insertion:2:1000") == sweep.Cell("insertion", 2, 1000)
+    assert sweep.Cell("transfer_cube", 2, 1000).chunks == 25  # 400 physics steps / k / 8 executed
+    assert [sweep.Cell("insertion", k, 0).chunks for k in (5, 10)] == [10, 5]
+    for bad in ("pusht:2:1000", "insertion:2", "insertion:two:1000"):
+        with pytest.raises(SystemExit, match="TASK:K:SEED"):
+            sweep.parse_cell(bad)
+
+
+def test_every_cell_of_a_task_has_the_same_budget_and_protocol(tmp_path):
+    def flags(cell):
+        return {a.split("=")[0]: a.split("=", 1)[1] for a in sweep.cell_command(cell, tmp_path)[2:]}
+
+    short, long = flags(sweep.Cell("insertion", 10, 1001)), flags(sweep.Cell("insertion", 2, 1001))
+    assert short["--steps"] == long["--steps"] == "8000"  # equal optimizer steps at every k
+    assert (long["--repeat"], long["--seed"], long["--num-control-points"]) == ("2", "1001", "12")
+    assert (long["--curve-episodes"], long["--extra-eval-episodes"]) == ("50", "200")
+    assert long["--work-dir"] == str(tmp_path / "insertion_k2_seed1001")
+    assert flags(sweep.Cell("transfer_cube", 2, 1000))["--steps"] == "4000"
+    measured = sweep.results_path(sweep.Cell("insertion", 5, 1001))
+    assert measured == ROOT / "benchmarks/results/aloha_state_insertion_seed1001.json"  # issue 21's seed
+    assert sweep.results_path(sweep.Cell("insertion", 2, 1001)).name == "insertion_k2_seed1001.json"
+
+
+def cell_results(seed: int, repeat: int, pam: list[int], action_only: list[int]) -> dict:
+    def arm(successes: list[int]) -> dict:
+        outcome = {
+            "successes": [bool(s) for s in successes],
+            "max_rewards": [4.0 if s else 2.0 for s in successes],
+        }
+        curve = {
+            str(s): {"pc_success": 10.0 * i, "train_s": 60.0 * i}
+            for i, s in enumerate(range(800, 4001, 800), 1)
+        }
+        return {**outcome, "extra_eval": outcome, "curve": curve, "wall_s": {"train": 600, "eval": 300}}
+
+    return {
+        "protocol": {"task_key": "transfer_cube", "seed": seed, "control": f"k={repeat}"},
+        "audit": {f"k{repeat}": {"delta_step": 0.02 * repeat, "rows": {"12": 0.3}}},
+        "arms": {"pam": arm(pam), "action_only": arm(action_only)},
+    }
+
+
+def test_report_pools_seeds_per_k_pairs_the_arms_and_draws(tmp_path, monkeypatch, capsys):
+    files = {
+        ("transfer_cube", 2, 1000): cell_results(1000, 2, pam=[1, 1, 1, 0], action_only=[0, 0, 1, 0]),
+        ("transfer_cube", 2, 1001): cell_results(1001, 2, pam=[1, 1, 0, 0], action_only=[1, 1, 0, 0]),
+        ("transfer_cube", 10, 1000): cell_results(1000, 10, pam=[1, 1, 1, 1], action_only=[1, 1, 1, 1]),
+    }
+    unfinished = cell_results(1001, 10, pam=[1], action_only=[1])
+    del unfinished["arms"]["pam"]["extra_eval"]  # still running: left out of the report
+    files[("transfer_cube", 10, 1001)] = unfinished
+    for key, results in files.items():
+        (tmp_path / f"{sweep.Cell(*key).name}.json").write_text(json.dumps(results))
+    monkeypatch.setattr(sweep, "results_path", lambda cell: tmp_path / f"{cell.name}.json")
+    cells = [sweep.Cell(*key) for key in files]
+    assert [sweep.is_done(json.loads((tmp_path / f"{c.name}.json").read_text())) for c in cells] == [
+        True,
+        True,
+        True,
+        False,
+    ]
+    sweep.report(cells, tmp_path / "horizon_sweep.json")
+    rows = json.loads((tmp_path / "horizon_sweep.json").read_text())["rows"]
+    assert [(r["repeat"], r["seeds"], r["chunks_per_episode"]) for r in rows] == [
+        (10, [1000], 5.0),
+        (2, [1000, 1001], 25.0),
+    ]
+    long = rows[1]
+    assert long["paired"]["extra"]["pooled_success"]["mean"] == pytest.approx(0.25)  # mean of +0.5 and 0
+    assert (long["arms"]["pam"]["extra"]["successes"], long["arms"]["pam"]["extra"]["n"]) == (5, 8)
+    assert long["normalized_error_m12"] == 0.3 and long["cell_wall_min"] == [15.0, 15.0]
+    assert long["train_min"]["pam"] == [5.0, 5.0]
+    table = capsys.readouterr().out
+    assert "| AlohaTransferCube-v0 | 2 (25) | 25 | 1000,1001 | 0.30 | 62.5 [31, 86] | 37.5" in table
+    assert (tmp_path / "horizon_sweep.png").exists() and (tmp_path / "horizon_sweep_curves.png").exists()
+
+
+def test_report_without_a_finished_cell_says_what_to_run(tmp_path, monkeypatch):
+    monkeypatch.setattr(sweep, "results_path", lambda cell: tmp_path / f"{cell.name}.json")
+    with pytest.raises(SystemExit, match="No cell is finished yet"):
+        sweep.report([sweep.Cell("insertion", 2, 1000)], tmp_path / "summary.json")
