@@ -77,10 +77,21 @@ def free_port() -> int:
         return probe.getsockname()[1]
 
 
+def default_sigint() -> None:
+    """In the child before exec: Ctrl-C back to its default, unblocked. A child inherits SIGINT's disposition
+    when ignored and the signal mask of the thread that started it; with SIGINT ignored Python installs no
+    KeyboardInterrupt handler, and a blocked SIGINT never arrives, so the client would sit through the
+    Ctrl-C that ends its episode (in a full suite run it did, twice; alone the same tests passed)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 def launch(cmd: list[str], log: Path, cwd: Path) -> subprocess.Popen:
     """Start `cmd` in `cwd` (LeRobot's server and client write ./logs) with its output in `log`."""
     with log.open("w") as handle:
-        return subprocess.Popen(cmd, stdout=handle, stderr=subprocess.STDOUT, env=ENV, cwd=cwd)
+        return subprocess.Popen(
+            cmd, stdout=handle, stderr=subprocess.STDOUT, env=ENV, cwd=cwd, preexec_fn=default_sigint
+        )
 
 
 def stop(process: subprocess.Popen, sig: int = signal.SIGINT, timeout: float = 90) -> int:
