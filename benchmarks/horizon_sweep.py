@@ -210,7 +210,7 @@ def print_table(rows: list[dict]) -> None:
                 rate(pam),
                 rate(ao),
                 f"{100 * d['mean']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]",
-                f"{m['p']:.2f} ({m['first_only']} vs {m['second_only']})",
+                f"{m['p']:.2g} ({m['first_only']} vs {m['second_only']})",
                 f"{pam['avg_max_reward']:.2f} / {ao['avg_max_reward']:.2f}",
                 f"{test['pam']['test']['seed_mean_pc']:.0f} / {test['action_only']['test']['seed_mean_pc']:.0f}",
                 " / ".join(f"{np.median(row['train_min'][a]):.0f}" for a in ARMS),
@@ -231,8 +231,10 @@ def plot(rows: list[dict], path: Path) -> None:
     """Top: final success (200 x seeds, Wilson 95%) against chunks per episode; bottom: PAM - action-only
     (paired, bootstrap 95%); one column per task."""
     plt = pyplot()
+    from matplotlib.ticker import NullLocator
+
     tasks = [t for t in STEPS if any(r["task"] == t for r in rows)]
-    fig, axes = plt.subplots(2, len(tasks), figsize=(5.2 * len(tasks), 6.4), squeeze=False, sharex=True)
+    fig, axes = plt.subplots(2, len(tasks), figsize=(5.2 * len(tasks), 6.4), squeeze=False)
     colors = {"pam": "tab:blue", "action_only": "tab:orange"}
     for col, task in enumerate(tasks):
         mine = sorted((r for r in rows if r["task"] == task), key=lambda r: r["chunks_per_episode"])
@@ -244,7 +246,7 @@ def plot(rows: list[dict], path: Path) -> None:
                 [[y[j] - 100 * c["wilson95"][0], 100 * c["wilson95"][1] - y[j]] for j, c in enumerate(cells)]
             ).T
             axes[0, col].errorbar(
-                x * (1 + 0.03 * (i - 0.5)), y, yerr=err, fmt="o-", capsize=3, color=colors[arm], label=arm
+                x * (1 + 0.06 * (i - 0.5)), y, yerr=err, fmt="o-", capsize=3, color=colors[arm], label=arm
             )
         diffs = [r["paired"]["extra"]["pooled_success"] for r in mine]
         d = np.array([100 * v["mean"] for v in diffs])
@@ -259,8 +261,13 @@ def plot(rows: list[dict], path: Path) -> None:
         axes[0, col].set_ylabel("success (%), env seeds 300000..")
         axes[1, col].set_ylabel("PAM - action-only (points)")
         axes[1, col].set_xlabel("executed chunks per episode (k = 10, 5, 2)")
-        axes[1, col].set_xscale("log")
-        axes[1, col].set_xticks(x, [f"{v:g}" for v in x])
+        ticks = [EPISODE_STEPS / k / EXECUTED for k in sorted(REPEATS, reverse=True)]
+        for ax in axes[:, col]:
+            ax.set_xscale("log")
+            ax.set_xlim(ticks[0] / 1.4, ticks[-1] * 1.4)
+            ax.xaxis.set_minor_locator(NullLocator())
+            ax.set_xticks(ticks, [f"{v:g}" for v in ticks])
+            ax.grid(alpha=0.3)
         axes[0, col].legend()
     save_figure(fig, path)
 
