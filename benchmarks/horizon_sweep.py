@@ -35,7 +35,7 @@ import numpy as np
 from harness import make_parser, markdown_table, say, write_json
 from harness.aloha import GYM_TASKS
 from harness.cli import as_typed
-from harness.report import pyplot, save_figure
+from harness.report import fmt, pyplot, save_figure
 from harness.results import read_json
 from harness.runs import run_logged
 from pool_aloha_state import VARYING, load_seeds, paired, pooled_arms
@@ -72,8 +72,12 @@ class Cell:
 
     @property
     def chunks(self) -> float:
-        """Executed chunks per episode."""
-        return EPISODE_STEPS / self.repeat / EXECUTED
+        return chunks_per_episode(self.repeat)
+
+
+def chunks_per_episode(repeat: int) -> float:
+    """Executed chunks per episode at `repeat` physics steps per action."""
+    return EPISODE_STEPS / repeat / EXECUTED
 
 
 def parse_cell(text: str) -> Cell:
@@ -143,7 +147,7 @@ def summarize(task: str, repeat: int, runs: list[dict]) -> dict:
     return {
         "task": task,
         "repeat": repeat,
-        "chunks_per_episode": EPISODE_STEPS / repeat / EXECUTED,
+        "chunks_per_episode": chunks_per_episode(repeat),
         "seeds": [r["protocol"]["seed"] for r in runs],
         "machines": [f"{r['protocol'].get('cpu', '?')}, {r['protocol'].get('precision', '?')}" for r in runs],
         "steps": STEPS[task],
@@ -206,7 +210,7 @@ def print_table(rows: list[dict]) -> None:
                 f"{row['repeat']} ({50 // row['repeat']})",
                 f"{row['chunks_per_episode']:g}",
                 ",".join(map(str, row["seeds"])),
-                fmt_or_dash(row["normalized_error_m12"], ".2f"),
+                fmt(row["normalized_error_m12"], ".2f"),
                 rate(pam),
                 rate(ao),
                 f"{100 * d['mean']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]",
@@ -221,10 +225,6 @@ def print_table(rows: list[dict]) -> None:
     for row in rows:
         machines = "; ".join(f"seed {s}: {m}" for s, m in zip(row["seeds"], row["machines"]))
         print(f"- {GYM_TASKS[row['task']]} k = {row['repeat']}: {machines}")
-
-
-def fmt_or_dash(value, spec: str) -> str:
-    return "-" if value is None else format(value, spec)
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -261,7 +261,7 @@ def plot(rows: list[dict], path: Path) -> None:
         axes[0, col].set_ylabel("success (%), env seeds 300000..")
         axes[1, col].set_ylabel("PAM - action-only (points)")
         axes[1, col].set_xlabel("executed chunks per episode (k = 10, 5, 2)")
-        ticks = [EPISODE_STEPS / k / EXECUTED for k in sorted(REPEATS, reverse=True)]
+        ticks = [chunks_per_episode(k) for k in sorted(REPEATS, reverse=True)]
         for ax in axes[:, col]:
             ax.set_xscale("log")
             ax.set_xlim(ticks[0] / 1.4, ticks[-1] * 1.4)
