@@ -47,23 +47,14 @@ OBS_TYPES = {"keypoints": "environment_state_agent_pos", "image": "pixels_agent_
 
 def make_policy(obs_type: str, overrides: dict):
     """An untrained PAM (PamConfig defaults unless overridden) with processors fitted on the embedded data."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-    from lerobot.utils.feature_utils import dataset_to_policy_features
+    from harness.policy_cost import config_for, embedded_meta, processors_for
 
-    from lerobot_pam.configuration_pam import PamConfig
-    from lerobot_pam.datasets import EMBEDDED_REPO_IDS, embedded_dataset_root
     from lerobot_pam.modeling_pam import PamPolicy
-    from lerobot_pam.processor_pam import make_pam_pre_post_processors
 
-    meta = LeRobotDatasetMetadata(EMBEDDED_REPO_IDS[obs_type], root=embedded_dataset_root(obs_type))
-    features = dataset_to_policy_features(meta.features)
-    config = PamConfig(device="cpu", **overrides)
-    config.output_features = {k: f for k, f in features.items() if k == "action"}
-    config.input_features = {k: f for k, f in features.items() if k.startswith("observation.")}
-    config.set_dataset_feature_metadata(meta.features)
-    policy = PamPolicy(config).eval()
-    pre, post = make_pam_pre_post_processors(config, dataset_stats=meta.stats, dataset_meta=meta)
-    return policy, pre, post
+    meta = embedded_meta(obs_type)
+    config = config_for(meta, **overrides)
+    pre, post = processors_for(config, meta)
+    return PamPolicy(config).eval(), pre, post
 
 
 def observation_frame(robot, raw: dict, obs_type: str, camera: str) -> dict:

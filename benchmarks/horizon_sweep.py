@@ -138,7 +138,7 @@ def run_cells(cells: list[Cell], work_root: Path) -> None:
 def summarize(task: str, repeat: int, runs: list[dict]) -> dict:
     """One (task, k) row: pooled success per arm, the paired PAM - action-only difference, costs and audit."""
     pooled, verdict = pooled_arms(runs), paired(runs)
-    audit = runs[0].get("audit", {}).get(f"k{repeat}", {})
+    audit = checked_audit(task, repeat, runs)
     walls = [
         max(sum(r["arms"][a]["wall_s"].values()) for a in ARMS)
         for r in runs
@@ -165,6 +165,39 @@ def summarize(task: str, repeat: int, runs: list[dict]) -> dict:
         "normalized_error_m12": audit.get("rows", {}).get(str(NUM_CONTROL_POINTS)),
         "curves": {a: {str(r["protocol"]["seed"]): r["arms"][a]["curve"] for r in runs} for a in ARMS},
     }
+
+
+def checked_audit(task: str, repeat: int, runs: list[dict]) -> dict:
+    """The audit of the (task, k) recording, the same in every seed, with E_rec(M)/delta_step below 1.
+
+    M is fixed across k only while the audit passes: a row whose M fails is not reported."""
+    audits = [r.get("audit", {}).get(f"k{repeat}") for r in runs]
+    seeds = [r["protocol"]["seed"] for r in runs]
+    if any(a is None for a in audits):
+        raise SystemExit(
+            f"{task} k={repeat}: a seed's results hold no audit (seeds {seeds}); rerun its cell."
+        )
+    if not all(same_rows(a["rows"], audits[0]["rows"]) for a in audits):
+        raise SystemExit(
+            f"{task} k={repeat}: the seeds' audits differ (seeds {seeds}), so they trained on different "
+            "recordings; rerun the odd cell so that every seed records the same 50 expert episodes."
+        )
+    ratio = audits[0]["rows"].get(str(NUM_CONTROL_POINTS))
+    if ratio is None or ratio >= 1:
+        raise SystemExit(
+            f"{task} k={repeat}: the audit fails at M = {NUM_CONTROL_POINTS} (E_rec/delta_step = {ratio}); "
+            f"its recommendation is M = {audits[0].get('recommended')}. Raise NUM_CONTROL_POINTS for this k "
+            "and say so in the report, or leave the cell out."
+        )
+    return audits[0]
+
+
+def same_rows(rows: dict, reference: dict, rtol: float = 0.02) -> bool:
+    """Two audits of one recording: the same M, errors equal to 2% (physics differs in the last digits
+    between CPUs)."""
+    return rows.keys() == reference.keys() and all(
+        abs(rows[m] - reference[m]) <= rtol * abs(reference[m]) for m in rows
+    )
 
 
 def collect(cells: list[Cell]) -> list[dict]:

@@ -94,3 +94,23 @@ def test_report_without_a_finished_cell_says_what_to_run(tmp_path, monkeypatch):
     monkeypatch.setattr(sweep, "results_path", lambda cell: tmp_path / f"{cell.name}.json")
     with pytest.raises(SystemExit, match="No cell is finished yet"):
         sweep.report([sweep.Cell("insertion", 2, 1000)], tmp_path / "summary.json")
+
+
+@pytest.mark.parametrize(
+    "second_rows, message",
+    [({"12": 1.4}, "the audit fails at M = 12"), ({"12": 0.5}, "the seeds' audits differ")],
+)
+def test_report_refuses_a_failed_or_inconsistent_audit(tmp_path, monkeypatch, second_rows, message):
+    first = cell_results(1000, 2, pam=[1, 0], action_only=[0, 0])
+    second = cell_results(1001, 2, pam=[1, 0], action_only=[0, 1])
+    second["audit"]["k2"]["rows"] = second_rows
+    if message.startswith("the audit fails"):  # the same failing recording in both seeds
+        first["audit"]["k2"]["rows"] = second_rows
+    for results in (first, second):
+        cell = sweep.Cell("transfer_cube", 2, results["protocol"]["seed"])
+        (tmp_path / f"{cell.name}.json").write_text(json.dumps(results))
+    monkeypatch.setattr(sweep, "results_path", lambda cell: tmp_path / f"{cell.name}.json")
+    cells = [sweep.Cell("transfer_cube", 2, s) for s in (1000, 1001)]
+    with pytest.raises(SystemExit, match=message):
+        sweep.report(cells, tmp_path / "summary.json")
+    assert not (tmp_path / "summary.json").exists()  # nothing half-written

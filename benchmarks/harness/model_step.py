@@ -26,17 +26,13 @@ def load_meta(root: Path):
 def make_policy(meta, layers: int, dim: int, heads: int, warmup: int, seed: int):
     """A PAM policy built as lerobot-train builds it from the dataset's features, seeded."""
     import torch
-    from lerobot.configs.types import FeatureType
-    from lerobot.utils.feature_utils import dataset_to_policy_features
 
-    from lerobot_pam.configuration_pam import PamConfig
     from lerobot_pam.modeling_pam import PamPolicy
 
-    features = dataset_to_policy_features(meta.features)
-    config = PamConfig(
-        input_features={k: f for k, f in features.items() if f.type is not FeatureType.ACTION},
-        output_features={k: f for k, f in features.items() if f.type is FeatureType.ACTION},
-        device="cpu",
+    from .policy_cost import config_for
+
+    config = config_for(
+        meta,
         n_layers=layers,
         dim_model=dim,
         n_heads=heads,
@@ -44,17 +40,15 @@ def make_policy(meta, layers: int, dim: int, heads: int, warmup: int, seed: int)
         sampler="ddim",
         scheduler_warmup_steps=warmup,
     )
-    config.set_dataset_feature_metadata(meta.features)
     torch.manual_seed(seed)
     return PamPolicy(config)
 
 
 def make_preprocessor(policy, meta):
     """PAM's preprocessor with the dataset's statistics."""
-    from lerobot_pam.processor_pam import make_pam_pre_post_processors
+    from .policy_cost import processors_for
 
-    pre, _ = make_pam_pre_post_processors(policy.config, dataset_stats=meta.stats, dataset_meta=meta)
-    return pre
+    return processors_for(policy.config, meta)[0]
 
 
 def load_batches(

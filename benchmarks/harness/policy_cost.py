@@ -18,21 +18,33 @@ from lerobot_pam.modeling_pam import PamPolicy
 from lerobot_pam.processor_pam import make_pam_pre_post_processors
 
 
-def build_pam(obs_type: str, use_sketch: bool, **overrides):
-    """(config, policy, preprocessor) of a PAM on the embedded `obs_type` data's features, PamConfig `overrides`."""
-    meta = LeRobotDatasetMetadata(EMBEDDED_REPO_IDS[obs_type], root=embedded_dataset_root(obs_type))
+def config_for(meta: LeRobotDatasetMetadata, **overrides) -> PamConfig:
+    """A CPU PamConfig on the dataset's features, as lerobot-train builds it, with PamConfig `overrides`."""
     features = dataset_to_policy_features(meta.features)
     config = PamConfig(
         input_features={k: f for k, f in features.items() if f.type is not FeatureType.ACTION},
         output_features={k: f for k, f in features.items() if f.type is FeatureType.ACTION},
         device="cpu",
-        use_sketch=use_sketch,
         **overrides,
     )
     config.set_dataset_feature_metadata(meta.features)
-    policy = PamPolicy(config)
-    pre, _ = make_pam_pre_post_processors(config, dataset_stats=meta.stats, dataset_meta=meta)
-    return config, policy, pre
+    return config
+
+
+def processors_for(config: PamConfig, meta: LeRobotDatasetMetadata):
+    """(preprocessor, postprocessor) with the dataset's statistics."""
+    return make_pam_pre_post_processors(config, dataset_stats=meta.stats, dataset_meta=meta)
+
+
+def embedded_meta(obs_type: str) -> LeRobotDatasetMetadata:
+    return LeRobotDatasetMetadata(EMBEDDED_REPO_IDS[obs_type], root=embedded_dataset_root(obs_type))
+
+
+def build_pam(obs_type: str, use_sketch: bool, **overrides):
+    """(config, policy, preprocessor) of a PAM on the embedded `obs_type` data's features, PamConfig `overrides`."""
+    meta = embedded_meta(obs_type)
+    config = config_for(meta, use_sketch=use_sketch, **overrides)
+    return config, PamPolicy(config), processors_for(config, meta)[0]
 
 
 def real_batch(obs_type: str, config: PamConfig, batch_size: int) -> dict:
