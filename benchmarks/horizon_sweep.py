@@ -2,7 +2,8 @@
 
 A cell is (task, control rate k, training seed): gym_aloha TransferCube or Insertion with object state,
 recorded and controlled at k physics steps per action (50/k Hz), so an 8-s episode is 400/k control
-steps and 50/k executed chunks of 8 actions (k = 2, 5, 10: 25, 10 and 5 chunks). The chunk (2 obs / 16
+steps and 50/k executed chunks of 8 actions (k = 2, 5, 10: 25, 10 and 5 chunks; k = 1, 50 chunks, the
+issue's optional rate, comes last). The chunk (2 obs / 16
 predicted / 8 executed), the backbone (4 x 128), the optimizer and M = 12 are the same in every cell.
 Each cell is one `bench_aloha_state.py` run of both arms, PAM and action-only, side by side:
 
@@ -42,16 +43,17 @@ from pool_aloha_state import VARYING, load_seeds, paired, pooled_arms
 
 REPO = Path(__file__).resolve().parents[1]
 STEPS = {"transfer_cube": 4000, "insertion": 8000}  # equal optimizer steps at every k (the pilots' budgets)
-REPEATS, SEEDS = (2, 5, 10), (1000, 1001)
+REPEATS, SEEDS = (1, 2, 5, 10), (1000, 1001)
 NUM_CONTROL_POINTS, EPISODE_STEPS, EXECUTED = 12, 400, 8  # M; physics steps per episode (8 s); n_action_steps
 MEASURED = {  # cells of this protocol measured before the sweep (issue 21)
     ("insertion", 5, 1000): "benchmarks/results/aloha_state_insertion.json",
     ("insertion", 5, 1001): "benchmarks/results/aloha_state_insertion_seed1001.json",
     ("insertion", 5, 1002): "benchmarks/results/aloha_state_insertion_seed1002.json",
 }
-DEFAULT_ORDER = (  # seed 1000 first, the widest contrast (k = 2 against 10) first within it
+DEFAULT_ORDER = (  # seed 1000 first, the widest contrast (k = 2 against 10) first within it; k = 1 last
     *(f"{task}:{k}:1000" for task in STEPS for k in (2, 10, 5)),
     *(f"{task}:{k}:1001" for task in STEPS for k in (2, 10, 5)),
+    *(f"{task}:1:{seed}" for task in STEPS for seed in SEEDS),
 )
 ARMS = ("pam", "action_only")
 # Seeds of a cell may come from different sessions' machines: bf16 autocast where the CPU has native bf16,

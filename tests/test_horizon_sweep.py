@@ -15,7 +15,10 @@ import horizon_sweep as sweep  # noqa: E402
 def test_cells_parse_and_refuse_bad_items():
     assert sweep.parse_cell("insertion:2:1000") == sweep.Cell("insertion", 2, 1000)
     assert sweep.Cell("transfer_cube", 2, 1000).chunks == 25  # 400 physics steps / k / 8 executed
-    assert [sweep.Cell("insertion", k, 0).chunks for k in (5, 10)] == [10, 5]
+    assert [sweep.Cell("insertion", k, 0).chunks for k in (1, 5, 10)] == [50, 10, 5]
+    order = [sweep.parse_cell(item) for item in sweep.DEFAULT_ORDER]
+    assert len(set(order)) == len(order) == 16  # 2 tasks x 4 rates x 2 seeds
+    assert {c.repeat for c in order[-4:]} == {1}  # the optional rate last
     for bad in ("pusht:2:1000", "insertion:2", "insertion:two:1000"):
         with pytest.raises(SystemExit, match="TASK:K:SEED"):
             sweep.parse_cell(bad)
