@@ -166,6 +166,9 @@ def summarize(task: str, repeat: int, runs: list[dict]) -> dict:
         "delta_step": audit.get("delta_step"),
         "normalized_error_m12": audit.get("rows", {}).get(str(NUM_CONTROL_POINTS)),
         "curves": {a: {str(r["protocol"]["seed"]): r["arms"][a]["curve"] for r in runs} for a in ARMS},
+        "seed_success_pc": {
+            a: [100 * float(np.mean(r["arms"][a]["extra_eval"]["successes"])) for r in runs] for a in ARMS
+        },
     }
 
 
@@ -263,40 +266,51 @@ def print_table(rows: list[dict]) -> None:
 
 
 def plot(rows: list[dict], path: Path) -> None:
-    """Top: final success (200 x seeds, Wilson 95%) against chunks per episode; bottom: PAM - action-only
-    (paired, bootstrap 95%); one column per task."""
+    """One column per task, against chunks per episode: final success (200 x seeds, Wilson 95%; small
+    marks: each seed), the average final-stage reward, and PAM - action-only (paired, bootstrap 95%;
+    small marks: each seed)."""
     plt = pyplot()
     from matplotlib.ticker import NullLocator
 
     tasks = [t for t in STEPS if any(r["task"] == t for r in rows)]
-    fig, axes = plt.subplots(2, len(tasks), figsize=(5.2 * len(tasks), 6.4), squeeze=False)
+    fig, axes = plt.subplots(3, len(tasks), figsize=(5.2 * len(tasks), 9.0), squeeze=False)
     colors = {"pam": "tab:blue", "action_only": "tab:orange"}
+    ticks = [chunks_per_episode(k) for k in sorted(REPEATS, reverse=True)]
     for col, task in enumerate(tasks):
         mine = sorted((r for r in rows if r["task"] == task), key=lambda r: r["chunks_per_episode"])
         x = np.array([r["chunks_per_episode"] for r in mine])
         for i, arm in enumerate(ARMS):
+            shift = x * (1 + 0.06 * (i - 0.5))
             cells = [r["arms"][arm]["extra"] for r in mine]
             y = np.array([100 * c["successes"] / c["n"] for c in cells])
-            err = np.array(
-                [[y[j] - 100 * c["wilson95"][0], 100 * c["wilson95"][1] - y[j]] for j, c in enumerate(cells)]
-            ).T
+            low, high = (np.array([100 * c["wilson95"][j] for c in cells]) for j in (0, 1))
             axes[0, col].errorbar(
-                x * (1 + 0.06 * (i - 0.5)), y, yerr=err, fmt="o-", capsize=3, color=colors[arm], label=arm
+                shift, y, yerr=[y - low, high - y], fmt="o-", capsize=3, color=colors[arm], label=arm
             )
+            for xs, r in zip(shift, mine):
+                seeds = r["seed_success_pc"][arm]
+                axes[0, col].plot([xs] * len(seeds), seeds, "x", ms=5, color=colors[arm], alpha=0.6)
+            axes[1, col].plot(shift, [c["avg_max_reward"] for c in cells], "o-", color=colors[arm], label=arm)
         diffs = [r["paired"]["extra"]["pooled_success"] for r in mine]
         d = np.array([100 * v["mean"] for v in diffs])
-        err = np.array(
-            [[d[j] - 100 * v["ci95"][0], 100 * v["ci95"][1] - d[j]] for j, v in enumerate(diffs)]
-        ).T
-        axes[1, col].errorbar(x, d, yerr=err, fmt="s-", capsize=3, color="tab:green")
-        axes[1, col].axhline(0, color="gray", lw=0.8)
+        low, high = (np.array([100 * v["ci95"][j] for v in diffs]) for j in (0, 1))
+        axes[2, col].errorbar(x, d, yerr=[d - low, high - d], fmt="s-", capsize=3, color="tab:green")
+        for xs, r in zip(x, mine):
+            per_seed = [100 * s["success"]["mean"] for s in r["paired"]["extra"]["per_seed"]]
+            axes[2, col].plot([xs] * len(per_seed), per_seed, "x", ms=5, color="tab:green", alpha=0.6)
+        axes[2, col].axhline(0, color="gray", lw=0.8)
         seeds = sorted({len(r["seeds"]) for r in mine})
-        axes[0, col].set_title(f"{GYM_TASKS[task]} ({'/'.join(map(str, seeds))} seed(s) per point)")
+        axes[0, col].set_title(
+            f"{GYM_TASKS[task]} ({'/'.join(map(str, seeds))} seed(s) per point; x: a seed)"
+        )
         axes[0, col].set_ylim(0, 100)
-        axes[0, col].set_ylabel("success (%), env seeds 300000..")
-        axes[1, col].set_ylabel("PAM - action-only (points)")
-        axes[1, col].set_xlabel("executed chunks per episode (k = 10, 5, 2)")
-        ticks = [chunks_per_episode(k) for k in sorted(REPEATS, reverse=True)]
+        axes[0, col].set_ylabel("success % (env seeds 300000+)")
+        axes[1, col].set_ylim(0, 4)
+        axes[1, col].set_ylabel("avg final-stage reward (0-4)")
+        axes[2, col].set_ylabel("PAM - action-only (points)")
+        axes[2, col].set_xlabel(
+            f"executed chunks per episode (k = {', '.join(str(k) for k in sorted(REPEATS, reverse=True))})"
+        )
         for ax in axes[:, col]:
             ax.set_xscale("log")
             ax.set_xlim(ticks[0] / 1.4, ticks[-1] * 1.4)

@@ -88,6 +88,7 @@ def test_report_pools_seeds_per_k_pairs_the_arms_and_draws(tmp_path, monkeypatch
     assert (long["arms"]["pam"]["extra"]["successes"], long["arms"]["pam"]["extra"]["n"]) == (5, 8)
     assert long["normalized_error_m12"] == 0.3 and long["cell_wall_min"] == [15.0, 15.0]
     assert long["train_min"]["pam"] == [5.0, 5.0]
+    assert long["seed_success_pc"] == {"pam": [75.0, 50.0], "action_only": [25.0, 50.0]}  # each seed's 200
     table = capsys.readouterr().out
     assert "| AlohaTransferCube-v0 | 2 (25) | 25 | 1000,1001 | 0.30 | 62.5 [31, 86] | 37.5" in table
     assert (tmp_path / "horizon_sweep.png").exists() and (tmp_path / "horizon_sweep_curves.png").exists()
