@@ -206,7 +206,12 @@ def test_training_loss_and_gradients_match_the_reference(objective, sampler):
     torch.manual_seed(5)
     ref = reference_loss(policy, batch)
     ref.backward()
-    assert torch.equal(loss, ref)
+    # The policy sums weighted means (lambda_A mean_A + lambda_Z mean_Z), the reference takes the mean of
+    # the weighted per-example sums: equal up to float32 rounding of the last step, which depends on
+    # the CPU's reduction kernels (1 ulp on an AVX512 EPYC, 0 on the Xeon with AMX). A wrong term or
+    # weight moves the loss by orders of magnitude more than this tolerance.
+    torch.testing.assert_close(loss, ref, rtol=1e-6, atol=0.0)
     ref_grads = {name: p.grad for name, p in policy.named_parameters() if p.grad is not None}
     assert grads.keys() == ref_grads.keys() and len(grads) > 10
-    assert all(torch.equal(grads[name], ref_grads[name]) for name in grads)
+    for name in grads:
+        torch.testing.assert_close(grads[name], ref_grads[name], rtol=1e-5, atol=1e-8, msg=name)
