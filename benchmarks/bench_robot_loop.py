@@ -47,14 +47,12 @@ OBS_TYPES = {"keypoints": "environment_state_agent_pos", "image": "pixels_agent_
 
 def make_policy(obs_type: str, overrides: dict):
     """An untrained PAM (PamConfig defaults unless overridden) with processors fitted on the embedded data."""
-    from harness.policy_cost import config_for, embedded_meta, processors_for
-
-    from lerobot_pam.modeling_pam import PamPolicy
+    from harness.policy_cost import embedded_meta, policy_for, processors_for
 
     meta = embedded_meta(obs_type)
-    config = config_for(meta, **overrides)
-    pre, post = processors_for(config, meta)
-    return PamPolicy(config).eval(), pre, post
+    policy = policy_for(meta, **overrides).eval()
+    pre, post = processors_for(policy.config, meta)
+    return policy, pre, post
 
 
 def observation_frame(robot, raw: dict, obs_type: str, camera: str) -> dict:

@@ -51,8 +51,7 @@ MEASURED = {  # cells of this protocol measured before the sweep (issue 21)
     ("insertion", 5, 1002): "benchmarks/results/aloha_state_insertion_seed1002.json",
 }
 DEFAULT_ORDER = (  # seed 1000 first, the widest contrast (k = 2 against 10) first within it; k = 1 last
-    *(f"{task}:{k}:1000" for task in STEPS for k in (2, 10, 5)),
-    *(f"{task}:{k}:1001" for task in STEPS for k in (2, 10, 5)),
+    *(f"{task}:{k}:{seed}" for seed in SEEDS for task in STEPS for k in (2, 10, 5)),
     *(f"{task}:1:{seed}" for task in STEPS for seed in SEEDS),
 )
 ARMS = ("pam", "action_only")

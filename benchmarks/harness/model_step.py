@@ -27,11 +27,10 @@ def make_policy(meta, layers: int, dim: int, heads: int, warmup: int, seed: int)
     """A PAM policy built as lerobot-train builds it from the dataset's features, seeded."""
     import torch
 
-    from lerobot_pam.modeling_pam import PamPolicy
+    from .policy_cost import policy_for
 
-    from .policy_cost import config_for
-
-    config = config_for(
+    torch.manual_seed(seed)
+    return policy_for(
         meta,
         n_layers=layers,
         dim_model=dim,
@@ -40,8 +39,6 @@ def make_policy(meta, layers: int, dim: int, heads: int, warmup: int, seed: int)
         sampler="ddim",
         scheduler_warmup_steps=warmup,
     )
-    torch.manual_seed(seed)
-    return PamPolicy(config)
 
 
 def make_preprocessor(policy, meta):

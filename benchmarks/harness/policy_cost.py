@@ -8,9 +8,8 @@ import statistics
 import time
 
 import torch
-from lerobot.configs.types import FeatureType
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-from lerobot.utils.feature_utils import dataset_to_policy_features
+from lerobot.policies.factory import make_policy
 
 from lerobot_pam.configuration_pam import PamConfig
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, embedded_dataset_root
@@ -18,17 +17,10 @@ from lerobot_pam.modeling_pam import PamPolicy
 from lerobot_pam.processor_pam import make_pam_pre_post_processors
 
 
-def config_for(meta: LeRobotDatasetMetadata, **overrides) -> PamConfig:
-    """A CPU PamConfig on the dataset's features, as lerobot-train builds it, with PamConfig `overrides`."""
-    features = dataset_to_policy_features(meta.features)
-    config = PamConfig(
-        input_features={k: f for k, f in features.items() if f.type is not FeatureType.ACTION},
-        output_features={k: f for k, f in features.items() if f.type is FeatureType.ACTION},
-        device="cpu",
-        **overrides,
-    )
-    config.set_dataset_feature_metadata(meta.features)
-    return config
+def policy_for(meta: LeRobotDatasetMetadata, **overrides) -> PamPolicy:
+    """A CPU PAM on the dataset's features, built by LeRobot's own `make_policy` as lerobot-train builds it
+    (features, sketch state names), with PamConfig `overrides`; the config is `policy.config`."""
+    return make_policy(PamConfig(device="cpu", **overrides), ds_meta=meta)
 
 
 def processors_for(config: PamConfig, meta: LeRobotDatasetMetadata):
@@ -43,8 +35,8 @@ def embedded_meta(obs_type: str) -> LeRobotDatasetMetadata:
 def build_pam(obs_type: str, use_sketch: bool, **overrides):
     """(config, policy, preprocessor) of a PAM on the embedded `obs_type` data's features, PamConfig `overrides`."""
     meta = embedded_meta(obs_type)
-    config = config_for(meta, use_sketch=use_sketch, **overrides)
-    return config, PamPolicy(config), processors_for(config, meta)[0]
+    policy = policy_for(meta, use_sketch=use_sketch, **overrides)
+    return policy.config, policy, processors_for(policy.config, meta)[0]
 
 
 def real_batch(obs_type: str, config: PamConfig, batch_size: int) -> dict:
