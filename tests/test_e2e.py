@@ -90,16 +90,24 @@ def test_plugin_discovery_in_a_fresh_process():
     assert result.stdout.strip().endswith("PamPolicy")
 
 
+@pytest.fixture(scope="module")
+def keypoint_run(tmp_path_factory) -> Path:
+    """4 steps on the embedded keypoints, checkpoints at steps 2 and 4 (the resume test adds step 6)."""
+    train_dir = tmp_path_factory.mktemp("e2e_keypoints") / "train"
+    train(KEYPOINTS, train_dir, steps=4)
+    return train_dir
+
+
 @pytest.mark.slow
-def test_train_eval_resume_on_keypoints(tmp_path):
-    checkpoint = train(KEYPOINTS, tmp_path / "train", steps=4)
+def test_train_eval_resume_on_keypoints(keypoint_run, tmp_path):
+    checkpoint = keypoint_run / "checkpoints" / "000004" / "pretrained_model"
     config = json.loads((checkpoint / "config.json").read_text())
     assert config["type"] == "pam" and config["num_control_points"] == 12
     assert (checkpoint / "policy_preprocessor_step_2_pam_sketch_targets.safetensors").exists()
     info = evaluate(checkpoint, KEYPOINTS, tmp_path / "eval")
     assert info["overall"]["n_episodes"] == 2 and 0.0 <= info["overall"]["avg_max_reward"] <= 1.0
     # resume from the step-2 checkpoint and finish at step 6
-    resume_config = tmp_path / "train" / "checkpoints" / "000002" / "pretrained_model" / "train_config.json"
+    resume_config = keypoint_run / "checkpoints" / "000002" / "pretrained_model" / "train_config.json"
     run(
         [
             str(BIN / "lerobot-train"),
@@ -109,7 +117,7 @@ def test_train_eval_resume_on_keypoints(tmp_path):
             "--policy.device=cpu",
         ]
     )
-    step = json.loads((tmp_path / "train/checkpoints/000006/training_state/training_step.json").read_text())
+    step = json.loads((keypoint_run / "checkpoints/000006/training_state/training_step.json").read_text())
     assert step["step"] == 6
 
 
@@ -121,7 +129,7 @@ def test_train_eval_on_pixels(tmp_path):
 
 
 @pytest.mark.slow
-def test_checkpoint_round_trip_with_processors_gives_identical_actions(tmp_path):
+def test_checkpoint_round_trip_with_processors_gives_identical_actions(keypoint_run):
     """Saved policy + processors reload to the same actions for the same seed."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_pre_post_processors
@@ -129,7 +137,7 @@ def test_checkpoint_round_trip_with_processors_gives_identical_actions(tmp_path)
     from lerobot_pam.modeling_pam import PamPolicy
     from lerobot_pam.processor_pam import SKETCH_MIN, SKETCH_TARGET
 
-    checkpoint = train(KEYPOINTS, tmp_path / "train", steps=2)
+    checkpoint = keypoint_run / "checkpoints" / "000002" / "pretrained_model"
     policy = PamPolicy.from_pretrained(checkpoint)
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
     dataset = LeRobotDataset(EMBEDDED_REPO_IDS[KEYPOINTS], root=embedded_dataset_root(KEYPOINTS))

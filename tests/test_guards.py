@@ -21,6 +21,7 @@ from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot.utils.feature_utils import dataset_to_policy_features
 from test_policy import fake_batch, inference_obs, tiny_config
 
+from lerobot_pam.checkpoints import shipped_checkpoint
 from lerobot_pam.configuration_pam import PamConfig
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, PIXELS, embedded_dataset_root
 from lerobot_pam.finite import check_dataset_finite
@@ -394,9 +395,7 @@ def test_pam_config_messages_reach_lerobot_train_and_eval(tmp_path):
     result = cli(train_cmd(embedded_dataset_root(KEYPOINTS), tmp_path / "train", 1, "--policy.sampler=euler"))
     assert result.returncode != 0 and "sampler 'euler' does not fit objective 'diffusion'" in result.stderr
 
-    result = cli(train_cmd(embedded_dataset_root(KEYPOINTS), tmp_path / "good", 1))
-    assert result.returncode == 0, result.stderr[-3000:]
-    checkpoint = tmp_path / "good" / "checkpoints" / "000001" / "pretrained_model"
+    checkpoint = shipped_checkpoint()  # a keypoint PAM checkpoint, n_obs_steps 2, horizon 16, 8 executed
     eval_cmd = [
         str(BIN / "lerobot-eval"),
         f"--policy.path={checkpoint}",
