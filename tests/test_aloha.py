@@ -8,39 +8,22 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from clis import BIN, pretrained, run, train_command
 
 pytest.importorskip("gym_aloha", reason="gym_aloha is not installed (pip install 'lerobot[aloha]')")
 
 from lerobot_pam.aloha import rendering  # noqa: E402  (sets MUJOCO_GL before mujoco loads)
 from lerobot_pam.aloha.expert import STATE_NAMES, make_expert  # noqa: E402
 
-BIN = Path(sys.executable).parent
-SMALL_POLICY = [
-    "--policy.n_layers=2",
-    "--policy.dim_model=64",
-    "--policy.n_heads=2",
-    "--policy.num_inference_steps=4",
-]
 SUBSAMPLE, IMAGE_SIZE = 5, (96, 128)  # the test recording: 10 fps, small frames (keeps rendering short)
 RENDER_PROBLEM = rendering.rendering_problem()
 needs_rendering = pytest.mark.skipif(
     RENDER_PROBLEM is not None, reason=f"no headless MuJoCo rendering: {RENDER_PROBLEM}"
 )
-
-
-def run(cmd: list[str], timeout: int = 600, env: dict | None = None) -> subprocess.CompletedProcess:
-    env = {**(env or os.environ), "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
-    assert result.returncode == 0, (
-        f"{' '.join(cmd)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
-    )
-    return result
 
 
 @pytest.fixture(scope="module")
@@ -214,28 +197,13 @@ def test_recorded_dataset_schema_and_episode_boundaries(recorded, state_env):
 @pytest.mark.slow
 def test_train_then_eval_in_the_standard_aloha_env(recorded, tmp_path):
     train_dir = tmp_path / "train"
-    run(
-        [
-            str(BIN / "lerobot-train"),
-            "--dataset.repo_id=local/aloha_test",
-            f"--dataset.root={recorded}",
-            "--policy.type=pam",
-            "--policy.device=cpu",
-            *SMALL_POLICY,
-            "--policy.num_control_points=10",
-            f"--policy.resize_shape=[{IMAGE_SIZE[0]},{IMAGE_SIZE[1]}]",
-            "--policy.crop_shape=[88,120]",
-            "--steps=2",
-            "--batch_size=2",
-            "--save_freq=2",
-            "--env_eval_freq=0",
-            "--log_freq=1",
-            "--num_workers=0",
-            f"--output_dir={train_dir}",
-            "--wandb.enable=false",
-        ]
+    shape = (
+        "--policy.num_control_points=10",
+        f"--policy.resize_shape=[{IMAGE_SIZE[0]},{IMAGE_SIZE[1]}]",
+        "--policy.crop_shape=[88,120]",
     )
-    checkpoint = train_dir / "checkpoints" / "000002" / "pretrained_model"
+    run(train_command("local/aloha_test", recorded, train_dir, 2, *shape, batch_size=2))
+    checkpoint = pretrained(train_dir, 2)
     from lerobot_pam.configuration_pam import PamConfig
 
     config = PamConfig.from_pretrained(checkpoint)

@@ -10,14 +10,11 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-import os
 import re
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from clis import BIN, pretrained, run, train_command
 
 pytest.importorskip("gym_aloha", reason="gym_aloha is not installed (pip install 'lerobot[aloha]')")
 
@@ -25,28 +22,12 @@ from lerobot_pam.aloha import rendering  # noqa: E402  (sets MUJOCO_GL before mu
 from lerobot_pam.aloha.expert import STATE_NAMES  # noqa: E402
 from lerobot_pam.aloha.state_env import ENV_STATE_NAMES, GYM_TASKS, AlohaStateEnv  # noqa: E402
 
-BIN = Path(sys.executable).parent
-SMALL_POLICY = [
-    "--policy.n_layers=2",
-    "--policy.dim_model=64",
-    "--policy.n_heads=2",
-    "--policy.num_inference_steps=4",
-]
 REPEAT = 5  # the test recording and evaluation: 10 Hz control
 RENDER_PROBLEM = rendering.rendering_problem()
 needs_rendering = pytest.mark.skipif(
     RENDER_PROBLEM is not None, reason=f"no headless MuJoCo rendering: {RENDER_PROBLEM}"
 )
 START_POSE = np.array([0.0, -0.96, 1.16, 0.0, -0.3, 0.0])  # gym_aloha's START_ARM_POSE, per arm
-
-
-def run(cmd: list[str], timeout: int = 600) -> subprocess.CompletedProcess:
-    env = {**os.environ, "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
-    assert result.returncode == 0, (
-        f"{' '.join(cmd)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
-    )
-    return result
 
 
 def hold_command(env) -> np.ndarray:
@@ -430,25 +411,11 @@ def test_visualizer_routes_a_state_checkpoint_to_aloha_state(tmp_path):
 def test_train_then_eval_and_visualize_in_the_state_env(recorded, tmp_path):
     train_dir = tmp_path / "train"
     run(
-        [
-            str(BIN / "lerobot-train"),
-            "--dataset.repo_id=local/aloha_state_test",
-            f"--dataset.root={recorded}",
-            "--policy.type=pam",
-            "--policy.device=cpu",
-            *SMALL_POLICY,
-            "--policy.num_control_points=6",
-            "--steps=2",
-            "--batch_size=2",
-            "--save_freq=2",
-            "--env_eval_freq=0",
-            "--log_freq=1",
-            "--num_workers=0",
-            f"--output_dir={train_dir}",
-            "--wandb.enable=false",
-        ]
+        train_command(
+            "local/aloha_state_test", recorded, train_dir, 2, "--policy.num_control_points=6", batch_size=2
+        )
     )
-    checkpoint = train_dir / "checkpoints" / "000002" / "pretrained_model"
+    checkpoint = pretrained(train_dir, 2)
     from lerobot_pam.configuration_pam import PamConfig
 
     config = PamConfig.from_pretrained(checkpoint)

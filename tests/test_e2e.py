@@ -3,57 +3,21 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import torch
+from clis import BIN, pretrained, run, train_command
 
-from lerobot_pam.datasets import EMBEDDED_REPO_IDS, embedded_dataset_root
-
-BIN = Path(sys.executable).parent
-KEYPOINTS, PIXELS = "environment_state_agent_pos", "pixels_agent_pos"
-SMALL_POLICY = [
-    "--policy.n_layers=2",
-    "--policy.dim_model=64",
-    "--policy.n_heads=2",
-    "--policy.num_inference_steps=4",
-]
-
-
-def run(cmd: list[str], timeout: int = 600, check: bool = True) -> subprocess.CompletedProcess:
-    env = {**os.environ, "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
-    if check:
-        assert result.returncode == 0, (
-            f"{' '.join(cmd)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
-        )
-    return result
+from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, PIXELS, embedded_dataset_root
 
 
 def train(obs_type: str, output_dir: Path, steps: int, extra: list[str] = ()) -> Path:
-    run(
-        [
-            str(BIN / "lerobot-train"),
-            f"--dataset.repo_id={EMBEDDED_REPO_IDS[obs_type]}",
-            f"--dataset.root={embedded_dataset_root(obs_type)}",
-            "--policy.type=pam",
-            "--policy.device=cpu",
-            *SMALL_POLICY,
-            f"--steps={steps}",
-            "--batch_size=4",
-            f"--save_freq={max(1, steps // 2)}",
-            "--env_eval_freq=0",
-            "--log_freq=1",
-            "--num_workers=0",
-            f"--output_dir={output_dir}",
-            "--wandb.enable=false",
-            *extra,
-        ]
-    )
-    return output_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model"
+    """A tiny PAM on the embedded `obs_type` data, checkpoints halfway and at the end; the last one."""
+    repo_id, root = EMBEDDED_REPO_IDS[obs_type], embedded_dataset_root(obs_type)
+    run(train_command(repo_id, root, output_dir, steps, *extra, save_freq=max(1, steps // 2)))
+    return pretrained(output_dir, steps)
 
 
 def evaluate(checkpoint: Path, obs_type: str, output_dir: Path) -> dict:
@@ -100,14 +64,14 @@ def keypoint_run(tmp_path_factory) -> Path:
 
 @pytest.mark.slow
 def test_train_eval_resume_on_keypoints(keypoint_run, tmp_path):
-    checkpoint = keypoint_run / "checkpoints" / "000004" / "pretrained_model"
+    checkpoint = pretrained(keypoint_run, 4)
     config = json.loads((checkpoint / "config.json").read_text())
     assert config["type"] == "pam" and config["num_control_points"] == 12
     assert (checkpoint / "policy_preprocessor_step_2_pam_sketch_targets.safetensors").exists()
     info = evaluate(checkpoint, KEYPOINTS, tmp_path / "eval")
     assert info["overall"]["n_episodes"] == 2 and 0.0 <= info["overall"]["avg_max_reward"] <= 1.0
     # resume from the step-2 checkpoint and finish at step 6
-    resume_config = keypoint_run / "checkpoints" / "000002" / "pretrained_model" / "train_config.json"
+    resume_config = pretrained(keypoint_run, 2) / "train_config.json"
     run(
         [
             str(BIN / "lerobot-train"),
@@ -137,7 +101,7 @@ def test_checkpoint_round_trip_with_processors_gives_identical_actions(keypoint_
     from lerobot_pam.modeling_pam import PamPolicy
     from lerobot_pam.processor_pam import SKETCH_MIN, SKETCH_TARGET
 
-    checkpoint = keypoint_run / "checkpoints" / "000002" / "pretrained_model"
+    checkpoint = pretrained(keypoint_run, 2)
     policy = PamPolicy.from_pretrained(checkpoint)
     pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
     dataset = LeRobotDataset(EMBEDDED_REPO_IDS[KEYPOINTS], root=embedded_dataset_root(KEYPOINTS))

@@ -12,15 +12,13 @@ Groups:
 
 from __future__ import annotations
 
-import os
 import random
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from clis import BIN, pretrained, run, train_command
 from lerobot.datasets.compute_stats import aggregate_stats, compute_episode_stats
 from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 from lerobot.datasets.factory import resolve_delta_timestamps
@@ -33,13 +31,6 @@ from lerobot_pam.training_stats import episode_stats, use_training_episode_stats
 
 ZARR_PATH = Path(__file__).resolve().parents[1].parent / "shared/data/pusht_cchi_v7_replay.zarr"
 needs_zarr = pytest.mark.skipif(not ZARR_PATH.exists(), reason=f"{ZARR_PATH} not present")
-BIN = Path(sys.executable).parent
-SMALL_POLICY = [
-    "--policy.n_layers=2",
-    "--policy.dim_model=64",
-    "--policy.n_heads=2",
-    "--policy.num_inference_steps=4",
-]
 
 
 # ── helpers ────────────────────────────────────────────────────────────────────────────────
@@ -302,40 +293,17 @@ def test_factory_builds_fast_datasets_with_training_stats():
     assert train.meta.training_episodes is None and train.meta.stats["action"]["count"][0] == 229
 
 
-def run(cmd: list[str]) -> subprocess.CompletedProcess:
-    env = {**os.environ, "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
-    assert result.returncode == 0, (
-        f"{' '.join(cmd)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
-    )
-    return result
-
-
 @pytest.mark.slow
 def test_lerobot_pam_train_trains_and_resumes_on_an_episode_subset(tmp_path, keypoints_pair):
     from safetensors.torch import load_file
 
-    result = run(
-        [
-            str(BIN / "lerobot-pam-train"),
-            f"--dataset.repo_id={EMBEDDED_REPO_IDS[KEYPOINTS]}",
-            f"--dataset.root={embedded_dataset_root(KEYPOINTS)}",
-            "--dataset.episodes=[0,1]",
-            "--policy.type=pam",
-            "--policy.device=cpu",
-            *SMALL_POLICY,
-            "--steps=2",
-            "--batch_size=4",
-            "--save_freq=2",
-            "--env_eval_freq=0",
-            "--log_freq=1",
-            "--num_workers=0",
-            f"--output_dir={tmp_path / 'train'}",
-            "--wandb.enable=false",
-        ]
+    repo_id, root = EMBEDDED_REPO_IDS[KEYPOINTS], embedded_dataset_root(KEYPOINTS)
+    cmd = train_command(
+        repo_id, root, tmp_path / "train", 2, "--dataset.episodes=[0,1]", cli="lerobot-pam-train"
     )
+    result = run(cmd)
     assert "FastLeRobotDataset" in result.stdout + result.stderr
-    checkpoint = tmp_path / "train" / "checkpoints" / "000002" / "pretrained_model"
+    checkpoint = pretrained(tmp_path / "train", 2)
     (normalizer,) = checkpoint.glob("policy_preprocessor_step_*_normalizer_processor.safetensors")
     saved = load_file(normalizer)
     ref, _ = keypoints_pair
@@ -357,7 +325,7 @@ def test_lerobot_pam_train_trains_and_resumes_on_an_episode_subset(tmp_path, key
             "--policy.device=cpu",
         ]
     )
-    assert (tmp_path / "train" / "checkpoints" / "000003" / "pretrained_model" / "model.safetensors").exists()
+    assert (pretrained(tmp_path / "train", 3) / "model.safetensors").exists()
 
 
 # ── the full keypoint port (full_data) ─────────────────────────────────────────────────────

@@ -6,20 +6,18 @@ from __future__ import annotations
 
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from clis import BIN, pretrained, run, train_command
 from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.processor import PolicyProcessorPipeline
-from test_e2e import SMALL_POLICY, run
 from test_processor import pam_config
 
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, embedded_dataset_root
 from lerobot_pam.processor_pam import SKETCH_TARGET, PamSketchTargetStep, make_pam_pre_post_processors
 
-BIN = Path(sys.executable).parent
 ROOT_A = embedded_dataset_root(KEYPOINTS)
 REPO_A, REPO_B = EMBEDDED_REPO_IDS[KEYPOINTS], "local/pusht_keypoints_last_two"
 COMMON = [
@@ -61,18 +59,8 @@ def fresh_step(repo_id: str, root: Path) -> tuple[PamSketchTargetStep, LeRobotDa
 def checkpoint_a(tmp_path_factory) -> Path:
     """A tiny PAM trained 2 steps on dataset A (the embedded keypoint Push-T data)."""
     output_dir = tmp_path_factory.mktemp("a") / "train"
-    run(
-        [
-            str(BIN / "lerobot-pam-train"),
-            "--policy.type=pam",
-            *SMALL_POLICY,
-            f"--dataset.repo_id={REPO_A}",
-            f"--dataset.root={ROOT_A}",
-            f"--output_dir={output_dir}",
-            *COMMON,
-        ]
-    )
-    return output_dir / "checkpoints" / "000002" / "pretrained_model"
+    run(train_command(REPO_A, ROOT_A, output_dir, 2, cli="lerobot-pam-train"))
+    return pretrained(output_dir, 2)
 
 
 @pytest.mark.slow
@@ -88,7 +76,7 @@ def test_fine_tuning_on_another_dataset_refits_the_sketch_statistics(tmp_path, c
             *COMMON,
         ]
     )
-    checkpoint_b = tmp_path / "b" / "checkpoints" / "000002" / "pretrained_model"
+    checkpoint_b = pretrained(tmp_path / "b", 2)
     tuned, original = sketch_step(checkpoint_b), sketch_step(checkpoint_a)
     fresh, meta_b = fresh_step(REPO_B, root_b)
     assert torch.equal(tuned.normalizer.minimum, fresh.normalizer.minimum)
@@ -122,7 +110,7 @@ def test_fine_tuning_on_another_dataset_refits_the_sketch_statistics(tmp_path, c
 def test_resuming_on_another_dataset_is_refused_naming_both(tmp_path, checkpoint_a, root_b):
     resume = tmp_path / "train"  # a copy: resuming writes into the run folder
     shutil.copytree(checkpoint_a.parents[2], resume)
-    config = resume / "checkpoints" / "000002" / "pretrained_model" / "train_config.json"
+    config = pretrained(resume, 2) / "train_config.json"
     result = run(
         [
             str(BIN / "lerobot-pam-train"),

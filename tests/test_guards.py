@@ -16,6 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
+from clis import BIN, run, train_command
 from lerobot.configs.types import FeatureType
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot.utils.feature_utils import dataset_to_policy_features
@@ -28,13 +29,6 @@ from lerobot_pam.finite import check_dataset_finite
 from lerobot_pam.modeling_pam import PamPolicy
 from lerobot_pam.processor_pam import make_pam_pre_post_processors
 
-BIN = Path(sys.executable).parent
-SMALL_POLICY = [
-    "--policy.n_layers=2",
-    "--policy.dim_model=64",
-    "--policy.n_heads=2",
-    "--policy.num_inference_steps=4",
-]
 BAD_EPISODE, BAD_FRAMES = 2, (5, 9)  # frame_index values poisoned in the `action` column
 
 
@@ -67,29 +61,14 @@ def dataset_config(meta) -> PamConfig:
     return config
 
 
-def cli(cmd: list[str], timeout: int = 600) -> subprocess.CompletedProcess:
-    env = {**os.environ, "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+def cli(cmd: list[str]) -> subprocess.CompletedProcess:
+    """A CLI that is expected to fail: the test reads its exit code and messages."""
+    return run(cmd, check=False)
 
 
 def train_cmd(root: Path, output_dir: Path, steps: int, *extra: str) -> list[str]:
-    return [
-        str(BIN / "lerobot-train"),
-        f"--dataset.repo_id={EMBEDDED_REPO_IDS[KEYPOINTS]}",
-        f"--dataset.root={root}",
-        "--policy.type=pam",
-        "--policy.device=cpu",
-        *SMALL_POLICY,
-        f"--steps={steps}",
-        "--batch_size=4",
-        "--save_freq=1",
-        "--env_eval_freq=0",
-        "--log_freq=1",
-        "--num_workers=0",
-        f"--output_dir={output_dir}",
-        "--wandb.enable=false",
-        *extra,
-    ]
+    """A tiny run on keypoint data at `root`, a checkpoint every step."""
+    return train_command(EMBEDDED_REPO_IDS[KEYPOINTS], root, output_dir, steps, *extra, save_freq=1)
 
 
 # ---------------------------------------------------------------------- 1. NaN/inf data at set-up

@@ -3,21 +3,16 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from collections import Counter
 from pathlib import Path
 
 import pytest
 import torch
+from clis import pretrained, run, train_command
 
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, embedded_dataset_root
 from lerobot_pam.objectives import DiffusionObjective
 from lerobot_pam.sampler import discrete_schedule, staggered_sample
-
-BIN = Path(sys.executable).parent
-
 
 # ------------------------------------------------------------------ the sampler hook (fast)
 
@@ -79,32 +74,9 @@ def checkpoint(tmp_path_factory) -> Path:
     leave zero after two steps; at the default warmup the actions depend on the sketch only below
     float32 resolution."""
     out = tmp_path_factory.mktemp("intervention") / "train"
-    cmd = [
-        str(BIN / "lerobot-train"),
-        f"--dataset.repo_id={EMBEDDED_REPO_IDS[KEYPOINTS]}",
-        f"--dataset.root={embedded_dataset_root(KEYPOINTS)}",
-        "--policy.type=pam",
-        "--policy.device=cpu",
-        "--policy.n_layers=2",
-        "--policy.dim_model=64",
-        "--policy.n_heads=2",
-        "--policy.num_inference_steps=4",
-        "--policy.optimizer_lr=0.1",
-        "--policy.scheduler_warmup_steps=0",
-        "--policy.use_ema=false",
-        "--steps=2",
-        "--batch_size=4",
-        "--save_freq=2",
-        "--env_eval_freq=0",
-        "--log_freq=1",
-        "--num_workers=0",
-        f"--output_dir={out}",
-        "--wandb.enable=false",
-    ]
-    env = {**os.environ, "WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
-    result = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
-    assert result.returncode == 0, result.stderr[-4000:]
-    return out / "checkpoints" / "000002" / "pretrained_model"
+    no_warmup = ("--policy.optimizer_lr=0.1", "--policy.scheduler_warmup_steps=0", "--policy.use_ema=false")
+    run(train_command(EMBEDDED_REPO_IDS[KEYPOINTS], embedded_dataset_root(KEYPOINTS), out, 2, *no_warmup))
+    return pretrained(out, 2)
 
 
 @pytest.fixture(scope="module")

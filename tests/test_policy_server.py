@@ -14,11 +14,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from clis import BIN
 from lerobot.utils.feature_utils import hw_to_dataset_features
-from test_e2e import BIN, PIXELS, train
+from test_e2e import train
 from test_policy import tiny_config
 
 from lerobot_pam.checkpoints import shipped_checkpoint
+from lerobot_pam.datasets import PIXELS
 from lerobot_pam.remote_checks import accepts_connections, require_free_port, require_robot_features
 
 RENAME = {"observation.images.top": "observation.image"}  # pusht_sim's camera -> the Push-T checkpoint's

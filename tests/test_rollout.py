@@ -11,9 +11,11 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from test_e2e import BIN, PIXELS, run, train
+from clis import BIN, run
+from test_e2e import train
 from test_policy import fake_batch, inference_obs, tiny_config
 
+from lerobot_pam.datasets import PIXELS
 from lerobot_pam.modeling_pam import PamPolicy
 from lerobot_pam.rtc import push_new_observation
 

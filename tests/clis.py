@@ -1,0 +1,67 @@
+"""LeRobot's and the project's CLIs as the tests start them: one process each, offline, with the
+command and the tail of its output in the failure message; `train_command` spells a tiny PAM run."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+BIN = Path(sys.executable).parent  # the CLIs installed beside this interpreter
+OFFLINE = {"WANDB_MODE": "disabled", "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore"}
+SMALL_POLICY = (
+    "--policy.n_layers=2",
+    "--policy.dim_model=64",
+    "--policy.n_heads=2",
+    "--policy.num_inference_steps=4",
+)
+
+
+def run(
+    cmd: list[str], timeout: int = 600, check: bool = True, env: dict | None = None
+) -> subprocess.CompletedProcess:
+    """Run `cmd` offline (on top of `env`, default this process's); `check`: fail the test unless it exits 0."""
+    env = {**(os.environ if env is None else env), **OFFLINE}
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+    if check:
+        assert result.returncode == 0, (
+            f"{' '.join(cmd)} failed:\n{result.stdout[-3000:]}\n{result.stderr[-6000:]}"
+        )
+    return result
+
+
+def train_command(
+    repo_id: str,
+    root: Path,
+    output_dir: Path,
+    steps: int,
+    *extra: str,
+    cli: str = "lerobot-train",
+    batch_size: int = 4,
+    save_freq: int | None = None,
+) -> list[str]:
+    """A SMALL_POLICY PAM run on the CPU: no evaluation, no wandb, a checkpoint every `save_freq`
+    steps (default: only the last); `extra` flags are appended."""
+    return [
+        str(BIN / cli),
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        "--policy.type=pam",
+        "--policy.device=cpu",
+        *SMALL_POLICY,
+        f"--steps={steps}",
+        f"--batch_size={batch_size}",
+        f"--save_freq={save_freq or steps}",
+        "--env_eval_freq=0",
+        "--log_freq=1",
+        "--num_workers=0",
+        f"--output_dir={output_dir}",
+        "--wandb.enable=false",
+        *extra,
+    ]
+
+
+def pretrained(output_dir: Path, step: int) -> Path:
+    """The policy folder lerobot-train saves at `step`."""
+    return output_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
