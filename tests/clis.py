@@ -40,16 +40,17 @@ def train_command(
     cli: str = "lerobot-train",
     batch_size: int = 4,
     save_freq: int | None = None,
+    policy: tuple[str, ...] = ("--policy.type=pam", *SMALL_POLICY),
 ) -> list[str]:
-    """A SMALL_POLICY PAM run on the CPU: no evaluation, no wandb, a checkpoint every `save_freq`
-    steps (default: only the last); `extra` flags are appended."""
+    """A tiny PAM run on the CPU (`policy`: a fresh SMALL_POLICY, or `--policy.path=...` to fine-tune):
+    no evaluation, no wandb, a checkpoint every `save_freq` steps (default: only the last); `extra`
+    flags are appended."""
     return [
         str(BIN / cli),
         f"--dataset.repo_id={repo_id}",
         f"--dataset.root={root}",
-        "--policy.type=pam",
+        *policy,
         "--policy.device=cpu",
-        *SMALL_POLICY,
         f"--steps={steps}",
         f"--batch_size={batch_size}",
         f"--save_freq={save_freq or steps}",

@@ -20,16 +20,6 @@ from lerobot_pam.processor_pam import SKETCH_TARGET, PamSketchTargetStep, make_p
 
 ROOT_A = embedded_dataset_root(KEYPOINTS)
 REPO_A, REPO_B = EMBEDDED_REPO_IDS[KEYPOINTS], "local/pusht_keypoints_last_two"
-COMMON = [
-    "--policy.device=cpu",
-    "--batch_size=4",
-    "--steps=2",
-    "--save_freq=2",
-    "--env_eval_freq=0",
-    "--log_freq=1",
-    "--num_workers=0",
-    "--wandb.enable=false",
-]
 
 
 @pytest.fixture(scope="module")
@@ -66,16 +56,7 @@ def checkpoint_a(tmp_path_factory) -> Path:
 @pytest.mark.slow
 @pytest.mark.parametrize("cli", ["lerobot-pam-train", "lerobot-train"])
 def test_fine_tuning_on_another_dataset_refits_the_sketch_statistics(tmp_path, checkpoint_a, root_b, cli):
-    run(
-        [
-            str(BIN / cli),
-            f"--policy.path={checkpoint_a}",
-            f"--dataset.repo_id={REPO_B}",
-            f"--dataset.root={root_b}",
-            f"--output_dir={tmp_path / 'b'}",
-            *COMMON,
-        ]
-    )
+    run(train_command(REPO_B, root_b, tmp_path / "b", 2, cli=cli, policy=(f"--policy.path={checkpoint_a}",)))
     checkpoint_b = pretrained(tmp_path / "b", 2)
     tuned, original = sketch_step(checkpoint_b), sketch_step(checkpoint_a)
     fresh, meta_b = fresh_step(REPO_B, root_b)
