@@ -52,6 +52,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # harness, also when imported by file path (tests)
 from harness import (  # noqa: E402
+    ARM_COLORS,
     add_flags,
     as_typed,
     make_parser,
@@ -104,7 +105,7 @@ ARMS: dict[str, list[str]] = {
 # arm -> (trained arm, eval lead; None: --eval-lead). pam_rerun evaluates PAM's checkpoints again unchanged: run on
 # another machine than PAM's own evaluations, it is the same-machine reference for zero_lead (see ablation_rows).
 EVAL_ONLY_ARMS: dict[str, tuple[str, float | None]] = {"zero_lead": ("pam", 0.0), "pam_rerun": ("pam", None)}
-MAIN_ARMS = {"pam": "tab:orange", "action_only": "tab:blue"}
+MAIN_ARMS = ARM_COLORS  # the main arms, in the colours every figure gives them
 SAMPLERS = {"ddim16": ("ddim", 16), "ddpm100": ("ddpm", 100)}
 SHIP_DIR = REPO / "benchmarks" / "checkpoints" / "pusht_keypoints"
 PACKAGED = ("pam", 0)  # the run whose checkpoint ships inside the package (lerobot_pam.checkpoints)

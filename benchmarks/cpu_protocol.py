@@ -22,7 +22,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from harness import load_results, make_parser, markdown_table, run_logged, write_json
+from harness import ARM_COLORS, load_results, make_parser, markdown_table, run_logged, write_json
 from harness.pusht import OBS_TYPE, ensure_pusht
 from harness.results import RESULTS_LOCK
 from harness.runs import BIN, REPO, resume_command
@@ -136,7 +136,7 @@ def protocol(args) -> dict:
     }
 
 
-MAIN_ARMS = {"pam": "tab:orange", "action_only": "tab:blue"}
+MAIN_ARMS = ARM_COLORS  # the main arms, in the colours every figure gives them
 
 
 def late_mean(curve: dict, from_step: int) -> float:

@@ -36,7 +36,7 @@ import numpy as np
 from harness import make_parser, markdown_table, say, write_json
 from harness.aloha import GYM_TASKS
 from harness.cli import as_typed
-from harness.report import fmt, pyplot, save_figure
+from harness.report import ARM_COLORS, fmt, pyplot, save_figure
 from harness.results import read_json
 from harness.runs import run_logged
 from pool_aloha_state import VARYING, load_seeds, paired, pooled_arms
@@ -273,7 +273,6 @@ def plot(rows: list[dict], path: Path) -> None:
 
     tasks = [t for t in STEPS if any(r["task"] == t for r in rows)]
     fig, axes = plt.subplots(3, len(tasks), figsize=(5.2 * len(tasks), 9.0), squeeze=False)
-    colors = {"pam": "tab:blue", "action_only": "tab:orange"}
     ticks = [chunks_per_episode(k) for k in sorted(REPEATS, reverse=True)]
     for col, task in enumerate(tasks):
         mine = sorted((r for r in rows if r["task"] == task), key=lambda r: r["chunks_per_episode"])
@@ -284,12 +283,14 @@ def plot(rows: list[dict], path: Path) -> None:
             y = np.array([100 * c["successes"] / c["n"] for c in cells])
             low, high = (np.array([100 * c["wilson95"][j] for c in cells]) for j in (0, 1))
             axes[0, col].errorbar(
-                shift, y, yerr=[y - low, high - y], fmt="o-", capsize=3, color=colors[arm], label=arm
+                shift, y, yerr=[y - low, high - y], fmt="o-", capsize=3, color=ARM_COLORS[arm], label=arm
             )
             for xs, r in zip(shift, mine):
                 seeds = r["seed_success_pc"][arm]
-                axes[0, col].plot([xs] * len(seeds), seeds, "x", ms=5, color=colors[arm], alpha=0.6)
-            axes[1, col].plot(shift, [c["avg_max_reward"] for c in cells], "o-", color=colors[arm], label=arm)
+                axes[0, col].plot([xs] * len(seeds), seeds, "x", ms=5, color=ARM_COLORS[arm], alpha=0.6)
+            axes[1, col].plot(
+                shift, [c["avg_max_reward"] for c in cells], "o-", color=ARM_COLORS[arm], label=arm
+            )
         diffs = [r["paired"]["extra"]["pooled_success"] for r in mine]
         d = np.array([100 * v["mean"] for v in diffs])
         low, high = (np.array([100 * v["ci95"][j] for v in diffs]) for j in (0, 1))
@@ -324,7 +325,6 @@ def plot_curves(rows: list[dict], path: Path) -> None:
     """Success on the 50 episodes against training step, one panel per (task, k), every seed."""
     plt = pyplot()
     fig, axes = plt.subplots(1, len(rows), figsize=(3.4 * len(rows), 3.2), squeeze=False, sharey=True)
-    colors = {"pam": "tab:blue", "action_only": "tab:orange"}
     for ax, row in zip(axes[0], rows):
         for arm in ARMS:
             for seed, curve in row["curves"][arm].items():
@@ -334,7 +334,7 @@ def plot_curves(rows: list[dict], path: Path) -> None:
                     [curve[s]["pc_success"] for s in steps],
                     "o-",
                     ms=3,
-                    color=colors[arm],
+                    color=ARM_COLORS[arm],
                     alpha=0.75,
                     label=f"{arm} {seed}",
                 )

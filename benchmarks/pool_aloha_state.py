@@ -25,7 +25,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from harness import make_parser, markdown_table, stage_counts, wilson, write_json
+from harness import ARM_COLORS, make_parser, markdown_table, stage_counts, wilson, write_json
 from harness.aloha import GYM_TASKS, PAPER, STAGES
 from harness.stats import mcnemar_exact, paired_difference, stratified_paired_difference
 
@@ -246,7 +246,6 @@ def plot(runs: list[dict], pooled: dict, stem: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     task = runs[0]["protocol"]["task_key"]
-    colors = {"pam": "tab:blue", "action_only": "tab:orange"}
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharey=True)
     for run, style in zip(runs, ["o-", "s--", "^:", "d-."]):
         for arm in ARMS:
@@ -254,10 +253,10 @@ def plot(runs: list[dict], pooled: dict, stem: Path) -> list[Path]:
             steps = sorted(curve, key=int)
             rates = [curve[s]["pc_success"] for s in steps]
             label = f"{arm}, seed {run['protocol']['seed']}"
-            axes[0].plot([int(s) for s in steps], rates, style, color=colors[arm], label=label, alpha=0.8)
+            axes[0].plot([int(s) for s in steps], rates, style, color=ARM_COLORS[arm], label=label, alpha=0.8)
             if all("train_s" in curve[s] for s in steps):
                 axes[1].plot(
-                    [curve[s]["train_s"] / 60 for s in steps], rates, style, color=colors[arm], alpha=0.8
+                    [curve[s]["train_s"] / 60 for s in steps], rates, style, color=ARM_COLORS[arm], alpha=0.8
                 )
     axes[0].set_xlabel("training step")
     axes[1].set_xlabel("training time (min, side by side on 2 cores)")
@@ -279,7 +278,7 @@ def plot(runs: list[dict], pooled: dict, stem: Path) -> list[Path]:
             xs,
             r["stages"],
             0.4,
-            color=colors[arm],
+            color=ARM_COLORS[arm],
             label=f"{arm} ({100 * r['successes'] / r['n']:.1f}% of {r['n']})",
         )
     ax.set_xticks(range(len(stages)), [label.replace(" (", "\n(") for label in stages])

@@ -27,7 +27,7 @@ import numpy as np
 from harness.cli import as_typed, make_parser, parse_list
 from harness.evals import cached_eval, eval_record
 from harness.pusht import ensure_pusht, eval_command
-from harness.report import fmt, markdown_table, pyplot, save_figure
+from harness.report import ARM_COLORS, fmt, markdown_table, pyplot, save_figure
 from harness.results import load_results, read_json, set_result, update_results
 from harness.runs import (
     BIN,
@@ -241,7 +241,6 @@ def kind_of(run: dict) -> str:
 def plot(runs: dict, path: Path) -> None:
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    colors = {"pam": "tab:blue", "action_only": "tab:orange"}
     styles = ["-", "--", ":", "-."]
     kinds = sorted({kind_of(r) for r in runs.values()})
     for run in runs.values():
@@ -249,7 +248,7 @@ def plot(runs: dict, path: Path) -> None:
         points = sorted(((int(s), c) for s, c in run["checkpoints"].items()), key=lambda p: p[0])
         minutes = [c["train_wall_s"] / 60 for _, c in points]
         label = f"{'PAM' if run['arm'] == 'pam' else 'action-only'}, {kind}"
-        style = dict(color=colors[run["arm"]], linestyle=styles[kinds.index(kind) % 4], marker="o", ms=3)
+        style = dict(color=ARM_COLORS[run["arm"]], linestyle=styles[kinds.index(kind) % 4], marker="o", ms=3)
         axes[0].plot(minutes, [c["avg_max_reward"] for _, c in points], label=label, **style)
         axes[1].plot(minutes, [c["pc_success"] for _, c in points], label=label, **style)
     for ax, ylabel in zip(axes, ["coverage (avg max reward)", "success (%)"]):

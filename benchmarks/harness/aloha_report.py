@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from .aloha import GYM_TASKS, PAPER, STAGES
-from .report import markdown_table, pyplot, stage_counts
+from .report import ARM_COLORS, markdown_table, pyplot, stage_counts
 from .results import load_results
 from .runs import REPO
 
@@ -38,6 +38,7 @@ def plot_stages(arms: dict[str, dict], stages: tuple[str, ...], title: str, path
             xs,
             stage_counts(result["max_rewards"]),
             width,
+            color=ARM_COLORS.get(arm),
             label=f"{arm} ({result['pc_success']:.0f}% success)",
         )
     ax.set_xticks(range(len(stages)), [label.replace(" (", "\n(") for label in stages])
@@ -60,7 +61,7 @@ def plot_learning_curves(arms: dict[str, dict], path: Path) -> Path:
         rates = [result["curve"][str(s)]["pc_success"] for s in steps]
         low = [100 * result["curve"][str(s)]["wilson95"][0] for s in steps]
         high = [100 * result["curve"][str(s)]["wilson95"][1] for s in steps]
-        (line,) = ax.plot(steps, rates, marker="o", label=arm)
+        (line,) = ax.plot(steps, rates, marker="o", color=ARM_COLORS.get(arm), label=arm)
         ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15)
     ax.set_xlabel("training step")
     ax.set_ylabel("success (%)")

@@ -5,6 +5,9 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
+# Every figure draws an arm in the same colour; other arms (ablations) take the colours after these.
+ARM_COLORS = {"pam": "tab:blue", "action_only": "tab:orange"}
+
 
 def markdown_table(header: Sequence[str], align: str, rows: Iterable[Sequence[object]]) -> list[str]:
     """The lines of a markdown table; `align` has one letter per column, "l" (left) or "r" (right)."""
