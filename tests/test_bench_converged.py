@@ -27,7 +27,7 @@ def _load():
 
 bench = _load()  # puts benchmarks/ on sys.path: the harness it runs on
 from harness.converged_report import ablation_rows  # noqa: E402
-from harness.curves import paired_rows  # noqa: E402
+from harness.curves import paired_rows, segment_walls  # noqa: E402
 from harness.evals import eval_record  # noqa: E402
 from harness.pusht import DROP_N_LAST_FRAMES, dp_split, dp_val_mask  # noqa: E402
 from harness.recipe import Recipe, parse_grid, steps_for  # noqa: E402
@@ -135,6 +135,20 @@ def test_train_wall_times_across_an_interrupted_segment():
     segments = [{"start": 100.0, "resume_step": 0}, {"start": 1000.0, "resume_step": 20}]
     walls = train_wall_times(segments, {"10": 130.0, "20": 160.0, "30": 1025.0})
     assert walls == {10: 30.0, 20: 60.0, 30: 85.0}
+
+
+def test_stage_times_count_an_interrupted_segment_up_to_the_checkpoint_resumed_from():
+    # the same two segments: the first died (no end) after step 20; the second ran from 1000 to 1030.
+    meta = {
+        "train_segments": [
+            {"start": 100.0, "resume_step": 0, "end": None},
+            {"start": 1000.0, "resume_step": 20, "end": 1030.0},
+        ],
+        "train_wall_s": {"10": 30.0, "20": 60.0, "30": 85.0},
+    }
+    assert segment_walls(meta) == [60.0, 30.0]
+    running = {"train_segments": [{"start": 100.0, "resume_step": 0, "end": None}], "train_wall_s": {}}
+    assert segment_walls(running) == []  # still training: nothing to count yet
 
 
 def test_bootstrap_ci_brackets_the_mean_and_is_reproducible():

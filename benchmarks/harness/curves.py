@@ -269,6 +269,20 @@ def print_sketch_errors(runs: dict, heading: str) -> None:
     )
 
 
+def segment_walls(meta: dict) -> list[float]:
+    """Each training segment's seconds: a finished one from start to end; an interrupted one (no end) up to
+    the checkpoint the next segment resumed from, the work after it being lost (as train_wall_s counts)."""
+    walls = {int(step): wall for step, wall in meta.get("train_wall_s", {}).items()} | {0: 0.0}
+    segments = meta["train_segments"]
+    seconds = []
+    for segment, following in zip(segments, segments[1:] + [None]):
+        if segment.get("end"):
+            seconds.append(segment["end"] - segment["start"])
+        elif following and {segment["resume_step"], following["resume_step"]} <= walls.keys():
+            seconds.append(walls[following["resume_step"]] - walls[segment["resume_step"]])
+    return seconds
+
+
 def print_stage_times(results: dict, eval_only: set[str]) -> None:
     """Port, training segments, evaluations and sketch error per run; `eval_only` arms train nothing."""
     print("\n### Stage wall times\n")
@@ -290,7 +304,7 @@ def print_stage_times(results: dict, eval_only: set[str]) -> None:
     for group, runs in groups:
         for arm, seeds in runs.items():
             for seed, run in sorted(seeds.items()):
-                segs = [s["end"] - s["start"] for s in run["meta"]["train_segments"] if s.get("end")]
+                segs = segment_walls(run["meta"])
                 if arm in eval_only:  # trains nothing: its checkpoints are the source arm's
                     segs = []
                 evals = [r["eval_s"] for r in run.get(CURVE, {}).values() if r.get("eval_s")]
