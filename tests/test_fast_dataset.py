@@ -164,6 +164,42 @@ def test_pixel_items_decode_the_same_frames(pixels_pair):
     assert_same_items(fast, ref, PIXEL_INDICES)
 
 
+def test_pixel_frames_are_decoded_once_within_the_budget(pixels_pair):
+    _, fast = pixels_pair
+    frames = fast.load_tensors().frames["observation.image"]
+    assert frames.shape == (fast.num_frames, 3, 96, 96) and frames.dtype == torch.uint8
+
+
+def test_pixel_items_decoded_per_item_when_over_the_budget(monkeypatch):
+    monkeypatch.setenv("LEROBOT_PAM_FRAME_CACHE_GB", "0.001")  # 1 MiB: the 229 frames need 6 MiB
+    ref, fast = embedded_pair(PIXELS)
+    assert fast.load_tensors().frames == {}
+    assert_same_items(fast, ref, PIXEL_INDICES)
+
+
+@pytest.mark.parametrize("backend", ["torchcodec", "pyav"])
+def test_cached_float_frames_and_one_step_windows_equal_lerobots(backend):
+    """float32 frames (return_uint8=False) and a one-timestamp window (LeRobot squeezes it), both backends."""
+    root = embedded_dataset_root(PIXELS)
+    windows = resolve_delta_timestamps(
+        PamConfig(device="cpu", n_obs_steps=1), LeRobotDatasetMetadata(EMBEDDED_REPO_IDS[PIXELS], root=root)
+    )
+    ref, fast = pair(
+        EMBEDDED_REPO_IDS[PIXELS], root, delta_timestamps=windows, return_uint8=False, video_backend=backend
+    )
+    assert fast.load_tensors().frames
+    assert fast[5]["observation.image"].shape == (3, 96, 96)
+    assert_same_items(fast, ref, PIXEL_INDICES)
+
+
+@pytest.mark.parametrize("value", ["lots", "-1"])
+def test_a_bad_frame_budget_is_named(monkeypatch, value):
+    monkeypatch.setenv("LEROBOT_PAM_FRAME_CACHE_GB", value)
+    _, fast = embedded_pair(PIXELS)
+    with pytest.raises(ValueError, match="LEROBOT_PAM_FRAME_CACHE_GB"):
+        fast.load_tensors()
+
+
 def test_pixel_items_with_image_transforms_equal_lerobots(pixels_pair):
     """Transforms applied as LeRobot applies them: same RNG draws, same results."""
     from lerobot.transforms import ImageTransforms, ImageTransformsConfig

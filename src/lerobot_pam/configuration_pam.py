@@ -50,6 +50,13 @@ class PamConfig(PreTrainedConfig):
         shared_time_training: tie the sketch and action noise levels during training.
         sketch_lead: eta of Eq. 6 (0 ties the schedules at inference only).
 
+    Observation encoder (Appendix B.1, vision.py): per camera a ResNet trunk (vision_backbone,
+        from scratch unless pretrained_backbone_weights), GroupNorm, spatial softmax with
+        spatial_softmax_num_keypoints; resize_shape then crop_shape (random in training when
+        crop_is_random). vision_backbone_width (first-stage channels, 64 in torchvision) and
+        vision_backbone_stages (residual stages kept, 4 = all) shrink it for CPUs; channels_last
+        stores the trunk's activations channels-last. The defaults are the paper's ResNet18.
+
     Denoiser (Appendix B.1): n_layers / n_heads / dim_model / attention_dropout, adaLN-zero.
     Training: optimizer_* / scheduler_* (Table 7); compile_training torch.compiles the
         denoiser for training steps only (evaluation and deployment run it eagerly).
@@ -97,6 +104,9 @@ class PamConfig(PreTrainedConfig):
     # Observation encoder (ResNet18 + spatial softmax per camera, GroupNorm, no download).
     vision_backbone: str = "resnet18"
     pretrained_backbone_weights: str | None = None
+    vision_backbone_width: int = 64  # channels of the first residual stage (torchvision: 64)
+    vision_backbone_stages: int = 4  # residual stages kept (4: the whole ResNet)
+    channels_last: bool = False  # the trunk in channels-last memory format
     use_group_norm: bool = True
     spatial_softmax_num_keypoints: int = 32
     resize_shape: tuple[int, int] | None = None
@@ -208,6 +218,19 @@ class PamConfig(PreTrainedConfig):
         _require(
             self.vision_backbone.startswith("resnet"),
             f"vision_backbone must be a ResNet, got {self.vision_backbone}.",
+        )
+        _require(
+            self.vision_backbone_width >= 16 and self.vision_backbone_width % 16 == 0,
+            f"vision_backbone_width must be a multiple of 16 (GroupNorm's groups of 16 channels), "
+            f"got {self.vision_backbone_width}.",
+        )
+        _require(
+            1 <= self.vision_backbone_stages <= 4,
+            f"vision_backbone_stages must be 1-4 (ResNet's residual stages), got {self.vision_backbone_stages}.",
+        )
+        _require(
+            self.pretrained_backbone_weights is None or (self.vision_backbone_width == 64),
+            "pretrained_backbone_weights need torchvision's width: set --policy.vision_backbone_width=64.",
         )
         _require(
             not (self.use_group_norm and self.pretrained_backbone_weights),

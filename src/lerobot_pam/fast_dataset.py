@@ -11,15 +11,25 @@ first item or batch it reads the numeric columns once (``with_format("numpy")``)
 tensors (a dataset constructed and never read holds none); a batch of samples is then gathered
 with one indexing step per key, and delta-timestamp windows are clamped to the episode bounds and
 padded exactly as ``DatasetReader._get_query_indices`` does (an out-of-episode step repeats the
-edge frame and is flagged in ``<key>_is_pad``). Everything it does not hold as a tensor goes
-through LeRobot's own code: video frames are decoded by ``DatasetReader._query_videos``, parquet
-images and language columns are read from ``hf_dataset``, then image transforms, depth units and
-``task`` follow ``DatasetReader.get_item``. Items equal ``LeRobotDataset``'s key by key (same
+edge frame and is flagged in ``<key>_is_pad``).
+
+Video frames are decoded once too when they fit in memory: every RGB frame of the loaded
+episodes, as uint8, at most ``LEROBOT_PAM_FRAME_CACHE_GB`` (default 4 GiB; 0 turns it off). They
+are decoded by LeRobot's own ``decode_video_frames`` at the timestamps ``DatasetReader._query_videos``
+would ask for, so an item holds the same frames; a batch then costs an indexing step instead of
+a video seek per sample (the full 96 x 96 Push-T port: 709 MB, ~80 ms a batch of 64 saved).
+Larger datasets, and depth videos, are decoded per item by ``DatasetReader._query_videos``.
+Everything else it does not hold as a tensor goes through LeRobot's own code: parquet images and
+language columns are read from ``hf_dataset``, then image transforms, depth units and ``task``
+follow ``DatasetReader.get_item``. Items equal ``LeRobotDataset``'s key by key (same
 keys, order, dtypes, shapes and values); ``tests/test_fast_dataset.py`` checks it.
 """
 
 from __future__ import annotations
 
+import logging
+import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,8 +38,26 @@ from lerobot.configs import DEPTH_METER_UNIT
 from lerobot.datasets.depth_utils import MM_PER_METRE
 from lerobot.datasets.language import is_language_column
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.datasets.video_utils import decode_video_frames
+from tqdm import tqdm
 
 NON_NUMERIC_DTYPES = ("image", "video", "string", "language")
+FRAME_CACHE_ENV = "LEROBOT_PAM_FRAME_CACHE_GB"  # decoded-frame budget in GiB; 0: decode per item
+FRAME_CACHE_DEFAULT_GB = 4.0
+
+
+def frame_cache_bytes() -> int:
+    """The decoded-frame budget from LEROBOT_PAM_FRAME_CACHE_GB (GiB), default 4; a bad value raises."""
+    text = os.environ.get(FRAME_CACHE_ENV, str(FRAME_CACHE_DEFAULT_GB))
+    try:
+        gib = float(text)
+    except ValueError:
+        raise ValueError(
+            f"{FRAME_CACHE_ENV}={text!r} is not a number of GiB; set it to e.g. 4, or 0 to decode per item."
+        ) from None
+    if not gib >= 0:
+        raise ValueError(f"{FRAME_CACHE_ENV}={text!r} must be >= 0 (0 decodes per item).")
+    return int(gib * 2**30)
 
 
 def numeric_keys(dataset: LeRobotDataset) -> list[str]:
@@ -67,6 +95,7 @@ class ColumnTensors:
     row_of_index: torch.Tensor | None  # (max index + 1,) absolute index -> row, -1: not loaded; None: same
     offsets: dict[str, torch.Tensor]  # delta-timestamp key -> (n,) frame offsets
     task_names: list[str]  # task_index -> task
+    frames: dict[str, torch.Tensor]  # RGB video key -> (N, C, H, W) uint8, one per loaded row; {}: per item
 
 
 class FastLeRobotDataset(LeRobotDataset):
@@ -120,6 +149,52 @@ class FastLeRobotDataset(LeRobotDataset):
             row_of_index=self._row_lookup(columns["index"], episode_to),
             offsets={key: torch.tensor(deltas, dtype=torch.long) for key, deltas in delta_indices.items()},
             task_names=list(self.meta.tasks.index) if self.meta.tasks is not None else [],
+            frames=self._decoded_frames(columns),
+        )
+
+    def _decoded_frames(self, columns: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Every frame of the RGB videos as uint8 (N, C, H, W), row-aligned; {} when over the budget.
+
+        Each episode is one ``decode_video_frames`` call at the timestamps ``_query_videos`` shifts
+        by the episode's ``from_timestamp``, with the reader's backend and tolerance.
+        """
+        keys = list(self.meta.video_keys)
+        if not keys or any(key in self.meta.depth_keys for key in keys):
+            return {}
+        rows = len(columns["index"])
+        need = rows * sum(math.prod(self.meta.features[key]["shape"]) for key in keys)
+        budget = frame_cache_bytes()
+        if need > budget:
+            if budget > 0:
+                logging.info(
+                    f"FastLeRobotDataset: {need / 2**30:.1f} GiB of decoded frames exceed {FRAME_CACHE_ENV}="
+                    f"{budget / 2**30:g}; decoding video per item."
+                )
+            return {}
+        episode_of_row = columns["episode_index"]  # (N,)
+        frames: dict[str, torch.Tensor] = {}
+        for key in keys:
+            parts: list[torch.Tensor | None] = []
+            order = []
+            for episode in tqdm(torch.unique(episode_of_row).tolist(), desc=f"decoding {key}", leave=False):
+                episode_rows = torch.nonzero(episode_of_row == episode).flatten()  # (T,)
+                parts.append(self._decode_episode(key, episode, columns["timestamp"][episode_rows].tolist()))
+                order.append(episode_rows)
+            stacked = torch.cat(parts)  # (N, C, H, W) in episode order
+            frames[key] = torch.empty_like(stacked)
+            frames[key][torch.cat(order)] = stacked
+        return frames
+
+    def _decode_episode(self, key: str, episode: int, timestamps: list[float]) -> torch.Tensor:
+        """uint8 frames (T, C, H, W) of `key` at episode-relative `timestamps`, as ``_query_videos`` decodes."""
+        reader, ep = self.reader, self.meta.episodes[episode]
+        from_timestamp = ep[f"videos/{key}/from_timestamp"]
+        return decode_video_frames(
+            self.root / self.meta.get_video_file_path(episode, key),
+            [from_timestamp + ts for ts in timestamps],
+            reader._tolerance_s,
+            reader._video_backend,
+            return_uint8=True,
         )
 
     def _numeric_columns(self, hf_dataset) -> dict[str, torch.Tensor]:
@@ -218,7 +293,9 @@ class FastLeRobotDataset(LeRobotDataset):
         for key in tensors.hf_only_keys:
             if key in query_rows:
                 item[key] = torch.stack(self.hf_dataset[query_rows[key][b].tolist()][key])
-        if self.meta.video_keys:
+        if tensors.frames:
+            item = {**self._cached_frames(tensors, row, query_rows, b), **item}
+        elif self.meta.video_keys:
             item = {**self._decode_videos(tensors, item, query_rows, b), **item}
         if self.image_transforms is not None:
             for cam in self.meta.camera_keys:
@@ -230,6 +307,20 @@ class FastLeRobotDataset(LeRobotDataset):
                 item[key] = item[key] * MM_PER_METRE if to_mm else item[key] / MM_PER_METRE
         item["task"] = tensors.task_names[item["task_index"].item()]
         return item
+
+    def _cached_frames(
+        self, tensors: ColumnTensors, row: int, query_rows: dict, b: int
+    ) -> dict[str, torch.Tensor]:
+        """The decoded frames ``_query_videos`` would return: (n, C, H, W), or (C, H, W) for one
+        timestamp (its ``squeeze(0)``); float32 in [0, 1] unless the reader returns uint8."""
+        out = {}
+        for key, frames in tensors.frames.items():
+            window = (
+                frames[query_rows[key][b]] if key in query_rows else frames[row : row + 1]
+            )  # (n, C, H, W)
+            window = window.squeeze(0)
+            out[key] = window if self.reader._return_uint8 else (window / 255.0).type(torch.float32)
+        return out
 
     def _decode_videos(
         self, tensors: ColumnTensors, item: dict, query_rows: dict, b: int

@@ -1,18 +1,19 @@
 """Per-step observation encoder (Appendix B.1): no temporal mixing.
 
-Each observation step is encoded on its own: every camera through LeRobot's diffusion RGB
-encoder (torchvision ResNet18 with GroupNorm in place of BatchNorm, spatial softmax, random
-crop in training / center crop at inference), concatenated with the low-dimensional robot
-state and environment state.  Output (B, n_obs, feature_dim); the denoiser turns it into
+Each observation step is encoded on its own: every camera through the RGB encoder
+(``vision.RgbEncoder``: LeRobot's diffusion encoder, torchvision ResNet18 with GroupNorm in place of
+BatchNorm, spatial softmax, random crop in training / center crop at inference, with a width and a
+depth to choose), concatenated with the low-dimensional robot state and environment state.  Output (B, n_obs, feature_dim); the denoiser turns it into
 cross-attention memory.
 """
 
 from __future__ import annotations
 
 import torch
-from lerobot.policies.diffusion.modeling_diffusion import DiffusionRgbEncoder
 from lerobot.utils.constants import OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 from torch import Tensor, nn
+
+from lerobot_pam.vision import RgbEncoder
 
 
 class ObservationEncoder(nn.Module):
@@ -30,7 +31,7 @@ class ObservationEncoder(nn.Module):
             self.feature_dim += config.env_state_feature.shape[0]
         if self.camera_keys:
             num_encoders = len(self.camera_keys) if config.use_separate_rgb_encoder_per_camera else 1
-            self.rgb_encoders = nn.ModuleList(DiffusionRgbEncoder(config) for _ in range(num_encoders))
+            self.rgb_encoders = nn.ModuleList(RgbEncoder(config) for _ in range(num_encoders))
             self.feature_dim += self.rgb_encoders[0].feature_dim * len(self.camera_keys)
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:

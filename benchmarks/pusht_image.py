@@ -1,0 +1,370 @@
+"""Image Push-T on a CPU (issue 35): the pilot that picks the encoder, and the main runs of the shipped recipe.
+
+Every run is the recipe's command, ``lerobot-pam-train --config_path=src/lerobot_pam/recipes/
+pusht_image_cpu.json --policy.use_amp=auto --output_dir=...`` (the action-only arm adds
+``--policy.use_sketch=false``), trained from the pixels of all 206 Push-T demonstrations (96 x 96
+camera + agent xy; ``lerobot-pam-port-pusht --obs-type pixels_agent_pos``).
+
+- ``--pilot``: each candidate encoder (``--candidates``, flag overrides of the recipe) trains both
+  arms for ``--pilot-steps`` (its own warm-up and cosine), and every checkpoint is evaluated with
+  ``lerobot-eval`` on 50 initial conditions (env seeds 100000-100049).
+- main (default): the recipe as shipped, both arms; every checkpoint on the same 50, the final one
+  on 200 paired initial conditions (env seeds 300000-300199).
+
+Runs train ``--parallel`` at a time (2: both arms side by side, one torch thread each, which on 2
+cores gives more steps an hour in all than one two-thread run after the other). A checkpoint's
+training wall time counts from its run's start (imports, data, statistics, compile) to the
+checkpoint on disk, with its twin beside it when ``--parallel`` is 2. Resumable: rerun the same
+command; finished runs and evaluations are kept (``bench_runs/pusht_image``).
+
+    python benchmarks/pusht_image.py --pilot            # the encoder pilot, both arms per candidate
+    python benchmarks/pusht_image.py                    # main runs, both arms (--arms pam: one)
+    python benchmarks/pusht_image.py --report           # tables and the figure from the results
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from harness.cli import as_typed, make_parser, parse_list
+from harness.evals import cached_eval, eval_record
+from harness.pusht import ZARR
+from harness.report import ARM_COLORS, fmt, markdown_table, pyplot, save_figure
+from harness.results import load_results, read_json, set_result, update_results
+from harness.runs import (
+    BIN,
+    REPO,
+    checkpoint_steps,
+    lock_out_dir,
+    resolve_cli,
+    say,
+    timing_path,
+    train_timed,
+    train_wall_times,
+)
+from harness.stats import mcnemar_exact, paired_difference
+
+from lerobot_pam.precision import autocast_pays, cpu_flags, cpu_name
+
+RECIPE = Path("src/lerobot_pam/recipes/pusht_image_cpu.json")  # relative to the repository root
+DATA_ROOT = REPO / "data" / "pusht"  # the recipe's --dataset.root
+REPO_ID = "local/pusht"
+OBS_TYPE = "pixels_agent_pos"
+ARM_FLAGS = {"pam": [], "action_only": ["--policy.use_sketch=false"]}
+# Candidate encoders of the pilot: flag overrides of the recipe (which ships the one chosen).
+CANDIDATES = {
+    "w32_64px_obs1": [],
+    "w32_64px_obs2": ["--policy.n_obs_steps=2"],
+    "r18_64px_obs1": ["--policy.vision_backbone_width=64"],
+}
+TARGETS = (0.6, 0.7)
+CURVE_SEED, CURVE_EPISODES = 100000, 50
+FINAL_SEED, FINAL_EPISODES = 300000, 200
+RESULTS = REPO / "benchmarks" / "results" / "pusht_image.json"
+
+
+def recipe() -> dict:
+    return read_json(REPO / RECIPE)
+
+
+def cpu_tag() -> str:
+    flags = cpu_flags()
+    return "amx" if "amx_bf16" in flags else "avx512bf16" if "avx512_bf16" in flags else "avx2"
+
+
+def precision_tag() -> str:
+    return "bf16" if autocast_pays("cpu") else "fp32"
+
+
+def train_command(cli: str, arm: str, output_dir: Path, extra: list[str] = ()) -> list[str]:
+    """The recipe's command for `arm`, writing to `output_dir`, with `extra` flags (a candidate, a length)."""
+    return [
+        cli,
+        f"--config_path={RECIPE}",
+        "--policy.use_amp=auto",
+        *ARM_FLAGS[arm],
+        f"--output_dir={output_dir}",
+        *extra,
+    ]
+
+
+def eval_command(checkpoint: Path, out: Path, episodes: int, seed: int, batch: int) -> list[str]:
+    """`lerobot-eval` of an image Push-T checkpoint on `episodes` initial conditions from env seed `seed`."""
+    return [
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={checkpoint}",
+        "--policy.device=cpu",
+        "--env.type=pusht",
+        f"--env.obs_type={OBS_TYPE}",
+        f"--eval.n_episodes={episodes}",
+        f"--eval.batch_size={batch}",
+        "--eval.use_async_envs=false",
+        f"--seed={seed}",
+        f"--output_dir={out}",
+    ]
+
+
+def ensure_pixels() -> float | None:
+    """Port the pixel Push-T data into DATA_ROOT if absent; the port's wall time (None when already there)."""
+    if (DATA_ROOT / "meta" / "info.json").exists():
+        return None
+    from lerobot_pam.datasets import port_pusht
+
+    if not ZARR.exists():
+        raise SystemExit(f"Need the Push-T zarr at {ZARR} (or an already ported dataset at {DATA_ROOT}).")
+    start = time.time()
+    port_pusht(ZARR, REPO_ID, DATA_ROOT, obs_type=OBS_TYPE)
+    return time.time() - start
+
+
+# ── Runs ─────────────────────────────────────────────────────────────────────────────────
+
+
+def plan(args) -> list[dict]:
+    """The runs to make: (key, arm, run dir, flags, steps, save_freq) per arm and candidate."""
+    spec = recipe()
+    if args.pilot:
+        steps, save_freq = args.pilot_steps, args.pilot_save_freq
+        length = [f"--steps={steps}", f"--save_freq={save_freq}"]
+        cells = [(f"pilot/{name}_{steps}steps", CANDIDATES[name] + length) for name in args.candidates]
+    else:
+        steps, save_freq = spec["steps"], spec["save_freq"]
+        cells = [(f"main/{recipe_tag()}", [])]
+    runs = []
+    for base, flags in cells:
+        for arm in args.arms:
+            key = f"{base}/{cpu_tag()}_{precision_tag()}/seed{args.seed}/{arm}"
+            run_dir = args.out / key.replace("/", "_")
+            seed = [] if args.seed == spec["seed"] else [f"--seed={args.seed}"]
+            runs.append(
+                dict(key=key, arm=arm, run_dir=run_dir, flags=flags + seed, steps=steps, save_freq=save_freq)
+            )
+    return runs
+
+
+def recipe_tag() -> str:
+    spec = recipe()
+    return f"{spec['steps']}steps_b{spec['batch_size']}"
+
+
+def train_and_evaluate(run: dict, args, cli: str, threads: int) -> None:
+    """Train one run (resuming), then evaluate each checkpoint; record it in the results file."""
+    command = train_command(cli, run["arm"], run["run_dir"], run["flags"])
+    say(f"{run['key']}: training ({as_typed(command)})")
+    train_timed(run["run_dir"], run["steps"], command, cli, threads)
+    timing = read_json(timing_path(run["run_dir"]))
+    walls = train_wall_times(timing["segments"], timing["checkpoints"])
+    record = {
+        "arm": run["arm"],
+        "cpu": cpu_name(),
+        "cpu_tag": cpu_tag(),
+        "precision": precision_tag(),
+        "threads": threads,
+        "parallel": args.parallel,
+        "command": as_typed(command),
+        "steps": run["steps"],
+        "train_wall_s": round(walls[run["steps"]], 1),
+        "checkpoints": {},
+    }
+    for step in checkpoint_steps(run["steps"], run["save_freq"]):
+        record["checkpoints"][str(step)] = {
+            "train_wall_s": round(walls[step], 1),
+            **evaluate(run, step, args.curve_episodes, CURVE_SEED, args, threads),
+        }
+    if not args.pilot:
+        record["final"] = evaluate(run, run["steps"], FINAL_EPISODES, FINAL_SEED, args, threads)
+    set_result(args.results, ["runs", run["key"]], record)
+    last = record["checkpoints"][str(run["steps"])]
+    say(
+        f"{run['key']}: coverage {last['avg_max_reward']:.3f} on the curve ICs after {walls[run['steps']] / 60:.1f} min"
+    )
+
+
+def evaluate(run: dict, step: int, episodes: int, seed: int, args, threads: int) -> dict:
+    checkpoint = run["run_dir"] / "checkpoints" / f"{step:06d}" / "pretrained_model"
+    out = args.out / "evals" / run["run_dir"].name / f"{step:06d}_n{episodes}_s{seed}"
+    say(f"{run['key']}: evaluating step {step} on {episodes} episodes")
+    command = eval_command(checkpoint, out, episodes, seed, args.eval_batch)
+    info, wall = cached_eval(command, out, out.parent / "eval.log", threads)
+    return eval_record(info, wall, seed)
+
+
+# ── Report ───────────────────────────────────────────────────────────────────────────────
+
+
+def curve(run: dict) -> list[tuple[int, dict]]:
+    return sorted(((int(s), c) for s, c in run["checkpoints"].items()), key=lambda p: p[0])
+
+
+def time_to(run: dict, target: float) -> float | None:
+    """Training minutes to the first checkpoint at coverage >= `target` on the 50."""
+    reached = [c for _, c in curve(run) if c["avg_max_reward"] >= target]
+    return reached[0]["train_wall_s"] / 60 if reached else None
+
+
+def run_rows(runs: dict) -> list[list[str]]:
+    rows = []
+    for key, run in runs.items():
+        points = curve(run)
+        last = points[-1][1]
+        final = run.get("final")
+        rows.append(
+            [
+                key.rsplit("/", 3)[0],
+                "PAM" if run["arm"] == "pam" else "action-only",
+                f"{run['cpu']} ({run['cpu_tag']}, {run['precision']}, {run['threads']} thr x {run['parallel']})",
+                str(run["steps"]),
+                f"{run['train_wall_s'] / run['steps']:.2f}",
+                f"{run['train_wall_s'] / 60:.0f}",
+                *(fmt(time_to(run, t), ".0f") for t in TARGETS),
+                f"{max(c['avg_max_reward'] for _, c in points):.3f}",
+                f"{last['avg_max_reward']:.3f} / {last['pc_success']:.0f}%",
+                "-" if final is None else f"{final['avg_max_reward']:.3f} / {final['pc_success']:.1f}%",
+            ]
+        )
+    return rows
+
+
+def paired_rows(runs: dict) -> list[list[str]]:
+    """PAM - action-only on the final checkpoints' 200 (main) or last checkpoints' 50 (pilot) ICs."""
+    rows = []
+    for key, run in runs.items():
+        twin = runs.get(key.rsplit("/", 1)[0] + "/action_only")
+        if run["arm"] != "pam" or twin is None:
+            continue
+        which = "final" if "final" in run and "final" in twin else None
+        pam = run["final"] if which else curve(run)[-1][1]
+        ao = twin["final"] if which else curve(twin)[-1][1]
+        cov = paired_difference(np.array(pam["max_rewards"]), np.array(ao["max_rewards"]))
+        win = paired_difference(np.array(pam["successes"], float), np.array(ao["successes"], float))
+        test = mcnemar_exact(np.array(pam["successes"]), np.array(ao["successes"]))
+        rows.append(
+            [
+                key.rsplit("/", 3)[0],
+                f"{pam['n']} ({'final' if which else 'last checkpoint'})",
+                f"{cov['mean']:+.3f} [{cov['ci95'][0]:+.3f}, {cov['ci95'][1]:+.3f}]",
+                f"{100 * win['mean']:+.1f} [{100 * win['ci95'][0]:+.1f}, {100 * win['ci95'][1]:+.1f}]",
+                f"{test['p']:.2f} ({test['first_only']} vs {test['second_only']})",
+            ]
+        )
+    return rows
+
+
+def plot(runs: dict, path: Path) -> None:
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    styles = ["-", "--", ":", "-."]
+    bases = sorted({key.rsplit("/", 3)[0] for key in runs})
+    for key, run in runs.items():
+        base = key.rsplit("/", 3)[0]
+        points = curve(run)
+        label = f"{'PAM' if run['arm'] == 'pam' else 'action-only'}, {base}"
+        ax.plot(
+            [c["train_wall_s"] / 60 for _, c in points],
+            [c["avg_max_reward"] for _, c in points],
+            label=label,
+            color=ARM_COLORS[run["arm"]],
+            linestyle=styles[bases.index(base) % len(styles)],
+            marker="o",
+            ms=3,
+        )
+    for target in TARGETS:
+        ax.axhline(target, color="grey", linestyle="--", linewidth=1)
+    ax.set_xlabel("training wall time from the run's start (min)")
+    ax.set_ylabel("coverage (avg max reward), 50 initial conditions")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    ax.set_title("Image Push-T on a CPU: coverage against training time")
+    save_figure(fig, path)
+
+
+def report(path: Path) -> None:
+    runs = load_results(path).get("runs", {})
+    if not runs:
+        raise SystemExit(f"{path} holds no runs yet; run this script without --report first.")
+    header = [
+        "run", "arm", "CPU (kind, precision, threads x runs side by side)", "steps", "s/step (wall)",
+        "train min", "min to 0.6", "min to 0.7", "best on 50", "last on 50 (cov / success)", "final on 200",
+    ]  # fmt: skip
+    print("\n".join(markdown_table(header, "lllrrrrrrrr", run_rows(runs))))
+    print()
+    header = ["run", "ICs", "coverage PAM - AO [95%]", "success PAM - AO, points [95%]", "McNemar p"]
+    print("\n".join(markdown_table(header, "lrrrr", paired_rows(runs))))
+    for key, run in runs.items():
+        cells = ", ".join(
+            f"{s}: {c['avg_max_reward']:.3f} @ {c['train_wall_s'] / 60:.0f} min" for s, c in curve(run)
+        )
+        print(f"\n{key}: {cells}")
+    plot(runs, path.with_suffix(".png"))
+
+
+# ── Entry point ──────────────────────────────────────────────────────────────────────────
+
+
+def parse_args():
+    parser = make_parser(__doc__)
+    parser.add_argument("--pilot", action="store_true", help="the encoder pilot instead of the main runs")
+    parser.add_argument("--candidates", type=parse_list, default=list(CANDIDATES))
+    parser.add_argument("--pilot-steps", type=int, default=2000)
+    parser.add_argument("--pilot-save-freq", type=int, default=1000)
+    parser.add_argument("--arms", type=parse_list, default=["pam", "action_only"])
+    parser.add_argument("--seed", type=int, default=None, help="training seed (default: the recipe's)")
+    parser.add_argument("--parallel", type=int, default=2, help="runs trained side by side")
+    parser.add_argument("--eval-batch", type=int, default=50)
+    parser.add_argument(
+        "--curve-episodes", type=int, default=CURVE_EPISODES, help="initial conditions per checkpoint"
+    )
+    parser.add_argument("--out", type=Path, default=REPO / "bench_runs" / "pusht_image")
+    parser.add_argument("--results", type=Path, default=RESULTS)
+    parser.add_argument("--report", action="store_true", help="only print the tables and draw the figure")
+    args = parser.parse_args()
+    if args.seed is None:
+        args.seed = recipe()["seed"]
+    unknown = (set(args.arms) - set(ARM_FLAGS)) | (set(args.candidates) - set(CANDIDATES))
+    if unknown:
+        parser.error(
+            f"unknown arms or candidates {sorted(unknown)}: arms {list(ARM_FLAGS)}, candidates {list(CANDIDATES)}"
+        )
+    if args.parallel < 1:
+        parser.error("--parallel must be >= 1")
+    return args
+
+
+def main() -> None:
+    args = parse_args()
+    if args.report:
+        report(args.results)
+        return
+    args.out = args.out.resolve()
+    args.out.mkdir(parents=True, exist_ok=True)
+    lock = lock_out_dir(args.out, "pusht_image.py")  # noqa: F841 (held while the driver runs)
+    port_s = ensure_pixels()
+    if port_s is not None:
+        say(f"ported pixel Push-T to {DATA_ROOT} in {port_s:.0f} s")
+    update_results(
+        args.results,
+        protocol={
+            "recipe": str(RECIPE),
+            "recipe_spec": recipe(),
+            "candidates": CANDIDATES,
+            "curve_eval": f"{CURVE_EPISODES} episodes, env seeds {CURVE_SEED}-{CURVE_SEED + CURVE_EPISODES - 1}",
+            "final_eval": f"{FINAL_EPISODES} episodes, env seeds {FINAL_SEED}-{FINAL_SEED + FINAL_EPISODES - 1}",
+        },
+    )
+    cli = resolve_cli("lerobot-pam-train")
+    threads = max(1, (os.cpu_count() or 1) // args.parallel)
+    start = time.time()
+    with ThreadPoolExecutor(max_workers=args.parallel) as pool:
+        futures = [pool.submit(train_and_evaluate, run, args, cli, threads) for run in plan(args)]
+        for future in futures:
+            future.result()
+    say(f"done in {(time.time() - start) / 60:.1f} min")
+    report(args.results)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,138 @@
+"""The image Push-T CPU recipe and its driver (issue 35): the recipe parses and builds a PAM on the
+pixel features, the pilot and main runs are the recipe's command, and the report reads the results."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+import types
+from pathlib import Path
+
+import draccus
+import pytest
+
+import lerobot_policy_pam  # noqa: F401 (registers --policy.type=pam)
+from lerobot_pam.recipes import recipe_path
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPE = "pusht_image_cpu"
+
+
+def _load_driver():
+    spec = importlib.util.spec_from_file_location("pusht_image", ROOT / "benchmarks" / "pusht_image.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    spec.loader.exec_module(module)
+    return module
+
+
+driver = _load_driver()
+
+
+def _parse(*args: str):
+    from lerobot.configs.train import TrainPipelineConfig
+
+    return draccus.parse(config_class=TrainPipelineConfig, config_path=recipe_path(RECIPE), args=list(args))
+
+
+def test_the_recipe_parses_with_the_cpu_encoder():
+    cfg = _parse("--policy.use_amp=false")
+    policy = cfg.policy
+    assert policy.type == "pam" and policy.use_sketch
+    assert (policy.n_obs_steps, policy.resize_shape, policy.crop_shape) == (1, (64, 64), (56, 56))
+    assert (policy.vision_backbone_width, policy.vision_backbone_stages) == (32, 4)
+    assert (policy.n_layers, policy.dim_model, policy.n_heads) == (4, 128, 4)
+    assert cfg.batch_size == 64 and cfg.num_workers == 0 and cfg.env is None
+    assert cfg.dataset.root == "data/pusht" and cfg.dataset.episodes is None  # all 206
+
+
+def test_the_recipe_builds_a_pam_on_the_pixel_features():
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy
+
+    from lerobot_pam.configuration_pam import PamConfig
+    from lerobot_pam.datasets import EMBEDDED_REPO_IDS, PIXELS, embedded_dataset_root
+
+    spec = driver.recipe()["policy"]
+    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in spec.items() if k != "type"}
+    meta = LeRobotDatasetMetadata(EMBEDDED_REPO_IDS[PIXELS], root=embedded_dataset_root(PIXELS))
+    policy = make_policy(PamConfig(**fields), ds_meta=meta)
+    encoder = policy.model.encoder.rgb_encoders[0]
+    assert encoder.backbone[0].out_channels == 32
+    assert sum(p.numel() for p in encoder.parameters()) < 3e6  # a quarter of ResNet18's 11.2 M
+
+
+def _args(**overrides):
+    base = dict(pilot=False, candidates=list(driver.CANDIDATES), pilot_steps=1500, pilot_save_freq=750,
+                arms=["pam", "action_only"], seed=0, out=Path("/tmp/x"))  # fmt: skip
+    return types.SimpleNamespace(**{**base, **overrides})
+
+
+def test_the_pilot_runs_each_candidate_for_both_arms_with_its_flags():
+    runs = driver.plan(_args(pilot=True))
+    assert len(runs) == 2 * len(driver.CANDIDATES)
+    obs2 = [r for r in runs if "w32_64px_obs2" in r["key"]]
+    assert [r["arm"] for r in obs2] == ["pam", "action_only"]
+    assert "--policy.n_obs_steps=2" in obs2[0]["flags"] and "--steps=1500" in obs2[0]["flags"]
+    command = driver.train_command("lerobot-pam-train", "action_only", Path("o"), obs2[1]["flags"])
+    assert command[:4] == [
+        "lerobot-pam-train",
+        f"--config_path={driver.RECIPE}",
+        "--policy.use_amp=auto",
+        "--policy.use_sketch=false",
+    ]
+
+
+def test_the_main_runs_are_the_recipe_as_shipped():
+    runs = driver.plan(_args())
+    assert [r["arm"] for r in runs] == ["pam", "action_only"]
+    assert all(r["flags"] == [] and r["steps"] == driver.recipe()["steps"] for r in runs)
+    assert driver.plan(_args(seed=1))[0]["flags"] == ["--seed=1"]
+
+
+def test_evaluation_uses_the_pixel_env():
+    command = driver.eval_command(Path("ckpt"), Path("out"), 50, 100000, 50)
+    assert "--env.obs_type=pixels_agent_pos" in command and "--seed=100000" in command
+
+
+def _run(arm: str, coverages: list[float], minutes: list[float], final: list[float] | None = None) -> dict:
+    def record(coverage: float, n: int) -> dict:
+        return {"avg_max_reward": coverage, "pc_success": 50.0, "n": n, "max_rewards": [coverage] * n,
+                "successes": [i % 2 == 0 for i in range(n)], "eval_s": 60.0}  # fmt: skip
+
+    run = {
+        "arm": arm, "cpu": "Test CPU", "cpu_tag": "avx2", "precision": "fp32", "threads": 1, "parallel": 2,
+        "steps": 1000 * len(coverages), "train_wall_s": 60.0 * minutes[-1],
+        "checkpoints": {str(1000 * (i + 1)): {"train_wall_s": 60.0 * m, **record(c, 4)}
+                        for i, (c, m) in enumerate(zip(coverages, minutes))},
+    }  # fmt: skip
+    if final is not None:
+        run["final"] = record(final[0], 8)
+    return run
+
+
+def test_time_to_a_target_is_the_first_checkpoint_past_it():
+    run = _run("pam", [0.4, 0.65, 0.62, 0.75], [30, 60, 90, 120])
+    assert driver.time_to(run, 0.6) == 60 and driver.time_to(run, 0.7) == 120
+    assert driver.time_to(run, 0.8) is None
+
+
+def test_the_report_pairs_the_arms_on_the_final_evaluation(tmp_path):
+    from harness.results import write_json
+
+    key = "main/16000steps_b64/avx2_fp32/seed0"
+    runs = {f"{key}/pam": _run("pam", [0.5, 0.72], [60, 120], [0.7]),
+            f"{key}/action_only": _run("action_only", [0.5, 0.6], [40, 80], [0.6])}  # fmt: skip
+    rows = driver.paired_rows(runs)
+    assert len(rows) == 1 and rows[0][1] == "8 (final)" and rows[0][2].startswith("+0.100")
+    results = tmp_path / "pusht_image.json"
+    write_json(results, {"runs": runs})
+    driver.report(results)
+    assert results.with_suffix(".png").exists()
+
+
+def test_an_unknown_candidate_is_refused(monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["pusht_image.py", "--pilot", "--candidates", "resnet152"])
+    with pytest.raises(SystemExit):
+        driver.parse_args()
