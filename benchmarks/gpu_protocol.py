@@ -2,8 +2,9 @@
 the paper's full configuration (Table 7: the PamConfig defaults, batch 64), on one H100-class GPU,
 inside 10 minutes of wall time.
 
-Both arms train at once on the one GPU with `lerobot-train` (8 dataloader workers each; the 16
-cores of the device machine), for `--steps` steps or until `--train-budget-s` runs out, whichever
+Both arms train at once on the one GPU with `lerobot-pam-train` (`-m lerobot_pam.train`: LeRobot's
+training loop reading through FastLeRobotDataset, whose decoded frames, 709 MB for Push-T, the 8
+dataloader workers of each arm share by fork; the 16 cores of the device machine), for `--steps` steps or until `--train-budget-s` runs out, whichever
 comes first, saving every `--save-freq` steps. Each arm's checkpoint at the largest step that
 *both* arms reached is then evaluated with `lerobot-eval` (50 episodes, env seeds 100000..100049,
 all 50 envs in one SyncVectorEnv), both evaluations at once. The lr schedule is the cosine over
@@ -31,6 +32,13 @@ Then two device calls back to back (the machine stays warm only 30 s; /tmp/site 
 
 (one line each in the call). Without a pre-ported dataset, pass `--zarr-path <copy inside the repo>`
 to port it there first (needs zarr + numcodecs among the wheels and ~1 min of the budget).
+
+`--policy-flag` (repeatable) adds PamConfig flags to both arms. What the CPU pilot learned (BENCHMARKS.md,
+"Image Push-T on a CPU") gives the cheap variant to try on the device beside the paper's:
+
+    python3 benchmarks/gpu_protocol.py --dataset-root bench_runs/gpu_protocol/data/pusht \
+        --policy-flag=--policy.n_obs_steps=1 --policy-flag=--policy.resize_shape=[64,64] \
+        --policy-flag=--policy.crop_shape=[56,56] --policy-flag=--policy.vision_backbone_width=32
 
 CPU check of the plumbing (what was run without a GPU):
 
@@ -82,12 +90,13 @@ def train_command(arm: str, args, root: Path, out: Path) -> list[str]:
     return [
         sys.executable,
         "-m",
-        "lerobot.scripts.lerobot_train",
+        args.trainer,
         f"--dataset.repo_id={args.repo_id}",
         f"--dataset.root={root}",
         "--policy.type=pam",
         f"--policy.device={args.device}",
         *ARMS[arm],
+        *args.policy_flag,
         f"--batch_size={args.batch_size}",
         f"--steps={args.steps}",
         f"--save_freq={args.save_freq}",
@@ -190,6 +199,15 @@ def main() -> None:
     )
     parser.add_argument("--device", default="cuda")
     parser.add_argument(
+        "--trainer",
+        default="lerobot_pam.train",
+        choices=["lerobot_pam.train", "lerobot.scripts.lerobot_train"],
+        help="the training module: lerobot-pam-train (in-memory reader) or plain lerobot-train",
+    )
+    parser.add_argument(
+        "--policy-flag", action="append", default=[], help="a PamConfig flag for both arms (repeatable)"
+    )
+    parser.add_argument(
         "--steps", type=int, default=3000, help="step budget (and the cosine schedule's length)"
     )
     parser.add_argument(
@@ -277,6 +295,8 @@ def main() -> None:
             "data": f"image Push-T, all episodes ({root})",
             "config": "PamConfig defaults (Table 7): 8 layers x 256, "
             "4 heads, M=12, lead 1/8, DDIM K=16 at inference, EMA",
+            "policy_flags": args.policy_flag,
+            "trainer": args.trainer,
             "batch_size": args.batch_size,
             "num_workers": args.num_workers,
             "steps_planned": args.steps,

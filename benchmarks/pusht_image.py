@@ -11,14 +11,16 @@ camera + agent xy; ``lerobot-pam-port-pusht --obs-type pixels_agent_pos``).
 - main (default): the recipe as shipped, both arms; every checkpoint on the same 50, the final one
   on 200 paired initial conditions (env seeds 300000-300199).
 
-Runs train ``--parallel`` at a time (2: both arms side by side, one torch thread each, which on 2
-cores gives more steps an hour in all than one two-thread run after the other). A checkpoint's
-training wall time counts from its run's start (imports, data, statistics, compile) to the
-checkpoint on disk, with its twin beside it when ``--parallel`` is 2. Resumable: rerun the same
-command; finished runs and evaluations are kept (``bench_runs/pusht_image``).
+Runs train ``--parallel`` at a time: in the pilot 2 (both arms side by side, one torch thread
+each: more steps an hour in all than one two-thread run after the other), in the main runs 1
+(each arm owns both cores, so its wall time is what a user's run takes; one arm fits a 3-hour
+session). A checkpoint's training wall time counts from its run's start (imports, data,
+statistics, compile) to the checkpoint on disk, with its twin beside it when ``--parallel`` is 2.
+Resumable: rerun the same command; finished runs and evaluations are kept (``bench_runs/pusht_image``).
 
     python benchmarks/pusht_image.py --pilot            # the encoder pilot, both arms per candidate
-    python benchmarks/pusht_image.py                    # main runs, both arms (--arms pam: one)
+    python benchmarks/pusht_image.py --arms pam         # a main run (about 2.5 h with its evaluations)
+    python benchmarks/pusht_image.py --arms action_only # its twin; without --arms: both, one after the other
     python benchmarks/pusht_image.py --report           # tables and the figure from the results
 """
 
@@ -55,12 +57,14 @@ DATA_ROOT = REPO / "data" / "pusht"  # the recipe's --dataset.root
 REPO_ID = "local/pusht"
 OBS_TYPE = "pixels_agent_pos"
 ARM_FLAGS = {"pam": [], "action_only": ["--policy.use_sketch=false"]}
-# Candidate encoders of the pilot: flag overrides of the recipe (which ships the one chosen).
+# Candidate encoders of the pilot: flag overrides of the recipe (which ships the one chosen). The
+# full-width ResNet18 is not in the default pilot: 2.2x the step and a 52 MB checkpoint (over 25 MB).
 CANDIDATES = {
     "w32_64px_obs1": [],
     "w32_64px_obs2": ["--policy.n_obs_steps=2"],
     "r18_64px_obs1": ["--policy.vision_backbone_width=64"],
 }
+PILOT_CANDIDATES = ["w32_64px_obs1", "w32_64px_obs2"]
 TARGETS = (0.6, 0.7)
 CURVE_SEED, CURVE_EPISODES = 100000, 50
 FINAL_SEED, FINAL_EPISODES = 300000, 200
@@ -308,12 +312,17 @@ def report(path: Path) -> None:
 def parse_args():
     parser = make_parser(__doc__)
     parser.add_argument("--pilot", action="store_true", help="the encoder pilot instead of the main runs")
-    parser.add_argument("--candidates", type=parse_list, default=list(CANDIDATES))
+    parser.add_argument("--candidates", type=parse_list, default=PILOT_CANDIDATES)
     parser.add_argument("--pilot-steps", type=int, default=2000)
     parser.add_argument("--pilot-save-freq", type=int, default=1000)
     parser.add_argument("--arms", type=parse_list, default=["pam", "action_only"])
     parser.add_argument("--seed", type=int, default=None, help="training seed (default: the recipe's)")
-    parser.add_argument("--parallel", type=int, default=2, help="runs trained side by side")
+    parser.add_argument(
+        "--parallel",
+        type=int,
+        default=None,
+        help="runs trained side by side (default: 2 in the pilot, 1 in main)",
+    )
     parser.add_argument("--eval-batch", type=int, default=50)
     parser.add_argument(
         "--curve-episodes", type=int, default=CURVE_EPISODES, help="initial conditions per checkpoint"
@@ -329,6 +338,8 @@ def parse_args():
         parser.error(
             f"unknown arms or candidates {sorted(unknown)}: arms {list(ARM_FLAGS)}, candidates {list(CANDIDATES)}"
         )
+    if args.parallel is None:
+        args.parallel = 2 if args.pilot else 1
     if args.parallel < 1:
         parser.error("--parallel must be >= 1")
     return args
