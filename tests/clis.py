@@ -66,3 +66,17 @@ def train_command(
 def pretrained(output_dir: Path, step: int) -> Path:
     """The policy folder lerobot-train saves at `step`."""
     return output_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
+
+
+RENAMED_TRAIN_CFG = "cfg_of_a_later_lerobot"  # what a process with `broken_train_seam` looks for
+
+
+def broken_train_seam(folder: Path) -> dict:
+    """The environment of a process whose LeRobot renamed `train(cfg)`'s `cfg`: a sitecustomize in `folder`
+    makes PAM look for `RENAMED_TRAIN_CFG` instead, what a later LeRobot would do to the frame lookup."""
+    (folder / "sitecustomize.py").write_text(
+        "import dataclasses\nfrom lerobot_pam import run_context\n"
+        "run_context.TRAIN_SEAM = dataclasses.replace(run_context.TRAIN_SEAM, "
+        f"local={RENAMED_TRAIN_CFG!r})\n"
+    )
+    return {**os.environ, "PYTHONPATH": str(folder)}

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import os
 
+import pytest
+
 
 def pytest_configure(config):
     workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
@@ -22,3 +24,12 @@ def pytest_configure(config):
     import torch
 
     torch.set_num_threads(int(threads))
+
+
+@pytest.fixture(autouse=True)
+def _no_training_run_left_over():
+    """A test that calls lerobot-pam-train's dataset factory hands PAM a run's config: let go of it after."""
+    yield
+    from lerobot_pam.run_context import release
+
+    release()

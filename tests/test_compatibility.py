@@ -18,7 +18,7 @@ from lerobot.policies.factory import make_policy
 import lerobot_policy_pam  # noqa: F401  (registers "pam", as plugin discovery does)
 from lerobot_pam import compatibility, precision
 from lerobot_pam.checkpoints import shipped_checkpoint
-from lerobot_pam.run_context import control_rate
+from lerobot_pam.run_context import control_rate, lerobot_file
 
 REPO = Path(__file__).resolve().parents[1]
 TRANSFER_CUBE = (
@@ -61,8 +61,9 @@ def test_allow_rate_mismatch_runs_it_with_a_loud_warning(caplog):
 
 def test_the_rollout_loop_rate_is_read_from_lerobot_rollout():
     """lerobot-rollout's --fps, as build_rollout_context holds it (its frame, reproduced here)."""
-    namespace = {"__name__": "lerobot.rollout.context", "control_rate": control_rate}
-    exec("def build_rollout_context(cfg):\n    return control_rate(5.0)\n", namespace)
+    namespace = {"__name__": "__main__", "control_rate": control_rate}  # found by its file, not its name
+    source = "def build_rollout_context(cfg):\n    return control_rate(5.0)\n"
+    exec(compile(source, lerobot_file("rollout/context.py"), "exec"), namespace)
     rate = namespace["build_rollout_context"](SimpleNamespace(fps=30))
     assert (rate.fps, rate.where, rate.flag) == (30.0, "lerobot-rollout", "--fps=5")
     assert control_rate(5.0) is None  # nobody is running a policy here

@@ -5,8 +5,10 @@
 - :func:`require_matching_rate`: a checkpoint records the fps of its training data
   (``PamConfig.training_fps``); running it at another rate is an error naming both rates and the
   flag, or with ``--policy.allow_rate_mismatch=true`` a loud warning.
-- :func:`require_supported_lerobot`: the fast reader and :mod:`lerobot_pam.run_context` use
-  LeRobot internals of the versions in ``SUPPORTED_LEROBOT``; another version is refused at start-up.
+- :func:`require_supported_lerobot` (from :mod:`lerobot_pam.run_context`): the fast reader and the
+  run-context seams use LeRobot internals of the versions in ``SUPPORTED_LEROBOT``; another version
+  is refused by ``lerobot-pam-train`` and the policy server at start-up and by every seam when it is
+  read, and warned about when the plugin is imported.
 """
 
 from __future__ import annotations
@@ -16,23 +18,13 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from lerobot_pam.run_context import MAKE_POLICY_FRAME, caller_local, control_rate
-
-SUPPORTED_LEROBOT = ("0.6.1",)  # versions whose private API (reader, CLI frames) lerobot-pam is tested on
-
-
-def require_supported_lerobot(version: str | None = None) -> None:
-    """Raise if the installed LeRobot is not one lerobot-pam's use of its internals was tested on."""
-    if version is None:
-        import lerobot
-
-        version = getattr(lerobot, "__version__", "unknown")
-    if version not in SUPPORTED_LEROBOT:
-        raise RuntimeError(
-            f"lerobot-pam needs LeRobot {' or '.join(SUPPORTED_LEROBOT)} (it uses that version's dataset reader "
-            f"and CLI internals); found lerobot {version}. Install a supported one: "
-            f"pip install 'lerobot=={SUPPORTED_LEROBOT[-1]}'."
-        )
+from lerobot_pam.run_context import (  # noqa: F401  (the version gate is the seams' own, re-exported)
+    MAKE_POLICY_SEAM,
+    SUPPORTED_LEROBOT,
+    caller_local,
+    control_rate,
+    require_supported_lerobot,
+)
 
 
 def saved_features(pretrained_dir: str | Path) -> dict[str, tuple[int, ...]] | None:
@@ -50,13 +42,13 @@ def env_features() -> dict[str, tuple[int, ...]]:
 
     Cameras are left out: an env renders at its own size and the policy resizes (`resize_shape`).
     """
-    env_cfg = caller_local(*MAKE_POLICY_FRAME)
+    env_cfg = caller_local(MAKE_POLICY_SEAM)
     if env_cfg is None:
         return {}
     from lerobot.configs.types import FeatureType
     from lerobot.envs import env_to_policy_features
 
-    rename = caller_local(MAKE_POLICY_FRAME[0], MAKE_POLICY_FRAME[1], "rename_map") or {}
+    rename = caller_local(MAKE_POLICY_SEAM, "rename_map") or {}
     features = env_to_policy_features(env_cfg).items()
     return {
         rename.get(name, name): tuple(f.shape) for name, f in features if f.type is not FeatureType.VISUAL

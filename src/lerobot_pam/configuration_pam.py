@@ -150,6 +150,9 @@ class PamConfig(PreTrainedConfig):
     # torch.compile the denoiser's training forward (inference stays eager). Compiling costs
     # 1.5-3.5 min up front and pays after a few thousand steps (BENCHMARKS.md, "Training throughput").
     compile_training: bool = False
+    # With use_amp, the autocast dtype: "bfloat16" or "float16"; None: the device's default (bf16 on a
+    # CPU, fp16 on CUDA). lerobot-train reads `dtype` (below) to set accelerate's mixed precision.
+    amp_dtype: str | None = None
 
     # The Hugging Face Hub is not assumed reachable.
     push_to_hub: bool = False
@@ -160,7 +163,20 @@ class PamConfig(PreTrainedConfig):
             self.sampler = SAMPLERS_BY_OBJECTIVE.get(self.objective, ("ddim",))[0]
         self._validate()
 
+    @property
+    def dtype(self) -> str | None:
+        """The training precision lerobot-train hands accelerate (it reads a policy's `dtype`): amp_dtype or
+        the device's autocast dtype with use_amp; None without, leaving it to accelerate launch's
+        --mixed_precision (default fp32). Not a field: it follows use_amp, also when a flag overrides it."""
+        from lerobot_pam.precision import training_dtype
+
+        return training_dtype(self.use_amp, self.amp_dtype, self.device)
+
     def _validate(self) -> None:
+        _require(
+            self.amp_dtype in (None, "bfloat16", "float16"),
+            f"amp_dtype must be bfloat16, float16 or null (the device's autocast dtype), got {self.amp_dtype!r}.",
+        )
         _require(self.n_obs_steps >= 1, f"n_obs_steps must be >= 1, got {self.n_obs_steps}.")
         _require(self.horizon >= 1, f"horizon must be >= 1, got {self.horizon}.")
         _require(

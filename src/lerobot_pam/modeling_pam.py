@@ -39,8 +39,9 @@ from lerobot_pam.policy_guards import (
     unreadable_file,
     write_weights_checksum,
 )
-from lerobot_pam.precision import warn_if_slow_bf16
+from lerobot_pam.precision import check_training_precision, warn_if_slow_bf16
 from lerobot_pam.processor_pam import CONFIGURATION, SKETCH_MAX, SKETCH_MIN, SKETCH_TARGET
+from lerobot_pam.ranks import require_same_on_every_rank
 from lerobot_pam.rtc import make_action_guide, push_new_observation
 from lerobot_pam.sampler import continuous_schedule, discrete_schedule, staggered_sample
 from lerobot_pam.sketch import SketchNormalizer, basis_matrix, phase_grid
@@ -96,6 +97,7 @@ class PamPolicy(PreTrainedPolicy):
         basis = basis_matrix(config.num_control_points, phase_grid(SKETCH_DECODE_PHASES))
         self.register_buffer("decode_basis", torch.tensor(basis, dtype=torch.float32), persistent=False)
         self._compiled_denoiser = None  # compile_training: built on the first training step
+        self._first_step_checked = False  # metric keys across ranks (ranks.py), precision (precision.py)
         self.last_sketch_path: Tensor | None = None  # (B, P, d_q) of the latest replan, for inspection
         self.reset()
 
@@ -190,9 +192,18 @@ class PamPolicy(PreTrainedPolicy):
             loss = loss + self.config.sketch_loss_weight * sketch_error.mean()
             info["sketch_loss"] = sketch_error.mean().item()
         require_finite_loss(info, int(self.ema_step) + 1, self.config)  # + 1: this step (survives resume)
+        if self.training and not self._first_step_checked:
+            self._check_first_training_step(info, clean_action.device.type)
         if reduction == "none":
             return per_example, info
         return loss, info
+
+    def _check_first_training_step(self, info: dict, device_type: str) -> None:
+        """Once per process: every rank logs the same metric keys (LeRobot all-reduces them by position
+        across ranks) and the step runs in the precision the config asks for (precision.py)."""
+        require_same_on_every_rank("PAM's training metric keys", sorted(info))
+        check_training_precision(self.config.dtype, device_type)
+        self._first_step_checked = True
 
     def _action_loss(self, action_error: Tensor, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         """Per-example (B,) and batch () mean of the action error (B, H, d_a).

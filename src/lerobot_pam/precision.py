@@ -4,6 +4,13 @@ Measured on this project's 2-vCPU machines (BENCHMARKS.md, "Precision and the CP
 bf16 autocast training step is 1.3-1.4x faster than fp32; on an AVX2-only CPU (no AMX, no
 avx512_bf16) it is about 10x *slower*, and a bf16 evaluation about 4x slower. So
 `--policy.use_amp=true` warns on such a CPU, and the benchmark drivers default to fp32 there.
+
+Which precision training runs in: LeRobot's ``lerobot-train`` builds its ``Accelerator`` from the
+policy config's ``dtype`` where it has one (``PamConfig.dtype``, :func:`training_dtype`): with
+``use_amp`` the ``amp_dtype`` (default: the device's autocast dtype, bf16 on a CPU and fp16 on CUDA,
+as LeRobot's own ``use_amp`` fallback), without it None, which leaves the choice to
+``accelerate launch --mixed_precision`` (default: fp32). The first training step logs the precision it
+runs in, and is an error where it is not the one asked for (:func:`check_training_precision`).
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ from pathlib import Path
 
 import torch
 
+AMP_DTYPES = ("bfloat16", "float16")  # --policy.amp_dtype values
 BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of native bf16 arithmetic
 SLOWDOWN_WITHOUT_NATIVE_BF16 = "about 10x slower per training step, 4x slower to evaluate"
 
@@ -75,3 +83,37 @@ def warn_if_slow_bf16(use_amp: bool, device: str | None) -> bool:
         "Train with --policy.use_amp=false on this CPU."
     )
     return True
+
+
+def training_dtype(use_amp: bool, amp_dtype: str | None, device: str | None) -> str | None:
+    """The ``dtype`` LeRobot's trainer turns into accelerate's mixed precision (None: the launcher's choice)."""
+    if not use_amp:
+        return None
+    if amp_dtype is not None:
+        return amp_dtype
+    return str(torch.get_autocast_dtype(torch.device(device or "cpu").type)).removeprefix("torch.")
+
+
+def precision_in_use(device_type: str) -> str:
+    """The precision a forward pass runs in here: the autocast dtype where autocast is on, else float32."""
+    if not torch.is_autocast_enabled(device_type):
+        return "float32"
+    return str(torch.get_autocast_dtype(device_type)).removeprefix("torch.")
+
+
+def check_training_precision(wanted: str | None, device_type: str) -> str:
+    """Log the precision of the first training step; raise where it is not `wanted` (the config's dtype).
+
+    E.g. fp16 on a CPU: accelerate autocasts only bf16 there, so the step would silently run in fp32.
+    """
+    used = precision_in_use(device_type)
+    if wanted is not None and used != wanted:
+        raise ValueError(
+            f"PAM's config asks to train in {wanted} on {device_type} (--policy.use_amp=true"
+            f"{', --policy.amp_dtype=' + wanted if wanted in AMP_DTYPES else ''}), but its first training step "
+            f"runs in {used}: the training loop did not enter that autocast (accelerate autocasts only bf16 on "
+            "a CPU; LeRobot's lerobot-train enters accelerate's). Ask for a precision this device trains in "
+            "(--policy.amp_dtype=bfloat16 on a CPU) or train without --policy.use_amp."
+        )
+    logging.getLogger("lerobot_pam").info(f"PAM's first training step runs in {used} on {device_type}.")
+    return used

@@ -28,6 +28,9 @@ from a checkpoint is bound to the dataset of the training run that uses it, at i
 batch (:meth:`PamSketchTargetStep.bind_dataset`): fine-tuning (`--policy.path` without `--resume`)
 refits the statistics and the tolerance on the new training episodes, as LeRobot refits its
 normalizer; resuming keeps the saved ones and checks that the dataset is the one they came from.
+
+Under ``accelerate launch`` every rank fits the statistics itself (same data, same code) and checks
+that all ranks' are bitwise the same (:mod:`lerobot_pam.ranks`); no rank waits for a broadcast.
 """
 
 from __future__ import annotations
@@ -55,7 +58,8 @@ from lerobot.processor.factory import make_default_policy_processor_steps, make_
 from lerobot_pam.configuration_pam import PamConfig
 from lerobot_pam.finite import check_training_data_finite
 from lerobot_pam.joint_paths import ConfigurationTable, resolve_excluded_dims, training_anchors
-from lerobot_pam.run_context import training_config
+from lerobot_pam.ranks import digest, require_same_on_every_rank
+from lerobot_pam.run_context import TRAIN_SEAM, entry_point, seam_error, training_config
 from lerobot_pam.sketch import BatchedSketchFitter, SketchNormalizer
 from lerobot_pam.training_checks import refuse_streaming, require_known_training_episodes
 
@@ -156,17 +160,20 @@ class PamSketchTargetStep(ProcessorStep):
         self._bound = True
         return self._normalizer
 
-    def bind_dataset(self, meta: Any, config: PamConfig | None = None, refit: bool = True) -> None:
+    def bind_dataset(
+        self, meta: Any, config: PamConfig | None = None, refit: bool = True, run: Any | None = None
+    ) -> None:
         """Read targets from the dataset of `meta` (its `training_episodes`, None: all) from now on.
 
         `refit` (fine-tuning): fit the tolerance and statistics on its training episodes, after the
         set-up checks a fresh run makes (episode subset, NaN/inf). Otherwise (resuming) keep the
-        loaded ones, which must come from this dataset.
+        loaded ones, which must come from this dataset. `run`: the training run's parsed config
+        (default: :func:`lerobot_pam.run_context.training_config`).
         """
         root = (config.sketch_dataset_root if config is not None else None) or str(meta.root)
         fingerprint = dataset_fingerprint(root, meta if root == str(meta.root) else None)
         if refit:
-            require_known_training_episodes(meta)
+            require_known_training_episodes(meta, run)
             if config is not None:
                 check_training_data_finite(config, meta)
         elif self.fitted_on is not None and fingerprint is not None and fingerprint != self.fitted_on:
@@ -179,6 +186,7 @@ class PamSketchTargetStep(ProcessorStep):
         self.training_episodes = _episode_list(getattr(meta, "training_episodes", None))
         if refit:
             self.fit_statistics()
+            self.require_same_statistics_on_every_rank()
             logging.info(
                 f"PAM sketch step: statistics and tolerance refitted on {root} "
                 f"({'all' if self.training_episodes is None else len(self.training_episodes)} training episodes)."
@@ -186,19 +194,37 @@ class PamSketchTargetStep(ProcessorStep):
         self._bound = True
 
     def _bind_to_training_run(self) -> None:
-        """A step loaded from a checkpoint meets its first training batch: bind it to the run's dataset."""
+        """A step loaded from a checkpoint meets its first training batch: bind it to the run's dataset.
+
+        The run is the one lerobot-pam-train handed over or LeRobot's train(cfg) on the stack
+        (:func:`lerobot_pam.run_context.training_config`); outside any, a step with no dataset raises,
+        naming how this process was started.
+        """
         cfg = training_config()
-        meta = getattr(getattr(cfg, "policy", None), "_runtime_dataset_meta", None)
-        if meta is not None:
-            return self.bind_dataset(meta, cfg.policy, refit=not cfg.resume)
+        if cfg is not None:
+            meta = getattr(cfg.policy, "_runtime_dataset_meta", None)
+            if meta is None:
+                raise seam_error(
+                    TRAIN_SEAM,
+                    "the run's cfg.policy has no _runtime_dataset_meta (LeRobot's make_policy sets it)",
+                )
+            return self.bind_dataset(meta, cfg.policy, refit=not cfg.resume, run=cfg)
         if self.dataset_root is None:
             raise ValueError(
-                "The PAM sketch step got a training batch (with `index`) but knows no dataset to read "
-                "configurations from: a step loaded from a checkpoint is bound to the dataset of the "
-                "lerobot-train / lerobot-pam-train run that uses it. Outside those, call "
-                "step.bind_dataset(dataset.meta, refit=True) or set --policy.sketch_dataset_root=<LeRobotDataset root>."
+                f"The PAM sketch step got a training batch (with `index`) in `{entry_point()}`, which is no "
+                "LeRobot training run (lerobot-train, lerobot-pam-train, python -m lerobot.scripts.lerobot_train, "
+                "each also under accelerate launch), and knows no dataset to read configurations from: a step "
+                "loaded from a checkpoint is bound to the dataset of the training run that uses it. Train "
+                "through one of those, or call step.bind_dataset(dataset.meta, refit=True) or set "
+                "--policy.sketch_dataset_root=<LeRobotDataset root>."
             )
         self._bound = True  # built by hand with an explicit dataset_root
+
+    def require_same_statistics_on_every_rank(self) -> None:
+        """Under accelerate each rank fits the statistics itself: check they are bitwise the same."""
+        normalizer = self.normalizer
+        value = digest(normalizer.minimum, normalizer.maximum, self._eps)
+        require_same_on_every_rank("PAM sketch statistics (each rank fits them)", value)
 
     @property
     def normalizer(self) -> SketchNormalizer:
@@ -324,6 +350,7 @@ def make_sketch_step(config: PamConfig, dataset_meta: Any | None = None) -> PamS
     )
     if root is not None:
         step.fit_statistics()
+        step.require_same_statistics_on_every_rank()
     return step
 
 
@@ -353,8 +380,10 @@ def make_pam_pre_post_processors(
     """LeRobot's default policy steps with the PAM sketch step before the device move."""
     meta = dataset_meta if dataset_meta is not None else getattr(config, "_runtime_dataset_meta", None)
     if meta is not None:
-        refuse_streaming(training_config())  # once, with the reason and the fix
-        require_known_training_episodes(meta)  # plain lerobot-train on a subset: an error, not leaked stats
+        run = training_config()  # None outside a LeRobot training run (a script building processors)
+        refuse_streaming(run)  # once, with the reason and the fix
+        # plain lerobot-train on a subset: an error, not leaked stats
+        require_known_training_episodes(meta, run)
         check_training_data_finite(config, meta)  # NaN/inf in the trained columns: an error at set-up
     steps = make_default_policy_processor_steps(config, dataset_stats)
     require_normalization_stats(steps.normalize, steps.unnormalize)

@@ -20,10 +20,13 @@ keeps its delta-timestamp resolution, eval split, ImageNet stats and constructor
 scoped with ``unittest.mock.patch.object`` and restored on exit. A streaming dataset
 (``--dataset.streaming=true``) is refused before anything is read, with the reason
 (:data:`lerobot_pam.training_checks.STREAMING_REFUSAL`); plain ``lerobot-train`` refuses it the same way.
-The LeRobot version is checked first: the reader uses internals of the supported versions.
+The LeRobot version is checked first: the reader uses internals of the supported versions. The
+parsed ``TrainPipelineConfig`` that LeRobot passes ``make_train_eval_datasets`` is handed to PAM's
+checks (:func:`lerobot_pam.run_context.hand_over`) for the rest of the run: the subset and streaming
+refusals and the fine-tune refit read it directly, whatever launched this process.
 
 Run it like ``lerobot-train``: ``lerobot-pam-train --policy.type=pam --dataset.repo_id=... ...``,
-or under accelerate: ``accelerate launch -m lerobot_pam.train ...``.
+or under accelerate: ``accelerate launch -m lerobot_pam.train ...`` (README, "More than one GPU").
 
 One flag value is added: ``--policy.use_amp=auto`` becomes ``true`` where autocast pays (a CUDA device,
 or a CPU with native bf16: AMX or AVX512-BF16) and ``false`` elsewhere (an AVX2-only CPU, where bf16 is
@@ -46,12 +49,18 @@ from lerobot.scripts import lerobot_train
 from lerobot_pam.compatibility import require_supported_lerobot
 from lerobot_pam.fast_dataset import FastLeRobotDataset
 from lerobot_pam.precision import autocast_pays, cpu_name, native_bf16
+from lerobot_pam.run_context import hand_over, release
 from lerobot_pam.training_checks import refuse_streaming
 from lerobot_pam.training_stats import use_training_episode_stats
 
 
 def make_train_eval_datasets(cfg: TrainPipelineConfig):
-    """LeRobot's ``make_train_eval_datasets`` building :class:`FastLeRobotDataset` s, with training stats."""
+    """LeRobot's ``make_train_eval_datasets`` building :class:`FastLeRobotDataset` s, with training stats.
+
+    The first call of the run (before the policy and its processors are made): ``cfg`` is handed to
+    PAM's checks here, so they read this run's config directly, not from LeRobot's frames.
+    """
+    hand_over(cfg)
     refuse_streaming(cfg)
     with patch.object(factory, "LeRobotDataset", FastLeRobotDataset):
         train_dataset, eval_dataset = factory.make_train_eval_datasets(cfg)
@@ -103,8 +112,11 @@ def resolve_auto_amp(argv: list[str]) -> list[str]:
 def main() -> None:
     require_supported_lerobot()
     sys.argv = resolve_auto_amp(sys.argv)
-    with patch.object(lerobot_train, "make_train_eval_datasets", make_train_eval_datasets):
-        lerobot_train.main()
+    try:
+        with patch.object(lerobot_train, "make_train_eval_datasets", make_train_eval_datasets):
+            lerobot_train.main()
+    finally:
+        release()  # the run's config is not this process's after its run
 
 
 if __name__ == "__main__":

@@ -2,7 +2,12 @@
 that plain ``lerobot-train`` cannot tell the policy about.
 
 Both read the run's parsed ``TrainPipelineConfig`` (:func:`lerobot_pam.run_context.training_config`),
-so a flag and a ``--config_path`` file are treated alike.
+so a flag and a ``--config_path`` file are treated alike. That config is handed over by
+``lerobot-pam-train`` and read from LeRobot's ``train(cfg)`` frame under every other launch form
+(``lerobot-train``, ``python -m``, ``accelerate launch``); where LeRobot's training script runs but its
+config cannot be found, the lookup raises rather than skip the refusal. Outside a LeRobot training run
+(a script calling ``make_pam_pre_post_processors``) there is no run to read: the dataset of the
+metadata passed is the one trained on, all its episodes unless ``meta.training_episodes`` says otherwise.
 """
 
 from __future__ import annotations
