@@ -35,6 +35,7 @@ import numpy as np
 from harness.cli import as_typed, make_parser, parse_list
 from harness.evals import cached_eval, eval_record
 from harness.pusht import ZARR
+from harness.pusht import eval_command as pusht_eval_command
 from harness.report import ARM_COLORS, fmt, markdown_table, pyplot, save_figure
 from harness.results import load_results, read_json, set_result, update_results
 from harness.runs import (
@@ -98,18 +99,7 @@ def train_command(cli: str, arm: str, output_dir: Path, extra: list[str] = ()) -
 
 def eval_command(checkpoint: Path, out: Path, episodes: int, seed: int, batch: int) -> list[str]:
     """`lerobot-eval` of an image Push-T checkpoint on `episodes` initial conditions from env seed `seed`."""
-    return [
-        str(BIN / "lerobot-eval"),
-        f"--policy.path={checkpoint}",
-        "--policy.device=cpu",
-        "--env.type=pusht",
-        f"--env.obs_type={OBS_TYPE}",
-        f"--eval.n_episodes={episodes}",
-        f"--eval.batch_size={batch}",
-        "--eval.use_async_envs=false",
-        f"--seed={seed}",
-        f"--output_dir={out}",
-    ]
+    return pusht_eval_command(str(BIN / "lerobot-eval"), checkpoint, out, episodes, batch, seed, OBS_TYPE)
 
 
 def ensure_pixels() -> float | None:

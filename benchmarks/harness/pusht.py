@@ -17,16 +17,23 @@ DROP_N_LAST_FRAMES = 7  # PamConfig.drop_n_last_frames (the default; the runs do
 
 
 def eval_command(
-    cli: str, checkpoint: Path | str, out: Path | str, episodes: int, batch: int, seed: int
+    cli: str,
+    checkpoint: Path | str,
+    out: Path | str,
+    episodes: int,
+    batch: int,
+    seed: int,
+    obs_type: str = OBS_TYPE,
 ) -> list[str]:
-    """`lerobot-eval` of a keypoint Push-T checkpoint on `episodes` initial conditions, env seeds seed.., with
-    the checkpoint's own sampler, `batch` envs at a time (synchronous: lerobot-eval needs it for batch > 1)."""
+    """`lerobot-eval` of a Push-T checkpoint (keypoints, or `obs_type` pixels_agent_pos) on `episodes` initial
+    conditions, env seeds seed.., with the checkpoint's own sampler, `batch` envs at a time (synchronous:
+    lerobot-eval needs it for batch > 1)."""
     return [
         cli,
         f"--policy.path={checkpoint}",
         "--policy.device=cpu",
         "--env.type=pusht",
-        f"--env.obs_type={OBS_TYPE}",
+        f"--env.obs_type={obs_type}",
         f"--eval.n_episodes={episodes}",
         f"--eval.batch_size={batch}",
         "--eval.use_async_envs=false",
