@@ -11,9 +11,9 @@ On the full keypoint Push-T port, a 4 x 128 PAM (the CPU protocol's backbone), o
       batch sizes lerobot-eval and a robot loop use), cold compile time, speedup vs eager, and
       whether it pays for itself over a 20k-step training run and a 50-episode evaluation.
 
-bf16 here is exactly what `lerobot-train --policy.use_amp=true` runs on the CPU: PamConfig has no
-`dtype` field, so lerobot-train maps use_amp to torch.get_autocast_dtype("cpu") == bfloat16 and
-Accelerate wraps the policy's forward in torch.autocast("cpu", dtype=torch.bfloat16) with the
+bf16 here is exactly what `lerobot-train --policy.use_amp=true` runs on the CPU: PamConfig's `dtype`
+(a property, issue 37) is bfloat16 on a CPU with use_amp, lerobot-train hands it to Accelerate as
+its mixed precision, and Accelerate wraps the policy's forward in torch.autocast("cpu", dtype=torch.bfloat16) with the
 outputs cast back to fp32 (backward and the optimizer run outside autocast, no grad scaler).
 
     python benchmarks/bench_precision.py                      # ~10 min on a quiet 2-core VM
