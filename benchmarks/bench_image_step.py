@@ -31,7 +31,7 @@ from pathlib import Path
 
 import torch
 from harness import make_parser, markdown_table, parse_list, read_json, say, write_json
-from harness.policy_cost import build_pam, real_batch
+from harness.policy_cost import build_pam, real_batch, train_step_timer
 
 from lerobot_pam.datasets import PIXELS
 from lerobot_pam.fast_dataset import FRAME_CACHE_DEFAULT_GB, FRAME_CACHE_ENV
@@ -78,18 +78,7 @@ def build(variant: dict, use_sketch: bool = True, compiled: bool = False):
 
 def step_timer(policy, pre, optimizer, batch: dict, precision: str):
     """One plain training step (preprocessor, forward, backward, AdamW, EMA) in seconds."""
-
-    def step() -> float:
-        start = time.perf_counter()
-        with autocast(precision):
-            loss, _ = policy.forward(pre(dict(batch)))
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        policy.update()
-        return time.perf_counter() - start
-
-    return step
+    return train_step_timer(policy, pre, batch, optimizer, autocast=lambda: autocast(precision))
 
 
 class CutEncoder:

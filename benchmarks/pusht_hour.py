@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from harness.cli import as_typed, make_parser, parse_list
 from harness.evals import cached_eval, eval_record
+from harness.machine import auto_precision, cpu_tag
 from harness.pusht import ensure_pusht, eval_command
 from harness.report import ARM_COLORS, fmt, markdown_table, pyplot, save_figure
 from harness.results import load_results, read_json, set_result, update_results
@@ -43,7 +44,7 @@ from harness.runs import (
 from harness.stats import mcnemar_exact, paired_difference, wilson
 from harness.train_log import INTERVAL
 
-from lerobot_pam.precision import autocast_pays, cpu_flags, cpu_name
+from lerobot_pam.precision import cpu_name
 
 RECIPE = Path("src/lerobot_pam/recipes/pusht_keypoints_cpu_hour.json")  # relative to the repository root
 DATA_ROOT = REPO / "data" / "pusht_keypoints"  # the recipe's --dataset.root
@@ -78,7 +79,7 @@ def readme_command(arm: str) -> str:
 
 def resolved_precision(precision: str) -> str:
     """What `--policy.use_amp=auto` picks on this CPU (the rule lerobot-pam-train applies)."""
-    return ("bf16" if autocast_pays("cpu") else "fp32") if precision == "auto" else precision
+    return auto_precision() if precision == "auto" else precision
 
 
 def recipe_tag() -> str:
@@ -87,14 +88,6 @@ def recipe_tag() -> str:
     spec = recipe()
     episodes = len(spec["dataset"].get("episodes") or []) or "all"
     return f"{episodes}ep_{spec['steps']}steps"
-
-
-def cpu_tag() -> str:
-    """A short name of the CPU kind: its bf16 units, and a oneDNN ISA cap where one is set."""
-    flags = cpu_flags()
-    tag = "amx" if "amx_bf16" in flags else "avx512bf16" if "avx512_bf16" in flags else "avx2"
-    cap = os.environ.get("ONEDNN_MAX_CPU_ISA")
-    return f"{tag}_capped_{cap.lower()}" if cap else tag
 
 
 def seconds_per_step(run_dir: Path) -> float:

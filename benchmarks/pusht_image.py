@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 from harness.cli import as_typed, make_parser, parse_list
 from harness.evals import cached_eval, eval_record
+from harness.machine import auto_precision, cpu_tag
 from harness.pusht import ZARR
 from harness.pusht import eval_command as pusht_eval_command
 from harness.report import ARM_COLORS, fmt, markdown_table, pyplot, save_figure
@@ -51,7 +52,7 @@ from harness.runs import (
 )
 from harness.stats import mcnemar_exact, paired_difference
 
-from lerobot_pam.precision import autocast_pays, cpu_flags, cpu_name
+from lerobot_pam.precision import cpu_name
 
 RECIPE = Path("src/lerobot_pam/recipes/pusht_image_cpu.json")  # relative to the repository root
 DATA_ROOT = REPO / "data" / "pusht"  # the recipe's --dataset.root
@@ -74,15 +75,6 @@ RESULTS = REPO / "benchmarks" / "results" / "pusht_image.json"
 
 def recipe() -> dict:
     return read_json(REPO / RECIPE)
-
-
-def cpu_tag() -> str:
-    flags = cpu_flags()
-    return "amx" if "amx_bf16" in flags else "avx512bf16" if "avx512_bf16" in flags else "avx2"
-
-
-def precision_tag() -> str:
-    return "bf16" if autocast_pays("cpu") else "fp32"
 
 
 def train_command(cli: str, arm: str, output_dir: Path, extra: list[str] = ()) -> list[str]:
@@ -131,7 +123,7 @@ def plan(args) -> list[dict]:
     runs = []
     for base, flags in cells:
         for arm in args.arms:
-            key = f"{base}/{cpu_tag()}_{precision_tag()}/seed{args.seed}/{arm}"
+            key = f"{base}/{cpu_tag()}_{auto_precision()}/seed{args.seed}/{arm}"
             run_dir = args.out / key.replace("/", "_")
             seed = [] if args.seed == spec["seed"] else [f"--seed={args.seed}"]
             runs.append(
@@ -156,7 +148,7 @@ def train_and_evaluate(run: dict, args, cli: str, threads: int) -> None:
         "arm": run["arm"],
         "cpu": cpu_name(),
         "cpu_tag": cpu_tag(),
-        "precision": precision_tag(),
+        "precision": auto_precision(),
         "threads": threads,
         "parallel": args.parallel,
         "command": as_typed(command),

@@ -3,29 +3,19 @@
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import sys
 from pathlib import Path
 
 import pytest
+from drivers import load_driver
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))  # the driver imports the harness and bench_aloha
 sys.path.insert(0, str(ROOT / "tests"))
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location(
-        "bench_aloha_state", ROOT / "benchmarks" / "bench_aloha_state.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-bench = _load()
+bench = load_driver("bench_aloha_state")
 
 
 def test_ship_exports_each_arm_with_the_commands_it_ran_and_its_episodes(tmp_path, monkeypatch):

@@ -3,29 +3,19 @@
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from drivers import load_driver
 
 ROOT = Path(__file__).resolve().parents[1]
 ZARR = ROOT.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location(
-        "converged_pusht", ROOT / "benchmarks" / "converged_pusht.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up while the file executes
-    spec.loader.exec_module(module)
-    return module
-
-
-bench = _load()  # puts benchmarks/ on sys.path: the harness it runs on
+bench = load_driver("converged_pusht")  # puts benchmarks/ on sys.path: the harness it runs on
 from harness.converged_report import ablation_rows  # noqa: E402
 from harness.curves import paired_rows, segment_walls  # noqa: E402
 from harness.evals import eval_record  # noqa: E402

@@ -3,24 +3,16 @@ module by default, with the same extra PamConfig flags, and evaluate on the pixe
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 from pathlib import Path
 
 import pytest
+from drivers import load_driver
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _load():
-    spec = importlib.util.spec_from_file_location("gpu_protocol", ROOT / "benchmarks" / "gpu_protocol.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    spec.loader.exec_module(module)
-    return module
-
-
-protocol = _load()
+protocol = load_driver("gpu_protocol")
 
 
 def _args(monkeypatch, *flags: str):

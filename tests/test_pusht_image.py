@@ -3,13 +3,13 @@ pixel features, the pilot and main runs are the recipe's command, and the report
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 import types
 from pathlib import Path
 
 import draccus
 import pytest
+from drivers import load_driver
 
 import lerobot_policy_pam  # noqa: F401 (registers --policy.type=pam)
 from lerobot_pam.recipes import recipe_path
@@ -18,16 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RECIPE = "pusht_image_cpu"
 
 
-def _load_driver():
-    spec = importlib.util.spec_from_file_location("pusht_image", ROOT / "benchmarks" / "pusht_image.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    spec.loader.exec_module(module)
-    return module
-
-
-driver = _load_driver()
+driver = load_driver("pusht_image")
 
 
 def _parse(*args: str):

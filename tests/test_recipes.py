@@ -3,13 +3,12 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import draccus
 import pytest
+from drivers import load_driver
 
 import lerobot_policy_pam  # noqa: F401 (registers --policy.type=pam)
 from lerobot_pam import precision, train
@@ -19,16 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RECIPE = "pusht_keypoints_cpu_hour"
 
 
-def _load_driver():
-    spec = importlib.util.spec_from_file_location("pusht_hour", ROOT / "benchmarks" / "pusht_hour.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    spec.loader.exec_module(module)
-    return module
-
-
-hour = _load_driver()
+hour = load_driver("pusht_hour")
 
 
 def _parse(path: Path, *args: str):

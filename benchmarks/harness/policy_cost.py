@@ -4,6 +4,7 @@ all alike; medians."""
 
 from __future__ import annotations
 
+import contextlib
 import statistics
 import time
 
@@ -53,14 +54,16 @@ def real_batch(obs_type: str, config: PamConfig, batch_size: int) -> dict:
     return next(iter(loader))
 
 
-def train_step_timer(policy, pre, batch):
-    """A function timing one step: preprocessor, forward, backward, AdamW, EMA update (seconds)."""
-    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-4)
+def train_step_timer(policy, pre, batch, optimizer=None, autocast=contextlib.nullcontext):
+    """A function timing one step: preprocessor, forward, backward, AdamW, EMA update (seconds).
+    `optimizer`: the one to step (default: a fresh AdamW); `autocast`: a context factory around the forward."""
+    optimizer = optimizer or torch.optim.AdamW(policy.get_optim_params(), lr=1e-4)
     policy.train()
 
     def step() -> float:
         start = time.perf_counter()
-        loss, _ = policy.forward(pre(dict(batch)))
+        with autocast():
+            loss, _ = policy.forward(pre(dict(batch)))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

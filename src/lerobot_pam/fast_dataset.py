@@ -161,8 +161,8 @@ class FastLeRobotDataset(LeRobotDataset):
         keys = list(self.meta.video_keys)
         if not keys or any(key in self.meta.depth_keys for key in keys):
             return {}
-        rows = len(columns["index"])
-        need = rows * sum(math.prod(self.meta.features[key]["shape"]) for key in keys)
+        num_rows = len(columns["index"])
+        need = num_rows * sum(math.prod(self.meta.features[key]["shape"]) for key in keys)
         budget = frame_cache_bytes()
         if need > budget:
             if budget > 0:
@@ -171,18 +171,17 @@ class FastLeRobotDataset(LeRobotDataset):
                     f"{budget / 2**30:g}; decoding video per item."
                 )
             return {}
-        episode_of_row = columns["episode_index"]  # (N,)
+        order = torch.argsort(columns["episode_index"], stable=True)  # (N,) rows grouped by episode
+        episodes, counts = torch.unique_consecutive(columns["episode_index"][order], return_counts=True)
+        groups = list(zip(episodes.tolist(), order.split(counts.tolist())))  # (episode, its rows (T,))
         frames: dict[str, torch.Tensor] = {}
         for key in keys:
-            parts: list[torch.Tensor | None] = []
-            order = []
-            for episode in tqdm(torch.unique(episode_of_row).tolist(), desc=f"decoding {key}", leave=False):
-                episode_rows = torch.nonzero(episode_of_row == episode).flatten()  # (T,)
-                parts.append(self._decode_episode(key, episode, columns["timestamp"][episode_rows].tolist()))
-                order.append(episode_rows)
-            stacked = torch.cat(parts)  # (N, C, H, W) in episode order
-            frames[key] = torch.empty_like(stacked)
-            frames[key][torch.cat(order)] = stacked
+            decoded = [
+                self._decode_episode(key, episode, columns["timestamp"][rows].tolist())  # (T, C, H, W)
+                for episode, rows in tqdm(groups, desc=f"decoding {key}", leave=False)
+            ]
+            frames[key] = torch.empty((num_rows, *decoded[0].shape[1:]), dtype=torch.uint8)
+            frames[key][order] = torch.cat(decoded)
         return frames
 
     def _decode_episode(self, key: str, episode: int, timestamps: list[float]) -> torch.Tensor:
