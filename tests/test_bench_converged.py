@@ -357,6 +357,25 @@ def test_a_checkpoint_counts_once_lerobot_train_moves_last_onto_it(tmp_path):
         wait_for_checkpoint(tmp_path, 4, failed)  # the trainer's own error, not a timeout
 
 
+def test_a_reader_between_unlinking_last_and_linking_it_anew_waits_for_the_new_link(tmp_path, monkeypatch):
+    import harness.runs as runs
+
+    _checkpoint(tmp_path, 2)
+    _checkpoint(tmp_path, 4)
+    real_readlink, calls = os.readlink, []
+
+    def readlink(path):  # the first look falls in lerobot-train's gap: `last` unlinked, not yet linked anew
+        calls.append(path)
+        if len(calls) == 1:
+            raise FileNotFoundError(path)
+        return real_readlink(path)
+
+    monkeypatch.setattr(runs.os, "readlink", readlink)
+    assert last_complete_step(tmp_path) == 4 and len(calls) == 2
+    (tmp_path / "checkpoints" / "last").unlink()  # a link that never comes back counts as none, after a while
+    assert last_complete_step(tmp_path, settle_s=0.05) == -1
+
+
 def test_eval_during_training_evaluates_each_checkpoint_as_the_trainer_writes_it(tmp_path, monkeypatch):
     import threading
 

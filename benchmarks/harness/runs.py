@@ -143,11 +143,22 @@ def start_command(log: Path) -> list[str]:
     return starts[-1]
 
 
-def last_complete_step(run_dir: Path) -> int:
+def last_complete_step(run_dir: Path, settle_s: float = 1.0) -> int:
     """The newest checkpoint lerobot-train has finished: it moves `checkpoints/last` only after writing all of
-    one (model, processors, training state); -1 before the first."""
+    one (model, processors, training state); -1 before the first.
+
+    It moves the link by unlinking it and linking anew (lerobot/common/train_utils.py,
+    `update_last_checkpoint`), so a reader can fall in between: with checkpoints on disk, a missing link
+    is looked up again for up to `settle_s` before it counts as none."""
     last = run_dir / "checkpoints" / "last"
-    return int(last.resolve().name) if last.exists() else -1
+    deadline = time.monotonic() + settle_s
+    while True:
+        try:
+            return int(Path(os.readlink(last)).name)
+        except FileNotFoundError:
+            if time.monotonic() > deadline or not any((run_dir / "checkpoints").glob("[0-9]*")):
+                return -1
+            time.sleep(0.001)
 
 
 def checkpoint_mtimes(run_dir: Path) -> dict[str, float]:
