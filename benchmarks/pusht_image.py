@@ -22,6 +22,14 @@ Resumable: rerun the same command; finished runs and evaluations are kept (``ben
     python benchmarks/pusht_image.py --arms pam         # a main run (about 2.5 h with its evaluations)
     python benchmarks/pusht_image.py --arms action_only # its twin; without --arms: both, one after the other
     python benchmarks/pusht_image.py --report           # tables and the figure from the results
+    python benchmarks/pusht_image.py --ship             # final checkpoints -> benchmarks/checkpoints/pusht_image/
+    python benchmarks/pusht_image.py --arms pam --from-shipped  # its final 200 from the shipped export
+
+A run is recorded in the results file as soon as it has trained, and again after each evaluation, so
+a session that ends part-way commits what it measured. Ship a run's final checkpoint as soon as it
+is trained (the row comes later: ``"expected": null`` until the 200 are measured); a later session on
+another machine, where ``bench_runs/`` is gone, measures the 200 on the shipped export with
+``--from-shipped`` (the same EMA weights) and ``--ship`` writes the row into its reproduce.json.
 """
 
 from __future__ import annotations
@@ -38,7 +46,7 @@ from harness.machine import auto_precision, cpu_tag
 from harness.pusht import ZARR
 from harness.pusht import eval_command as pusht_eval_command
 from harness.report import ARM_COLORS, fmt, markdown_table, pyplot, save_figure
-from harness.results import load_results, read_json, set_result, update_results
+from harness.results import load_results, read_json, set_result, update_results, write_json
 from harness.runs import (
     BIN,
     REPO,
@@ -50,6 +58,7 @@ from harness.runs import (
     train_timed,
     train_wall_times,
 )
+from harness.ship import REPRODUCE_FILE, export_checkpoint
 from harness.stats import mcnemar_exact, paired_difference
 
 from lerobot_pam.precision import cpu_name
@@ -71,6 +80,8 @@ TARGETS = (0.6, 0.7)
 CURVE_SEED, CURVE_EPISODES = 100000, 50
 FINAL_SEED, FINAL_EPISODES = 300000, 200
 RESULTS = REPO / "benchmarks" / "results" / "pusht_image.json"
+SHIP_DIR = REPO / "benchmarks" / "checkpoints" / "pusht_image"
+SHIPPED_KEYS = ("avg_max_reward", "pc_success", "n", "first_env_seed", "max_rewards", "successes")
 
 
 def recipe() -> dict:
@@ -138,7 +149,12 @@ def recipe_tag() -> str:
 
 
 def train_and_evaluate(run: dict, args, cli: str, threads: int) -> None:
-    """Train one run (resuming), then evaluate each checkpoint; record it in the results file."""
+    """Train one run (resuming), then evaluate each checkpoint, recording the run in the results file after
+    training and after each evaluation (a session that ends mid-way keeps what it measured).
+    --from-shipped, with the run's directory gone: only the final evaluation, of its shipped checkpoint."""
+    if args.from_shipped and not args.pilot and not (run["run_dir"] / "checkpoints").exists():
+        evaluate_shipped(run, args, threads)
+        return
     command = train_command(cli, run["arm"], run["run_dir"], run["flags"])
     say(f"{run['key']}: training ({as_typed(command)})")
     train_timed(run["run_dir"], run["steps"], command, cli, threads)
@@ -156,27 +172,110 @@ def train_and_evaluate(run: dict, args, cli: str, threads: int) -> None:
         "train_wall_s": round(walls[run["steps"]], 1),
         "checkpoints": {},
     }
+    set_result(args.results, ["runs", run["key"]], record)
     for step in checkpoint_steps(run["steps"], run["save_freq"]):
         record["checkpoints"][str(step)] = {
             "train_wall_s": round(walls[step], 1),
-            **evaluate(run, step, args.curve_episodes, CURVE_SEED, args, threads),
+            **evaluate(run, checkpoint_of(run, step), step, args.curve_episodes, CURVE_SEED, args, threads),
         }
-    if not args.pilot:
-        record["final"] = evaluate(run, run["steps"], FINAL_EPISODES, FINAL_SEED, args, threads)
-    set_result(args.results, ["runs", run["key"]], record)
+        set_result(args.results, ["runs", run["key"]], record)
     last = record["checkpoints"][str(run["steps"])]
     say(
         f"{run['key']}: coverage {last['avg_max_reward']:.3f} on the curve ICs after {walls[run['steps']] / 60:.1f} min"
     )
+    if not args.pilot:
+        final = checkpoint_of(run, run["steps"])
+        record["final"] = evaluate(run, final, run["steps"], FINAL_EPISODES, FINAL_SEED, args, threads)
+        set_result(args.results, ["runs", run["key"]], record)
 
 
-def evaluate(run: dict, step: int, episodes: int, seed: int, args, threads: int) -> dict:
-    checkpoint = run["run_dir"] / "checkpoints" / f"{step:06d}" / "pretrained_model"
+def checkpoint_of(run: dict, step: int) -> Path:
+    return run["run_dir"] / "checkpoints" / f"{step:06d}" / "pretrained_model"
+
+
+def evaluate(run: dict, checkpoint: Path, step: int, episodes: int, seed: int, args, threads: int) -> dict:
     out = args.out / "evals" / run["run_dir"].name / f"{step:06d}_n{episodes}_s{seed}"
     say(f"{run['key']}: evaluating step {step} on {episodes} episodes")
     command = eval_command(checkpoint, out, episodes, seed, args.eval_batch)
     info, wall = cached_eval(command, out, out.parent / "eval.log", threads)
     return eval_record(info, wall, seed)
+
+
+# ── Shipping ─────────────────────────────────────────────────────────────────────────────
+
+
+def ship_dir(arm: str) -> Path:
+    return SHIP_DIR / arm
+
+
+def main_records(args) -> dict[str, dict]:
+    """The recorded main runs of the shipped recipe for `args.arms` and `args.seed`, whatever CPU trained them."""
+    runs = load_results(args.results).get("runs", {})
+    base = f"main/{recipe_tag()}/"
+    return {
+        key: run
+        for key, run in runs.items()
+        if key.startswith(base) and run["arm"] in args.arms and key.endswith(f"/seed{args.seed}/{run['arm']}")
+    }
+
+
+def evaluate_shipped(run: dict, args, threads: int) -> None:
+    """The final evaluation of a main run trained in an earlier session (its directory gone with its machine),
+    from its shipped checkpoint: the EMA weights its final checkpoint evaluates with. The shipped folder names
+    its run, which may have trained on another CPU kind; the evaluating CPU is recorded with the row."""
+    shipped = ship_dir(run["arm"])
+    reproduce = read_json(shipped / REPRODUCE_FILE)
+    record = None if reproduce is None else main_records(args).get(reproduce["run"])
+    if record is None:
+        raise SystemExit(
+            f"--from-shipped: no shipped {run['arm']} checkpoint of this recipe and seed with a recorded run at "
+            f"{shipped}; train it instead (drop --from-shipped)."
+        )
+    if "final" not in record:
+        final = evaluate(run, shipped, run["steps"], FINAL_EPISODES, FINAL_SEED, args, threads)
+        record["final"] = {**final, "evaluated_on": f"{cpu_name()} ({cpu_tag()}), shipped checkpoint"}
+        set_result(args.results, ["runs", reproduce["run"]], record)
+
+
+def ship(args) -> None:
+    """Each main run's final checkpoint exported (EMA only) to benchmarks/checkpoints/pusht_image/<arm>, with
+    reproduce.json: the train and eval commands, and the final row once it is measured ("expected": null
+    before). A run whose directory is gone keeps its export; only its reproduce.json is brought up to date."""
+    for key, record in main_records(args).items():
+        arm = record["arm"]
+        dest = ship_dir(arm)
+        pretrained = (
+            args.out / key.replace("/", "_") / "checkpoints" / f"{record['steps']:06d}" / "pretrained_model"
+        )
+        shipped_run = read_json(dest / REPRODUCE_FILE, {}).get("run")
+        if not pretrained.exists() and shipped_run != key:
+            say(f"{key}: its final checkpoint is gone and {dest} ships {shipped_run}; skipped")
+            continue
+        final = record.get("final")
+        shown = dest.relative_to(REPO) if dest.is_relative_to(REPO) else dest
+        eval_out = Path("outputs") / "eval" / f"pusht_image_{arm}"
+        user_out = Path("outputs") / "pusht_image" / arm
+        seed = [] if args.seed == recipe()["seed"] else [f"--seed={args.seed}"]
+        reproduce = {
+            "run": key,
+            "step": record["steps"],
+            "recipe": str(RECIPE),
+            "measured_on": f"{record['cpu']} ({record['cpu_tag']}), {record['threads']} threads, {record['precision']}",
+            "train_command": as_typed(train_command("lerobot-pam-train", arm, user_out, seed)),
+            "train_wall_s": record["train_wall_s"],
+            "eval_command": as_typed(
+                pusht_eval_command(
+                    "lerobot-eval", shown, eval_out, FINAL_EPISODES, args.eval_batch, FINAL_SEED, OBS_TYPE
+                )
+            ),
+            "expected": None if final is None else {k: final[k] for k in SHIPPED_KEYS},
+        }
+        if pretrained.exists():
+            export_checkpoint(pretrained, dest, reproduce)
+        else:
+            write_json(dest / REPRODUCE_FILE, reproduce)
+        size = (dest / "model.safetensors").stat().st_size / 1e6
+        say(f"{key}: shipped to {shown} ({size:.1f} MB), final row {'pending' if final is None else 'in'}")
 
 
 # ── Report ───────────────────────────────────────────────────────────────────────────────
@@ -196,6 +295,8 @@ def run_rows(runs: dict) -> list[list[str]]:
     rows = []
     for key, run in runs.items():
         points = curve(run)
+        if not points:  # trained, no checkpoint evaluated yet
+            continue
         last = points[-1][1]
         final = run.get("final")
         rows.append(
@@ -220,7 +321,7 @@ def paired_rows(runs: dict) -> list[list[str]]:
     rows = []
     for key, run in runs.items():
         twin = runs.get(key.rsplit("/", 1)[0] + "/action_only")
-        if run["arm"] != "pam" or twin is None:
+        if run["arm"] != "pam" or twin is None or not (curve(run) and curve(twin)):
             continue
         which = "final" if "final" in run and "final" in twin else None
         pam = run["final"] if which else curve(run)[-1][1]
@@ -248,6 +349,8 @@ def plot(runs: dict, path: Path) -> None:
     for key, run in runs.items():
         base = key.rsplit("/", 3)[0]
         points = curve(run)
+        if not points:
+            continue
         label = f"{'PAM' if run['arm'] == 'pam' else 'action-only'}, {base}"
         ax.plot(
             [c["train_wall_s"] / 60 for _, c in points],
@@ -312,6 +415,16 @@ def parse_args():
     parser.add_argument("--out", type=Path, default=REPO / "bench_runs" / "pusht_image")
     parser.add_argument("--results", type=Path, default=RESULTS)
     parser.add_argument("--report", action="store_true", help="only print the tables and draw the figure")
+    parser.add_argument(
+        "--ship",
+        action="store_true",
+        help="only export the main runs' final checkpoints (with reproduce.json)",
+    )
+    parser.add_argument(
+        "--from-shipped",
+        action="store_true",
+        help="a main run whose directory is gone (another machine): its final evaluation from its shipped checkpoint",
+    )
     args = parser.parse_args()
     if args.seed is None:
         args.seed = recipe()["seed"]
@@ -324,6 +437,8 @@ def parse_args():
         args.parallel = 2 if args.pilot else 1
     if args.parallel < 1:
         parser.error("--parallel must be >= 1")
+    if args.pilot and (args.ship or args.from_shipped):
+        parser.error("--ship and --from-shipped are for the main runs; drop --pilot")
     return args
 
 
@@ -331,6 +446,9 @@ def main() -> None:
     args = parse_args()
     if args.report:
         report(args.results)
+        return
+    if args.ship:
+        ship(args)
         return
     args.out = args.out.resolve()
     args.out.mkdir(parents=True, exist_ok=True)

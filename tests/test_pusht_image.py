@@ -90,7 +90,7 @@ def test_evaluation_uses_the_pixel_env():
 def _run(arm: str, coverages: list[float], minutes: list[float], final: list[float] | None = None) -> dict:
     def record(coverage: float, n: int) -> dict:
         return {"avg_max_reward": coverage, "pc_success": 50.0, "n": n, "max_rewards": [coverage] * n,
-                "successes": [i % 2 == 0 for i in range(n)], "eval_s": 60.0}  # fmt: skip
+                "successes": [i % 2 == 0 for i in range(n)], "eval_s": 60.0, "first_env_seed": 100000}  # fmt: skip
 
     run = {
         "arm": arm, "cpu": "Test CPU", "cpu_tag": "avx2", "precision": "fp32", "threads": 1, "parallel": 2,
@@ -127,3 +127,80 @@ def test_an_unknown_candidate_is_refused(monkeypatch):
     monkeypatch.setattr(sys, "argv", ["pusht_image.py", "--pilot", "--candidates", "resnet152"])
     with pytest.raises(SystemExit):
         driver.parse_args()
+
+
+def _main_args(tmp_path, **overrides):
+    base = dict(pilot=False, arms=["pam", "action_only"], seed=0, out=tmp_path / "runs", eval_batch=50,
+                results=tmp_path / "pusht_image.json", from_shipped=True, curve_episodes=50)  # fmt: skip
+    return types.SimpleNamespace(**{**base, **overrides})
+
+
+def test_shipping_before_and_after_the_final_row_and_the_final_from_the_shipped_checkpoint(
+    tmp_path, monkeypatch
+):
+    from harness.results import read_json, write_json
+
+    key = f"main/{driver.recipe_tag()}/avx2_fp32/seed0/pam"
+    args = _main_args(tmp_path)
+    record = _run("pam", [0.5, 0.72], [60, 120])
+    write_json(args.results, {"runs": {key: record}})
+    pretrained = (
+        args.out / key.replace("/", "_") / "checkpoints" / f"{record['steps']:06d}" / "pretrained_model"
+    )
+    pretrained.mkdir(parents=True)
+    exported = []
+
+    def export_checkpoint(source, dest, reproduce):  # the export itself is tested in test_export.py
+        exported.append(source)
+        dest.mkdir(parents=True, exist_ok=True)
+        (dest / "model.safetensors").write_bytes(b"0" * 1000)
+        write_json(dest / driver.REPRODUCE_FILE, reproduce)
+
+    monkeypatch.setattr(driver, "SHIP_DIR", tmp_path / "shipped")
+    monkeypatch.setattr(driver, "export_checkpoint", export_checkpoint)
+    driver.ship(args)  # trained and on the curve, no final row yet: the weights ship, the row is pending
+    reproduce = read_json(tmp_path / "shipped" / "pam" / driver.REPRODUCE_FILE)
+    assert exported == [pretrained] and reproduce["run"] == key and reproduce["expected"] is None
+    assert f"--policy.path={tmp_path / 'shipped' / 'pam'}" in reproduce["eval_command"]
+    assert (
+        "--seed=300000" in reproduce["eval_command"] and "--eval.n_episodes=200" in reproduce["eval_command"]
+    )
+    assert reproduce["train_command"] == (
+        f"lerobot-pam-train --config_path={driver.RECIPE} --policy.use_amp=auto --output_dir=outputs/pusht_image/pam"
+    )
+
+    # a later session on another machine: the run directory is gone; the final row comes from the shipped export
+    import shutil
+
+    shutil.rmtree(args.out)
+    evaluated = []
+
+    def evaluate(run, checkpoint, step, episodes, seed, args, threads):
+        evaluated.append((checkpoint, step, episodes, seed))
+        return {k: (0.71 if k == "avg_max_reward" else v) for k, v in record["checkpoints"]["2000"].items()}
+
+    monkeypatch.setattr(driver, "evaluate", evaluate)
+    other_cpu = {"key": f"main/{driver.recipe_tag()}/amx_bf16/seed0/pam", "arm": "pam", "steps": record["steps"],
+                 "run_dir": args.out / "elsewhere"}  # fmt: skip
+    driver.train_and_evaluate(other_cpu, args, "lerobot-pam-train", 2)
+    assert evaluated == [(tmp_path / "shipped" / "pam", record["steps"], 200, 300000)]
+    final = read_json(args.results)["runs"][key]["final"]
+    assert final["avg_max_reward"] == 0.71 and "shipped checkpoint" in final["evaluated_on"]
+    driver.train_and_evaluate(other_cpu, args, "lerobot-pam-train", 2)  # measured once
+    assert len(evaluated) == 1
+    driver.ship(args)  # the export stays, its reproduce.json gets the row
+    reproduce = read_json(tmp_path / "shipped" / "pam" / driver.REPRODUCE_FILE)
+    assert len(exported) == 1 and reproduce["expected"]["avg_max_reward"] == 0.71
+
+
+def test_the_final_from_a_shipped_checkpoint_needs_one(tmp_path, monkeypatch):
+    monkeypatch.setattr(driver, "SHIP_DIR", tmp_path / "shipped")
+    run = {"key": "k", "arm": "action_only", "steps": 16000, "run_dir": tmp_path / "gone"}
+    with pytest.raises(SystemExit, match="no shipped action_only checkpoint.*drop --from-shipped"):
+        driver.train_and_evaluate(run, _main_args(tmp_path), "lerobot-pam-train", 2)
+
+
+def test_the_report_skips_a_run_with_no_evaluated_checkpoint_yet():
+    run = _run("pam", [0.5], [60])
+    run["checkpoints"] = {}
+    assert driver.run_rows({"main/x/avx2_fp32/seed0/pam": run}) == []
