@@ -84,9 +84,9 @@ from harness.runs import (  # noqa: E402
     record_checkpoints,
     resolve_cli,
     run_logged,
+    run_wall_times,
     timing_path,
     train_timed,
-    train_wall_times,
     wait_for_checkpoint,
 )
 from harness.ship import REPRODUCE_FILE, export_checkpoint, move_into_package  # noqa: E402
@@ -220,7 +220,7 @@ def shipped_source(job: Job) -> Path:
 def record_meta(job: Job, args, keys: list[str]) -> None:
     """The run's recipe and its training wall time at each checkpoint written so far."""
     timing = read_json(job.timing_path)
-    walls = train_wall_times(timing["segments"], timing["checkpoints"])
+    walls = run_wall_times(job.run_dir)
     set_result(
         args.results,
         [*keys, "meta"],

@@ -36,10 +36,9 @@ from harness.runs import (
     checkpoint_steps,
     lock_out_dir,
     resolve_cli,
+    run_wall_times,
     say,
-    timing_path,
     train_timed,
-    train_wall_times,
 )
 from harness.stats import mcnemar_exact, paired_difference, wilson
 from harness.train_log import INTERVAL
@@ -110,8 +109,7 @@ def run_arm(arm: str, args, cli: str) -> None:
     command = train_command(cli, arm, args.precision, run_dir, extra)
     say(f"{key}: training ({as_typed(command)})")
     train_timed(run_dir, steps, command, cli, args.threads)
-    timing = read_json(timing_path(run_dir))
-    walls = train_wall_times(timing["segments"], timing["checkpoints"])
+    walls = run_wall_times(run_dir)
     config = read_json(run_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model" / "train_config.json")
     record = {
         "arm": arm,

@@ -53,10 +53,9 @@ from harness.runs import (
     checkpoint_steps,
     lock_out_dir,
     resolve_cli,
+    run_wall_times,
     say,
-    timing_path,
     train_timed,
-    train_wall_times,
 )
 from harness.ship import REPRODUCE_FILE, export_checkpoint
 from harness.stats import mcnemar_exact, paired_difference
@@ -158,8 +157,7 @@ def train_and_evaluate(run: dict, args, cli: str, threads: int) -> None:
     command = train_command(cli, run["arm"], run["run_dir"], run["flags"])
     say(f"{run['key']}: training ({as_typed(command)})")
     train_timed(run["run_dir"], run["steps"], command, cli, threads)
-    timing = read_json(timing_path(run["run_dir"]))
-    walls = train_wall_times(timing["segments"], timing["checkpoints"])
+    walls = run_wall_times(run["run_dir"])
     record = {
         "arm": run["arm"],
         "cpu": cpu_name(),

@@ -204,3 +204,28 @@ def test_the_report_skips_a_run_with_no_evaluated_checkpoint_yet():
     run = _run("pam", [0.5], [60])
     run["checkpoints"] = {}
     assert driver.run_rows({"main/x/avx2_fp32/seed0/pam": run}) == []
+
+
+SHIPPED = sorted(path.parent for path in driver.SHIP_DIR.glob("*/reproduce.json"))
+
+
+@pytest.mark.parametrize("folder", SHIPPED, ids=[path.name for path in SHIPPED])
+def test_a_shipped_image_checkpoint_is_its_benchmark_run_small_and_ema_only(folder):
+    import json
+
+    from lerobot_pam.modeling_pam import PamPolicy
+
+    reproduce = json.loads((folder / "reproduce.json").read_text())
+    record = json.loads(driver.RESULTS.read_text())["runs"][reproduce["run"]]
+    assert reproduce["step"] == record["steps"] and record["arm"] == folder.name
+    assert f"--policy.path={folder.relative_to(ROOT)}" in reproduce["eval_command"]
+    assert "--env.obs_type=pixels_agent_pos" in reproduce["eval_command"]
+    if reproduce["expected"] is not None:  # measured: the row is the results' final, value for value
+        assert reproduce["expected"]["max_rewards"] == record["final"]["max_rewards"]
+    assert (folder / "model.safetensors").stat().st_size <= 25e6
+    policy = PamPolicy.from_pretrained(folder)
+    assert policy.average is None and policy.config.use_sketch == (folder.name == "pam")
+    assert (
+        policy.config.image_features
+        and policy.config.vision_backbone_width == driver.recipe()["policy"]["vision_backbone_width"]
+    )

@@ -4,7 +4,7 @@ A training run is a lerobot-train output dir plus `<run>.timing.json` beside it:
 started it, one segment per invocation (start, the step it resumed from, end) and each checkpoint's
 time. A checkpoint's training wall time is the wall time of the checkpoint its segment resumed from
 plus (checkpoint mtime - segment start), so time lost after the last checkpoint of an interrupted
-segment is not counted.
+segment is not counted, nor are the pauses recorded in `<run>.pauses.json` (harness/pause.py).
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import time
 from concurrent.futures import Future
 from pathlib import Path
 
+from .pause import paused_seconds, read_pauses
 from .results import read_json, write_json
 
 REPO = Path(__file__).resolve().parents[2]
@@ -219,8 +220,11 @@ def record_checkpoints(run_dir: Path) -> dict:
         return timing
 
 
-def train_wall_times(segments: list[dict], checkpoint_mtimes: dict) -> dict[int, float]:
-    """Cumulative training wall time at each checkpoint (see the module docstring)."""
+def train_wall_times(
+    segments: list[dict], checkpoint_mtimes: dict, pauses: list[dict] = ()
+) -> dict[int, float]:
+    """Cumulative training wall time at each checkpoint (see the module docstring), without the `pauses`
+    (harness/pause.py) that fall in it."""
     walls: dict[int, float] = {0: 0.0}
     starts = sorted(segments, key=lambda s: s["start"])
     for step in sorted(int(s) for s in checkpoint_mtimes):
@@ -228,9 +232,16 @@ def train_wall_times(segments: list[dict], checkpoint_mtimes: dict) -> dict[int,
         producers = [seg for seg in starts if seg["start"] <= mtime]
         if producers and producers[-1]["resume_step"] in walls:
             segment = producers[-1]
-            walls[step] = walls[segment["resume_step"]] + mtime - segment["start"]
+            trained = mtime - segment["start"] - paused_seconds(list(pauses), segment["start"], mtime)
+            walls[step] = walls[segment["resume_step"]] + trained
     walls.pop(0)
     return walls
+
+
+def run_wall_times(run_dir: Path) -> dict[int, float]:
+    """The training wall time at each recorded checkpoint of `run_dir`, its recorded pauses taken out."""
+    timing = read_json(timing_path(run_dir))
+    return train_wall_times(timing["segments"], timing["checkpoints"], read_pauses(run_dir))
 
 
 def check_resumable(run_dir: Path, command: list[str]) -> None:

@@ -1,0 +1,59 @@
+"""Pausing training runs while something else is timed (benchmarks/harness/pause.py): the trainer stops and
+goes on, and its wall times leave the pause out."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import psutil
+from drivers import load_driver
+
+load_driver("pause_training")  # puts benchmarks/ on sys.path and checks the CLI imports
+from harness.pause import paused, paused_seconds, read_pauses, trainer_run_dir  # noqa: E402
+from harness.runs import train_wall_times  # noqa: E402
+
+
+def test_a_training_command_line_names_its_run():
+    assert (
+        trainer_run_dir(
+            [".venv/bin/python", "/x/bin/lerobot-pam-train", "--steps=3", "--output_dir=o/r"]
+        ).name
+        == "r"
+    )
+    assert (
+        trainer_run_dir(["python", "-m", "lerobot_pam.train", "--output_dir=/abs/run"]).as_posix()
+        == "/abs/run"
+    )
+    assert trainer_run_dir(["lerobot-eval", "--output_dir=o/eval"]) is None  # not a trainer
+    assert trainer_run_dir(["lerobot-train", "--steps=3"]) is None  # no run dir to record in
+
+
+def test_wall_times_leave_out_the_pauses_inside_each_checkpoint():
+    segments = [{"start": 100.0, "resume_step": 0}]
+    pauses = [{"start": 110.0, "end": 120.0}, {"start": 140.0, "end": 170.0}]  # the second spans step 20
+    assert paused_seconds(pauses, 100.0, 150.0) == 20.0
+    walls = train_wall_times(segments, {"10": 130.0, "20": 150.0, "30": 200.0}, pauses)
+    assert walls == {10: 20.0, 20: 30.0, 30: 60.0}
+    assert train_wall_times(segments, {"10": 130.0}) == {10: 30.0}  # no pauses: as before
+
+
+def test_paused_stops_the_trainer_and_lets_it_go_on(tmp_path):
+    run_dir = tmp_path / "run"
+    code = "import time\nwhile True: time.sleep(0.01)"
+    child = subprocess.Popen([sys.executable, "-c", code, "lerobot-pam-train", f"--output_dir={run_dir}"])
+    try:
+        process = psutil.Process(child.pid)
+        deadline = time.time() + 30
+        while "lerobot-pam-train" not in process.cmdline() and time.time() < deadline:
+            time.sleep(0.05)
+        with paused("a test", under=tmp_path) as runs:
+            assert runs == [run_dir]
+            assert process.status() == psutil.STATUS_STOPPED
+        assert process.status() != psutil.STATUS_STOPPED
+        (pause,) = read_pauses(run_dir)
+        assert pause["why"] == "a test" and pause["end"] >= pause["start"]
+    finally:
+        child.kill()
+        child.wait()
