@@ -179,6 +179,29 @@ def test_a_non_finite_gradient_stops_the_optimizer_step_and_keeps_the_weights(ba
         optimizer.step()
 
 
+def test_a_policy_pickles_and_its_copy_keeps_the_gradient_guard():
+    """torch.save(policy) (spawned workers, some tooling) pickles the whole module, guard tags included; the
+    loaded copy refuses a non-finite gradient as the original does, naming its own step."""
+    import io
+
+    policy = PamPolicy(tiny_config(use_ema=False))
+    policy.ema_step.fill_(6)
+    buffer = io.BytesIO()
+    torch.save(policy, buffer)
+    loaded = torch.load(io.BytesIO(buffer.getvalue()), weights_only=False)
+    assert all(torch.equal(a, b) for a, b in zip(policy.state_dict().values(), loaded.state_dict().values()))
+    weight = loaded.model.denoiser.action_out.weight
+    assert weight._pam_gradient_guard.policy() is loaded
+    del policy  # the copy's guard points at the copy, not at the original
+    loss, _ = loaded.forward(fake_batch(loaded.config))
+    loss.backward()
+    weight.grad[0, 0] = float("nan")
+    with pytest.raises(
+        FloatingPointError, match=r"at training step 7: .*\['model\.denoiser\.action_out\.weight'\]"
+    ):
+        torch.optim.AdamW(loaded.get_optim_params(), lr=1e-3).step()
+
+
 def test_an_optimizer_without_pam_parameters_is_left_alone():
     PamPolicy(tiny_config())  # installs the hook
     layer = torch.nn.Linear(2, 2)

@@ -133,8 +133,31 @@ def _merge(found: dict[str, NonFinite], column: str, bad: NonFinite | None) -> N
 
 # ----------------------------------------------------------------------------- gradients
 
-GUARD_ATTRIBUTE = "_pam_gradient_guard"  # on each guarded parameter: (weakref to its policy, its name)
+GUARD_ATTRIBUTE = "_pam_gradient_guard"  # on each guarded parameter: its GuardTag
 _HOOK: list = []  # the one global optimizer step pre-hook, once installed
+
+
+class GuardTag:
+    """What a guarded parameter carries: its state-dict name and a weak reference to its policy (for the
+    step number in the error). It pickles and deep-copies with the policy (`torch.save(policy)`,
+    spawned workers): the reference is stored as the policy itself, which pickle keeps once, and made
+    weak again on load."""
+
+    __slots__ = ("name", "policy")
+
+    def __init__(self, policy: torch.nn.Module | None, name: str):
+        self.name = name
+        self.policy = weakref.ref(policy) if policy is not None else _no_policy
+
+    def __getstate__(self) -> dict:
+        return {"name": self.name, "policy": self.policy()}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["policy"], state["name"])
+
+
+def _no_policy() -> None:
+    return None
 
 
 def guard_optimizer_steps(policy: torch.nn.Module) -> None:
@@ -147,10 +170,9 @@ def guard_optimizer_steps(policy: torch.nn.Module) -> None:
     acts only on optimizers holding parameters tagged here. It raises before the step, so the
     weights, the EMA and every checkpoint keep their last finite values.
     """
-    reference = weakref.ref(policy)
     for name, parameter in policy.model.named_parameters():
         if getattr(parameter, GUARD_ATTRIBUTE, None) is None:
-            setattr(parameter, GUARD_ATTRIBUTE, (reference, f"model.{name}"))  # its state-dict name
+            setattr(parameter, GUARD_ATTRIBUTE, GuardTag(policy, f"model.{name}"))  # its state-dict name
     if not _HOOK:
         _HOOK.append(register_optimizer_step_pre_hook(_refuse_non_finite_gradients))
 
@@ -167,8 +189,8 @@ def _refuse_non_finite_gradients(optimizer: torch.optim.Optimizer, args, kwargs)
     finite = torch.stack([grad.isfinite().all() for _, grad in guarded])  # (P,)
     if bool(finite.all()):
         return
-    bad = [name for ((_, name), _), ok in zip(guarded, finite.tolist(), strict=True) if not ok]
-    policy = guarded[0][0][0]()
+    bad = [tag.name for (tag, _), ok in zip(guarded, finite.tolist(), strict=True) if not ok]
+    policy = guarded[0][0].policy()
     step = int(policy.ema_step) + 1 if policy is not None and hasattr(policy, "ema_step") else "?"
     raise FloatingPointError(
         f"PAM's gradients went non-finite at training step {step}: the loss was finite, but NaN/inf in "
