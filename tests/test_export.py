@@ -74,3 +74,53 @@ def test_export_refuses_bad_folders_and_loses_nothing(tmp_path):
         (tmp_path / "source" / name).unlink()
     with pytest.raises(SystemExit, match="no saved processors"):
         export(tmp_path / "source", tmp_path / "out")
+
+
+def same_weights(a: torch.nn.Module, b: torch.nn.Module) -> bool:
+    return all(
+        torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True)
+    )
+
+
+def test_an_export_loaded_with_ema_on_averages_from_its_own_weights(tmp_path):
+    """`--policy.use_ema=true` on an EMA-only export: the average starts from the export's weights, not
+    from the freshly built model's random ones (which the decay would then keep for thousands of steps)."""
+    source = trained_checkpoint(tmp_path / "source")
+    export(tmp_path / "source", tmp_path / "export")
+    config = PamPolicy.config_class.from_pretrained(tmp_path / "export")
+    config.use_ema = True
+    loaded = PamPolicy.from_pretrained(tmp_path / "export", config=config)
+    assert loaded.average is not None
+    assert same_weights(loaded.average, source.average) and same_weights(loaded.model, source.average)
+
+
+@pytest.mark.parametrize("resume", [False, True])
+def test_fine_tuning_restarts_the_ema_from_the_evaluated_weights_and_resuming_continues_it(tmp_path, resume):
+    """A training run that loads a checkpoint without --resume (fine-tuning) trains on from its EMA
+    weights and averages anew from step 0; --resume keeps both weight sets and the step count; a full
+    checkpoint and its export fine-tune from the same weights."""
+    from types import SimpleNamespace
+
+    from lerobot_pam.run_context import hand_over, release
+
+    source = trained_checkpoint(tmp_path / "source")
+    export(tmp_path / "source", tmp_path / "export")
+    outside = PamPolicy.from_pretrained(tmp_path / "source")  # no training run: loaded as saved
+    assert same_weights(outside.model, source.model) and int(outside.ema_step) == 3
+    hand_over(SimpleNamespace(resume=resume))  # what lerobot-pam-train hands PAM
+    try:
+        loaded = PamPolicy.from_pretrained(tmp_path / "source")
+        config = PamPolicy.config_class.from_pretrained(tmp_path / "export")
+        config.use_ema = True
+        from_export = PamPolicy.from_pretrained(tmp_path / "export", config=config)
+    finally:
+        release()
+    if resume:
+        assert same_weights(loaded.model, source.model) and same_weights(loaded.average, source.average)
+        assert int(loaded.ema_step) == 3
+    else:
+        assert same_weights(loaded.model, source.average) and same_weights(loaded.average, source.average)
+        assert int(loaded.ema_step) == 0 == int(from_export.ema_step)
+        assert same_weights(from_export.model, loaded.model) and same_weights(
+            from_export.average, loaded.average
+        )

@@ -123,3 +123,34 @@ def test_plain_lerobot_train_reads_the_subset_from_a_config_file(tmp_path, check
     assert "--dataset.episodes=[0,1]: plain lerobot-train does not tell the policy" in result.stderr, (
         result.stderr[-3000:]
     )
+
+
+SHIPPED_PAM = Path(__file__).resolve().parents[1] / "benchmarks/checkpoints/pusht_keypoints/pam_seed0"
+
+
+@pytest.mark.slow
+def test_fine_tuning_a_shipped_export_moves_the_saved_weights_from_the_first_steps(tmp_path):
+    """The issue-38 probe: 30 steps at lr 1e-3 with EMA on. The average restarts from the shipped
+    (EMA-only) weights at step 0, so the saved EMA follows the trained weights instead of staying at the
+    old checkpoint (before: 6,285 + 30 steps of warm-up, a saved EMA that moved 8e-4 against 3e-2)."""
+    from safetensors.torch import load_file
+
+    steps = 30
+    policy = (
+        f"--policy.path={SHIPPED_PAM}",
+        "--policy.use_ema=true",
+        "--policy.optimizer_lr=1e-3",
+        "--policy.scheduler_warmup_steps=0",
+    )
+    run(train_command(REPO_A, ROOT_A, tmp_path / "ft", steps, policy=policy))
+    saved = load_file(pretrained(tmp_path / "ft", steps) / "model.safetensors")
+    shipped = load_file(SHIPPED_PAM / "model.safetensors")
+    assert int(saved["ema_step"]) == steps
+    weights = [key.removeprefix("model.") for key in shipped if key.startswith("model.") and "weight" in key]
+
+    def moved(prefix: str) -> float:
+        return max((saved[prefix + k] - shipped["model." + k]).abs().max().item() for k in weights)
+
+    trained, averaged = moved("model."), moved("average.")
+    assert trained > 5e-3, trained
+    assert averaged > 0.2 * trained, (averaged, trained)

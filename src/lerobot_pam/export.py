@@ -5,7 +5,8 @@ A training checkpoint holds two copies of the weights: the trained ones and thei
 as the model's own (`use_ema=false`), with the same pre/post processors. Inference is
 unchanged, call for call: `lerobot-eval --policy.path=<export>` gives the same actions as the
 source checkpoint with the same seeds. To fine-tune an export with EMA again, pass
-`--policy.use_ema=true`.
+`--policy.use_ema=true`: the average starts from the export's weights at step 0, as fine-tuning the
+source checkpoint does (`PamPolicy.restart_average`).
 
     lerobot-pam-export --policy.path=outputs/train/checkpoints/last/pretrained_model --output-dir=pam_ema
 """

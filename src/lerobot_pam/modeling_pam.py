@@ -11,6 +11,7 @@ guards                  -> policy_guards (NaN/inf losses, actions and weights, c
 
 from __future__ import annotations
 
+import logging
 from collections import deque
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
+from safetensors import safe_open
 from torch import Tensor, nn
 
 from lerobot_pam.compatibility import require_matching_features, require_matching_rate
@@ -43,6 +45,7 @@ from lerobot_pam.precision import check_training_precision, warn_if_slow_bf16
 from lerobot_pam.processor_pam import CONFIGURATION, SKETCH_MAX, SKETCH_MIN, SKETCH_TARGET
 from lerobot_pam.ranks import require_same_on_every_rank
 from lerobot_pam.rtc import make_action_guide, push_new_observation
+from lerobot_pam.run_context import training_config
 from lerobot_pam.sampler import continuous_schedule, discrete_schedule, staggered_sample
 from lerobot_pam.sketch import SketchNormalizer, basis_matrix, phase_grid
 
@@ -144,6 +147,17 @@ class PamPolicy(PreTrainedPolicy):
     def inference_model(self) -> PamModel:
         """The EMA weights when EMA is on (evaluation and checkpoints use them)."""
         return self.average if self.average is not None else self.model
+
+    def restart_average(self) -> None:
+        """Fine-tuning starts here: train on from the checkpoint's inference (EMA) weights, the weights
+        that were evaluated and shipped, and average anew from them with the warm-up of a fresh run
+        (`ema_step` 0), so the new data moves the weights that are evaluated and saved from the first
+        steps. A full checkpoint and its EMA-only export therefore fine-tune alike."""
+        start = {name: value.clone() for name, value in self.inference_model.state_dict().items()}
+        self.model.load_state_dict(start)
+        if self.average is not None:
+            self.average.load_state_dict(start)
+        self.ema_step.zero_()
 
     # ------------------------------------------------------------------ training
 
@@ -415,9 +429,19 @@ class PamPolicy(PreTrainedPolicy):
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, *args, **kwargs) -> PamPolicy:
-        """LeRobot's loading, plus: running the checkpoint at another control rate than its data's is an error."""
+        """LeRobot's loading, plus: running the checkpoint at another control rate than its data's is an error,
+        and a training run that loads it without --resume (fine-tuning) restarts its EMA (restart_average);
+        --resume continues the saved average and step count."""
         policy = super().from_pretrained(pretrained_name_or_path, *args, **kwargs)
         require_matching_rate(policy.config)
+        run = training_config()
+        if run is not None and not run.resume:
+            steps, weights = int(policy.ema_step), "EMA weights" if policy.average is not None else "weights"
+            policy.restart_average()
+            logging.info(
+                f"PAM fine-tunes {pretrained_name_or_path} from its {weights} ({steps} steps of its own "
+                "training); the average restarts from them (ema_step 0)."
+            )
         return policy
 
     @classmethod
@@ -430,7 +454,11 @@ class PamPolicy(PreTrainedPolicy):
         try:
             require_intact_file(model_file)
             model = super()._load_as_safetensor(model, model_file, map_location, strict)
+            with safe_open(model_file, "pt") as weights:
+                has_average = any(key.startswith("average.") for key in weights.keys())  # noqa: SIM118
         except UNREADABLE as error:
             raise unreadable_file(model_file, error) from error
+        if model.average is not None and not has_average:  # an EMA-only export loaded with use_ema=true
+            model.average.load_state_dict(model.model.state_dict())  # not the fresh model's random weights
         require_finite_weights(model, model_file)
         return model
