@@ -16,7 +16,12 @@ from lerobot.processor import PolicyProcessorPipeline
 from test_processor import pam_config
 
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, embedded_dataset_root
-from lerobot_pam.processor_pam import SKETCH_TARGET, PamSketchTargetStep, make_pam_pre_post_processors
+from lerobot_pam.processor_pam import (
+    CONTENT_KEY,
+    SKETCH_TARGET,
+    PamSketchTargetStep,
+    make_pam_pre_post_processors,
+)
 
 ROOT_A = embedded_dataset_root(KEYPOINTS)
 REPO_A, REPO_B = EMBEDDED_REPO_IDS[KEYPOINTS], "local/pusht_keypoints_last_two"
@@ -64,7 +69,13 @@ def test_fine_tuning_on_another_dataset_refits_the_sketch_statistics(tmp_path, c
     assert torch.equal(tuned.normalizer.maximum, fresh.normalizer.maximum)
     assert not torch.equal(tuned.normalizer.minimum, original.normalizer.minimum)
     assert tuned._eps == fresh.configuration_table().eps != original._eps
-    assert tuned.fitted_on == {"total_episodes": 2, "total_frames": meta_b.total_frames, "fps": 10}
+    assert tuned.fitted_on == fresh.fitted_on
+    assert tuned.fitted_on == {
+        "total_episodes": 2,
+        "total_frames": meta_b.total_frames,
+        "fps": 10,
+        CONTENT_KEY: fresh.configuration_table().digest(),
+    }
     # the sketch targets B's frames get are those of a fresh run on B
     tuned.bind_dataset(meta_b, refit=False)
     frames = {"observation": {}, "complementary_data": {"index": torch.arange(meta_b.total_frames)}}
@@ -154,3 +165,67 @@ def test_fine_tuning_a_shipped_export_moves_the_saved_weights_from_the_first_ste
     trained, averaged = moved("model."), moved("average.")
     assert trained > 5e-3, trained
     assert averaged > 0.2 * trained, (averaged, trained)
+
+
+def copy_of_a(folder: Path, shift_episode: int | None = None) -> LeRobotDatasetMetadata:
+    """Dataset A copied to `folder`; `shift_episode`: that episode's states moved by 0.5 (a re-recording of
+    the same size: same episodes, frames and fps)."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    shutil.copytree(ROOT_A, folder)
+    if shift_episode is not None:
+        for path in (folder / "data").rglob("*.parquet"):
+            table = pq.read_table(path)
+            states = np.stack(table.column("observation.state").to_numpy(zero_copy_only=False))
+            states[table.column("episode_index").to_numpy() == shift_episode] += 0.5
+            column = pa.array(list(states), type=table.schema.field("observation.state").type)
+            pq.write_table(
+                table.set_column(
+                    table.schema.get_field_index("observation.state"), "observation.state", column
+                ),
+                path,
+            )
+    meta = LeRobotDatasetMetadata(REPO_A, root=folder)
+    meta.training_episodes = None
+    return meta
+
+
+def test_resuming_on_a_re_recorded_dataset_of_the_same_size_is_refused(tmp_path):
+    """The resume fingerprint holds the configurations' digest, not only the size: a dataset of the same
+    episodes, frames and fps with other states is refused; a byte-identical copy elsewhere resumes."""
+    step, meta_a = fresh_step(REPO_A, ROOT_A)
+    step.bind_dataset(copy_of_a(tmp_path / "copy"), refit=False)  # the same data in another folder
+    altered = copy_of_a(tmp_path / "re_recorded", shift_episode=1)
+    assert (altered.total_episodes, altered.total_frames, altered.fps) == (
+        meta_a.total_episodes,
+        meta_a.total_frames,
+        meta_a.fps,
+    )
+    with pytest.raises(ValueError, match="Resuming PAM on a dataset"):
+        step.bind_dataset(altered, refit=False)
+    step.fitted_on.pop(CONTENT_KEY)  # a step saved before the digest: its size and fps are all it can check
+    step.bind_dataset(altered, refit=False)
+
+
+def test_a_sketch_dataset_root_is_never_saved_and_must_be_the_training_data(tmp_path, root_b):
+    """--policy.sketch_dataset_root is this run's folder: config.json holds null, so a fine-tune reads the
+    data it is given; and a root that is not the training dataset (or a copy) is refused, naming both."""
+    from test_policy import tiny_config
+
+    from lerobot_pam.modeling_pam import PamPolicy
+
+    policy = PamPolicy(tiny_config(sketch_dataset_root=str(ROOT_A)))
+    policy.save_pretrained(tmp_path / "saved")
+    assert json.loads((tmp_path / "saved" / "config.json").read_text())["sketch_dataset_root"] is None
+    assert policy.config.sketch_dataset_root == str(ROOT_A)  # the running policy keeps it
+    step, meta_a = fresh_step(REPO_A, ROOT_A)
+    config = pam_config(meta_a, sketch_dataset_root=str(root_b))
+    with pytest.raises(ValueError, match="is not the dataset this run trains on"):
+        step.bind_dataset(meta_a, config, refit=False)
+    with pytest.raises(ValueError, match="is not the dataset this run trains on"):
+        make_pam_pre_post_processors(config, dataset_stats=meta_a.stats, dataset_meta=meta_a)
+    copy = copy_of_a(tmp_path / "copy")
+    step.bind_dataset(meta_a, pam_config(meta_a, sketch_dataset_root=str(copy.root)), refit=False)
+    assert step.dataset_root == str(copy.root)

@@ -13,6 +13,7 @@ training episodes only (Appendix A.3, C.2): `training_episodes`, None meaning al
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -79,6 +80,15 @@ class ConfigurationTable:
     sketch_dims: list[int]  # state dimensions kept in the sketch
     training_episodes: list[int] | None  # the episodes statistics come from; None: every episode
     eps: float  # Appendix A.1 tolerance over the training episodes' configurations
+
+    def digest(self) -> str:
+        """sha256 of what the sketch statistics are fitted from: every frame's configuration (the sketch
+        dimensions, float64) and episode, in frame order. A re-recorded or repaired dataset of the same
+        size has another digest; one whose other columns (images, actions) changed has the same."""
+        content = hashlib.sha256(np.ascontiguousarray(self.configurations, dtype=np.float64).tobytes())
+        content.update(np.ascontiguousarray(self.episode_index, dtype=np.int64).tobytes())
+        content.update(np.int64(self.first_index).tobytes())
+        return content.hexdigest()
 
     @classmethod
     def from_dataset(

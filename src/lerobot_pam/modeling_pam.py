@@ -423,8 +423,15 @@ class PamPolicy(PreTrainedPolicy):
     # ------------------------------------------------------------------ checkpoint files (policy_guards)
 
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
-        """LeRobot's saving, plus a checksum of the weights in the file's metadata (checked at load)."""
-        super()._save_pretrained(save_directory, state_dict)
+        """LeRobot's saving, plus a checksum of the weights in the file's metadata (checked at load). The
+        config is saved without --policy.sketch_dataset_root, a folder of this machine and this run: a
+        fine-tune or an evaluation of the checkpoint reads the dataset it is given (a resume reads the
+        run's own train_config.json, which keeps it)."""
+        sketch_root, self.config.sketch_dataset_root = self.config.sketch_dataset_root, None
+        try:
+            super()._save_pretrained(save_directory, state_dict)
+        finally:
+            self.config.sketch_dataset_root = sketch_root
         write_weights_checksum(Path(save_directory) / SAFETENSORS_SINGLE_FILE)
 
     @classmethod

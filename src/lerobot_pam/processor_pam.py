@@ -68,11 +68,8 @@ CONFIGURATION = "pam.configuration"
 SKETCH_MIN = "pam.sketch_min"
 SKETCH_MAX = "pam.sketch_max"
 STATS_BATCH = 4096  # anchors fitted at once when computing the normalization statistics
-FINGERPRINT_KEYS = (
-    "total_episodes",
-    "total_frames",
-    "fps",
-)  # meta/info.json entries naming a dataset's content
+FINGERPRINT_KEYS = ("total_episodes", "total_frames", "fps")  # meta/info.json entries: a dataset's size
+CONTENT_KEY = "configurations_sha256"  # ConfigurationTable.digest: the configurations themselves
 BLIND_FIX = (
     "The processors were built without the checkpoint's statistics, so the policy would act on unnormalized "
     "input and return actions in [-1, 1] (the clip range), not the robot's units. Build them from the "
@@ -81,15 +78,28 @@ BLIND_FIX = (
 )
 
 
-def dataset_fingerprint(root: str | Path | None = None, meta: Any | None = None) -> dict[str, Any] | None:
-    """What identifies a dataset without its path: episodes, frames and fps (from `meta` or root's info.json)."""
+def dataset_fingerprint(
+    root: str | Path | None = None, meta: Any | None = None, table: ConfigurationTable | None = None
+) -> dict[str, Any] | None:
+    """What identifies a dataset without its path: episodes, frames and fps (from `meta` or root's
+    info.json) and, given its `table`, the digest of its configurations (:data:`CONTENT_KEY`)."""
     if meta is not None and all(hasattr(meta, key) for key in FINGERPRINT_KEYS):
-        return {key: getattr(meta, key) for key in FINGERPRINT_KEYS}
-    info = Path(root) / "meta" / "info.json" if root is not None else None
-    if info is None or not info.is_file():
-        return None
-    loaded = json.loads(info.read_text())
-    return {key: loaded.get(key) for key in FINGERPRINT_KEYS}
+        fingerprint = {key: getattr(meta, key) for key in FINGERPRINT_KEYS}
+    else:
+        info = Path(root) / "meta" / "info.json" if root is not None else None
+        if info is None or not info.is_file():
+            return None
+        loaded = json.loads(info.read_text())
+        fingerprint = {key: loaded.get(key) for key in FINGERPRINT_KEYS}
+    if table is not None:
+        fingerprint[CONTENT_KEY] = table.digest()
+    return fingerprint
+
+
+def fingerprints_differ(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Whether two fingerprints disagree on a key both hold (a step saved before the content digest
+    holds only the size and fps, which are then all that is compared)."""
+    return any(a[key] != b[key] for key in a.keys() & b.keys())
 
 
 @ProcessorStepRegistry.register("pam_sketch_targets")
@@ -156,7 +166,7 @@ class PamSketchTargetStep(ProcessorStep):
                 "frames. Lower --policy.drop_n_last_frames or train on longer episodes."
             )
         self._normalizer = SketchNormalizer.from_targets(self.fit_anchors(anchors))
-        self.fitted_on = dataset_fingerprint(self.dataset_root)
+        self.fitted_on = dataset_fingerprint(self.dataset_root, table=table)
         self._bound = True
         return self._normalizer
 
@@ -170,20 +180,21 @@ class PamSketchTargetStep(ProcessorStep):
         loaded ones, which must come from this dataset. `run`: the training run's parsed config
         (default: :func:`lerobot_pam.run_context.training_config`).
         """
-        root = (config.sketch_dataset_root if config is not None else None) or str(meta.root)
-        fingerprint = dataset_fingerprint(root, meta if root == str(meta.root) else None)
+        root = sketch_root_for(config, meta)
         if refit:
             require_known_training_episodes(meta, run)
             if config is not None:
                 check_training_data_finite(config, meta)
-        elif self.fitted_on is not None and fingerprint is not None and fingerprint != self.fitted_on:
-            raise ValueError(
-                f"Resuming PAM on a dataset ({fingerprint}) other than the one its sketch statistics were fitted "
-                f"on ({self.fitted_on}). Resume with that dataset's --dataset.root, or fine-tune on this one "
-                "(--policy.path=<checkpoint> without --resume), which refits them."
-            )
         self.dataset_root, self._table = root, None
         self.training_episodes = _episode_list(getattr(meta, "training_episodes", None))
+        if not refit and self.fitted_on is not None:
+            fingerprint = dataset_fingerprint(root, meta, table=self.configuration_table())
+            if fingerprint is not None and fingerprints_differ(fingerprint, self.fitted_on):
+                raise ValueError(
+                    f"Resuming PAM on a dataset ({fingerprint}) other than the one its sketch statistics were "
+                    f"fitted on ({self.fitted_on}). Resume with that dataset's --dataset.root, or fine-tune on "
+                    "this one (--policy.path=<checkpoint> without --resume), which refits them."
+                )
         if refit:
             self.fit_statistics()
             self.require_same_statistics_on_every_rank()
@@ -321,6 +332,24 @@ def _episode_list(episodes) -> list[int] | None:
     return None if episodes is None else sorted(int(episode) for episode in episodes)
 
 
+def sketch_root_for(config: PamConfig | None, meta: Any) -> str:
+    """Where a training run on `meta`'s dataset reads configurations: --policy.sketch_dataset_root if
+    given, else the dataset itself. Targets are looked up by the training frames' `index`, so a given
+    root must hold the same dataset (a copy: same episodes, frames and fps), or every target would
+    belong to another frame."""
+    root = (config.sketch_dataset_root if config is not None else None) or str(meta.root)
+    if root != str(meta.root):
+        given, trained = dataset_fingerprint(root), dataset_fingerprint(meta.root, meta)
+        if given is None or fingerprints_differ(given, trained):
+            raise ValueError(
+                f"--policy.sketch_dataset_root={root} ({given or 'no meta/info.json'}) is not the dataset this "
+                f"run trains on ({meta.root}: {trained}). PAM reads each training frame's configuration path "
+                "by its `index`, so it must be that dataset or a copy of it: drop the flag (PAM reads the "
+                "training dataset) or point it at a copy."
+            )
+    return root
+
+
 def make_sketch_step(config: PamConfig, dataset_meta: Any | None = None) -> PamSketchTargetStep:
     """The sketch step for `config`, reading the dataset LeRobot trains on unless told otherwise.
 
@@ -337,6 +366,8 @@ def make_sketch_step(config: PamConfig, dataset_meta: Any | None = None) -> PamS
             f"--policy.sketch_dataset_root={root} holds no LeRobotDataset (no data/ folder); "
             "point it at the dataset root that has meta/ and data/."
         )
+    if meta is not None and hasattr(meta, "root"):
+        root = sketch_root_for(config, meta)
     step = PamSketchTargetStep(
         num_control_points=config.num_control_points,
         num_phase_samples=config.num_phase_samples,
