@@ -77,6 +77,23 @@ def test_auto_amp_reads_the_device_from_the_config_file(monkeypatch, tmp_path):
     assert train.resolve_auto_amp([*argv, "--policy.device=cpu"])[2] == "--policy.use_amp=false"
 
 
+@pytest.mark.parametrize("native", [True, False])
+def test_auto_amp_inside_the_config_file_is_resolved_too(monkeypatch, tmp_path, native):
+    """``"use_amp": "auto"`` in a --config_path file (no flag): the resolved flag is appended, and LeRobot's
+    parser then takes the flag over the file's string; a flag on the command line still wins."""
+    monkeypatch.setattr(precision, "native_bf16", lambda: native)
+    recipe = json.loads(recipe_path(RECIPE).read_text())
+    recipe["policy"]["use_amp"] = "auto"
+    config = tmp_path / "recipe.json"
+    config.write_text(json.dumps(recipe))
+    argv = train.resolve_auto_amp(["x", f"--config_path={config}"])
+    assert argv == ["x", f"--config_path={config}", f"--policy.use_amp={str(native).lower()}"]
+    assert _parse(config, argv[-1]).policy.use_amp is native
+    assert train.resolve_auto_amp(["x", f"--config_path={config}", "--policy.use_amp=true"])[-1] == (
+        "--policy.use_amp=true"
+    )
+
+
 def test_explicit_amp_values_pass_through_untouched(monkeypatch):
     monkeypatch.setattr(precision, "native_bf16", lambda: True)
     for argv in (["x", "--policy.use_amp=false"], ["x", "--policy.use_amp=true"], ["x", "--steps=1"]):

@@ -30,8 +30,9 @@ or under accelerate: ``accelerate launch -m lerobot_pam.train ...`` (README, "Mo
 
 One flag value is added: ``--policy.use_amp=auto`` becomes ``true`` where autocast pays (a CUDA device,
 or a CPU with native bf16: AMX or AVX512-BF16) and ``false`` elsewhere (an AVX2-only CPU, where bf16 is
-emulated and a step about 10x slower), before LeRobot parses the command line. The shipped CPU recipe
-(``lerobot_pam/recipes``) is meant to run with it.
+emulated and a step about 10x slower), before LeRobot parses the command line; ``"use_amp": "auto"`` in
+a ``--config_path`` file is resolved the same way. The shipped CPU recipes (``lerobot_pam/recipes``) are
+meant to run with it.
 """
 
 from __future__ import annotations
@@ -80,24 +81,36 @@ def _flag_value(argv: list[str], flag: str) -> tuple[int, str] | None:
     return None
 
 
+def _config_file_policy(argv: list[str]) -> dict:
+    """The ``policy`` section of the ``--config_path`` file; {} without one."""
+    config = _flag_value(argv, "--config_path")
+    if config is None or not Path(config[1]).is_file():
+        return {}
+    return json.loads(Path(config[1]).read_text()).get("policy", {}) or {}
+
+
 def _training_device(argv: list[str]) -> str:
     """The device the run will use: --policy.device, else the --config_path file's, else LeRobot's pick."""
     found = _flag_value(argv, "--policy.device")
     if found is not None:
         return found[1]
-    config = _flag_value(argv, "--config_path")
-    if config is not None and Path(config[1]).is_file():
-        device = json.loads(Path(config[1]).read_text()).get("policy", {}).get("device")
-        if device:
-            return device
+    device = _config_file_policy(argv).get("device")
+    if device:
+        return device
     import torch
 
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 def resolve_auto_amp(argv: list[str]) -> list[str]:
-    """`argv` with ``--policy.use_amp=auto`` replaced by true (CUDA, or a CPU with native bf16) or false."""
+    """`argv` with ``--policy.use_amp=auto`` replaced by true (CUDA, or a CPU with native bf16) or false.
+
+    ``"use_amp": "auto"`` in the ``--config_path`` file, with no flag, gets the resolved flag appended
+    (a flag overrides the file before LeRobot decodes it)."""
     found = _flag_value(argv, "--policy.use_amp")
+    if found is None and str(_config_file_policy(argv).get("use_amp")).lower() == "auto":
+        argv = [*argv, "--policy.use_amp=auto"]
+        found = len(argv) - 1, "auto"
     if found is None or found[1].lower() != "auto":
         return argv
     index, _ = found
