@@ -124,3 +124,37 @@ def test_fine_tuning_restarts_the_ema_from_the_evaluated_weights_and_resuming_co
         assert same_weights(from_export.model, loaded.model) and same_weights(
             from_export.average, loaded.average
         )
+
+
+def test_n_fine_tuning_steps_leave_the_ema_a_fresh_run_would_have():
+    """N optimizer steps from a loaded checkpoint: its saved EMA equals a fresh EMA (warm-up from step 0,
+    started at the weights fine-tuning starts from) tracked beside it over the same N steps."""
+    import copy
+    import tempfile
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from lerobot_pam.ema import ema_decay, update_average
+    from lerobot_pam.run_context import hand_over, release
+
+    with tempfile.TemporaryDirectory() as folder:
+        trained_checkpoint(Path(folder), steps=5)
+        hand_over(SimpleNamespace(resume=False))
+        try:
+            policy = PamPolicy.from_pretrained(folder)
+        finally:
+            release()
+    policy.train()
+    fresh = copy.deepcopy(policy.model)
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-2)
+    config = policy.config
+    for step in range(1, 9):
+        loss, _ = policy.forward(fake_batch(config, num=8, seed=100 + step))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        policy.update()
+        update_average(fresh, policy.model, ema_decay(step, config.ema_power, config.ema_max_decay))
+    assert int(policy.ema_step) == 8
+    assert same_weights(policy.average, fresh)
+    assert not same_weights(policy.average, policy.model)
