@@ -158,3 +158,47 @@ def test_camera_sizes_may_differ_from_the_training_data(tmp_path):
     namespace["make_policy"](
         config, env_cfg=PushtEnv(obs_type="pixels_agent_pos")
     )  # renders 384 x 384: no error
+
+
+# ── the robot's features at its first observation ────────────────────────────────────────
+
+
+def test_an_observation_of_another_shape_is_refused_before_normalization_naming_each_feature():
+    """The preprocessor's observation check (both arms): another robot's state size or camera channels
+    raise, naming the feature, the trained shape and names and the observed shape; another frame size
+    (the policy resizes) and extra leading (batch, time) dimensions pass."""
+    import torch
+    from lerobot.lerobot_types import TransitionKey
+    from test_policy import tiny_config
+
+    from lerobot_pam.processor_pam import make_pam_pre_post_processors
+
+    config = tiny_config(images=True, sketch_state_names=["x", "y"])
+    step = compatibility.ObservationShapeCheckStep.for_config(config)
+    assert step.shapes == {"observation.state": [2], "observation.image": [3, 64, 64]}
+
+    def check(state, image):
+        observation = {"observation.state": state, "observation.image": image}
+        return step({TransitionKey.OBSERVATION: observation})
+
+    check(torch.zeros(1, 2), torch.zeros(1, 3, 96, 96))
+    check(torch.zeros(4, 2, 2), torch.zeros(4, 2, 3, 64, 64))  # training batches: (B, n_obs, ...)
+    with pytest.raises(ValueError, match=r"observation.state: trained on \(2,\) \(x, y\), observed \(14,\)"):
+        check(torch.zeros(1, 14), torch.zeros(1, 3, 96, 96))
+    with pytest.raises(
+        ValueError, match=r"observation.image: trained on channels \(3, 64, 64\), observed \(1, 64, 64\)"
+    ):
+        check(torch.zeros(1, 2), torch.zeros(1, 1, 64, 64))
+    # in the pipeline: after the batch dimension, before the normalizer (the action-only arm here; PAM's
+    # has the sketch step between them, test_e2e's checkpoint)
+    arm = tiny_config(images=True, use_sketch=False)
+    stats = {
+        "observation.state": {"min": torch.zeros(2), "max": torch.ones(2)},
+        "observation.image": {"mean": torch.zeros(3), "std": torch.ones(3)},
+        "action": {"min": torch.zeros(2), "max": torch.ones(2)},
+    }
+    pre, _ = make_pam_pre_post_processors(arm, dataset_stats=stats)
+    names = [type(s).__name__ for s in pre.steps]
+    assert names.index("ObservationShapeCheckStep") < names.index("NormalizerProcessorStep")
+    with pytest.raises(ValueError, match="trained for another robot or env"):
+        pre({"observation.state": torch.zeros(14), "observation.image": torch.zeros(3, 64, 64)})

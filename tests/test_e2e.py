@@ -67,7 +67,7 @@ def test_train_eval_resume_on_keypoints(keypoint_run, tmp_path):
     checkpoint = pretrained(keypoint_run, 4)
     config = json.loads((checkpoint / "config.json").read_text())
     assert config["type"] == "pam" and config["num_control_points"] == 12
-    assert (checkpoint / "policy_preprocessor_step_2_pam_sketch_targets.safetensors").exists()
+    assert (checkpoint / "policy_preprocessor_step_3_pam_sketch_targets.safetensors").exists()
     info = evaluate(checkpoint, KEYPOINTS, tmp_path / "eval")
     assert info["overall"]["n_episodes"] == 2 and 0.0 <= info["overall"]["avg_max_reward"] <= 1.0
     # resume from the step-2 checkpoint and finish at step 6

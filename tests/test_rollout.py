@@ -282,6 +282,37 @@ def test_lerobot_rollout_at_another_rate_than_the_training_data_is_refused(pixel
     assert "(--fps=10)" in result.stderr and "Connecting robot" not in result.stderr
 
 
+@pytest.mark.slow
+def test_lerobot_rollout_on_a_robot_with_another_state_is_refused_naming_the_feature(
+    pixel_checkpoint, tmp_path
+):
+    """A Push-T checkpoint (state: x, y) on the simulated ALOHA (14 joints): the first observation raises,
+    naming observation.state, its trained shape and names and the robot's, not a normalizer's broadcast."""
+    pytest.importorskip("gym_aloha", reason="gym_aloha is not installed (pip install 'lerobot[aloha]')")
+    from lerobot_pam.aloha import rendering
+
+    problem = rendering.rendering_problem()
+    if problem is not None:
+        pytest.skip(f"no headless MuJoCo rendering: {problem}")
+    flags = [flag for flag in ROLLOUT_FLAGS if not flag.startswith("--robot.type")]
+    command = [
+        str(BIN / "lerobot-rollout"),
+        "--strategy.type=base",
+        "--inference.type=sync",
+        f"--policy.path={pixel_checkpoint}",
+        *flags,
+        "--robot.type=aloha_sim",
+        "--robot.image_height=96",
+        "--robot.image_width=96",
+        "--duration=2",
+    ]
+    result = run(command, check=False)
+    assert result.returncode != 0
+    assert "observation.state: trained on (2,)" in result.stderr and "observed (14,)" in result.stderr, (
+        result.stderr[-3000:]
+    )
+
+
 # ---------------------------------------------------------------------------------- sketch videos
 
 

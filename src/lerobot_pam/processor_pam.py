@@ -1,6 +1,6 @@
 """PAM's processor pipelines and the sketch-target step.
 
-Preprocessor:  rename -> add batch dim -> **PAM sketch step** -> device -> normalize
+Preprocessor:  rename -> add batch dim -> PAM observation check -> **PAM sketch step** -> device -> normalize
 Postprocessor: unnormalize -> cpu
 
 The sketch step runs before normalization (it needs raw configurations) and on the CPU
@@ -55,6 +55,7 @@ from lerobot.processor import (
 )
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 
+from lerobot_pam.compatibility import ObservationShapeCheckStep
 from lerobot_pam.configuration_pam import PamConfig
 from lerobot_pam.finite import check_training_data_finite
 from lerobot_pam.joint_paths import ConfigurationTable, resolve_excluded_dims, training_anchors
@@ -408,7 +409,8 @@ def make_pam_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
-    """LeRobot's default policy steps with the PAM sketch step before the device move."""
+    """LeRobot's default policy steps with PAM's observation check after the batch dimension (another
+    robot's observation is an error naming the features) and the sketch step before the device move."""
     meta = dataset_meta if dataset_meta is not None else getattr(config, "_runtime_dataset_meta", None)
     if meta is not None:
         run = training_config()  # None outside a LeRobot training run (a script building processors)
@@ -418,7 +420,11 @@ def make_pam_pre_post_processors(
         check_training_data_finite(config, meta)  # NaN/inf in the trained columns: an error at set-up
     steps = make_default_policy_processor_steps(config, dataset_stats)
     require_normalization_stats(steps.normalize, steps.unnormalize)
-    input_steps = [steps.rename_observations, steps.add_batch_dim]
+    input_steps = [
+        steps.rename_observations,
+        steps.add_batch_dim,
+        ObservationShapeCheckStep.for_config(config),
+    ]
     if config.use_sketch:
         input_steps.append(make_sketch_step(config, dataset_meta))
     input_steps += [steps.to_device, steps.normalize]
