@@ -75,8 +75,8 @@ def broken_train_seam(folder: Path) -> dict:
     """The environment of a process whose LeRobot renamed `train(cfg)`'s `cfg`: a sitecustomize in `folder`
     makes PAM look for `RENAMED_TRAIN_CFG` instead, what a later LeRobot would do to the frame lookup."""
     (folder / "sitecustomize.py").write_text(
-        "import dataclasses\nfrom lerobot_pam import run_context\n"
-        "run_context.TRAIN_SEAM = dataclasses.replace(run_context.TRAIN_SEAM, "
+        "import dataclasses\nfrom lerobot_pam import seams\n"
+        "seams.TRAIN_SEAM = dataclasses.replace(seams.TRAIN_SEAM, "
         f"local={RENAMED_TRAIN_CFG!r})\n"
     )
     return {**os.environ, "PYTHONPATH": str(folder)}

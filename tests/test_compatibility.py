@@ -18,7 +18,8 @@ from lerobot.policies.factory import make_policy
 import lerobot_policy_pam  # noqa: F401  (registers "pam", as plugin discovery does)
 from lerobot_pam import compatibility, precision
 from lerobot_pam.checkpoints import shipped_checkpoint
-from lerobot_pam.run_context import control_rate, lerobot_file
+from lerobot_pam.run_context import control_rate
+from lerobot_pam.seams import lerobot_file
 
 REPO = Path(__file__).resolve().parents[1]
 TRANSFER_CUBE = (

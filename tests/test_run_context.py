@@ -12,10 +12,11 @@ import pytest
 import torch
 from clis import RENAMED_TRAIN_CFG, broken_train_seam, run, train_command
 
-from lerobot_pam import ranks, run_context
+from lerobot_pam import ranks, seams
 from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, embedded_dataset_root
 from lerobot_pam.processor_pam import PamSketchTargetStep
-from lerobot_pam.run_context import LeRobotSeamError, hand_over, lerobot_file, release, training_config
+from lerobot_pam.run_context import hand_over, release, training_config
+from lerobot_pam.seams import LeRobotSeamError, lerobot_file
 
 ROOT = embedded_dataset_root(KEYPOINTS)
 REPO = EMBEDDED_REPO_IDS[KEYPOINTS]
@@ -96,7 +97,7 @@ def test_an_unsupported_lerobot_is_refused_where_a_seam_is_read_and_warned_about
         train(parsed_run())
     monkeypatch.setattr(importlib.metadata, "version", lambda name: "0.6.2")
     with caplog.at_level(logging.WARNING, logger="lerobot_pam"):
-        run_context.warn_if_unsupported_lerobot()
+        seams.warn_if_unsupported_lerobot()
     assert "found lerobot 0.6.2" in caplog.text
 
 

@@ -9,10 +9,10 @@
 - :func:`require_matching_rate`: a checkpoint records the fps of its training data
   (``PamConfig.training_fps``); running it at another rate is an error naming both rates and the
   flag, or with ``--policy.allow_rate_mismatch=true`` a loud warning.
-- :func:`require_supported_lerobot` (from :mod:`lerobot_pam.run_context`): the fast reader and the
+- :func:`require_supported_lerobot` (from :mod:`lerobot_pam.seams`): the fast reader and the
   run-context seams use LeRobot internals of the versions in ``SUPPORTED_LEROBOT``; another version
-  is refused by ``lerobot-pam-train`` and the policy server at start-up and by every seam when it is
-  read, and warned about when the plugin is imported.
+  is refused by ``lerobot-pam-train`` and the policy server at start-up and by every frame seam when
+  it is read, and warned about when the plugin is imported.
 """
 
 from __future__ import annotations
@@ -27,11 +27,12 @@ from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeatur
 from lerobot.lerobot_types import EnvTransition, TransitionKey
 from lerobot.processor import ProcessorStep, ProcessorStepRegistry
 
-from lerobot_pam.run_context import (  # noqa: F401  (the version gate is the seams' own, re-exported)
+from lerobot_pam.run_context import control_rate
+from lerobot_pam.seams import (  # noqa: F401  (the version gate is the seams' own, re-exported)
+    MAKE_POLICY_RENAME_SEAM,
     MAKE_POLICY_SEAM,
     SUPPORTED_LEROBOT,
     caller_local,
-    control_rate,
     require_supported_lerobot,
 )
 
@@ -57,7 +58,7 @@ def env_features() -> dict[str, tuple[int, ...]]:
     from lerobot.configs.types import FeatureType
     from lerobot.envs import env_to_policy_features
 
-    rename = caller_local(MAKE_POLICY_SEAM, "rename_map") or {}
+    rename = caller_local(MAKE_POLICY_RENAME_SEAM) or {}
     features = env_to_policy_features(env_cfg).items()
     return {
         rename.get(name, name): tuple(f.shape) for name, f in features if f.type is not FeatureType.VISUAL

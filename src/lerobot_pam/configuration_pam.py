@@ -7,11 +7,12 @@ Defaults follow the paper's Table 7 (Push-T image, PAM-DP). Every field is a CLI
 from __future__ import annotations
 
 import logging
-import sys
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig, DiffuserSchedulerConfig
+
+from lerobot_pam.seams import draccus_decoding
 
 OBJECTIVES = ("diffusion", "flow")
 SAMPLERS_BY_OBJECTIVE = {"diffusion": ("ddim", "ddpm"), "flow": ("euler",)}
@@ -338,16 +339,6 @@ class PamConfig(PreTrainedConfig):
 def _require(condition: bool, message: str) -> None:
     if not condition:
         message = f"PamConfig: {message}"
-        if _built_by_draccus():  # draccus replaces it by "Couldn't instantiate class PamConfig": say it first
+        if draccus_decoding():  # draccus replaces it by "Couldn't instantiate class PamConfig": say it first
             logging.getLogger(__name__).error(message)
         raise ValueError(message)
-
-
-def _built_by_draccus() -> bool:
-    """True while draccus decodes the config (CLI flags or config.json), which swallows our ValueError."""
-    frame = sys._getframe(1)
-    while frame is not None:
-        if frame.f_globals.get("__name__") == "draccus.parsers.decoding":
-            return True
-        frame = frame.f_back
-    return False

@@ -22,7 +22,9 @@ Larger datasets, and depth videos, are decoded per item by ``DatasetReader._quer
 Everything else it does not hold as a tensor goes through LeRobot's own code: parquet images and
 language columns are read from ``hf_dataset``, then image transforms, depth units and ``task``
 follow ``DatasetReader.get_item``. Items equal ``LeRobotDataset``'s key by key (same
-keys, order, dtypes, shapes and values); ``tests/test_fast_dataset.py`` checks it.
+keys, order, dtypes, shapes and values); ``tests/test_fast_dataset.py`` checks it. The reader's
+internals read here are seams of :mod:`lerobot_pam.seams` (``READER_SEAMS``, ``DECODE_VIDEO_FRAMES``),
+checked once when the tensors are built: a later LeRobot without one is an error naming it.
 """
 
 from __future__ import annotations
@@ -38,8 +40,9 @@ from lerobot.configs import DEPTH_METER_UNIT
 from lerobot.datasets.depth_utils import MM_PER_METRE
 from lerobot.datasets.language import is_language_column
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from lerobot.datasets.video_utils import decode_video_frames
 from tqdm import tqdm
+
+from lerobot_pam.seams import DATASET_READER, DECODE_VIDEO_FRAMES, READER_SEAMS
 
 NON_NUMERIC_DTYPES = ("image", "video", "string", "language")
 FRAME_CACHE_ENV = "LEROBOT_PAM_FRAME_CACHE_GB"  # decoded-frame budget in GiB; 0: decode per item
@@ -131,7 +134,10 @@ class FastLeRobotDataset(LeRobotDataset):
         return self.load_tensors().columns
 
     def _build_tensors(self) -> ColumnTensors:
-        hf_dataset = self.hf_dataset
+        hf_dataset = self.hf_dataset  # creates the reader where LeRobot made it lazily
+        reader = DATASET_READER.of(self)
+        for seam in READER_SEAMS:  # the reader's internals read here and per item: a missing one is named now
+            seam.of(reader)
         column_names = list(hf_dataset.column_names)
         columns = self._numeric_columns(hf_dataset)  # key -> (N, ...)
         for key in ("index", "episode_index", "timestamp", "task_index"):
@@ -188,7 +194,7 @@ class FastLeRobotDataset(LeRobotDataset):
         """uint8 frames (T, C, H, W) of `key` at episode-relative `timestamps`, as ``_query_videos`` decodes."""
         reader, ep = self.reader, self.meta.episodes[episode]
         from_timestamp = ep[f"videos/{key}/from_timestamp"]
-        return decode_video_frames(
+        return DECODE_VIDEO_FRAMES.resolve()(
             self.root / self.meta.get_video_file_path(episode, key),
             [from_timestamp + ts for ts in timestamps],
             reader._tolerance_s,

@@ -47,6 +47,7 @@ from lerobot_pam.ranks import require_same_on_every_rank
 from lerobot_pam.rtc import make_action_guide, push_new_observation
 from lerobot_pam.run_context import training_config
 from lerobot_pam.sampler import continuous_schedule, discrete_schedule, staggered_sample
+from lerobot_pam.seams import RUNTIME_DATASET_META
 from lerobot_pam.sketch import SketchNormalizer, basis_matrix, phase_grid
 
 SKETCH_DECODE_PHASES = 64  # points of the decoded sketch path handed to callers
@@ -86,7 +87,7 @@ class PamPolicy(PreTrainedPolicy):
     def __init__(self, config: PamConfig, dataset_meta=None, **kwargs):
         super().__init__(config)
         config.validate_features()
-        meta = dataset_meta if dataset_meta is not None else getattr(config, "_runtime_dataset_meta", None)
+        meta = dataset_meta if dataset_meta is not None else RUNTIME_DATASET_META.of(config, None)
         if meta is not None and getattr(meta, "fps", None):
             config.training_fps = float(meta.fps)  # the checkpoint knows its control rate
         warn_if_slow_bf16(config.use_amp, config.device)

@@ -13,14 +13,17 @@ differently for the duration of :func:`main`:
 Why this is the cleanest mechanism LeRobot 0.6.1 allows: the allow-list is a module global that
 ``SendPolicyInstructions`` reads at call time, with no parameter or registry to extend it, and
 ``serve()`` builds its servicer by the module-level name ``PolicyServer``, with no way to pass one
-in. Swapping those two names (``unittest.mock.patch.object``, restored on exit) rather than copying
+in. Swapping those two names (restored on exit) rather than copying
 ``serve()`` or ``SendPolicyInstructions`` keeps the gRPC service, its thread pool, the observation
 filtering, the action timing and every flag exactly LeRobot's, and LeRobot's unmodified
 ``robot_client`` drives it with ``--policy_type=pam``. ``serve`` is ``draccus.wrap``-ed on
 ``PolicyServerConfig``; the flags are parsed here into :class:`PamPolicyServerConfig` (LeRobot's
 flags plus ``--rename_map`` and ``--sketch_log``) and handed to the undecorated function
 (``serve.__wrapped__``, kept by ``functools.wraps``). Plugins are registered before parsing, and
-the LeRobot version is checked first (the wrapped methods are those of the supported versions).
+the LeRobot version is checked first (the wrapped methods are those of the supported versions). Each
+name this reads, swaps or wraps is a seam of :mod:`lerobot_pam.seams` (``SERVER_SEAMS``), all
+checked before serving: a later LeRobot without one is an error naming it, not a silently unwrapped
+method.
 
 The sketch does not travel back to the robot: the reply is a pickled ``list[TimedAction]`` that the
 0.6.1 client reads for timestep, timestamp and action only (and rebuilds where chunks overlap). An
@@ -41,21 +44,26 @@ import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from unittest.mock import patch
 
 import draccus
 import grpc
 import torch
-from lerobot.async_inference import policy_server
 from lerobot.async_inference.configs import PolicyServerConfig
 from lerobot.async_inference.helpers import RemotePolicyConfig
 from lerobot.transport import services_pb2  # type: ignore
 from lerobot.utils.constants import OBS_STATE
 from lerobot.utils.import_utils import register_third_party_plugins
 
-from lerobot_pam.compatibility import require_supported_lerobot
 from lerobot_pam.modeling_pam import PamPolicy
 from lerobot_pam.remote_checks import require_free_port, require_robot_features
+from lerobot_pam.seams import (
+    POLICY_SERVER,
+    SERVE,
+    SERVER_ACTIONS_PER_CHUNK,
+    SERVER_SEAMS,
+    SUPPORTED_POLICIES,
+    require_supported_lerobot,
+)
 
 
 @dataclass
@@ -74,7 +82,10 @@ class PamPolicyServerConfig(PolicyServerConfig):
     )
 
 
-class PamPolicyServer(policy_server.PolicyServer):
+LeRobotPolicyServer = POLICY_SERVER.resolve()  # lerobot.async_inference.policy_server.PolicyServer
+
+
+class PamPolicyServer(LeRobotPolicyServer):
     """LeRobot's ``PolicyServer``. For any policy it applies the server's ``--rename_map`` when the
     client sends none, to the preprocessor (as LeRobot does) and to the cameras' lookup before it
     (``policy_image_features``), and sends every refusal back as a gRPC INVALID_ARGUMENT naming it.
@@ -90,6 +101,7 @@ class PamPolicyServer(policy_server.PolicyServer):
 
     def __init__(self, config: PamPolicyServerConfig):
         super().__init__(config)
+        SERVER_ACTIONS_PER_CHUNK.of(self)  # read by _get_action_chunk: a later LeRobot's rename fails here
         self.rename_map: dict[str, str] = {}
         self._sketch: torch.Tensor | None = None  # (P, d_q) decoded path of the chunk being predicted
         self._sketch_names: list[str] | None = None
@@ -200,14 +212,13 @@ def main() -> None:
     register_third_party_plugins()
     cfg = draccus.parse(config_class=PamPolicyServerConfig)
     require_free_port(cfg.host, cfg.port)
-    supported = [*policy_server.SUPPORTED_POLICIES, "pam"]
+    for seam in SERVER_SEAMS:  # LeRobot's own, before any is swapped: a missing one is an error naming it
+        seam.resolve()
+    supported = [*SUPPORTED_POLICIES.resolve(), "pam"]
     signal.signal(signal.SIGTERM, _interrupt)
-    with (
-        patch.object(policy_server, "SUPPORTED_POLICIES", supported),
-        patch.object(policy_server, "PolicyServer", PamPolicyServer),
-    ):
+    with SUPPORTED_POLICIES.patched(supported), POLICY_SERVER.patched(PamPolicyServer):
         try:
-            policy_server.serve.__wrapped__(cfg)
+            SERVE.resolve()(cfg)
         except KeyboardInterrupt:
             logging.getLogger("lerobot_pam").info("lerobot-pam-policy-server stopped.")
 

@@ -60,7 +60,8 @@ from lerobot_pam.configuration_pam import PamConfig
 from lerobot_pam.finite import check_training_data_finite
 from lerobot_pam.joint_paths import ConfigurationTable, resolve_excluded_dims, training_anchors
 from lerobot_pam.ranks import digest, require_same_on_every_rank
-from lerobot_pam.run_context import TRAIN_SEAM, entry_point, seam_error, training_config
+from lerobot_pam.run_context import entry_point, training_config
+from lerobot_pam.seams import RUNTIME_DATASET_META
 from lerobot_pam.sketch import BatchedSketchFitter, SketchNormalizer
 from lerobot_pam.training_checks import refuse_streaming, require_known_training_episodes
 
@@ -214,12 +215,9 @@ class PamSketchTargetStep(ProcessorStep):
         """
         cfg = training_config()
         if cfg is not None:
-            meta = getattr(cfg.policy, "_runtime_dataset_meta", None)
+            meta = RUNTIME_DATASET_META.of(cfg.policy, None)
             if meta is None:
-                raise seam_error(
-                    TRAIN_SEAM,
-                    "the run's cfg.policy has no _runtime_dataset_meta (LeRobot's make_policy sets it)",
-                )
+                raise RUNTIME_DATASET_META.error("make_policy left the run's cfg.policy without it")
             return self.bind_dataset(meta, cfg.policy, refit=not cfg.resume, run=cfg)
         if self.dataset_root is None:
             raise ValueError(
@@ -358,7 +356,7 @@ def make_sketch_step(config: PamConfig, dataset_meta: Any | None = None) -> PamS
     lerobot-pam-train from --dataset.episodes; set it on the meta you pass when calling this
     factory yourself), None or absent meaning every episode under the dataset root.
     """
-    meta = dataset_meta if dataset_meta is not None else getattr(config, "_runtime_dataset_meta", None)
+    meta = dataset_meta if dataset_meta is not None else RUNTIME_DATASET_META.of(config, None)
     root = config.sketch_dataset_root or (str(meta.root) if meta is not None else None)
     if config.sketch_state_names is None and meta is not None:
         config.set_dataset_feature_metadata(meta.features)
@@ -411,7 +409,7 @@ def make_pam_pre_post_processors(
 ]:
     """LeRobot's default policy steps with PAM's observation check after the batch dimension (another
     robot's observation is an error naming the features) and the sketch step before the device move."""
-    meta = dataset_meta if dataset_meta is not None else getattr(config, "_runtime_dataset_meta", None)
+    meta = dataset_meta if dataset_meta is not None else RUNTIME_DATASET_META.of(config, None)
     if meta is not None:
         run = training_config()  # None outside a LeRobot training run (a script building processors)
         refuse_streaming(run)  # once, with the reason and the fix

@@ -17,7 +17,8 @@ is the module-level name ``train()`` looks up at call time. Swapping that name (
 LeRobot's; and constructing the dataset through LeRobot's factory (rather than re-implementing it)
 keeps its delta-timestamp resolution, eval split, ImageNet stats and constructor arguments
 (``return_uint8``, ``tolerance_s``, video backend, ...) exactly LeRobot's too. Both bindings are
-scoped with ``unittest.mock.patch.object`` and restored on exit. A streaming dataset
+seams of :mod:`lerobot_pam.seams` (``TRAIN_MAKE_DATASETS``, ``FACTORY_DATASET_CLASS``), scoped to
+the call and restored on exit; a later LeRobot without those names is an error naming them. A streaming dataset
 (``--dataset.streaming=true``) is refused before anything is read, with the reason
 (:data:`lerobot_pam.training_checks.STREAMING_REFUSAL`); plain ``lerobot-train`` refuses it the same way.
 The LeRobot version is checked first: the reader uses internals of the supported versions. The
@@ -41,16 +42,19 @@ import json
 import logging
 import sys
 from pathlib import Path
-from unittest.mock import patch
 
 from lerobot.configs.train import TrainPipelineConfig
-from lerobot.datasets import factory
 from lerobot.scripts import lerobot_train
 
-from lerobot_pam.compatibility import require_supported_lerobot
 from lerobot_pam.fast_dataset import FastLeRobotDataset
 from lerobot_pam.precision import autocast_pays, cpu_name, native_bf16
 from lerobot_pam.run_context import hand_over, release
+from lerobot_pam.seams import (
+    FACTORY_DATASET_CLASS,
+    FACTORY_MAKE_DATASETS,
+    TRAIN_MAKE_DATASETS,
+    require_supported_lerobot,
+)
 from lerobot_pam.training_checks import refuse_streaming
 from lerobot_pam.training_stats import use_training_episode_stats
 
@@ -63,8 +67,8 @@ def make_train_eval_datasets(cfg: TrainPipelineConfig):
     """
     hand_over(cfg)
     refuse_streaming(cfg)
-    with patch.object(factory, "LeRobotDataset", FastLeRobotDataset):
-        train_dataset, eval_dataset = factory.make_train_eval_datasets(cfg)
+    with FACTORY_DATASET_CLASS.patched(FastLeRobotDataset):
+        train_dataset, eval_dataset = FACTORY_MAKE_DATASETS.resolve()(cfg)
     train_dataset.load_tensors()  # once here, not per DataLoader worker (the eval split's datasets stay lazy)
     use_training_episode_stats(train_dataset)
     logging.info(f"lerobot-pam-train: reading {train_dataset.num_frames} frames with FastLeRobotDataset.")
@@ -126,7 +130,7 @@ def main() -> None:
     require_supported_lerobot()
     sys.argv = resolve_auto_amp(sys.argv)
     try:
-        with patch.object(lerobot_train, "make_train_eval_datasets", make_train_eval_datasets):
+        with TRAIN_MAKE_DATASETS.patched(make_train_eval_datasets):
             lerobot_train.main()
     finally:
         release()  # the run's config is not this process's after its run

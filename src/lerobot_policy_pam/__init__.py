@@ -9,6 +9,6 @@ imported (MuJoCo's GL backend is chosen where an ALOHA env or renderer is made, 
 
 from lerobot_pam.configuration_pam import PamConfig  # noqa: F401  (registers "pam")
 from lerobot_pam.processor_pam import PamSketchTargetStep  # noqa: F401  (registers "pam_sketch_targets")
-from lerobot_pam.run_context import warn_if_unsupported_lerobot
+from lerobot_pam.seams import warn_if_unsupported_lerobot
 
 warn_if_unsupported_lerobot()
