@@ -10,7 +10,7 @@ exactly as a user would (a row is the median of its runs):
                 (harness.rollout.rollout, unchanged)
     async:      lerobot-pam-policy-server --host=127.0.0.1 --port=<free> --fps=10 --rename_map=...
                 python -m lerobot.async_inference.robot_client --robot.type=pusht_sim --policy_type=pam \
-                    --actions_per_chunk={8,15} --chunk_size_threshold=0.5 --fps=10 ...
+                    --actions_per_chunk={8,15} --chunk_size_threshold=1.0 --fps=10 ...
 
 The effective control rate is the robot's own (`achieved_hz`: its send_action timestamps, written on
 disconnect); the client is stopped with Ctrl-C --duration seconds after its first chunk, and one
@@ -242,7 +242,12 @@ def main() -> None:
         default=[8, 15],
         help="robot_client --actions_per_chunk, one async row each (PAM gives at most 15)",
     )
-    parser.add_argument("--threshold", type=float, default=0.5, help="robot_client --chunk_size_threshold")
+    parser.add_argument(
+        "--threshold",
+        type=float,
+        default=1.0,
+        help="robot_client --chunk_size_threshold (1.0: every observation, as PAM's 2-frame history needs)",
+    )
     parser.add_argument("--duration", type=float, default=15.0, help="seconds of control per run")
     parser.add_argument("--repeats", type=int, default=3, help="runs per row (interleaved); rows are medians")
     parser.add_argument("--fps", type=float, default=10.0)

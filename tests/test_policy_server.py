@@ -4,6 +4,7 @@ Push-T robot (`pusht_sim`), and the checks it makes before serving (robot featur
 from __future__ import annotations
 
 import json
+import logging
 import os
 import signal
 import socket
@@ -68,6 +69,164 @@ def test_a_port_in_use_is_refused_with_the_fix():
         with pytest.raises(SystemExit, match=f"port {port} on 127.0.0.1 is in use.*pick another --port"):
             require_free_port("127.0.0.1", port)
     require_free_port("127.0.0.1", port)  # released: free again
+
+
+# ---------------------------------------------------------------------------------- history, one robot
+
+
+class FakeContext:
+    """A gRPC call's context as the servicer sees it: the peer's address, and abort raising."""
+
+    def __init__(self, peer: str):
+        self._peer = peer
+
+    def peer(self) -> str:
+        return self._peer
+
+    def abort(self, code, details):
+        raise RuntimeError(f"{code}: {details}")
+
+
+def pam_server(tmp_path, monkeypatch, n_obs_steps: int = 2):
+    """A PamPolicyServer serving a tiny image PAM (no sketch) to pusht_sim, set up as SendPolicyInstructions
+    leaves it, without gRPC; client "a" said Ready."""
+    import torch
+
+    from lerobot_pam.modeling_pam import PamPolicy
+    from lerobot_pam.policy_server import PamPolicyServer, PamPolicyServerConfig
+    from lerobot_pam.processor_pam import make_pam_pre_post_processors
+
+    monkeypatch.chdir(tmp_path)  # LeRobot's server logs under ./logs
+    config = tiny_config(images=True, use_sketch=False, n_obs_steps=n_obs_steps)
+    stats = {
+        "observation.state": {"min": torch.zeros(2), "max": torch.full((2,), 400.0)},
+        "observation.image": {"mean": torch.zeros(3), "std": torch.ones(3)},
+        "action": {"min": torch.zeros(2), "max": torch.ones(2)},
+    }
+    pre, post = make_pam_pre_post_processors(config, dataset_stats=stats)
+    pre.steps[0].rename_map = dict(RENAME)
+    server = PamPolicyServer(PamPolicyServerConfig(host="127.0.0.1", port=free_port(), fps=10))
+    server.logger = logging.getLogger("test_policy_server")  # LeRobot's does not propagate to caplog
+    server.Ready(None, FakeContext("a"))
+    server.policy, server.preprocessor, server.postprocessor = PamPolicy(config).eval(), pre, post
+    server.lerobot_features, server.actions_per_chunk, server.device = robot_features(), 8, "cpu"
+    server.rename_map, server.policy_type = dict(RENAME), "pam"
+    return server
+
+
+def timed(step: int, must_go: bool = False):
+    """pusht_sim's observation at control step `step` (the agent 10 px further each step, a brighter frame)."""
+    import numpy as np
+    from lerobot.async_inference.helpers import TimedObservation
+
+    raw = {"x.pos": 10.0 * step, "y.pos": 5.0 * step, "top": np.full((96, 96, 3), step, np.uint8), "task": ""}
+    return TimedObservation(timestamp=time.time(), timestep=step, observation=raw, must_go=must_go)
+
+
+def record_histories(server) -> dict[int, list]:
+    """The normalized states in PAM's queue at each prediction, by the chunk's timestep."""
+    seen, predict = {}, server.policy.predict_action_chunk
+
+    def spy(batch, **kwargs):
+        chunk = predict(batch, **kwargs)
+        seen[server._timestep] = [state.clone() for state in server.policy._queues["observation.state"]]
+        return chunk
+
+    server.policy.predict_action_chunk = spy
+    return seen
+
+
+def normalized_state(server, step: int):
+    from lerobot.async_inference.helpers import raw_observation_to_observation
+
+    raw = raw_observation_to_observation(
+        timed(step).get_observation(), server.lerobot_features, server.policy_image_features
+    )
+    return server.preprocessor(raw)["observation.state"]
+
+
+def test_each_chunk_reads_the_observations_of_its_own_control_steps(tmp_path, monkeypatch):
+    """Every observation joins the history; PAM replans every n_action_steps (4 here) as select_action does, from
+    the frames of the control steps just before (the first chunk repeats its frame, as at an episode's
+    start); a history with a gap (a client sending only when low) is refused, naming the flag."""
+    import torch
+
+    server = pam_server(tmp_path, monkeypatch)
+    seen = record_histories(server)
+    assert server._enqueue_observation(timed(0, must_go=True))
+    server._predict_action_chunk(timed(0, must_go=True))
+    every = server.policy.config.n_action_steps
+    assert [server._enqueue_observation(timed(step)) for step in range(1, every)] == [False] * (every - 1)
+    assert server._enqueue_observation(timed(every))
+    server._predict_action_chunk(timed(every))
+    for step, frames in ((0, (0, 0)), (every, (every - 1, every))):
+        assert all(
+            torch.equal(a, normalized_state(server, b)) for a, b in zip(seen[step], frames, strict=True)
+        )
+    last = 3 * every  # its previous step never arrives
+    for step in range(every + 1, last + 1):
+        if step != last - 1:
+            server._enqueue_observation(timed(step))
+    with pytest.raises(
+        ValueError, match=rf"sent observation #{last} without #{last - 1}.*--chunk_size_threshold=1\.0"
+    ):
+        server._predict_action_chunk(timed(last))
+    one = pam_server(tmp_path, monkeypatch, n_obs_steps=1)  # no history to keep: LeRobot's own filter only
+    assert one._enqueue_observation(timed(0, must_go=True)) and one._enqueue_observation(timed(1))
+
+
+class Recorded(logging.Handler):
+    """The messages a logger emits (LeRobot's logging set-up can drop pytest's caplog handler)."""
+
+    def __init__(self, logger: logging.Logger):
+        super().__init__(logging.DEBUG)
+        self.messages: list[str] = []
+        logger.addHandler(self)
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(record.getMessage())
+
+
+def test_a_second_robot_is_ignored_while_the_first_is_served(tmp_path, monkeypatch):
+    """One robot at a time: the client that said Ready last is served; another's observations are drained
+    and dropped and its requests get nothing, logged once; predictions from two threads never mix."""
+    import threading
+
+    import torch
+    from lerobot.transport import services_pb2
+
+    server = pam_server(tmp_path, monkeypatch)
+    log = Recorded(server.logger)
+    b = FakeContext("b")
+    for _ in range(2):
+        assert server.SendObservations(iter([object()]), b) == services_pb2.Empty()
+        assert server.GetActions(None, b) == services_pb2.Empty()
+    assert server.observation_queue.empty() and not server._history
+    assert sum("Ignoring b: this server serves one robot at a time" in r for r in log.messages) == 1
+    with pytest.raises(RuntimeError, match="serves another robot"):
+        server.SendPolicyInstructions(None, b)
+    seen = record_histories(server)
+    for step in range(12):  # the history keeps the last n_obs_steps + n_action_steps = 6: steps 6-11
+        server._enqueue_observation(timed(step, must_go=True))
+    expected = {
+        step: [normalized_state(server, frame) for frame in (step - 1, step)] for step in range(7, 12)
+    }
+    mixed = []
+
+    def predict(steps):
+        for step in steps * 10:
+            server._predict_action_chunk(timed(step, must_go=True))
+            own = all(torch.equal(a, b) for a, b in zip(seen[step], expected[step], strict=True))
+            mixed.extend([] if own else [step])
+
+    threads = [threading.Thread(target=predict, args=(steps,)) for steps in ([7, 9, 11], [8, 10])]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert sorted(seen) == [7, 8, 9, 10, 11] and not mixed  # each chunk saw its own two frames
+    server.Ready(None, b)  # b connects: b is served from now on, a is not
+    assert server._client == "b" and server.GetActions(None, FakeContext("a")) == services_pb2.Empty()
 
 
 # ---------------------------------------------------------------------------------- over loopback
@@ -191,6 +350,7 @@ def client(
         f"--pretrained_name_or_path={checkpoint or server.checkpoint}",
         "--policy_device=cpu",
         f"--actions_per_chunk={actions_per_chunk}",
+        "--chunk_size_threshold=1.0",  # every observation: PAM's 2-step history at the control rate
         "--fps=10",
     ]
 
@@ -285,3 +445,38 @@ def test_a_second_server_on_the_port_is_refused(server, tmp_path):
     result = run_to_end(command, tmp_path)
     assert result.returncode != 0
     assert f"port {server.port} on 127.0.0.1 is in use" in result.stdout and server.process.poll() is None
+
+
+@pytest.mark.slow
+def test_two_robots_at_once_the_last_to_connect_is_served_and_nothing_mixes(server, tmp_path):
+    """Two of LeRobot's robot_clients on one server at the same time: the second to say Ready is served
+    from then on, the first is ignored (logged), and every chunk the server predicts reads a history
+    without a gap (no refusal, no error)."""
+    offset = len(server.text())
+    first, second = tmp_path / "first", tmp_path / "second"
+    first.mkdir(), second.mkdir()
+    one = launch(client(server, first), first / "client.log", first)
+    two = None
+    try:
+        wait_until(
+            lambda: len(server.chunks(offset)) >= 2,
+            120,
+            "the first robot's chunks",
+            [first / "client.log", server.log],
+        )
+        served = len(server.text())
+        two = launch(client(server, second), second / "client.log", second)
+        wait_until(
+            lambda: len(server.chunks(served)) >= 3 and "Ignoring ipv" in server.text(served),
+            120,
+            "the second robot served and the first ignored",
+            [first / "client.log", second / "client.log", server.log],
+        )
+    finally:
+        for process in (one, two):
+            if process is not None:
+                stop(process)
+    log = server.text(offset)
+    assert "this server serves one robot at a time" in log
+    assert "Error in StreamActions" not in log and "without #" not in log
+    assert json.loads((second / "summary.json").read_text())["actions"] > 0 and server.process.poll() is None

@@ -410,6 +410,16 @@ class PamPolicy(PreTrainedPolicy):
             self._queues[ACTION].extend(actions.transpose(0, 1))
         return self._queues[ACTION].popleft()
 
+    def set_observation_history(self, observations: list[dict[str, Tensor]]) -> None:
+        """Make the observation queues what `select_action` holds after seeing `observations` (preprocessed
+        batches, oldest first, the newest the current one) at the control rate: fewer than n_obs_steps
+        repeat the oldest, as at an episode's start. For callers that see frames at another rate than
+        they predict (the policy server); an RTC call on the newest adds nothing."""
+        self.reset()
+        for batch in observations:
+            batch = self._with_stacked_images({k: v for k, v in batch.items() if k != ACTION})
+            self._queues = populate_queues(self._queues, batch, exclude_keys=[ACTION])
+
     def _with_stacked_images(self, batch: dict[str, Tensor], add_time_dim: bool = False) -> dict[str, Tensor]:
         """Stack cameras into OBS_IMAGES (B, [S,] n_cams, C, H, W); optionally add a time axis."""
         batch = dict(batch)

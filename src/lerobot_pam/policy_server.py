@@ -41,6 +41,7 @@ import json
 import logging
 import pickle  # nosec: LeRobot's wire format; this server reads exactly what LeRobot's does
 import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,8 +59,11 @@ from lerobot_pam.modeling_pam import PamPolicy
 from lerobot_pam.remote_checks import require_free_port, require_robot_features
 from lerobot_pam.seams import (
     POLICY_SERVER,
+    RAW_OBSERVATION_TO_OBSERVATION,
     SERVE,
     SERVER_ACTIONS_PER_CHUNK,
+    SERVER_LEROBOT_FEATURES,
+    SERVER_PREPROCESSOR,
     SERVER_SEAMS,
     SUPPORTED_POLICIES,
     require_supported_lerobot,
@@ -93,18 +97,115 @@ class PamPolicyServer(LeRobotPolicyServer):
 
     * refuses one whose input features the robot does not provide, at the handshake (the client
       logs it and exits), instead of failing on every observation after it;
-    * samples as lerobot-rollout's RTC does: each chunk's observation joins PAM's observation history
-      and the client gets up to the whole predicted horizon (``--actions_per_chunk`` <= 15 at the
-      defaults);
+    * samples as lerobot-rollout's RTC does, and the client gets up to the whole predicted horizon
+      (``--actions_per_chunk`` <= 15 at the defaults);
+    * gives PAM the observation history ``select_action`` would hold at the control rate: every
+      observation received joins it, before LeRobot's filter drops "similar" ones, and each chunk is
+      predicted from the observations of the n_obs_steps control steps up to its own. With
+      n_obs_steps > 1 that needs every observation (``robot_client --chunk_size_threshold=1.0``), and
+      PAM then replans every n_action_steps as ``select_action`` does; a history with a gap (a client
+      that sends only when its queue runs low) is refused, naming the flag;
+    * serves one robot at a time, as LeRobot's server does, and keeps to it: the client that said
+      Ready last is served, another's observations and requests are ignored (logged once), and PAM's
+      history, queues and sketch change under one lock, so a reconnect during a call mixes nothing;
     * logs each chunk's latency and where its sketch ends, and appends the sketch to ``--sketch_log``.
     """
 
     def __init__(self, config: PamPolicyServerConfig):
+        self._pam_lock = threading.RLock()  # PAM's history, queues and sketch: one call at a time
+        self._history: dict[int, object] = {}  # timestep -> the newest TimedObservation received for it
+        self._client: str | None = None  # the peer that said Ready last: the robot being served
+        self._ignored: set[str] = set()  # other peers, each logged once
+        self._last_chunk_step: int | None = None  # the observation timestep of the last chunk served
         super().__init__(config)
         SERVER_ACTIONS_PER_CHUNK.of(self)  # read by _get_action_chunk: a later LeRobot's rename fails here
         self.rename_map: dict[str, str] = {}
         self._sketch: torch.Tensor | None = None  # (P, d_q) decoded path of the chunk being predicted
         self._sketch_names: list[str] | None = None
+        self._timestep: int | None = None  # the timestep of the chunk being predicted
+
+    # ------------------------------------------------------------------ one robot at a time
+
+    def Ready(self, request, context):  # noqa: N802  (gRPC method name)
+        """LeRobot's reset for a new client; that client is the one served from now on."""
+        with self._pam_lock:
+            self._client, self._ignored = context.peer(), set()
+            return super().Ready(request, context)
+
+    def _reset_server(self) -> None:
+        with self._pam_lock:
+            super()._reset_server()
+            self._history, self._last_chunk_step = {}, None
+
+    def _served(self, context) -> bool:
+        """Whether `context`'s peer is the robot being served (else logged once and ignored)."""
+        peer = context.peer()
+        if self._client is None or peer == self._client:
+            return True
+        if peer not in self._ignored:
+            self._ignored.add(peer)
+            self.logger.warning(
+                f"Ignoring {peer}: this server serves one robot at a time, and {self._client} connected last "
+                "(start another lerobot-pam-policy-server on another --port for a second robot)."
+            )
+        return False
+
+    def SendObservations(self, request_iterator, context):  # noqa: N802  (gRPC method name)
+        if not self._served(context):
+            for _ in request_iterator:  # drain the stream, so the client's call ends normally
+                pass
+            return services_pb2.Empty()
+        return super().SendObservations(request_iterator, context)
+
+    def GetActions(self, request, context):  # noqa: N802  (gRPC method name)
+        if not self._served(context):
+            return services_pb2.Empty()
+        return super().GetActions(request, context)
+
+    # ------------------------------------------------------------------ the observation history
+
+    def _enqueue_observation(self, obs) -> bool:
+        """Every observation joins PAM's history (its last n_obs_steps + n_action_steps timesteps); then LeRobot decides
+        whether to predict on it. With a history to keep (n_obs_steps > 1) the client sends every
+        observation, so PAM replans as select_action does: n_action_steps after the last chunk's
+        observation, or when the client's queue has run dry (must_go)."""
+        if not isinstance(self.policy, PamPolicy):
+            return super()._enqueue_observation(obs)
+        config, step = self.policy.config, obs.get_timestep()
+        with self._pam_lock:
+            self._history[step] = obs
+            keep = config.n_obs_steps + config.n_action_steps  # a replanning window, for late arrivals
+            self._history = {kept: o for kept, o in self._history.items() if kept > max(self._history) - keep}
+            last = self._last_chunk_step
+        if (
+            config.n_obs_steps > 1
+            and not obs.must_go
+            and last is not None
+            and step < last + config.n_action_steps
+        ):
+            return False  # kept for the history; not a replanning step
+        return super()._enqueue_observation(obs)
+
+    def _past_observations(self, timestep: int) -> list[dict[str, torch.Tensor]]:
+        """The preprocessed observations of the n_obs_steps - 1 control steps before `timestep` (none
+        before step 0: an episode's first chunk repeats its first frame, as select_action does)."""
+        past = []
+        for step in range(max(timestep - self.policy.config.n_obs_steps + 1, 0), timestep):
+            if step not in self._history:
+                raise ValueError(
+                    f"This PAM checkpoint reads {self.policy.config.n_obs_steps} consecutive observations at the "
+                    f"control rate, but the robot client sent observation #{timestep} without #{step}, so PAM would "
+                    "see an older frame than it was trained on. Run LeRobot's robot_client with "
+                    "--chunk_size_threshold=1.0 (it then sends every observation, and PAM replans every "
+                    f"n_action_steps={self.policy.config.n_action_steps} as in training and lerobot-eval), or serve "
+                    "a checkpoint trained with --policy.n_obs_steps=1."
+                )
+            features = SERVER_LEROBOT_FEATURES.of(self)
+            raw = RAW_OBSERVATION_TO_OBSERVATION.resolve()(
+                self._history[step].get_observation(), features, self.policy_image_features
+            )
+            past.append(SERVER_PREPROCESSOR.of(self)(raw))
+        return past
 
     @property
     def policy_image_features(self):
@@ -114,6 +215,14 @@ class PamPolicyServer(LeRobotPolicyServer):
 
     def SendPolicyInstructions(self, request, context):  # noqa: N802  (gRPC method name)
         """LeRobot's policy loading, with the rename map filled in and the robot's features checked."""
+        if not self._served(context):
+            context.abort(
+                grpc.StatusCode.FAILED_PRECONDITION, "lerobot-pam-policy-server serves another robot"
+            )
+        with self._pam_lock:
+            return self._send_policy_instructions(request, context)
+
+    def _send_policy_instructions(self, request, context):
         try:
             specs = pickle.loads(request.data)  # nosec
             if isinstance(specs, RemotePolicyConfig):
@@ -154,13 +263,15 @@ class PamPolicyServer(LeRobotPolicyServer):
     def _get_action_chunk(self, observation: dict[str, torch.Tensor]) -> torch.Tensor:
         """PAM's chunk (up to the client's actions_per_chunk) and its decoded sketch.
 
-        Called as lerobot-rollout's RTC engine calls PAM, with no previous chunk to guide onto: the
-        observation joins PAM's n_obs_steps history (the server never calls ``select_action``) and
-        every predicted step from the current one comes back (horizon - n_obs_steps + 1, 15 at the
-        defaults), sampled exactly as ``select_action`` samples its first n_action_steps.
+        Called as lerobot-rollout's RTC engine calls PAM, with no previous chunk to guide onto: PAM's
+        history is the observations of the n_obs_steps control steps up to this one (the server never
+        calls ``select_action``), and every predicted step from the current one comes back
+        (horizon - n_obs_steps + 1, 15 at the defaults), sampled exactly as ``select_action`` samples
+        its first n_action_steps.
         """
         if not isinstance(self.policy, PamPolicy):
             return super()._get_action_chunk(observation)
+        self.policy.set_observation_history([*self._past_observations(self._timestep), observation])
         self._sketch, predict = None, self.policy.predict_action_chunk
         if self.policy.config.use_sketch:
             chunk, sketch = predict(observation, return_sketch=True, inference_delay=0)
@@ -170,12 +281,14 @@ class PamPolicyServer(LeRobotPolicyServer):
         return chunk[:, : self.actions_per_chunk, :]
 
     def _predict_action_chunk(self, observation_t):
-        """LeRobot's chunk prediction, timed; for PAM the chunk is logged and its sketch saved."""
-        start = time.perf_counter()
-        chunk = super()._predict_action_chunk(observation_t)
-        if isinstance(self.policy, PamPolicy):
-            self._report_chunk(observation_t, len(chunk), (time.perf_counter() - start) * 1e3)
-        return chunk
+        """LeRobot's chunk prediction, timed, under the lock; for PAM the chunk is logged and its sketch saved."""
+        with self._pam_lock:
+            start, self._timestep = time.perf_counter(), observation_t.get_timestep()
+            chunk = super()._predict_action_chunk(observation_t)
+            self._last_chunk_step = self._timestep
+            if isinstance(self.policy, PamPolicy):
+                self._report_chunk(observation_t, len(chunk), (time.perf_counter() - start) * 1e3)
+            return chunk
 
     def _report_chunk(self, observation_t, num_actions: int, latency_ms: float) -> None:
         """One log line per chunk; with --sketch_log, one JSON line with the decoded sketch."""

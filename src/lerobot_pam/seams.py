@@ -467,6 +467,66 @@ SERVER_ACTIONS_PER_CHUNK = AttributeSeam(
     _SERVER_TEST,
     set_by=f"{_SERVER}.PolicyServer.__init__",
 )
+_HISTORY_TEST = "tests/test_policy_server.py::test_each_chunk_reads_the_observations_of_its_own_control_steps"
+_ONE_ROBOT_TEST = "tests/test_policy_server.py::test_a_second_robot_is_ignored_while_the_first_is_served"
+SERVER_READY = AttributeSeam(
+    _SERVER,
+    "PolicyServer.Ready",
+    "wrapped: the client that says Ready is the one served from then on",
+    "a notion of which client is being served (one observation queue for all)",
+    _ONE_ROBOT_TEST,
+)
+SERVER_SEND_OBSERVATIONS = AttributeSeam(
+    _SERVER,
+    "PolicyServer.SendObservations",
+    "wrapped: another client's observations are drained and ignored",
+    "a notion of which client is being served (one observation queue for all)",
+    _ONE_ROBOT_TEST,
+)
+SERVER_GET_ACTIONS = AttributeSeam(
+    _SERVER,
+    "PolicyServer.GetActions",
+    "wrapped: another client gets no actions",
+    "a notion of which client is being served (one observation queue for all)",
+    _ONE_ROBOT_TEST,
+)
+SERVER_RESET = AttributeSeam(
+    _SERVER,
+    "PolicyServer._reset_server",
+    "wrapped: PAM's observation history is cleared with LeRobot's state",
+    "a policy hook at a client's reset",
+    _ONE_ROBOT_TEST,
+)
+SERVER_ENQUEUE_OBSERVATION = AttributeSeam(
+    _SERVER,
+    "PolicyServer._enqueue_observation",
+    "wrapped: every received observation joins PAM's history before LeRobot filters similar ones",
+    "an observation history at the control rate (the server predicts on some observations only)",
+    _HISTORY_TEST,
+)
+SERVER_PREPROCESSOR = AttributeSeam(
+    _SERVER,
+    "PolicyServer.preprocessor",
+    "the policy's preprocessor, run on the history's earlier observations",
+    "an observation history at the control rate (the server predicts on some observations only)",
+    _HISTORY_TEST,
+    set_by=f"{_SERVER}.PolicyServer.SendPolicyInstructions",
+)
+SERVER_LEROBOT_FEATURES = AttributeSeam(
+    _SERVER,
+    "PolicyServer.lerobot_features",
+    "the robot's features, to turn the history's raw observations into the policy's",
+    "an observation history at the control rate (the server predicts on some observations only)",
+    _HISTORY_TEST,
+    set_by=f"{_SERVER}.PolicyServer.SendPolicyInstructions",
+)
+RAW_OBSERVATION_TO_OBSERVATION = AttributeSeam(
+    "lerobot.async_inference.helpers",
+    "raw_observation_to_observation",
+    "called on the history's earlier observations, as LeRobot's server calls it on the current one",
+    "an observation history at the control rate (the server predicts on some observations only)",
+    _HISTORY_TEST,
+)
 REMOTE_RENAME_MAP = AttributeSeam(
     "lerobot.async_inference.helpers",
     "RemotePolicyConfig.rename_map",
@@ -489,6 +549,12 @@ SERVER_SEAMS = (
     SERVER_GET_ACTION_CHUNK,
     SERVER_PREDICT_ACTION_CHUNK,
     SERVER_IMAGE_FEATURES,
+    SERVER_READY,
+    SERVER_SEND_OBSERVATIONS,
+    SERVER_GET_ACTIONS,
+    SERVER_RESET,
+    SERVER_ENQUEUE_OBSERVATION,
+    RAW_OBSERVATION_TO_OBSERVATION,
     REMOTE_RENAME_MAP,
     REMOTE_FEATURES,
 )
