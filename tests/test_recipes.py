@@ -94,6 +94,23 @@ def test_auto_amp_inside_the_config_file_is_resolved_too(monkeypatch, tmp_path, 
     )
 
 
+def test_auto_amp_in_a_checkpoints_config_is_resolved_for_a_fine_tune(monkeypatch, tmp_path):
+    """A checkpoint whose config.json says "use_amp": "auto" (a recipe's choice carried with it): the
+    fine-tune on this CPU gets the resolved flag; LeRobot (which hands --policy.* flags to the checkpoint's
+    config without their prefix) takes it over the file's string."""
+    from lerobot.configs.policies import PreTrainedConfig
+
+    monkeypatch.setattr(precision, "native_bf16", lambda: False)
+    checkpoint = tmp_path / "ckpt"
+    checkpoint.mkdir()
+    config = json.loads((ROOT / "benchmarks/checkpoints/pusht_keypoints/pam_seed0/config.json").read_text())
+    (checkpoint / "config.json").write_text(json.dumps({**config, "use_amp": "auto", "device": "cpu"}))
+    argv = train.resolve_auto_amp(["x", f"--policy.path={checkpoint}"])
+    assert argv == ["x", f"--policy.path={checkpoint}", "--policy.use_amp=false"]
+    parsed = PreTrainedConfig.from_pretrained(checkpoint, cli_overrides=[argv[-1].replace("--policy.", "--")])
+    assert parsed.use_amp is False
+
+
 def test_explicit_amp_values_pass_through_untouched(monkeypatch):
     monkeypatch.setattr(precision, "native_bf16", lambda: True)
     for argv in (["x", "--policy.use_amp=false"], ["x", "--policy.use_amp=true"], ["x", "--steps=1"]):

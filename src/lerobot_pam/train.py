@@ -32,7 +32,7 @@ or under accelerate: ``accelerate launch -m lerobot_pam.train ...`` (README, "Mo
 One flag value is added: ``--policy.use_amp=auto`` becomes ``true`` where autocast pays (a CUDA device,
 or a CPU with native bf16: AMX or AVX512-BF16) and ``false`` elsewhere (an AVX2-only CPU, where bf16 is
 emulated and a step about 10x slower), before LeRobot parses the command line; ``"use_amp": "auto"`` in
-a ``--config_path`` file is resolved the same way. The shipped CPU recipes (``lerobot_pam/recipes``) are
+a ``--config_path`` file or a ``--policy.path`` checkpoint's config.json is resolved the same way. The shipped CPU recipes (``lerobot_pam/recipes``) are
 meant to run with it.
 """
 
@@ -86,11 +86,15 @@ def _flag_value(argv: list[str], flag: str) -> tuple[int, str] | None:
 
 
 def _config_file_policy(argv: list[str]) -> dict:
-    """The ``policy`` section of the ``--config_path`` file; {} without one."""
+    """The policy config a file gives this run: the ``--config_path`` file's ``policy`` section, else the
+    ``--policy.path`` checkpoint's config.json; {} without either."""
     config = _flag_value(argv, "--config_path")
-    if config is None or not Path(config[1]).is_file():
-        return {}
-    return json.loads(Path(config[1]).read_text()).get("policy", {}) or {}
+    if config is not None and Path(config[1]).is_file():
+        return json.loads(Path(config[1]).read_text()).get("policy", {}) or {}
+    checkpoint = _flag_value(argv, "--policy.path")
+    if checkpoint is not None and (Path(checkpoint[1]) / "config.json").is_file():
+        return json.loads((Path(checkpoint[1]) / "config.json").read_text())
+    return {}
 
 
 def _training_device(argv: list[str]) -> str:
@@ -109,8 +113,8 @@ def _training_device(argv: list[str]) -> str:
 def resolve_auto_amp(argv: list[str]) -> list[str]:
     """`argv` with ``--policy.use_amp=auto`` replaced by true (CUDA, or a CPU with native bf16) or false.
 
-    ``"use_amp": "auto"`` in the ``--config_path`` file, with no flag, gets the resolved flag appended
-    (a flag overrides the file before LeRobot decodes it)."""
+    ``"use_amp": "auto"`` in the ``--config_path`` file or the ``--policy.path`` checkpoint's config.json,
+    with no flag, gets the resolved flag appended (a flag overrides the file before LeRobot decodes it)."""
     found = _flag_value(argv, "--policy.use_amp")
     if found is None and str(_config_file_policy(argv).get("use_amp")).lower() == "auto":
         argv = [*argv, "--policy.use_amp=auto"]
