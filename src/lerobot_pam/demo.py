@@ -6,7 +6,10 @@
 3. a video of one rollout with the predicted sketch (orange) and action chunk (blue) drawn on,
 4. the same evaluation and video for the converged PAM that ships with the package
    (`lerobot_pam.checkpoints`, trained for 150 epochs on the 90 training demonstrations of
-   the full Push-T data), so a new user also sees a policy that works.
+   the full Push-T data), so a new user also sees a policy that works,
+5. and, in a clone of the repository, for the image PAM shipped under
+   `benchmarks/checkpoints/pusht_image/pam` (trained from the 96 x 96 camera of all 206
+   demonstrations on two CPU cores): a policy that sees what a real robot's camera sees.
 
 Each stage is LeRobot's own CLI run as a subprocess, exactly as a user would type it; the
 commands are printed so they can be rerun by hand.
@@ -22,10 +25,11 @@ import sys
 import time
 from pathlib import Path
 
-from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, embedded_dataset_root
+from lerobot_pam.datasets import EMBEDDED_REPO_IDS, KEYPOINTS, PIXELS, embedded_dataset_root
 
 BIN = Path(sys.executable).parent
 EVAL_SEED = 100000  # first env seed of every evaluation (the benchmarks' test seeds)
+IMAGE_CHECKPOINT = Path(__file__).resolve().parents[2] / "benchmarks" / "checkpoints" / "pusht_image" / "pam"
 
 
 def _run(cmd: list[str]) -> None:
@@ -57,13 +61,13 @@ def train_command(output_dir: Path, steps: int, batch_size: int, seed: int) -> l
     ]
 
 
-def eval_command(checkpoint: Path, output_dir: Path, episodes: int) -> list[str]:
+def eval_command(checkpoint: Path, output_dir: Path, episodes: int, obs_type: str = KEYPOINTS) -> list[str]:
     return [
         str(BIN / "lerobot-eval"),
         f"--policy.path={checkpoint}",
         "--policy.device=cpu",
         "--env.type=pusht",
-        f"--env.obs_type={KEYPOINTS}",
+        f"--env.obs_type={obs_type}",
         f"--eval.n_episodes={episodes}",
         f"--eval.batch_size={min(episodes, 5)}",
         "--eval.use_async_envs=false",
@@ -72,24 +76,23 @@ def eval_command(checkpoint: Path, output_dir: Path, episodes: int) -> list[str]
     ]
 
 
-def run_converged(output_dir: Path, episodes: int):
-    """lerobot-eval and a sketch video (of its best episode's env seed) for the shipped converged PAM."""
-    from lerobot_pam.checkpoints import shipped_checkpoint
+def run_shipped(checkpoint: Path, output_dir: Path, name: str, episodes: int, obs_type: str = KEYPOINTS):
+    """lerobot-eval and a sketch video (of its best episode's env seed) for a shipped PAM."""
     from lerobot_pam.viz import record_pusht_rollout
 
-    checkpoint = shipped_checkpoint()
-    eval_dir = output_dir / "converged_eval"
-    _run(eval_command(checkpoint, eval_dir, episodes))
+    eval_dir = output_dir / f"{name}_eval"
+    _run(eval_command(checkpoint, eval_dir, episodes, obs_type))
     info = json.loads((eval_dir / "eval_info.json").read_text())
     seed, coverage = best_episode_seed(info, EVAL_SEED)
     video = record_pusht_rollout(
-        checkpoint, output_dir / "converged_pam_sketch_rollout.mp4", KEYPOINTS, seed=seed
+        checkpoint, output_dir / f"{name}_pam_sketch_rollout.mp4", obs_type, seed=seed
     )
     return checkpoint, info["overall"], seed, coverage, video
 
 
-def print_converged(checkpoint: Path, overall: dict, seed: int, coverage: float, video) -> None:
-    print(f"\nconverged PAM   {checkpoint} (shipped with the package)")
+def print_shipped(title: str, checkpoint: Path, overall: dict, seed: int, coverage: float, video) -> None:
+    print(f"\n{title}")
+    print(f"checkpoint      {checkpoint}")
     print(
         f"lerobot-eval    coverage (avg_max_reward) {overall['avg_max_reward']:.3f}, success {overall['pc_success']:.0f}% "
         f"over {overall['n_episodes']} episodes"
@@ -121,6 +124,12 @@ def main(argv: list[str] | None = None) -> int:
         default=True,
         help="also evaluate the shipped converged PAM and draw its sketch video",
     )
+    parser.add_argument(
+        "--image",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also evaluate the shipped image PAM (in a clone of the repository) and draw its sketch video",
+    )
     args = parser.parse_args(argv)
     if args.output_dir.exists() and any(args.output_dir.iterdir()):
         parser.error(f"{args.output_dir} is not empty; pass --output-dir to a new folder or delete it.")
@@ -136,7 +145,13 @@ def main(argv: list[str] | None = None) -> int:
     video = record_pusht_rollout(
         checkpoint, args.output_dir / "pam_sketch_rollout.mp4", KEYPOINTS, seed=EVAL_SEED
     )
-    converged = run_converged(args.output_dir, args.eval_episodes) if args.converged else None
+    converged = image = None
+    if args.converged:
+        from lerobot_pam.checkpoints import shipped_checkpoint
+
+        converged = run_shipped(shipped_checkpoint(), args.output_dir, "converged", args.eval_episodes)
+    if args.image and IMAGE_CHECKPOINT.is_dir():
+        image = run_shipped(IMAGE_CHECKPOINT, args.output_dir, "image", args.eval_episodes, PIXELS)
     print("\n== PAM demo ==")
     print(f"checkpoint      {checkpoint}")
     print(
@@ -148,7 +163,11 @@ def main(argv: list[str] | None = None) -> int:
         "Trained on 4 embedded demonstrations for a few minutes: expect low coverage; the full recipe is in README."
     )
     if converged is not None:
-        print_converged(*converged)
+        print_shipped("converged PAM (keypoints, shipped with the package)", *converged)
+    if image is not None:
+        print_shipped("image PAM (from the 96 x 96 camera, shipped in benchmarks/checkpoints)", *image)
+    elif args.image:
+        print(f"\nimage PAM       not run: {IMAGE_CHECKPOINT} is there only in a clone of the repository.")
     return 0
 
 
