@@ -262,21 +262,25 @@ def test_lerobot_rollout_with_real_time_chunking(pixel_checkpoint, tmp_path):
     assert summary["actions"] >= 5  # the background thread kept the queue fed
 
 
+def sync_rollout(checkpoint: Path, *flags: str, instead_of: str) -> list[str]:
+    """lerobot-rollout (base strategy, sync) of `checkpoint` on ROLLOUT_FLAGS, those starting with
+    `instead_of` replaced by `flags`."""
+    kept = [flag for flag in ROLLOUT_FLAGS if not flag.startswith(instead_of)]
+    return [
+        str(BIN / "lerobot-rollout"),
+        "--strategy.type=base",
+        "--inference.type=sync",
+        f"--policy.path={checkpoint}",
+        *kept,
+        *flags,
+    ]
+
+
 @pytest.mark.slow
 def test_lerobot_rollout_at_another_rate_than_the_training_data_is_refused(pixel_checkpoint, tmp_path):
     """The checkpoint was trained on 10 fps data: --fps=30 is an error naming both rates and the flag,
     raised while the policy loads, before the robot connects."""
-    flags = [flag for flag in ROLLOUT_FLAGS if not flag.startswith("--fps")]
-    command = [
-        str(BIN / "lerobot-rollout"),
-        "--strategy.type=base",
-        "--inference.type=sync",
-        f"--policy.path={pixel_checkpoint}",
-        *flags,
-        "--fps=30",
-        "--duration=2",
-    ]
-    result = run(command, check=False)
+    result = run(sync_rollout(pixel_checkpoint, "--fps=30", "--duration=2", instead_of="--fps"), check=False)
     assert result.returncode != 0
     assert "trained on data recorded at 10 fps, and lerobot-rollout runs it at 30 fps" in result.stderr
     assert "(--fps=10)" in result.stderr and "Connecting robot" not in result.stderr
@@ -294,18 +298,14 @@ def test_lerobot_rollout_on_a_robot_with_another_state_is_refused_naming_the_fea
     problem = rendering.rendering_problem()
     if problem is not None:
         pytest.skip(f"no headless MuJoCo rendering: {problem}")
-    flags = [flag for flag in ROLLOUT_FLAGS if not flag.startswith("--robot.type")]
-    command = [
-        str(BIN / "lerobot-rollout"),
-        "--strategy.type=base",
-        "--inference.type=sync",
-        f"--policy.path={pixel_checkpoint}",
-        *flags,
+    command = sync_rollout(
+        pixel_checkpoint,
         "--robot.type=aloha_sim",
         "--robot.image_height=96",
         "--robot.image_width=96",
         "--duration=2",
-    ]
+        instead_of="--robot.type",
+    )
     result = run(command, check=False)
     assert result.returncode != 0
     assert "observation.state: trained on (2,)" in result.stderr and "observed (14,)" in result.stderr, (
