@@ -50,7 +50,10 @@ def test_paused_stops_the_trainer_and_lets_it_go_on(tmp_path):
             time.sleep(0.05)
         with paused("a test", under=tmp_path) as runs:
             assert runs == [run_dir]
-            assert process.status() == psutil.STATUS_STOPPED
+            assert process.status() == psutil.STATUS_STOPPED  # paused() waits until it is
+        deadline = time.time() + 5
+        while process.status() == psutil.STATUS_STOPPED and time.time() < deadline:  # SIGCONT lands async
+            time.sleep(0.01)
         assert process.status() != psutil.STATUS_STOPPED
         (pause,) = read_pauses(run_dir)
         assert pause["why"] == "a test" and pause["end"] >= pause["start"]

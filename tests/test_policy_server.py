@@ -256,17 +256,22 @@ def launch(cmd: list[str], log: Path, cwd: Path) -> subprocess.Popen:
 
 
 def stop(process: subprocess.Popen, sig: int = signal.SIGINT, timeout: float = 90) -> int:
-    """Signal `process` and wait for it; kill it if it has not exited within `timeout` seconds (the client's
-    shutdown took over 30 s once on 2 cores shared with four training and evaluation processes)."""
-    if process.poll() is None:
+    """Signal `process` and wait for it, signalling again every 5 s (a KeyboardInterrupt that lands inside
+    pymunk's cffi drawing callback is swallowed there: "Exception ignored from cffi callback"); kill it if
+    it has not exited within `timeout` seconds (the client's shutdown took over 30 s once on 2 cores
+    shared with four training and evaluation processes)."""
+    deadline = time.monotonic() + timeout
+    while process.poll() is None and time.monotonic() < deadline:
         process.send_signal(sig)
-    try:
-        return process.wait(timeout)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.wait(10)
-        name = signal.Signals(sig).name
-        raise AssertionError(f"{process.args[:3]} ignored {name} for {timeout} s") from None
+        try:
+            return process.wait(min(5.0, max(0.0, deadline - time.monotonic())))
+        except subprocess.TimeoutExpired:
+            continue
+    if process.poll() is not None:
+        return process.returncode
+    process.kill()
+    process.wait(10)
+    raise AssertionError(f"{process.args[:3]} ignored {signal.Signals(sig).name} for {timeout} s")
 
 
 def wait_until(condition, timeout: float, what: str, logs: list[Path]) -> None:
@@ -466,12 +471,10 @@ def test_two_robots_at_once_the_last_to_connect_is_served_and_nothing_mixes(serv
         )
         served = len(server.text())
         two = launch(client(server, second), second / "client.log", second)
-        wait_until(
-            lambda: len(server.chunks(served)) >= 3 and "Ignoring ipv" in server.text(served),
-            120,
-            "the second robot served and the first ignored",
-            [first / "client.log", second / "client.log", server.log],
-        )
+        logs = [first / "client.log", second / "client.log", server.log]
+        wait_until(lambda: "Ignoring ipv" in server.text(served), 120, "the first robot ignored", logs)
+        ignored = len(server.text())  # from here on every chunk is the second robot's
+        wait_until(lambda: len(server.chunks(ignored)) >= 3, 120, "the second robot's chunks", logs)
     finally:
         for process in (one, two):
             if process is not None:

@@ -63,6 +63,14 @@ def _signal_tree(process: psutil.Process, sig: int) -> None:
             member.send_signal(sig)
 
 
+def _wait_until_stopped(process: psutil.Process, timeout: float = 2.0) -> None:
+    """A SIGSTOP takes effect asynchronously: wait (briefly) until the kernel reports the process stopped."""
+    deadline = time.time() + timeout
+    with suppress(psutil.NoSuchProcess):
+        while process.status() != psutil.STATUS_STOPPED and time.time() < deadline:
+            time.sleep(0.01)
+
+
 @contextmanager
 def paused(why: str, under: Path | None = None) -> Iterator[list[Path]]:
     """Stop every training run of this machine (or those with their output dir `under` a folder), their
@@ -71,6 +79,7 @@ def paused(why: str, under: Path | None = None) -> Iterator[list[Path]]:
     trainers = [(p, d) for p, d in running_trainers() if under is None or d.is_relative_to(under)]
     for process, _ in trainers:
         _signal_tree(process, signal.SIGSTOP)
+        _wait_until_stopped(process)
     start = time.time()
     try:
         yield [run_dir for _, run_dir in trainers]

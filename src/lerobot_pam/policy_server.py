@@ -69,6 +69,8 @@ from lerobot_pam.seams import (
     require_supported_lerobot,
 )
 
+IGNORED_CLIENT_WAIT_S = 0.5  # how long a robot that is not being served waits for its empty reply
+
 
 @dataclass
 class PamPolicyServerConfig(PolicyServerConfig):
@@ -159,6 +161,9 @@ class PamPolicyServer(LeRobotPolicyServer):
 
     def GetActions(self, request, context):  # noqa: N802  (gRPC method name)
         if not self._served(context):
+            time.sleep(
+                IGNORED_CLIENT_WAIT_S
+            )  # as LeRobot's wait for an observation: no busy loop for the client
             return services_pb2.Empty()
         return super().GetActions(request, context)
 
