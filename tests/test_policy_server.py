@@ -255,18 +255,28 @@ def launch(cmd: list[str], log: Path, cwd: Path) -> subprocess.Popen:
         )
 
 
-def stop(process: subprocess.Popen, sig: int = signal.SIGINT, timeout: float = 90) -> int:
-    """Signal `process` and wait for it, signalling again every 5 s (a KeyboardInterrupt that lands inside
-    pymunk's cffi drawing callback is swallowed there: "Exception ignored from cffi callback"); kill it if
-    it has not exited within `timeout` seconds (the client's shutdown took over 30 s once on 2 cores
-    shared with four training and evaluation processes)."""
+SWALLOWED = "Exception ignored from cffi callback"  # a KeyboardInterrupt that pymunk's drawing callback ate
+
+
+def stop(
+    process: subprocess.Popen, sig: int = signal.SIGINT, timeout: float = 90, log: Path | None = None
+) -> int:
+    """Signal `process` and wait for it; kill it if it has not exited within `timeout` seconds (the client's
+    shutdown took over 30 s once on 2 cores shared with four training and evaluation processes). With the
+    process's `log`: signal again when the log shows the interrupt swallowed inside pymunk's cffi drawing
+    callback (never while a shutdown is under way, which a second Ctrl-C would cut short)."""
     deadline = time.monotonic() + timeout
-    while process.poll() is None and time.monotonic() < deadline:
+    swallowed = lambda: log.read_text().count(SWALLOWED) if log is not None and log.exists() else 0  # noqa: E731
+    seen = swallowed()
+    if process.poll() is None:
         process.send_signal(sig)
+    while process.poll() is None and time.monotonic() < deadline:
         try:
-            return process.wait(min(5.0, max(0.0, deadline - time.monotonic())))
+            return process.wait(min(2.0, max(0.0, deadline - time.monotonic())))
         except subprocess.TimeoutExpired:
-            continue
+            if swallowed() > seen:
+                seen = swallowed()
+                process.send_signal(sig)
     if process.poll() is not None:
         return process.returncode
     process.kill()
@@ -390,7 +400,7 @@ def run_episode(
     try:
         wait_until(reached, 120, f"a chunk for step {steps}", [log, server.log])
     finally:
-        stop(process)
+        stop(process, log=log)
     assert "Client stopped" in log.read_text()  # LeRobot's shutdown ran: robot disconnected, channel closed
     return json.loads((work / "summary.json").read_text()), server.text(offset)
 
@@ -476,9 +486,9 @@ def test_two_robots_at_once_the_last_to_connect_is_served_and_nothing_mixes(serv
         ignored = len(server.text())  # from here on every chunk is the second robot's
         wait_until(lambda: len(server.chunks(ignored)) >= 3, 120, "the second robot's chunks", logs)
     finally:
-        for process in (one, two):
+        for process, folder in ((one, first), (two, second)):
             if process is not None:
-                stop(process)
+                stop(process, log=folder / "client.log")
     log = server.text(offset)
     assert "this server serves one robot at a time" in log
     assert "Error in StreamActions" not in log and "without #" not in log
