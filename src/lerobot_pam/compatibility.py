@@ -129,12 +129,10 @@ def observation_shape_mismatches(
         value = observation.get(name)
         if value is None or not hasattr(value, "shape"):
             continue
-        trained = tuple(trained)
-        if len(trained) == 3:  # (C, H, W)
-            if value.ndim < 3 or value.shape[-3] != trained[0]:
-                differ[name] = (trained, tuple(value.shape[-3:]))
-        elif tuple(value.shape[value.ndim - len(trained) :]) != trained:
-            differ[name] = (trained, tuple(value.shape[max(value.ndim - max(len(trained), 1), 0) :]))
+        trained, observed = tuple(trained), tuple(value.shape[value.ndim - len(trained) :])
+        camera = len(trained) == 3  # (C, H, W): channels only
+        if (observed[:1] != trained[:1]) if camera else (observed != trained):
+            differ[name] = (trained, observed)
     return differ
 
 
