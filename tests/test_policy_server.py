@@ -27,7 +27,13 @@ from lerobot_pam.remote_checks import accepts_connections, require_free_port, re
 RENAME = {"observation.images.top": "observation.image"}  # pusht_sim's camera -> the Push-T checkpoint's
 PUSHT_SIM = {"x.pos": float, "y.pos": float, "top": (96, 96, 3)}  # PushTSim.observation_features
 STEPS = 30  # control steps each episode runs before the client is stopped
-ENV = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
+ENV = {
+    **os.environ,
+    "HF_HUB_OFFLINE": "1",
+    "PYTHONWARNINGS": "ignore",
+    "OMP_NUM_THREADS": "1",
+    "PYTHONFAULTHANDLER": "1",  # a process that has to be aborted prints where each thread was
+}
 
 
 def robot_features(observation_features: dict = PUSHT_SIM) -> dict[str, dict]:
@@ -229,6 +235,85 @@ def test_a_second_robot_is_ignored_while_the_first_is_served(tmp_path, monkeypat
     assert server._client == "b" and server.GetActions(None, FakeContext("a")) == services_pb2.Empty()
 
 
+def ready_during(server, peer: str, then) -> None:
+    """Make `then()` run just after `peer`'s next call passes the served check: another robot's Ready
+    landing between a call's check and its use of the queue, as it can under gRPC's thread pool."""
+    begin = server._begin_call
+
+    def begin_then(context):
+        served = begin(context)
+        if context.peer() == peer:
+            server._begin_call = begin  # once
+            then()
+        return served
+
+    server._begin_call = begin_then
+
+
+def in_another_thread(function, *args):
+    import threading
+
+    result = []
+    thread = threading.Thread(target=lambda: result.append(function(*args)))
+    thread.start()
+    thread.join()
+    return result[0]
+
+
+def test_a_call_begun_before_another_robots_ready_changes_nothing_after_it(tmp_path, monkeypatch):
+    """b says Ready while a's calls are under way: a's observation is not queued for b, a's observation
+    taken before the Ready is not predicted for anyone, and b's must-go observation that a's stale call
+    took from the queue goes back to b, its timestep uncounted (else b would wait forever: its client
+    sends the next must-go only after a chunk, and LeRobot skips a timestep it counted as predicted)."""
+    import pickle
+
+    from lerobot.transport import services_pb2
+    from lerobot.transport.utils import send_bytes_in_chunks
+
+    def stream(obs):
+        return send_bytes_in_chunks(pickle.dumps(obs), services_pb2.Observation, silent=True)
+
+    server = pam_server(tmp_path, monkeypatch)
+    a, b = FakeContext("a"), FakeContext("b")
+    server._enqueue_observation(timed(0, must_go=True))
+    server._predict_action_chunk(timed(0, must_go=True))
+    assert server.last_processed_obs is not None
+
+    # a's observation passed the check, then b said Ready: it reaches neither the queue nor the history
+    ready_during(server, "a", lambda: server.Ready(None, b))
+    assert server.SendObservations(stream(timed(17)), a) == services_pb2.Empty()
+    assert server._client == "b" and server.observation_queue.empty() and not server._history
+    assert server.last_processed_obs is None  # b's observations are never compared with a's
+
+    # a's GetActions passed the check, then b's must-go observation arrived: a takes it, b gets it back
+    server.Ready(None, a)  # a reconnects and is served again
+
+    def b_ready_and_must_go():
+        server.Ready(None, b)
+        in_another_thread(server.SendObservations, stream(timed(0, must_go=True)), b)
+
+    ready_during(server, "a", b_ready_and_must_go)
+    reply = server.GetActions(None, a)
+    assert pickle.loads(reply.data) == []  # a, no longer served, gets no actions
+    assert 0 not in server._predicted_timesteps and server.observation_queue.qsize() == 1
+    chunk = pickle.loads(in_another_thread(server.GetActions, None, b).data)
+    assert [action.get_timestep() for action in chunk] == list(range(len(chunk))) and chunk  # b's, from 0
+
+    # a took its own observation before b's Ready and predicts after it: nobody gets it
+    server.Ready(None, a)
+    server._enqueue_observation(timed(9, must_go=True))
+    queue, get = server.observation_queue, server.observation_queue.get
+
+    def get_then_b_ready(*args, **kwargs):
+        obs = get(*args, **kwargs)
+        server.Ready(None, b)
+        return obs
+
+    queue.get = get_then_b_ready
+    assert pickle.loads(server.GetActions(None, a).data) == []
+    assert server.observation_queue.empty() and 9 not in server._predicted_timesteps
+
+
 # ---------------------------------------------------------------------------------- over loopback
 
 
@@ -279,9 +364,14 @@ def stop(
                 process.send_signal(sig)
     if process.poll() is not None:
         return process.returncode
-    process.kill()
-    process.wait(10)
-    raise AssertionError(f"{process.args[:3]} ignored {signal.Signals(sig).name} for {timeout} s")
+    process.send_signal(signal.SIGABRT)  # PYTHONFAULTHANDLER: every thread's stack into its log
+    try:
+        process.wait(10)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait(10)
+    stacks = f"; its log ends:\n{log.read_text()[-6000:]}" if log is not None and log.exists() else ""
+    raise AssertionError(f"{process.args[:3]} ignored {signal.Signals(sig).name} for {timeout} s{stacks}")
 
 
 def wait_until(condition, timeout: float, what: str, logs: list[Path]) -> None:
@@ -341,7 +431,7 @@ def server(tmp_path_factory):
         assert process.poll() is None, log.read_text()[-3000:]
         yield Server(process, port, log, sketch_log, checkpoint)
     finally:
-        stop(process, signal.SIGTERM)
+        stop(process, signal.SIGTERM, log=log)
     assert "lerobot-pam-policy-server stopped." in log.read_text()
 
 

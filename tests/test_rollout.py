@@ -94,6 +94,32 @@ def test_pusht_sim_follows_the_robot_contract(tmp_path):
     assert summary["actions"] == 3 and len(summary["episodes"]) == 2 and summary["achieved_hz"] > 0
 
 
+def test_a_ctrl_c_inside_the_simulator_is_raised_when_its_step_returns(tmp_path):
+    """cffi prints and drops an exception raised in a callback (pymunk draws Push-T through them): a
+    Ctrl-C landing there must still stop the robot, raised once the step returns, and the robot's
+    state is the step's (nothing half-done)."""
+    import contextlib
+    import signal
+
+    robot = pusht_robot(tmp_path)
+    robot.connect()
+    step = robot.env.step
+
+    def step_with_ctrl_c_in_a_callback(action):
+        with contextlib.suppress(BaseException):  # what cffi does with an exception in a callback
+            signal.raise_signal(signal.SIGINT)  # the handler runs here, as inside pymunk's callback
+        return step(action)
+
+    robot.env.step = step_with_ctrl_c_in_a_callback
+    with pytest.raises(KeyboardInterrupt):
+        robot.send_action({"x.pos": 100.0, "y.pos": 100.0})
+    assert robot.episodes[-1].steps == 1 and len(robot.action_times) == 1
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Python's own, back in place
+    robot.env.step = step
+    robot.send_action({"x.pos": 100.0, "y.pos": 100.0})  # no interrupt left pending
+    robot.disconnect()
+
+
 @pytest.mark.slow
 def test_aloha_sim_robot(tmp_path):
     from lerobot_robot_pam_sim import AlohaSim, AlohaSimConfig

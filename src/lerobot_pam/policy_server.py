@@ -62,7 +62,11 @@ from lerobot_pam.seams import (
     RAW_OBSERVATION_TO_OBSERVATION,
     SERVE,
     SERVER_ACTIONS_PER_CHUNK,
+    SERVER_LAST_PROCESSED_OBS,
     SERVER_LEROBOT_FEATURES,
+    SERVER_OBSERVATION_QUEUE,
+    SERVER_PREDICTED_TIMESTEPS,
+    SERVER_PREDICTED_TIMESTEPS_LOCK,
     SERVER_PREPROCESSOR,
     SERVER_SEAMS,
     SUPPORTED_POLICIES,
@@ -109,7 +113,11 @@ class PamPolicyServer(LeRobotPolicyServer):
       that sends only when its queue runs low) is refused, naming the flag;
     * serves one robot at a time, as LeRobot's server does, and keeps to it: the client that said
       Ready last is served, another's observations and requests are ignored (logged once), and PAM's
-      history, queues and sketch change under one lock, so a reconnect during a call mixes nothing;
+      history, queues and sketch change under one lock, so a reconnect during a call mixes nothing: a
+      call begun before another robot's Ready changes nothing after it (its observation is dropped; an
+      observation of the new robot that it took from the queue goes back, uncounted, so that robot's
+      first must-go observation is never lost), and the new robot's observations are never compared
+      with the old one's;
     * logs each chunk's latency and where its sketch ends, and appends the sketch to ``--sketch_log``.
     """
 
@@ -118,9 +126,19 @@ class PamPolicyServer(LeRobotPolicyServer):
         self._history: dict[int, object] = {}  # timestep -> the newest TimedObservation received for it
         self._client: str | None = None  # the peer that said Ready last: the robot being served
         self._ignored: set[str] = set()  # other peers, each logged once
+        self._generation = 0  # how many Readys so far: a call is current while it matches
+        self._call = threading.local()  # .generation: the Ready the call this thread serves began under
+        self._admitted: list[object] = []  # observations queued since the last Ready (the newest few)
         self._last_chunk_step: int | None = None  # the observation timestep of the last chunk served
         super().__init__(config)
-        SERVER_ACTIONS_PER_CHUNK.of(self)  # read by _get_action_chunk: a later LeRobot's rename fails here
+        for seam in (
+            SERVER_ACTIONS_PER_CHUNK,
+            SERVER_OBSERVATION_QUEUE,
+            SERVER_PREDICTED_TIMESTEPS,
+            SERVER_PREDICTED_TIMESTEPS_LOCK,
+            SERVER_LAST_PROCESSED_OBS,
+        ):
+            seam.of(self)  # read or reset below: a later LeRobot's rename fails here, not in a call
         self.rename_map: dict[str, str] = {}
         self._sketch: torch.Tensor | None = None  # (P, d_q) decoded path of the chunk being predicted
         self._sketch_names: list[str] | None = None
@@ -132,12 +150,39 @@ class PamPolicyServer(LeRobotPolicyServer):
         """LeRobot's reset for a new client; that client is the one served from now on."""
         with self._pam_lock:
             self._client, self._ignored = context.peer(), set()
+            self._generation += 1
             return super().Ready(request, context)
 
     def _reset_server(self) -> None:
         with self._pam_lock:
             super()._reset_server()
-            self._history, self._last_chunk_step = {}, None
+            self._history, self._last_chunk_step, self._admitted = {}, None, []
+            self.last_processed_obs = None  # LeRobot keeps it: the next robot's would be compared with it
+
+    def _begin_call(self, context) -> bool:
+        """Whether `context`'s peer is served; the call this thread serves is stamped with the current Ready."""
+        with self._pam_lock:
+            self._call.generation = self._generation
+            return self._served(context)
+
+    def _call_is_current(self) -> bool:
+        """Whether the call this thread serves began under the latest Ready (direct calls always are)."""
+        generation = getattr(self._call, "generation", None)
+        return generation is None or generation == self._generation
+
+    def _return_stale(self, obs) -> None:
+        """A call begun before the latest Ready took `obs` from the queue: LeRobot already counted its
+        timestep as predicted. Uncount it; and where `obs` is the served robot's (queued since that Ready),
+        put it back unless a newer one is waiting, or that robot, whose observation it was, would wait for
+        a chunk that never comes (its client sends must-go observations only after receiving one)."""
+        with SERVER_PREDICTED_TIMESTEPS_LOCK.of(self):
+            SERVER_PREDICTED_TIMESTEPS.of(self).discard(obs.get_timestep())
+        queue = SERVER_OBSERVATION_QUEUE.of(self)
+        if any(admitted is obs for admitted in self._admitted) and queue.empty():
+            queue.put_nowait(obs)
+        self.logger.info(
+            f"Observation #{obs.get_timestep()} was taken by a call begun before the latest Ready"
+        )
 
     def _served(self, context) -> bool:
         """Whether `context`'s peer is the robot being served (else logged once and ignored)."""
@@ -153,19 +198,23 @@ class PamPolicyServer(LeRobotPolicyServer):
         return False
 
     def SendObservations(self, request_iterator, context):  # noqa: N802  (gRPC method name)
-        if not self._served(context):
-            for _ in request_iterator:  # drain the stream, so the client's call ends normally
-                pass
-            return services_pb2.Empty()
-        return super().SendObservations(request_iterator, context)
+        try:
+            if not self._begin_call(context):
+                for _ in request_iterator:  # drain the stream, so the client's call ends normally
+                    pass
+                return services_pb2.Empty()
+            return super().SendObservations(request_iterator, context)
+        finally:
+            self._call.generation = None
 
     def GetActions(self, request, context):  # noqa: N802  (gRPC method name)
-        if not self._served(context):
-            time.sleep(
-                IGNORED_CLIENT_WAIT_S
-            )  # as LeRobot's wait for an observation: no busy loop for the client
-            return services_pb2.Empty()
-        return super().GetActions(request, context)
+        try:
+            if not self._begin_call(context):
+                time.sleep(IGNORED_CLIENT_WAIT_S)  # as LeRobot's wait for an observation: no busy loop
+                return services_pb2.Empty()
+            return super().GetActions(request, context)
+        finally:
+            self._call.generation = None
 
     # ------------------------------------------------------------------ the observation history
 
@@ -174,22 +223,31 @@ class PamPolicyServer(LeRobotPolicyServer):
         whether to predict on it. With a history to keep (n_obs_steps > 1) the client sends every
         observation, so PAM replans as select_action does: n_action_steps after the last chunk's
         observation, or when the client's queue has run dry (must_go)."""
+        with self._pam_lock:  # against Ready: an observation sent before it is not queued after it
+            if not self._call_is_current():
+                return False  # the previous robot's, arrived after another said Ready
+            if self._keeps_for_history_only(obs):
+                return False
+            queued = super()._enqueue_observation(obs)
+            if queued:
+                self._admitted = [*self._admitted[-3:], obs]
+            return queued
+
+    def _keeps_for_history_only(self, obs) -> bool:
+        """PAM's history takes `obs`; whether it is not a replanning step (PAM with n_obs_steps > 1)."""
         if not isinstance(self.policy, PamPolicy):
-            return super()._enqueue_observation(obs)
+            return False
         config, step = self.policy.config, obs.get_timestep()
-        with self._pam_lock:
-            self._history[step] = obs
-            keep = config.n_obs_steps + config.n_action_steps  # a replanning window, for late arrivals
-            self._history = {kept: o for kept, o in self._history.items() if kept > max(self._history) - keep}
-            last = self._last_chunk_step
-        if (
+        self._history[step] = obs
+        keep = config.n_obs_steps + config.n_action_steps  # a replanning window, for late arrivals
+        self._history = {kept: o for kept, o in self._history.items() if kept > max(self._history) - keep}
+        last = self._last_chunk_step
+        return (
             config.n_obs_steps > 1
             and not obs.must_go
             and last is not None
             and step < last + config.n_action_steps
-        ):
-            return False  # kept for the history; not a replanning step
-        return super()._enqueue_observation(obs)
+        )
 
     def _past_observations(self, timestep: int) -> list[dict[str, torch.Tensor]]:
         """The preprocessed observations of the n_obs_steps - 1 control steps before `timestep` (none
@@ -220,11 +278,11 @@ class PamPolicyServer(LeRobotPolicyServer):
 
     def SendPolicyInstructions(self, request, context):  # noqa: N802  (gRPC method name)
         """LeRobot's policy loading, with the rename map filled in and the robot's features checked."""
-        if not self._served(context):
-            context.abort(
-                grpc.StatusCode.FAILED_PRECONDITION, "lerobot-pam-policy-server serves another robot"
-            )
         with self._pam_lock:
+            if not self._served(context):
+                context.abort(
+                    grpc.StatusCode.FAILED_PRECONDITION, "lerobot-pam-policy-server serves another robot"
+                )
             return self._send_policy_instructions(request, context)
 
     def _send_policy_instructions(self, request, context):
@@ -288,6 +346,9 @@ class PamPolicyServer(LeRobotPolicyServer):
     def _predict_action_chunk(self, observation_t):
         """LeRobot's chunk prediction, timed, under the lock; for PAM the chunk is logged and its sketch saved."""
         with self._pam_lock:
+            if not self._call_is_current():
+                self._return_stale(observation_t)
+                return []  # to the robot no longer served, which LeRobot's client reads as no actions
             start, self._timestep = time.perf_counter(), observation_t.get_timestep()
             chunk = super()._predict_action_chunk(observation_t)
             self._last_chunk_step = self._timestep

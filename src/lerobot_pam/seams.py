@@ -497,6 +497,41 @@ SERVER_RESET = AttributeSeam(
     "a policy hook at a client's reset",
     _ONE_ROBOT_TEST,
 )
+_STALE_CALL_TEST = (
+    "tests/test_policy_server.py::test_a_call_begun_before_another_robots_ready_changes_nothing_after_it"
+)
+SERVER_OBSERVATION_QUEUE = AttributeSeam(
+    _SERVER,
+    "PolicyServer.observation_queue",
+    "an observation a call begun before another robot's Ready took from it goes back to it",
+    "a notion of which client is being served (one observation queue for all)",
+    _STALE_CALL_TEST,
+    set_by=f"{_SERVER}.PolicyServer._reset_server",
+)
+SERVER_PREDICTED_TIMESTEPS = AttributeSeam(
+    _SERVER,
+    "PolicyServer._predicted_timesteps",
+    "a timestep a stale call counted as predicted is uncounted (else the robot's next must-go never comes)",
+    "a notion of which client is being served (one observation queue for all)",
+    _STALE_CALL_TEST,
+    set_by=f"{_SERVER}.PolicyServer._reset_server",
+)
+SERVER_PREDICTED_TIMESTEPS_LOCK = AttributeSeam(
+    _SERVER,
+    "PolicyServer._predicted_timesteps_lock",
+    "held while a stale call's timestep is uncounted, as LeRobot holds it",
+    "a notion of which client is being served (one observation queue for all)",
+    _STALE_CALL_TEST,
+    set_by=f"{_SERVER}.PolicyServer.__init__",
+)
+SERVER_LAST_PROCESSED_OBS = AttributeSeam(
+    _SERVER,
+    "PolicyServer.last_processed_obs",
+    "cleared at a client's Ready: a new robot's observations are never compared with another's",
+    "a reset of the similarity filter's reference when a client connects",
+    _STALE_CALL_TEST,
+    set_by=f"{_SERVER}.PolicyServer._predict_action_chunk",
+)
 SERVER_ENQUEUE_OBSERVATION = AttributeSeam(
     _SERVER,
     "PolicyServer._enqueue_observation",

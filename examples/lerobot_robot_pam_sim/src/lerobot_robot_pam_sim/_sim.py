@@ -10,6 +10,10 @@ The simulator resets itself, with the next seed, at the first `get_observation` 
 succeeded or `episode_length` control steps elapsed; `episodes` records each episode and
 `action_times` the wall-clock time of every `send_action`, from which `summary()` gives the
 achieved control rate. With `summary_path` set, `disconnect` writes that summary as JSON.
+
+A Ctrl-C that lands while the simulator steps is raised when the step returns (`deferred_interrupt`):
+pymunk draws Push-T's frames through cffi callbacks, and cffi prints and drops an exception raised
+inside one, a KeyboardInterrupt included, so the robot client would run on past it.
 """
 
 from __future__ import annotations
@@ -17,7 +21,11 @@ from __future__ import annotations
 import abc
 import json
 import logging
+import signal
+import threading
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -27,6 +35,25 @@ from lerobot.robots.robot import Robot
 from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
 
 logger = logging.getLogger(__name__)
+
+
+@contextmanager
+def deferred_interrupt() -> Iterator[None]:
+    """Hold SIGINT for the block and deliver it, through the handler it would have met, at its end.
+    Only the main thread receives signals (and may set handlers): elsewhere the block just runs."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if held and callable(previous):
+            previous(signal.SIGINT, None)  # Python's default handler: KeyboardInterrupt, here
+        elif held and previous == signal.SIG_DFL:
+            signal.raise_signal(signal.SIGINT)
 
 
 @dataclass
@@ -107,9 +134,10 @@ class SimRobot(Robot, abc.ABC):
         if not self.is_connected:
             raise DeviceNotConnectedError(f"{self} is not connected.")
         seed, self._next_seed = self._next_seed, self._next_seed + 1
-        self._observation, self.last_info = self.env.reset(seed=seed)
-        self.episodes.append(SimEpisode(seed=seed))
-        self._needs_reset = False
+        with deferred_interrupt():
+            self._observation, self.last_info = self.env.reset(seed=seed)
+            self.episodes.append(SimEpisode(seed=seed))
+            self._needs_reset = False
 
     def get_observation(self) -> dict[str, Any]:
         if not self.is_connected:
@@ -134,15 +162,16 @@ class SimRobot(Robot, abc.ABC):
         vector = np.array([float(action[f"{name}.pos"]) for name in self.joint_names])
         vector = self._clip_action(vector)
         self.action_times.append(time.perf_counter())
-        self._observation, reward, terminated, truncated, self.last_info = self.env.step(vector)
-        episode = self.episodes[-1]
-        episode.steps += 1
-        episode.max_reward = max(episode.max_reward, float(reward))
-        episode.success = episode.success or bool(self.last_info.get("is_success", False))
-        length = self.config.episode_length
-        self._needs_reset = (self.config.reset_on_success and episode.success) or (
-            length > 0 and episode.steps >= length
-        )
+        with deferred_interrupt():  # the step and its bookkeeping, whole
+            self._observation, reward, terminated, truncated, self.last_info = self.env.step(vector)
+            episode = self.episodes[-1]
+            episode.steps += 1
+            episode.max_reward = max(episode.max_reward, float(reward))
+            episode.success = episode.success or bool(self.last_info.get("is_success", False))
+            length = self.config.episode_length
+            self._needs_reset = (self.config.reset_on_success and episode.success) or (
+                length > 0 and episode.steps >= length
+            )
         return {f"{name}.pos": float(value) for name, value in zip(self.joint_names, vector, strict=True)}
 
     def summary(self) -> dict:
