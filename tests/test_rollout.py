@@ -86,12 +86,16 @@ def test_pusht_sim_follows_the_robot_contract(tmp_path):
     sent = robot.send_action({"x.pos": 1000.0, "y.pos": -5.0})
     assert sent == {"x.pos": 512.0, "y.pos": 0.0}  # clipped to the workspace
     robot.send_action(sent)
-    robot.send_action(sent)
-    robot.get_observation()  # 3 steps = episode_length: the simulator resets with the next seed
+    assert not (tmp_path / "summary.json").exists()
+    robot.send_action(sent)  # 3 steps = episode_length: the episode is done, its summary written
+    written = json.loads((tmp_path / "summary.json").read_text())
+    assert [(e["seed"], e["steps"], e["done"]) for e in written["episodes"]] == [(100000, 3, True)]
+    robot.get_observation()  # the simulator resets with the next seed
     assert [(e.seed, e.steps) for e in robot.episodes] == [(100000, 3), (100001, 0)]
     robot.disconnect()
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["actions"] == 3 and len(summary["episodes"]) == 2 and summary["achieved_hz"] > 0
+    assert [e["done"] for e in summary["episodes"]] == [True, False]
 
 
 def test_a_ctrl_c_inside_the_simulator_is_raised_when_its_step_returns(tmp_path):

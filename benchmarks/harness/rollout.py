@@ -40,10 +40,10 @@ def image_checkpoint(layers: int, width: int, work: Path, log: Path) -> Path:
     return path
 
 
-def rollout(ckpt: Path, mode: str, steps: int, args, summary: Path, log: Path) -> dict:
-    """`lerobot-rollout` of `ckpt` on the simulated Push-T robot for --duration s at --fps, sync or rtc, K =
-    `steps`; its achieved rate and action count (from the robot's `summary` file) and wall time."""
-    summary.unlink(missing_ok=True)
+def rollout_command(ckpt: Path, mode: str, steps: int, args, summary: Path, duration: float) -> list[str]:
+    """`lerobot-rollout` of `ckpt` on the simulated Push-T robot for `duration` s (0: until Ctrl-C) at --fps,
+    sync or rtc (--rtc-execution-horizon, --rtc-queue-threshold), K = `steps`, the robot's summary to
+    `summary`."""
     cmd = [
         str(BIN / "lerobot-rollout"),
         "--strategy.type=base",
@@ -55,7 +55,7 @@ def rollout(ckpt: Path, mode: str, steps: int, args, summary: Path, log: Path) -
         "--play_sounds=false",
         '--rename_map={"observation.images.top": "observation.image"}',
         "--return_to_initial_position=false",
-        f"--duration={args.duration:g}",
+        f"--duration={duration:g}",
         f"--robot.summary_path={summary}",
         f"--policy.num_inference_steps={steps}",
     ]
@@ -64,6 +64,14 @@ def rollout(ckpt: Path, mode: str, steps: int, args, summary: Path, log: Path) -
             f"--inference.rtc.execution_horizon={args.rtc_execution_horizon}",
             f"--inference.queue_threshold={args.rtc_queue_threshold}",
         ]
+    return cmd
+
+
+def rollout(ckpt: Path, mode: str, steps: int, args, summary: Path, log: Path) -> dict:
+    """`lerobot-rollout` of `ckpt` on the simulated Push-T robot for --duration s at --fps, sync or rtc, K =
+    `steps`; its achieved rate and action count (from the robot's `summary` file) and wall time."""
+    summary.unlink(missing_ok=True)
+    cmd = rollout_command(ckpt, mode, steps, args, summary, args.duration)
     start = time.perf_counter()
     run_logged(cmd, log, threads=args.threads)
     data = json.loads(summary.read_text())

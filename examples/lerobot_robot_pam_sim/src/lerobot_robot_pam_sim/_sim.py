@@ -9,7 +9,8 @@ is an `(H, W, 3)` uint8 feature (routed to `observation.images.<camera>`).
 The simulator resets itself, with the next seed, at the first `get_observation` after the task
 succeeded or `episode_length` control steps elapsed; `episodes` records each episode and
 `action_times` the wall-clock time of every `send_action`, from which `summary()` gives the
-achieved control rate. With `summary_path` set, `disconnect` writes that summary as JSON.
+achieved control rate. With `summary_path` set, that summary is written as JSON at the end of every
+episode (`done` marks the finished ones: a driver can stop the robot after N) and on `disconnect`.
 
 A Ctrl-C that lands while the simulator steps is raised when the step returns (`deferred_interrupt`):
 pymunk draws Push-T's frames through cffi callbacks, and cffi prints and drops an exception raised
@@ -62,6 +63,7 @@ class SimEpisode:
     steps: int = 0
     max_reward: float = 0.0
     success: bool = False
+    done: bool = False  # ended: succeeded (with reset_on_success) or ran episode_length steps
 
 
 class SimRobot(Robot, abc.ABC):
@@ -172,6 +174,9 @@ class SimRobot(Robot, abc.ABC):
             self._needs_reset = (self.config.reset_on_success and episode.success) or (
                 length > 0 and episode.steps >= length
             )
+            episode.done = self._needs_reset
+        if episode.done:
+            self.write_summary()
         return {f"{name}.pos": float(value) for name, value in zip(self.joint_names, vector, strict=True)}
 
     def summary(self) -> dict:
@@ -206,7 +211,14 @@ class SimRobot(Robot, abc.ABC):
             len(self.episodes),
             sum(e.success for e in self.episodes),
         )
-        if self.config.summary_path:
-            path = Path(self.config.summary_path)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(json.dumps(summary, indent=2))
+        self.write_summary(summary)
+
+    def write_summary(self, summary: dict | None = None) -> None:
+        """`summary()` to `summary_path` (when set), through a file beside it: a reader never sees half."""
+        if not self.config.summary_path:
+            return
+        path = Path(self.config.summary_path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_name(path.name + ".tmp")
+        partial.write_text(json.dumps(summary or self.summary(), indent=2))
+        partial.replace(path)

@@ -27,7 +27,9 @@ class AlohaSimConfig(RobotConfig):
     camera: str = "top"
     image_height: int = 480
     image_width: int = 640
-    summary_path: str | None = None  # on disconnect, write episodes and achieved control rate (JSON)
+    summary_path: str | None = (
+        None  # episodes and achieved control rate (JSON), after each episode and on disconnect
+    )
 
     def __post_init__(self):
         super().__post_init__()

@@ -22,4 +22,6 @@ class PushTSimConfig(RobotConfig):
     reset_on_success: bool = True  # reset when the block covers the target (gym_pusht's success)
     camera: str = "top"  # camera name: the policy sees `observation.images.<camera>`
     image_size: int = 96  # camera resolution (Push-T policies are trained on 96 x 96)
-    summary_path: str | None = None  # on disconnect, write episodes and achieved control rate (JSON)
+    summary_path: str | None = (
+        None  # episodes and achieved control rate (JSON), after each episode and on disconnect
+    )
