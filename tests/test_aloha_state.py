@@ -67,7 +67,7 @@ def test_plugin_is_discovered_and_maps_features_for_both_tasks():
     held = config_class(task="AlohaTransferCube-v0", action_repeat=REPEAT)
     assert held.fps == 10 and held.episode_length == 80  # 8 s at 10 Hz
     assert held.gym_kwargs["action_repeat"] == REPEAT and held.gym_kwargs["max_episode_steps"] == 80
-    assert held.gym_kwargs["action_interpolation"] == "linear" and held.gym_kwargs["render_shadows"] is True
+    assert held.gym_kwargs["action_interpolation"] == "linear" and held.gym_kwargs["render_shadows"] is None
 
 
 @pytest.mark.parametrize(

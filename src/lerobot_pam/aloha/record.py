@@ -42,6 +42,18 @@ succeed at the policy's own control rate are kept.
 
     lerobot-pam-record-aloha --obs-type state --subsample 5 --repo-id local/aloha_state_tc \\
         --root data/aloha_state_tc --num-episodes 50 --task transfer_cube
+
+Camera mode (``--obs-type camera``): as state mode (the same env, rate and interpolation), but
+observed as a real robot is, through the top camera and the joints, with no object pose:
+  ``observation.state`` (14) and ``action`` (14) as above, and
+  ``observation.images.top`` video: the env's own observation frame, rendered at ``--image-size``
+      (default 96x128) with its camera settings (no shadows, no multisampling), exactly what
+      ``lerobot-eval --env.type=aloha_state --env.obs_type=pixels_agent_pos
+      --env.observation_height=H --env.observation_width=W`` shows the policy (up to the video
+      codec's loss).
+
+    lerobot-pam-record-aloha --obs-type camera --subsample 10 --repo-id local/aloha_camera_tc \\
+        --root data/aloha_camera_tc --num-episodes 50 --task transfer_cube
 """
 
 from __future__ import annotations
@@ -58,10 +70,12 @@ import numpy as np
 
 from lerobot_pam.aloha import ensure_mujoco_gl
 from lerobot_pam.aloha.expert import ENV_FPS, STATE_NAMES, TASK_PROMPTS, TASKS, make_expert
+from lerobot_pam.aloha.state_env import OBSERVATION_SIZE
 
 DEFAULT_IMAGE_SIZE = (120, 160)
 DEFAULT_CAMERAS = ("top",)
-OBS_TYPES = ("image", "state")
+OBS_TYPES = ("image", "state", "camera")
+STATE_ENV_OBS_TYPES = {"state": "state", "camera": "pixels_agent_pos"}  # the AlohaStateEnv behind each
 RECORDING_FILE = "pam_recording.json"  # next to meta/: task, seeds kept and tried, rate, sizes
 
 
@@ -92,36 +106,43 @@ def state_features(task: str) -> dict[str, dict]:
     }
 
 
+def observed_features(observation: dict) -> dict[str, np.ndarray]:
+    """An :class:`AlohaStateEnv` observation as the dataset's features (object state, or camera frames)."""
+    features = {"observation.state": observation["agent_pos"].astype(np.float32)}
+    if "environment_state" in observation:
+        features["observation.environment_state"] = observation["environment_state"].astype(np.float32)
+    for camera, frame in observation.get("pixels", {}).items():
+        features[f"observation.images.{camera}"] = frame
+    return features
+
+
 def run_state_episode(env, task: str, seed: int) -> tuple[dict[str, np.ndarray], dict]:
     """One scripted episode through an :class:`AlohaStateEnv` (which holds each command for its
-    ``action_repeat`` physics steps); returns (frames: feature -> (T, ...) float32 array, info).
+    ``action_repeat`` physics steps); returns (frames: feature -> (T, ...) array, info).
 
-    Frame t is the observation before control step t and the command held over it: the expert's
-    command for the last physics step of the interval. info as in :func:`run_episode`, with
-    `env_steps` counted in physics steps and `first_success_step` in control steps.
+    Frame t is the observation before control step t (object state or camera frames, as the env
+    observes) and the command held over it: the expert's command for the last physics step of the
+    interval. info as in :func:`run_episode`, with `env_steps` counted in physics steps and
+    `first_success_step` in control steps.
     """
     k = env.unwrapped.action_repeat
     observation, _ = env.reset(seed=seed)
     expert = make_expert(task)
     expert.reset(env)
-    states, env_states, actions = [], [], []
+    observed, actions = [], []
     first_success, max_reward, step = None, 0.0, 0
     while not expert.done:
         for _ in range(k):
             action = expert.act()  # the plan at 50 Hz; the interval's last command is the one held
-        states.append(observation["agent_pos"].astype(np.float32))
-        env_states.append(observation["environment_state"].astype(np.float32))
+        observed.append(observed_features(observation))
         actions.append(action.astype(np.float32))
         observation, reward, _, _, info = env.step(action)  # keeps going after success, to the script's end
         step += 1
         max_reward = max(max_reward, float(reward))
         if info["is_success"] and first_success is None:
             first_success = step
-    frames = {
-        "observation.state": np.stack(states),
-        "observation.environment_state": np.stack(env_states),
-        "action": np.stack(actions),
-    }
+    frames = {key: np.stack([frame[key] for frame in observed]) for key in observed[0]}
+    frames["action"] = np.stack(actions)
     info = {
         "success": first_success is not None,
         "first_success_step": first_success,
@@ -201,7 +222,8 @@ def record(
 ) -> dict:
     """Record `num_episodes` successful scripted episodes; returns a summary dict (also saved as
     ``<root>/pam_recording.json``). `obs_type` "state" records object state and renders nothing
-    (`cameras` and `image_size` are then unused)."""
+    (`cameras` and `image_size` are then unused); "camera" records the top camera at `image_size`
+    as the state env observes it (`cameras` unused)."""
     ensure_mujoco_gl()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.utils.constants import HF_LEROBOT_HOME
@@ -224,13 +246,20 @@ def record(
     root = Path(root).expanduser() if root is not None else HF_LEROBOT_HOME / repo_id
     prepare_root(root, overwrite)
 
-    state = obs_type == "state"
+    state = obs_type in STATE_ENV_OBS_TYPES  # through AlohaStateEnv, each command held k physics steps
     if state:
         from lerobot_pam.aloha.state_env import AlohaStateEnv
 
-        cameras = ()
-        env = AlohaStateEnv(task, action_repeat=subsample, action_interpolation=action_interpolation)
-        features = state_features(task)
+        cameras = ("top",) if obs_type == "camera" else ()
+        env = AlohaStateEnv(
+            task,
+            action_repeat=subsample,
+            action_interpolation=action_interpolation,
+            obs_type=STATE_ENV_OBS_TYPES[obs_type],
+            observation_height=image_size[0],
+            observation_width=image_size[1],
+        )
+        features = aloha_features(cameras, image_size) if cameras else state_features(task)
     else:
         env = make_env(task, cameras=cameras)
         features = aloha_features(cameras, image_size)
@@ -243,6 +272,10 @@ def record(
         robot_type="aloha",
         use_videos=bool(cameras),
     )
+    camera_render = None  # the state env's frames: the settings lerobot-eval must render them with
+    if state and cameras:
+        quality = env.unwrapped.physics.model.vis.quality
+        camera_render = {"shadowsize": int(quality.shadowsize), "offsamples": int(quality.offsamples)}
     kept, failed, tried = [], [], 0
     start = time.perf_counter()
     bar = tqdm(total=num_episodes, desc=f"Recording {TASKS[task]}", unit="ep", disable=not progress)
@@ -289,7 +322,8 @@ def record(
         f"(AlohaStateEnv action_repeat={subsample}, action_interpolation={action_interpolation})"
         if state
         else "the expert's 50 Hz commands, every subsample-th frame kept",
-        "image_size": None if state else list(image_size),
+        "image_size": list(image_size) if cameras else None,
+        "camera_render": camera_render,
         "cameras": list(cameras),
         "seconds": round(time.perf_counter() - start, 1),
     }
@@ -358,17 +392,22 @@ def build_parser() -> argparse.ArgumentParser:
         default="image",
         help="image: camera frames (lerobot-eval --env.type=aloha); state: object poses as "
         "observation.environment_state, nothing rendered, each command held for --subsample "
-        "physics steps (lerobot-eval --env.type=aloha_state --env.action_repeat=k)",
+        "physics steps (lerobot-eval --env.type=aloha_state --env.action_repeat=k); camera: as state, "
+        "with the top camera rendered at --image-size (default 96x128) instead of object poses "
+        "(lerobot-eval --env.type=aloha_state --env.obs_type=pixels_agent_pos)",
     )
     parser.add_argument(
         "--action-interpolation",
         choices=("linear", "hold"),
         default=None,
-        help="state: how each action spreads over its --subsample physics steps (default linear: "
-        "from the previous action; hold: unchanged); evaluate with the same",
+        help="state, camera: how each action spreads over its --subsample physics steps (default "
+        "linear: from the previous action; hold: unchanged); evaluate with the same",
     )
     parser.add_argument(
-        "--image-size", type=_size, default=None, help="HxW of the stored frames (default 120x160)"
+        "--image-size",
+        type=_size,
+        default=None,
+        help="HxW of the stored frames (default 120x160; camera: 96x128, rendered at that size)",
     )
     parser.add_argument(
         "--cameras",
@@ -394,19 +433,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         subsample = ENV_FPS // args.fps
     else:
         subsample = args.subsample or 1
-    state = args.obs_type == "state"
+    state, camera = args.obs_type == "state", args.obs_type == "camera"
     if state and (args.cameras is not None or args.image_size is not None):
         parser.error(
-            "--cameras and --image-size apply to --obs-type image; a state recording renders nothing"
+            "--cameras and --image-size apply to --obs-type image or camera; a state recording renders nothing"
         )
-    if not state and args.action_interpolation is not None:
+    if camera and args.cameras is not None:
+        parser.error("--obs-type camera records the top camera (the one the env observes); drop --cameras")
+    if args.obs_type == "image" and args.action_interpolation is not None:
         parser.error(
-            "--action-interpolation applies to --obs-type state (image recordings keep the 50 Hz commands)"
+            "--action-interpolation applies to --obs-type state or camera (image recordings keep the 50 Hz "
+            "commands)"
         )
     args.action_interpolation = args.action_interpolation or "linear"
     cameras = [] if state else (args.cameras if args.cameras is not None else list(DEFAULT_CAMERAS))
-    image_size = args.image_size or DEFAULT_IMAGE_SIZE
-    repo_id = args.repo_id or f"local/aloha_{'state_' if state else ''}{args.task}"
+    image_size = args.image_size or (OBSERVATION_SIZE if camera else DEFAULT_IMAGE_SIZE)
+    repo_id = (
+        args.repo_id or f"local/aloha_{'' if args.obs_type == 'image' else args.obs_type + '_'}{args.task}"
+    )
     try:
         summary = record(
             repo_id,
@@ -430,7 +474,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"(failed seeds: {summary['failed_seeds'] or 'none'}) at {summary['fps']} fps -> {summary['root']} "
         f"in {summary['seconds']} s"
     )
-    if summary["episodes"] and state:
+    if summary["episodes"] and camera:
+        h, w = image_size
+        print(
+            f"Train PAM on it, then evaluate with the same camera, size and rate:\n"
+            f"  lerobot-train --policy.type=pam --dataset.repo_id={repo_id} --dataset.root={summary['root']}\n"
+            f"  lerobot-eval --policy.path=<checkpoint> --env.type=aloha_state --env.task={TASKS[args.task]} "
+            f"--env.obs_type=pixels_agent_pos --env.observation_height={h} --env.observation_width={w} "
+            f"--env.action_repeat={subsample} --env.action_interpolation={args.action_interpolation}"
+        )
+    elif summary["episodes"] and state:
         print(
             f"Train PAM on it, then evaluate at the same rate:\n"
             f"  lerobot-train --policy.type=pam --dataset.repo_id={repo_id} --dataset.root={summary['root']}\n"

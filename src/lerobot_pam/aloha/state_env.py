@@ -1,14 +1,28 @@
-"""gym_aloha with privileged object state instead of camera frames, at a chosen control rate.
+"""gym_aloha at a chosen control rate, observed through object state or through a small camera frame.
 
 :class:`AlohaStateEnv` runs gym_aloha's own ``AlohaEnv`` (same MuJoCo model, physics, reward
 and success rule) with its cameras switched off (:func:`lerobot_pam.aloha.env.set_cameras`
-with no camera), and observes
+with no camera), and observes (``obs_type="state"``, the default)
 
   ``agent_pos`` (14,) float64: gym_aloha's ``agent_pos``, per arm (left first) 6 joint angles
       (rad) and the normalized gripper (0 closed .. 1 open), named :data:`STATE_NAMES`;
   ``environment_state`` (7,) or (14,) float64: the free objects' poses, gym_aloha's
       ``env_state`` (``qpos[16:]``): position xyz (m) then orientation quaternion wxyz, for the
       cube (TransferCube) or the peg then the socket (Insertion); named :data:`ENV_STATE_NAMES`.
+
+or (``obs_type="pixels_agent_pos"``: what a real robot has, no object pose)
+
+  ``agent_pos`` (14,) float64: as above;
+  ``pixels`` ``{camera: (observation_height, observation_width, 3) uint8}``: the ``top`` camera,
+      rendered at that size (96 x 128 by default), not rendered at 480 x 640 and resized.
+
+Camera observations render without shadows and without multisampling unless asked
+(``render_shadows``, ``render_antialias``; both default to on for state observations, whose
+only frames are videos). With software OpenGL a 96 x 128 top frame then costs ~8 ms, against
+~60 ms with gym_aloha's 4096^2 shadow map and 4x multisampling (2-vCPU AMD EPYC, llvmpipe). Both
+settings are read once, when the first frame creates the GL context, and hold for every frame of
+the env: observations and ``render()`` alike. The recorder builds its env from the same arguments,
+so the frames it stores are the frames ``lerobot-eval`` shows the policy.
 
 Control rate: each ``step(action)`` spans ``action_repeat`` (k) physics steps of 0.02 s, so the
 policy runs at 50 / k Hz. ``action_interpolation`` says what the joint-position actuators are
@@ -29,8 +43,8 @@ episode then terminates, as gym_aloha's does. All k steps always run. A command 
 MuJoCo diverge (``PhysicsError``) ends the episode as terminated and failed (reward 0,
 ``info["physics_error"] = True``) instead of raising; the next ``reset`` starts clean.
 
-Nothing is rendered while stepping. ``render()`` draws the ``top`` camera on demand (what
-``lerobot-eval`` calls for its videos), at ``visualization_height`` x ``visualization_width``.
+With state observations nothing is rendered while stepping. ``render()`` draws the ``top`` camera
+on demand (what ``lerobot-eval`` calls for its videos), at ``visualization_height`` x ``visualization_width``.
 With software OpenGL a 480x640 frame costs ~0.08 s, mostly gym_aloha's 4096^2 shadow map;
 ``render_shadows=False`` drops the shadows (measured: 0.03 s at 480x640, 0.02 s at 240x320).
 ``metadata["render_fps"]`` is the control rate, so videos play in real time.
@@ -56,6 +70,8 @@ ENV_STATE_NAMES = {
 GYM_TASKS = {gym_task: task for task, gym_task in TASKS.items()}  # "AlohaTransferCube-v0" -> "transfer_cube"
 ACTION_REPEATS = tuple(k for k in range(1, ENV_FPS + 1) if ENV_FPS % k == 0)  # integer control rates
 INTERPOLATIONS = ("linear", "hold")
+OBS_TYPES = ("state", "pixels_agent_pos")
+OBSERVATION_SIZE = (96, 128)  # camera observations: height, width (the 480 x 640 frame's aspect)
 
 
 def task_name(task: str) -> str:
@@ -84,6 +100,15 @@ def check_interpolation(action_interpolation: str) -> str:
     return action_interpolation
 
 
+def check_obs_type(obs_type: str) -> str:
+    if obs_type not in OBS_TYPES:
+        raise ValueError(
+            f"obs_type must be one of {list(OBS_TYPES)} (object poses, or the top camera and the joints), "
+            f"got {obs_type!r}."
+        )
+    return obs_type
+
+
 def held_commands(
     previous: np.ndarray, action: np.ndarray, action_repeat: int, action_interpolation: str
 ) -> np.ndarray:
@@ -110,7 +135,11 @@ class AlohaStateEnv(gym.Env):
         visualization_width: int = 640,
         visualization_height: int = 480,
         camera: str = "top",
-        render_shadows: bool = True,
+        render_shadows: bool | None = None,
+        obs_type: str = "state",
+        observation_height: int = OBSERVATION_SIZE[0],
+        observation_width: int = OBSERVATION_SIZE[1],
+        render_antialias: bool | None = None,
     ):
         ensure_mujoco_gl()
         from gym_aloha.env import AlohaEnv
@@ -125,6 +154,14 @@ class AlohaStateEnv(gym.Env):
         self.task_description = TASK_PROMPTS[self.task]
         self.action_repeat = check_action_repeat(action_repeat)
         self.action_interpolation = check_interpolation(action_interpolation)
+        self.obs_type = check_obs_type(obs_type)
+        self.observation_height, self.observation_width = observation_height, observation_width
+        for name, value in (
+            ("observation_height", observation_height),
+            ("observation_width", observation_width),
+        ):
+            if not isinstance(value, int) or not 8 <= value <= 1024:
+                raise ValueError(f"{name} must be a whole number of pixels in 8..1024, got {value!r}.")
         self.render_mode = render_mode
         self.visualization_width, self.visualization_height, self.camera = (
             visualization_width,
@@ -137,15 +174,22 @@ class AlohaStateEnv(gym.Env):
         self._env = (
             self._aloha._env
         )  # the dm_control env: the expert and the sketch projector read its physics
-        if not render_shadows:  # read when the first render creates the GL context
-            self.physics.model.vis.quality.shadowsize = 0
-        env_dim = len(ENV_STATE_NAMES[self.task])
-        self.observation_space = spaces.Dict(
-            {
-                "agent_pos": spaces.Box(-1000.0, 1000.0, shape=(len(STATE_NAMES),), dtype=np.float64),
-                "environment_state": spaces.Box(-1000.0, 1000.0, shape=(env_dim,), dtype=np.float64),
-            }
-        )
+        full = self.obs_type == "state"  # only videos: gym_aloha's own look; observations: fast
+        quality = self.physics.model.vis.quality  # read when the first render creates the GL context
+        if not (full if render_shadows is None else render_shadows):
+            quality.shadowsize = 0
+        if not (full if render_antialias is None else render_antialias):
+            quality.offsamples = 0
+        agent_pos = spaces.Box(-1000.0, 1000.0, shape=(len(STATE_NAMES),), dtype=np.float64)
+        if full:
+            env_dim = len(ENV_STATE_NAMES[self.task])
+            env_state = spaces.Box(-1000.0, 1000.0, shape=(env_dim,), dtype=np.float64)
+            self.observation_space = spaces.Dict({"agent_pos": agent_pos, "environment_state": env_state})
+        else:
+            frame = spaces.Box(0, 255, shape=(observation_height, observation_width, 3), dtype=np.uint8)
+            self.observation_space = spaces.Dict(
+                {"agent_pos": agent_pos, "pixels": spaces.Dict({camera: frame})}
+            )
         self.action_space = self._aloha.action_space
         self._last_observation: dict[str, np.ndarray] | None = None
         self._command: np.ndarray | None = None  # the last action sent (the interpolation's start)
@@ -154,13 +198,21 @@ class AlohaStateEnv(gym.Env):
     def physics(self):
         return self._env.physics
 
-    def _observe(self, agent_pos: np.ndarray) -> dict[str, np.ndarray]:
-        observation = {
-            "agent_pos": np.asarray(agent_pos, dtype=np.float64).copy(),
-            "environment_state": np.asarray(self._env.task.get_env_state(self.physics), dtype=np.float64),
-        }
+    def _observe(self, agent_pos: np.ndarray) -> dict:
+        observation = {"agent_pos": np.asarray(agent_pos, dtype=np.float64).copy()}
+        if self.obs_type == "state":
+            observation["environment_state"] = np.asarray(
+                self._env.task.get_env_state(self.physics), dtype=np.float64
+            )
+        else:
+            frame = self._frame(self.observation_height, self.observation_width)
+            observation["pixels"] = {self.camera: frame}
         self._last_observation = observation
         return observation
+
+    def _frame(self, height: int, width: int) -> np.ndarray:
+        """The camera's frame now, (height, width, 3) uint8, C-contiguous (MuJoCo can hand out negative strides)."""
+        return np.ascontiguousarray(self.physics.render(height=height, width=width, camera_id=self.camera))
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -202,10 +254,7 @@ class AlohaStateEnv(gym.Env):
 
     def render(self) -> np.ndarray:
         """The camera frame now, (visualization_height, visualization_width, 3) uint8."""
-        frame = self.physics.render(
-            height=self.visualization_height, width=self.visualization_width, camera_id=self.camera
-        )
-        return np.ascontiguousarray(frame)  # MuJoCo can hand out negative-stride views
+        return self._frame(self.visualization_height, self.visualization_width)
 
     def close(self) -> None:
         self._aloha.close()

@@ -1,4 +1,4 @@
-"""LeRobot env plugin `aloha_state`: gym_aloha with object state instead of camera frames.
+"""LeRobot env plugin `aloha_state`: gym_aloha at a chosen control rate, with object state or a small camera frame.
 
 LeRobot's `register_third_party_plugins()` imports this module (the distribution is named
 `lerobot_env_aloha_state`); importing it registers `AlohaStateEnvConfig` as

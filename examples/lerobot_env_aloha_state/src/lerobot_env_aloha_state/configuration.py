@@ -18,6 +18,13 @@ Features: `agent_pos` (14, the joint positions) -> `observation.state`; `environ
 `observation.environment_state`; `action` (14). Frames are rendered only by `render()`
 (lerobot-eval's videos of its first 10 episodes), at `visualization_height` x
 `visualization_width`; `--env.render_shadows=false` makes them ~3x cheaper on a CPU.
+
+`--env.obs_type=pixels_agent_pos`: the top camera and the joints, no object pose (what a real
+robot has). `pixels/top` -> `observation.images.top`, rendered at `observation_height` x
+`observation_width` (default 96 x 128), without shadows or multisampling unless
+`--env.render_shadows` / `--env.render_antialias` say otherwise (~8 ms a frame on a CPU instead of
+~60). Record the training data with `lerobot-pam-record-aloha --obs-type camera` at the same
+size, rate and settings: the recorder builds the same env.
 """
 
 from __future__ import annotations
@@ -26,13 +33,15 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
-from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_STATE
+from lerobot.utils.constants import ACTION, OBS_ENV_STATE, OBS_IMAGES, OBS_STATE
 
 ENV_FPS = 50  # gym_aloha's physics control rate (DT = 0.02 s)
 EPISODE_SECONDS = 8
 GYM_NAMESPACE = "lerobot_env_aloha_state"
 TASKS = {"AlohaTransferCube-v0": "transfer_cube", "AlohaInsertion-v0": "insertion"}
 INTERPOLATIONS = ("linear", "hold")  # lerobot_pam.aloha.state_env.INTERPOLATIONS
+OBS_TYPES = ("state", "pixels_agent_pos")  # lerobot_pam.aloha.state_env.OBS_TYPES
+CAMERA = "top"
 ENV_STATE_DIMS = {"AlohaTransferCube-v0": 7, "AlohaInsertion-v0": 14}  # 7 per free object
 
 
@@ -47,7 +56,11 @@ class AlohaStateEnvConfig(EnvConfig):
     render_mode: str = "rgb_array"
     visualization_width: int = 640
     visualization_height: int = 480
-    render_shadows: bool = True  # false: videos without shadows, ~3x cheaper to render on a CPU
+    obs_type: str = "state"  # or "pixels_agent_pos": the top camera and the joints, no object pose
+    observation_height: int = 96  # camera observations (pixels_agent_pos)
+    observation_width: int = 128
+    render_shadows: bool | None = None  # default: on for state (videos only), off for camera observations
+    render_antialias: bool | None = None  # 4x multisampling; default as render_shadows
     features: dict[str, PolicyFeature] = field(
         default_factory=lambda: {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(14,)),
@@ -55,7 +68,12 @@ class AlohaStateEnvConfig(EnvConfig):
         }
     )
     features_map: dict[str, str] = field(
-        default_factory=lambda: {ACTION: ACTION, "agent_pos": OBS_STATE, "environment_state": OBS_ENV_STATE}
+        default_factory=lambda: {
+            ACTION: ACTION,
+            "agent_pos": OBS_STATE,
+            "environment_state": OBS_ENV_STATE,
+            f"pixels/{CAMERA}": f"{OBS_IMAGES}.{CAMERA}",
+        }
     )
 
     def __post_init__(self):
@@ -84,9 +102,22 @@ class AlohaStateEnvConfig(EnvConfig):
             raise ValueError(
                 f"--env.episode_length counts control steps and must be >= 1, got {self.episode_length}."
             )
-        self.features["environment_state"] = PolicyFeature(
-            type=FeatureType.ENV, shape=(ENV_STATE_DIMS[self.task],)
-        )
+        if self.obs_type not in OBS_TYPES:
+            raise ValueError(
+                f"--env.obs_type must be one of {list(OBS_TYPES)} (object poses, or the top camera and the "
+                f"joints), got {self.obs_type!r}."
+            )
+        if self.obs_type == "state":
+            self.features["environment_state"] = PolicyFeature(
+                type=FeatureType.ENV, shape=(ENV_STATE_DIMS[self.task],)
+            )
+        else:
+            size = (self.observation_height, self.observation_width)
+            if not all(isinstance(side, int) and 8 <= side <= 1024 for side in size):
+                raise ValueError(
+                    f"--env.observation_height/--env.observation_width must be 8..1024 pixels, got {size}."
+                )
+            self.features[f"pixels/{CAMERA}"] = PolicyFeature(type=FeatureType.VISUAL, shape=(*size, 3))
 
     @property
     def package_name(self) -> str:
@@ -101,5 +132,9 @@ class AlohaStateEnvConfig(EnvConfig):
             "visualization_width": self.visualization_width,
             "visualization_height": self.visualization_height,
             "render_shadows": self.render_shadows,
+            "render_antialias": self.render_antialias,
+            "obs_type": self.obs_type,
+            "observation_height": self.observation_height,
+            "observation_width": self.observation_width,
             "max_episode_steps": self.episode_length,
         }
