@@ -1,8 +1,13 @@
-"""Bimanual benchmark with object state (issue #13): PAM vs the action-only switch on gym_aloha.
+"""Bimanual benchmark with object state (issue #13) or from the top camera (issue #36): PAM vs the
+action-only switch on gym_aloha.
 
 The policy observes the 14 joint positions and the object poses (``--env.type=aloha_state``,
-no camera), so the comparison isolates what the sketch adds at CPU cost. The sketch covers the
-12 arm joints; both grippers are excluded by name and stay in the action stream.
+no camera), so the comparison isolates what the sketch adds at CPU cost. With ``--obs-type camera``
+it observes the joints and the top camera instead, no object pose (``--env.obs_type=pixels_agent_pos``,
+rendered at --image-size, recorded with ``lerobot-pam-record-aloha --obs-type camera``), through the
+image encoder of --crop and --encoder-width with one observation frame; its work dir and results are
+``aloha_camera_<task>``. The sketch covers the 12 arm joints; both grippers are excluded by name and
+stay in the action stream.
 
 Stages (each skipped when its output exists, so rerunning the same command resumes):
   1. data: per control rate k (``--repeats``), `lerobot-pam-record-aloha --obs-type state
@@ -12,9 +17,9 @@ Stages (each skipped when its output exists, so rerunning the same command resum
   2. audit: `lerobot-pam-audit` on each recording; M = --num-control-points, else the audit's
      recommendation (else 12).
   3. pilot (sizes the budget and picks k): for each budget of --pilot-budgets in turn, train the
-     action-only arm at every k for that many steps and evaluate it on --pilot-episodes episodes
+     --pilot-arms (default the action-only arm; camera: both) at every k for that many steps and evaluate it on --pilot-episodes episodes
      with env seeds --pilot-seed.. (disjoint from the final evaluation's seeds). The first
-     budget where some k reaches --target success is chosen, with the k that scored best there
+     budget where some k (and some pilot arm) reaches --target success is chosen, with the k that scored best there
      (ties: the higher control rate). If no budget reaches it, the largest budget and its best
      k are used, and the report says so. --repeat and --steps skip the pilot.
   4. train: both arms (pam, action_only = `--policy.use_sketch=false`) on the chosen data, same
@@ -31,6 +36,7 @@ Results go to --results (benchmarks/results/aloha_state_<task>.json) after every
 stage) and writes the stage histogram and learning curves next to the results.
 
     nohup .venv/bin/python benchmarks/bench_aloha_state.py > bench_runs/aloha_state.log 2>&1 &   # the real run
+    nohup .venv/bin/python benchmarks/bench_aloha_state.py --obs-type camera > bench_runs/aloha_camera.log 2>&1 &
     .venv/bin/python benchmarks/bench_aloha_state.py --report
     .venv/bin/python benchmarks/bench_aloha_state.py --ship      # final checkpoints -> benchmarks/checkpoints/
     .venv/bin/python benchmarks/bench_aloha_state.py --smoke --work-dir /tmp/aloha_state_smoke     # minutes
@@ -83,7 +89,11 @@ def data_root(args, repeat: int) -> Path:
 
 
 def repo_id(args, repeat: int) -> str:
-    return f"local/aloha_state_{args.task}_k{repeat}"
+    return f"local/aloha_{args.obs_type}_{args.task}_k{repeat}"
+
+
+def size_flag(size: tuple[int, int]) -> str:
+    return f"{size[0]}x{size[1]}"
 
 
 def ensure_data(args, repeat: int, heldout: bool = False) -> dict:
@@ -94,13 +104,18 @@ def ensure_data(args, repeat: int, heldout: bool = False) -> dict:
     wanted = {
         "episodes": episodes,
         "subsample": repeat,
-        "obs_type": "state",
+        "obs_type": args.obs_type,
         "task": args.task,
         "action_interpolation": args.interpolation,
     }
+    camera = []
+    if args.obs_type == "camera":
+        wanted["image_size"] = list(args.image_size)
+        camera = [f"--image-size={size_flag(args.image_size)}"]
     cmd = [
         str(BIN / "lerobot-pam-record-aloha"),
-        "--obs-type=state",
+        f"--obs-type={args.obs_type}",
+        *camera,
         f"--repo-id={repo_id(args, repeat)}{tag}",
         f"--root={root}",
         f"--num-episodes={episodes}",
@@ -151,6 +166,11 @@ def control_points(args, audit: dict) -> int:
 
 
 def policy_flags(args, num_control_points: int) -> list[str]:
+    camera = []
+    if args.obs_type == "camera":  # the image Push-T recipe's encoder: one frame, ResNet18 narrowed
+        crop = f"[{args.crop[0]},{args.crop[1]}]"
+        camera = ["--policy.n_obs_steps=1", f"--policy.crop_shape={crop}"]
+        camera.append(f"--policy.vision_backbone_width={args.encoder_width}")
     return [
         "--policy.type=pam",
         "--policy.device=cpu",
@@ -162,6 +182,7 @@ def policy_flags(args, num_control_points: int) -> list[str]:
         f"--policy.scheduler_warmup_steps={args.warmup}",
         f"--policy.optimizer_lr={args.lr}",
         f"--policy.use_amp={str(args.amp).lower()}",
+        *camera,
     ]
 
 
@@ -200,6 +221,7 @@ def eval_command(
         f"--env.task={GYM_TASKS[args.task]}",
         f"--env.action_repeat={repeat}",
         f"--env.action_interpolation={args.interpolation}",
+        *camera_env_flags(args),
         "--env.render_shadows=false",
         "--env.visualization_width=320",
         "--env.visualization_height=240",
@@ -209,6 +231,17 @@ def eval_command(
         "--eval.use_async_envs=false",
         f"--seed={seed}",
         f"--output_dir={out}",
+    ]
+
+
+def camera_env_flags(args) -> list[str]:
+    """The camera env's observation flags (the recorder's size; its render settings are the env's defaults)."""
+    if args.obs_type != "camera":
+        return []
+    return [
+        "--env.obs_type=pixels_agent_pos",
+        f"--env.observation_height={args.image_size[0]}",
+        f"--env.observation_width={args.image_size[1]}",
     ]
 
 
@@ -228,37 +261,46 @@ def evaluate(args, repeat: int, run: str, checkpoint: Path, out: str, episodes: 
 # ----------------------------------------------------------------------------- pilot
 
 
+def pilot_name(arm: str, repeat: int, budget: int) -> str:
+    """A pilot run's key (action-only keeps the unprefixed name of the first pilots' results)."""
+    return f"{'' if arm == 'action_only' else arm + '_'}k{repeat}_s{budget}"
+
+
 def pilot(args, audits: dict[int, dict]) -> dict:
-    """Train action-only per (budget, k) until some k reaches the target; returns the choice."""
+    """Train the pilot arms per (budget, k) until some k reaches the target; returns the choice."""
     runs: dict[str, dict] = load_results(args.results).get("pilot", {}).get("runs", {})
     chosen = None
+    cells = [(repeat, arm) for repeat in args.repeats for arm in args.pilot_arms]
     for budget in args.pilot_budgets:
 
-        def one(repeat: int, budget: int = budget) -> tuple[int, dict]:
-            name = f"pilot_k{repeat}_s{budget}"
-            checkpoint = train(
-                args, name, "action_only", repeat, budget, control_points(args, audits[repeat])
-            )
-            return repeat, evaluate(
-                args, repeat, name, checkpoint, name, args.pilot_episodes, args.pilot_seed
-            )
+        def one(cell: tuple[int, str], budget: int = budget) -> tuple[tuple[int, str], dict]:
+            repeat, arm = cell
+            name = f"pilot_{pilot_name(arm, repeat, budget)}"
+            checkpoint = train(args, name, arm, repeat, budget, control_points(args, audits[repeat]))
+            return cell, evaluate(args, repeat, name, checkpoint, name, args.pilot_episodes, args.pilot_seed)
 
-        with ThreadPoolExecutor(max_workers=min(args.parallel, len(args.repeats))) as pool:
-            scored = dict(pool.map(one, args.repeats))
-        for repeat, result in scored.items():
-            runs[f"k{repeat}_s{budget}"] = {"repeat": repeat, "steps": budget, **success_summary(result)}
+        with ThreadPoolExecutor(max_workers=min(args.parallel, len(cells))) as pool:
+            scored = dict(pool.map(one, cells))
+        for (repeat, arm), result in scored.items():
+            runs[pilot_name(arm, repeat, budget)] = {
+                "repeat": repeat,
+                "steps": budget,
+                "arm": arm,
+                **success_summary(result),
+            }
             say(
-                f"pilot k={repeat} ({50 // repeat} Hz), {budget} steps: action-only {result['pc_success']:.0f}% success"
+                f"pilot k={repeat} ({50 // repeat} Hz), {budget} steps: {arm} {result['pc_success']:.0f}% success"
             )
         update_results(args.results, pilot={"runs": runs})
-        best = max(args.repeats, key=lambda k: (scored[k]["pc_success"], -k))
-        chosen = {"repeat": best, "steps": budget, "pc_success": scored[best]["pc_success"]}
+        best_of = {k: max(scored[(k, arm)]["pc_success"] for arm in args.pilot_arms) for k in args.repeats}
+        best = max(args.repeats, key=lambda k: (best_of[k], -k))
+        chosen = {"repeat": best, "steps": budget, "pc_success": best_of[best]}
         if scored[best]["pc_success"] >= 100 * args.target:
             chosen["reached_target"] = True
             break
         chosen["reached_target"] = False
     chosen["rule"] = (
-        f"first budget of {args.pilot_budgets} at which action-only reaches {100 * args.target:.0f}% on "
+        f"first budget of {args.pilot_budgets} at which {' or '.join(args.pilot_arms)} reaches {100 * args.target:.0f}% on "
         f"{args.pilot_episodes} pilot episodes (env seeds {args.pilot_seed}..), at the best k of {args.repeats}"
     )
     update_results(args.results, pilot={"runs": runs, "chosen": chosen})
@@ -318,8 +360,8 @@ def ship(args) -> None:
     chosen = results.get("pilot", {}).get("chosen") or {"repeat": args.repeat}
     repeat = chosen["repeat"]
     for arm, result in results.get("arms", {}).items():
-        dest = REPO / "benchmarks" / "checkpoints" / f"aloha_state_{args.task}" / f"{arm}_k{repeat}"
-        out = f"outputs/eval/aloha_state_{args.task}_{arm}"
+        dest = REPO / "benchmarks" / "checkpoints" / f"aloha_{args.obs_type}_{args.task}" / f"{arm}_k{repeat}"
+        out = f"outputs/eval/aloha_{args.obs_type}_{args.task}_{arm}"
         export_checkpoint(
             REPO / result["checkpoint"],
             dest,
@@ -344,7 +386,8 @@ def protocol(
     args, repeat: int, steps: int, num_control_points: int, data: dict, pilot_choice: dict | None
 ) -> dict:
     return {
-        "task": f"gym_aloha {GYM_TASKS[args.task]} through --env.type=aloha_state (agent_pos 14 + object poses, no camera)",
+        "task": f"gym_aloha {GYM_TASKS[args.task]} through --env.type=aloha_state ({observed(args)})",
+        "obs_type": args.obs_type,
         "task_key": args.task,
         "seed": args.seed,
         "control": f"action_repeat k={repeat} ({50 // repeat} Hz), action_interpolation={args.interpolation}: each "
@@ -372,17 +415,53 @@ def protocol(
     }
 
 
+def observed(args) -> str:
+    if args.obs_type == "camera":
+        return (
+            f"agent_pos 14 + the top camera at {size_flag(args.image_size)}, no object pose; encoder: 1 frame, "
+            f"crop {size_flag(args.crop)}, ResNet18 at width {args.encoder_width}"
+        )
+    return "agent_pos 14 + object poses, no camera"
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        height, width = (int(side) for side in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW in pixels, e.g. 96x128, got {text!r}") from None
+    return height, width
+
+
 def parse_args() -> argparse.Namespace:
     """The command line, with --smoke's sizes and the task's default work dir and results file."""
     parser = make_parser(__doc__)
     parser.add_argument("--task", choices=sorted(GYM_TASKS), default="transfer_cube")
-    parser.add_argument("--work-dir", type=Path, default=None, help="default bench_runs/aloha_state_<task>")
     parser.add_argument(
-        "--results", type=Path, default=None, help="default benchmarks/results/aloha_state_<task>.json"
+        "--obs-type",
+        choices=["state", "camera"],
+        default="state",
+        help="state: the object poses; camera: the top camera instead (no object pose)",
+    )
+    parser.add_argument("--image-size", type=parse_size, default=(96, 128), help="camera: HxW rendered")
+    parser.add_argument(
+        "--crop", type=parse_size, default=(88, 120), help="camera: the encoder's random crop"
+    )
+    parser.add_argument("--encoder-width", type=int, default=32, help="camera: ResNet18's first-stage width")
+    parser.add_argument(
+        "--pilot-arms", default=None, help="pilot: arms trained per cell (default action_only; camera: both)"
+    )
+    parser.add_argument(
+        "--work-dir", type=Path, default=None, help="default bench_runs/aloha_<obs-type>_<task>"
+    )
+    parser.add_argument(
+        "--results", type=Path, default=None, help="default benchmarks/results/aloha_<obs-type>_<task>.json"
     )
     add_flags(parser, int, episodes=50)
     parser.add_argument(
-        "--repeats", type=parse_ints, default=[5, 10], help="pilot: candidate action repeats k"
+        "--repeats",
+        type=parse_ints,
+        default=None,
+        help="pilot: candidate action repeats k (default 5,10; camera: 10)",
     )
     parser.add_argument(
         "--pilot-budgets", type=parse_ints, default=[4000, 8000, 16000], help="pilot: steps, tried in order"
@@ -459,14 +538,22 @@ def parse_args() -> argparse.Namespace:
     args = parser.parse_args()
     if args.amp is None:
         args.amp = native_bf16()
+    camera = args.obs_type == "camera"
+    args.repeats = args.repeats or ([10] if camera else [5, 10])
+    args.pilot_arms = (args.pilot_arms or ("pam,action_only" if camera else "action_only")).split(",")
+    unknown = [arm for arm in args.pilot_arms if arm not in ARMS]
+    if unknown:
+        parser.error(f"unknown --pilot-arms {unknown}; choose from {list(ARMS)}")
+    if camera and not (args.crop[0] <= args.image_size[0] and args.crop[1] <= args.image_size[1]):
+        parser.error(f"--crop {size_flag(args.crop)} does not fit --image-size {size_flag(args.image_size)}")
     if args.smoke:
         args.episodes, args.repeats, args.pilot_budgets, args.pilot_episodes = 2, [5, 10], [5, 10], 2
         args.warmup, args.checkpoints, args.layers, args.dim, args.heads = 1, 5, 2, 64, 2
         args.inference_steps, args.batch_size, args.eval_episodes, args.curve_episodes = 4, 4, 2, 1
         args.eval_batch, args.episode_seconds, args.heldout_episodes = 2, 1, 2
-    suffix = f"{args.task}_smoke" if args.smoke else args.task
-    args.work_dir = args.work_dir or REPO / "bench_runs" / f"aloha_state_{suffix}"
-    args.results = args.results or REPO / "benchmarks" / "results" / f"aloha_state_{suffix}.json"
+    suffix = f"{args.obs_type}_{args.task}_smoke" if args.smoke else f"{args.obs_type}_{args.task}"
+    args.work_dir = args.work_dir or REPO / "bench_runs" / f"aloha_{suffix}"
+    args.results = args.results or REPO / "benchmarks" / "results" / f"aloha_{suffix}.json"
     return args
 
 

@@ -18,10 +18,27 @@ Each cell is one `bench_aloha_state.py` run of both arms, PAM and action-only, s
     200 more, env seeds 300000-300199, the same initial conditions for both arms (paired).
 
 Cells already measured by the same protocol are read where they are (Insertion at k = 5, issue 21's
-three seeds). The rest run one after the other, in --cells' order; each resumes where it stopped
+three seeds).
+
+Budget cells (issue 39: when is the sketch worth its cost?) extend a cell with options,
+TASK:K:SEED:OPTION=VALUE:...:
+
+  - ``steps=N``: N optimizer steps instead of the task's budget (``steps=12000``: convergence);
+  - ``steps=equal``: as many steps as PAM's wall time buys (the cell's arms, normally
+    ``arms=action_only``): the task's budget times PAM's over action-only's training time in the
+    base cell (the same TASK:K:SEED, both arms side by side on one CPU), rounded to 100;
+  - ``demos=D``: train on the first D of the 50 recorded demonstrations (env seeds 0..D-1);
+  - ``arms=pam+action_only`` (default) or one arm.
+
+Each is its own bench_aloha_state.py run (its own work dir and results file,
+benchmarks/results/horizon/<cell>.json), evaluated as the base cells are. The report's budget
+table pairs each with PAM at the task's budget where it trains action-only alone (equal wall time),
+and else compares its own two arms; the sweep's table holds only the base cells. The rest run one after the other, in --cells' order; each resumes where it stopped
 (bench_aloha_state.py skips what is on disk), so rerunning the same command continues the sweep.
 
     nohup .venv/bin/python benchmarks/horizon_sweep.py > bench_runs/horizon_sweep.log 2>&1 &
+    nohup .venv/bin/python benchmarks/horizon_sweep.py --cells transfer_cube:10:1000:steps=equal:arms=action_only \
+        > bench_runs/horizon_budget.log 2>&1 &                   # a budget cell (issue 39)
     .venv/bin/python benchmarks/horizon_sweep.py --report     # table, benchmarks/results/horizon_sweep.{json,png}
     .venv/bin/python benchmarks/horizon_sweep.py --list       # every cell, its command and whether it is done
 """
@@ -44,6 +61,8 @@ from pool_aloha_state import VARYING, load_seeds, paired, pooled_arms
 REPO = Path(__file__).resolve().parents[1]
 STEPS = {"transfer_cube": 4000, "insertion": 8000}  # equal optimizer steps at every k (the pilots' budgets)
 REPEATS, SEEDS = (1, 2, 5, 10), (1000, 1001)
+DEMOS = 50  # recorded expert episodes per cell (env seeds 0..49)
+EQUAL_TIME = "equal"  # steps=equal: the action-only steps that PAM's training time buys
 NUM_CONTROL_POINTS, EPISODE_STEPS, EXECUTED = 12, 400, 8  # M; physics steps per episode (8 s); n_action_steps
 MEASURED = {  # cells of this protocol measured before the sweep (issue 21)
     ("insertion", 5, 1000): "benchmarks/results/aloha_state_insertion.json",
@@ -66,10 +85,30 @@ class Cell:
     task: str
     repeat: int
     seed: int
+    steps: int | str | None = None  # None: the task's STEPS; EQUAL_TIME: PAM's training time in steps
+    demos: int = DEMOS
+    arms: tuple[str, ...] = ARMS
 
     @property
     def name(self) -> str:
-        return f"{self.task}_k{self.repeat}_seed{self.seed}"
+        name = f"{self.task}_k{self.repeat}_seed{self.seed}"
+        if self.steps is not None:
+            name += "_equal_time" if self.steps == EQUAL_TIME else f"_s{self.steps}"
+        if self.demos != DEMOS:
+            name += f"_d{self.demos}"
+        if self.arms != ARMS:
+            name += "_" + "+".join(self.arms)
+        return name
+
+    @property
+    def is_base(self) -> bool:
+        """A cell of the sweep itself: the task's budget, 50 demonstrations, both arms."""
+        return self.steps is None and self.demos == DEMOS and self.arms == ARMS
+
+    @property
+    def base(self) -> Cell:
+        """The sweep's cell of the same task, rate and seed, with this cell's demonstrations."""
+        return Cell(self.task, self.repeat, self.seed, demos=self.demos)
 
     @property
     def chunks(self) -> float:
@@ -82,13 +121,37 @@ def chunks_per_episode(repeat: int) -> float:
 
 
 def parse_cell(text: str) -> Cell:
-    """'transfer_cube:2:1000' -> Cell; anything else exits, naming the form."""
+    """'transfer_cube:2:1000' (or with options, 'transfer_cube:10:1000:steps=equal:arms=action_only') -> Cell;
+    anything else exits, naming the form."""
     parts = text.split(":")
-    if len(parts) != 3 or parts[0] not in STEPS or not parts[1].isdigit() or not parts[2].isdigit():
-        raise SystemExit(
-            f"Bad cell {text!r}: write TASK:K:SEED with TASK in {sorted(STEPS)}, e.g. insertion:2:1000."
-        )
-    return Cell(parts[0], int(parts[1]), int(parts[2]))
+    form = (
+        f"write TASK:K:SEED with TASK in {sorted(STEPS)}, e.g. insertion:2:1000, then any of :steps=N (or "
+        f":steps={EQUAL_TIME}), :demos=D (1..{DEMOS}), :arms=pam+action_only"
+    )
+    if len(parts) < 3 or parts[0] not in STEPS or not parts[1].isdigit() or not parts[2].isdigit():
+        raise SystemExit(f"Bad cell {text!r}: {form}.")
+    options: dict = {}
+    for option in parts[3:]:
+        key, _, value = option.partition("=")
+        if key in options or key not in ("steps", "demos", "arms") or not value:
+            raise SystemExit(f"Bad cell {text!r}: option {option!r}; {form}.")
+        if key == "steps" and value != EQUAL_TIME:
+            if not value.isdigit() or int(value) < 1:
+                raise SystemExit(f"Bad cell {text!r}: steps must be a positive number or {EQUAL_TIME!r}.")
+            value = int(value)
+        elif key == "demos":
+            if not value.isdigit() or not 1 <= int(value) <= DEMOS:
+                raise SystemExit(
+                    f"Bad cell {text!r}: demos must be 1..{DEMOS} (the recorded demonstrations)."
+                )
+            value = int(value)
+        elif key == "arms":
+            value = tuple(value.split("+"))
+            if not value or set(value) - set(ARMS) or len(set(value)) != len(value):
+                raise SystemExit(f"Bad cell {text!r}: arms must be {'+'.join(ARMS)} or one of them.")
+            value = tuple(arm for arm in ARMS if arm in value)
+        options[key] = value
+    return Cell(parts[0], int(parts[1]), int(parts[2]), **options)
 
 
 def results_path(cell: Cell) -> Path:
@@ -97,21 +160,60 @@ def results_path(cell: Cell) -> Path:
     )
 
 
-def is_done(results: dict | None) -> bool:
-    """Both arms hold a final evaluation on the 200 further episodes and a learning curve of 5 checkpoints."""
-    arms = (results or {}).get("arms", {})
-    return all("extra_eval" in arms.get(a, {}) and len(arms[a].get("curve", {})) >= 5 for a in ARMS)
+def is_done(results: dict | None, arms: tuple[str, ...] = ARMS) -> bool:
+    """Each of `arms` holds a final evaluation on the 200 further episodes and a learning curve of 5 checkpoints."""
+    found = (results or {}).get("arms", {})
+    return all("extra_eval" in found.get(a, {}) and len(found[a].get("curve", {})) >= 5 for a in arms)
+
+
+def final_train_s(result: dict) -> float:
+    """An arm's training seconds at its last checkpoint (pauses left out; bench_aloha_state's curve)."""
+    curve = result["curve"]
+    return curve[max(curve, key=int)].get("train_s", 0.0)
+
+
+def equal_time_steps(cell: Cell) -> int:
+    """The steps that PAM's training time in the base cell buys action-only there: the task's budget times
+    PAM's over action-only's training seconds (both trained side by side on one CPU), rounded to 100."""
+    results = read_json(results_path(cell.base))
+    if not is_done(results):
+        raise SystemExit(
+            f"{cell.name} needs the base cell {cell.base.name} finished first (both arms' training times); "
+            f"run --cells {cell_text(cell.base)} first, or put it before this cell."
+        )
+    pam, action_only = (final_train_s(results["arms"][a]) for a in ARMS)
+    if not pam > 0 < action_only:
+        raise SystemExit(f"{results_path(cell.base)} records no training time for an arm; rerun its report.")
+    return int(round(STEPS[cell.task] * pam / action_only, -2))
+
+
+def cell_text(cell: Cell) -> str:
+    text = f"{cell.task}:{cell.repeat}:{cell.seed}"
+    if cell.steps is not None:
+        text += f":steps={cell.steps}"
+    if cell.demos != DEMOS:
+        text += f":demos={cell.demos}"
+    if cell.arms != ARMS:
+        text += ":arms=" + "+".join(cell.arms)
+    return text
+
+
+def cell_steps(cell: Cell) -> int:
+    if cell.steps is None:
+        return STEPS[cell.task]
+    return equal_time_steps(cell) if cell.steps == EQUAL_TIME else cell.steps
 
 
 def cell_command(cell: Cell, work_root: Path) -> list[str]:
-    """The bench_aloha_state.py command that measures `cell` (both arms)."""
-    return [
+    """The bench_aloha_state.py command that measures `cell` (its arms)."""
+    steps = cell_steps(cell)
+    command = [
         sys.executable,
         str(REPO / "benchmarks" / "bench_aloha_state.py"),
         f"--task={cell.task}",
         f"--repeats={cell.repeat}",
         f"--repeat={cell.repeat}",
-        f"--steps={STEPS[cell.task]}",
+        f"--steps={steps}",
         f"--seed={cell.seed}",
         f"--num-control-points={NUM_CONTROL_POINTS}",
         "--curve-episodes=50",
@@ -120,15 +222,22 @@ def cell_command(cell: Cell, work_root: Path) -> list[str]:
         f"--work-dir={work_root / cell.name}",
         f"--results={results_path(cell)}",
     ]
+    if not cell.is_base:  # the sweep's own cells keep the commands they ran with
+        command += [
+            f"--episodes={cell.demos}",
+            f"--arms={','.join(cell.arms)}",
+            f"--checkpoints={max(5, steps // 2000)}",  # a point every 2,000 steps at most
+        ]
+    return command
 
 
 def run_cells(cells: list[Cell], work_root: Path) -> None:
     """Run every cell not done yet, one after the other; a failed cell stops the sweep, naming its log."""
     for i, cell in enumerate(cells, 1):
-        if is_done(read_json(results_path(cell))):
+        if is_done(read_json(results_path(cell)), cell.arms):
             say(f"[{i}/{len(cells)}] {cell.name}: done ({results_path(cell).relative_to(REPO)})")
             continue
-        say(f"[{i}/{len(cells)}] {cell.name}: {cell.chunks:g} chunks per episode, {STEPS[cell.task]} steps")
+        say(f"[{i}/{len(cells)}] {cell.name}: {cell.chunks:g} chunks per episode, {cell_steps(cell)} steps")
         run_logged(cell_command(cell, work_root), work_root / f"{cell.name}.log", threads=1)
         say(f"[{i}/{len(cells)}] {cell.name}: finished; commit {results_path(cell).relative_to(REPO)}")
 
@@ -205,7 +314,8 @@ def same_rows(rows: dict, reference: dict, rtol: float = 0.02) -> bool:
 
 
 def collect(cells: list[Cell]) -> list[dict]:
-    """The rows of every (task, k) with at least one finished seed."""
+    """The rows of every (task, k) with at least one finished seed (the sweep's own cells only)."""
+    cells = [c for c in cells if c.is_base]
     rows = []
     for task in STEPS:
         for repeat in sorted({c.repeat for c in cells if c.task == task}, reverse=True):
@@ -349,14 +459,161 @@ def plot_curves(rows: list[dict], path: Path) -> None:
     save_figure(fig, path)
 
 
+# ----------------------------------------------------------------------------- budget cells (issue 39)
+
+
+def comparison(cell: Cell) -> str:
+    """What a budget cell compares, in words."""
+    parts = []
+    if cell.steps == EQUAL_TIME:
+        parts.append("equal wall time (PAM at the budget)")
+    elif cell.steps is not None:
+        parts.append(f"{cell.steps:,} steps")
+    if cell.demos != DEMOS:
+        parts.append(f"{cell.demos} demos")
+    return ", ".join(parts) or "the budget"
+
+
+def budget_run(cell: Cell) -> dict | None:
+    """A finished budget cell as one seed's run of both arms: an arm it did not train is the base cell's
+    (equal wall time: PAM at the task's budget), on the same evaluation episodes. None until finished."""
+    results = read_json(results_path(cell))
+    if not is_done(results, cell.arms):
+        return None
+    arms = dict(results["arms"])
+    missing = [a for a in ARMS if a not in cell.arms]
+    if missing:
+        base = read_json(results_path(cell.base))
+        if not is_done(base, tuple(missing)):
+            raise SystemExit(f"{cell.name} is paired with {cell.base.name}, which is not finished; run it.")
+        arms |= {a: base["arms"][a] for a in missing}
+    for arm in ARMS:
+        if arms[arm]["extra_eval"].get("first_seed") != arms[ARMS[0]]["extra_eval"].get("first_seed"):
+            raise SystemExit(
+                f"{cell.name}: the arms were evaluated on different episodes; they cannot be paired."
+            )
+    return {"protocol": results["protocol"], "arms": arms}
+
+
+def collect_budgets(cells: list[Cell]) -> list[dict]:
+    """One row per budget comparison (task, k, steps, demos, arms) with at least one finished seed."""
+    groups: dict[tuple, list[Cell]] = {}
+    for cell in cells:
+        if not cell.is_base:
+            groups.setdefault((cell.task, cell.repeat, cell.steps, cell.demos, cell.arms), []).append(cell)
+    rows = []
+    for (task, repeat, _, demos, _), group in groups.items():
+        runs = [run for run in (budget_run(c) for c in sorted(group, key=lambda c: c.seed)) if run]
+        if not runs:
+            continue
+        rows.append(
+            {
+                "task": task,
+                "repeat": repeat,
+                "comparison": comparison(group[0]),
+                "demos": demos,
+                "seeds": [r["protocol"]["seed"] for r in runs],
+                "steps": {a: [int(max(r["arms"][a]["curve"], key=int)) for r in runs] for a in ARMS},
+                "train_min": {a: [final_train_s(r["arms"][a]) / 60 for r in runs] for a in ARMS},
+                "arms": pooled_arms(runs),
+                "paired": paired(runs),
+            }
+        )
+    return rows
+
+
+def print_budget_table(rows: list[dict]) -> None:
+    header = [
+        "task",
+        "k (Hz)",
+        "comparison",
+        "seeds",
+        "steps PAM / AO",
+        "PAM success % (200 x seeds)",
+        "action-only success %",
+        "PAM - AO, points [95%]",
+        "McNemar p",
+        "train min PAM / AO",
+    ]
+    table = []
+    for row in rows:
+        pam, ao = (row["arms"][a]["extra"] for a in ARMS)
+        d, m = row["paired"]["extra"]["pooled_success"], row["paired"]["extra"]["pooled_mcnemar"]
+        table.append(
+            [
+                GYM_TASKS[row["task"]],
+                f"{row['repeat']} ({50 // row['repeat']})",
+                row["comparison"],
+                ",".join(map(str, row["seeds"])),
+                " / ".join("/".join(f"{s:,}" for s in sorted(set(row["steps"][a]))) for a in ARMS),
+                rate(pam),
+                rate(ao),
+                f"{100 * d['mean']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]",
+                f"{m['p']:.2g} ({m['first_only']} vs {m['second_only']})",
+                " / ".join(f"{np.median(row['train_min'][a]):.0f}" for a in ARMS),
+            ]
+        )
+    print("\n".join(markdown_table(header, "lllr" + "r" * (len(header) - 4), table)))
+
+
+def plot_budgets(rows: list[dict], base_rows: list[dict], path: Path) -> None:
+    """Success on the 200 x seeds against median training minutes, both arms, one panel per (task, k),
+    one marker per demonstration count; the sweep's own cell (50 demos, the budget) included."""
+    plt = pyplot()
+    panels = sorted({(r["task"], r["repeat"]) for r in rows})
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 3.8), squeeze=False)
+    markers = {10: "v", 25: "s", DEMOS: "o"}
+    for ax, (task, repeat) in zip(axes[0], panels):
+        mine = [r for r in rows if (r["task"], r["repeat"]) == (task, repeat)]
+        mine += [r for r in base_rows if (r["task"], r["repeat"]) == (task, repeat)]
+        for arm in ARMS:
+            for demos in sorted({r.get("demos", DEMOS) for r in mine}):
+                points = sorted(
+                    (
+                        float(np.median(r["train_min"][arm])),
+                        100 * r["arms"][arm]["extra"]["successes"] / r["arms"][arm]["extra"]["n"],
+                    )
+                    for r in mine
+                    if r.get("demos", DEMOS) == demos
+                )
+                ax.plot(
+                    *zip(*points),
+                    marker=markers.get(demos, "D"),
+                    ls="-",
+                    color=ARM_COLORS[arm],
+                    label=f"{arm}, {demos} demos",
+                )
+        ax.set_title(f"{GYM_TASKS[task]}, k = {repeat}", fontsize=9)
+        ax.set_xlabel("training wall time (min, median over seeds)")
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("success % (env seeds 300000+)")
+    axes[0, 0].legend(fontsize=7)
+    save_figure(fig, path)
+
+
 def report(cells: list[Cell], summary: Path) -> None:
     rows = collect(cells)
     if not rows:
         raise SystemExit("No cell is finished yet; run the sweep first (see --list).")
-    write_json(summary, {"rows": rows, "steps": STEPS, "num_control_points": NUM_CONTROL_POINTS})
+    budget_rows = collect_budgets(cells)
+    write_json(
+        summary,
+        {
+            "rows": rows,
+            "budget_rows": budget_rows,
+            "budget_cells": sorted(cell_text(c) for c in cells if not c.is_base),  # kept for later reports
+            "steps": STEPS,
+            "num_control_points": NUM_CONTROL_POINTS,
+        },
+    )
     print_table(rows)
     plot(rows, summary.with_suffix(".png"))
     plot_curves(rows, summary.with_name(summary.stem + "_curves.png"))
+    if budget_rows:
+        print("\nbudget cells (issue 39):")
+        print_budget_table(budget_rows)
+        plot_budgets(budget_rows, rows, summary.with_name(summary.stem + "_budgets.png"))
 
 
 def main() -> None:
@@ -374,7 +631,9 @@ def main() -> None:
     cells = [parse_cell(item) for item in args.cells.split(",") if item]
     if len(set(cells)) != len(cells):
         raise SystemExit(f"--cells repeats a cell: {args.cells}")
-    report_cells = cells + [Cell(*key) for key in MEASURED if Cell(*key) not in cells]
+    known = [parse_cell(item) for item in DEFAULT_ORDER] + [Cell(*key) for key in MEASURED]
+    known += [parse_cell(text) for text in (read_json(args.summary) or {}).get("budget_cells", [])]
+    report_cells = cells + [c for c in dict.fromkeys(known) if c not in cells]  # the summary holds every cell
     if args.list:
         for cell in report_cells:
             state = "done" if is_done(read_json(results_path(cell))) else "to run"

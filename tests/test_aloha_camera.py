@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import re
 
 import numpy as np
 import pytest
@@ -189,3 +190,32 @@ def test_train_from_the_camera_then_eval_in_the_camera_env(recorded, tmp_path):
     )
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2
+
+    video = tmp_path / "viz.mp4"  # env type, task and rate from the recording's notes
+    result = run(
+        [
+            str(BIN / "lerobot-pam-visualize"),
+            f"--policy.path={checkpoint}",
+            "--max-steps=2",
+            f"--output={video}",
+        ]
+    )
+    assert re.search(r"viz\.mp4: [12] steps, 1 replans", result.stdout), result.stdout
+    assert video.stat().st_size > 0
+
+
+def test_visualize_tells_a_camera_checkpoint_by_its_recording_and_names_the_flag_without_it(tmp_path):
+    from lerobot_pam.viz import _env_type_of, _task_of
+
+    checkpoint, data = tmp_path / "pretrained_model", tmp_path / "data"
+    checkpoint.mkdir()
+    features = {"observation.state": {"shape": [14]}, "observation.images.top": {"shape": [3, *SIZE]}}
+    (checkpoint / "config.json").write_text(json.dumps({"input_features": features}))
+    (checkpoint / "train_config.json").write_text(json.dumps({"dataset": {"root": str(data)}}))
+    assert _env_type_of(checkpoint) == "aloha"  # the data is not here: gym_aloha's own camera env
+    with pytest.raises(ValueError, match="pass --env.task=transfer_cube or --env.task=insertion"):
+        _task_of(checkpoint, "aloha_state")
+    data.mkdir()
+    (data / "pam_recording.json").write_text(json.dumps({"obs_type": "camera", "task": "transfer_cube"}))
+    assert _env_type_of(checkpoint) == "aloha_state"
+    assert _task_of(checkpoint, "aloha_state") == "transfer_cube"

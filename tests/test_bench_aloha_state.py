@@ -53,6 +53,7 @@ def test_ship_exports_each_arm_with_the_commands_it_ran_and_its_episodes(tmp_pat
     args = argparse.Namespace(
         results=results,
         task="transfer_cube",
+        obs_type="state",
         repeat=None,
         work_dir=work,
         interpolation="linear",
@@ -147,3 +148,60 @@ def test_training_resumes_from_the_last_checkpoint_else_starts_afresh(tmp_path, 
     final.mkdir(parents=True)
     runs.train_resumable(run, 10, "train", ["train", "--fresh"], tmp_path / "log", 1)
     assert len(commands) == 2  # done: nothing run
+
+
+def test_camera_mode_records_trains_and_evaluates_through_the_camera_env(tmp_path, monkeypatch):
+    """--obs-type camera: the recorder's camera frames at --image-size, the image encoder's flags, the eval
+    env's matching observation, both arms in the pilot, and its own work dir and results."""
+    monkeypatch.setattr(sys, "argv", ["bench_aloha_state.py", "--obs-type=camera"])
+    args = bench.parse_args()
+    assert (args.repeats, args.pilot_arms) == ([10], ["pam", "action_only"])
+    assert args.work_dir.name == "aloha_camera_transfer_cube"
+    assert args.results.name == "aloha_camera_transfer_cube.json"
+    assert bench.repo_id(args, 10) == "local/aloha_camera_transfer_cube_k10"
+    flags = bench.policy_flags(args, 12)
+    for flag in (
+        "--policy.n_obs_steps=1",
+        "--policy.crop_shape=[88,120]",
+        "--policy.vision_backbone_width=32",
+    ):
+        assert flag in flags
+    command = bench.eval_command("lerobot-eval", "ckpt", "out", args, 10, 50, 100000)
+    for flag in (
+        "--env.obs_type=pixels_agent_pos",
+        "--env.observation_height=96",
+        "--env.observation_width=128",
+    ):
+        assert flag in command
+    recorded = []
+
+    def fake_recording(root, wanted, cmd, message, log, threads):
+        recorded.append((wanted, cmd))
+        return wanted
+
+    monkeypatch.setattr(bench, "ensure_recording", fake_recording)
+    args.work_dir = tmp_path
+    bench.ensure_data(args, 10)
+    wanted, cmd = recorded[0]
+    assert wanted["obs_type"] == "camera" and wanted["image_size"] == [96, 128]
+    assert "--obs-type=camera" in cmd and "--image-size=96x128" in cmd
+
+    monkeypatch.setattr(sys, "argv", ["bench_aloha_state.py"])  # object state: as the sweep ran it
+    state = bench.parse_args()
+    assert (state.repeats, state.pilot_arms, state.work_dir.name) == (
+        [5, 10],
+        ["action_only"],
+        "aloha_state_transfer_cube",
+    )
+    assert not any("obs_type" in flag for flag in bench.eval_command("e", "c", "o", state, 5, 2, 0))
+    assert (
+        bench.pilot_name("action_only", 5, 4000) == "k5_s4000"
+        and bench.pilot_name("pam", 5, 4000) == "pam_k5_s4000"
+    )
+
+
+def test_camera_mode_refuses_a_crop_larger_than_the_frame(monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", ["bench_aloha_state.py", "--obs-type=camera", "--crop=100x120"])
+    with pytest.raises(SystemExit):
+        bench.parse_args()
+    assert "--crop 100x120 does not fit --image-size 96x128" in capsys.readouterr().err

@@ -118,3 +118,71 @@ def test_report_refuses_a_failed_or_inconsistent_audit(tmp_path, monkeypatch, se
     with pytest.raises(SystemExit, match=message):
         sweep.report(cells, tmp_path / "summary.json")
     assert not (tmp_path / "summary.json").exists()  # nothing half-written
+
+
+def test_budget_cells_parse_name_and_refuse_bad_options():
+    cell = sweep.parse_cell("transfer_cube:10:1000:steps=equal:arms=action_only")
+    assert (cell.steps, cell.demos, cell.arms) == ("equal", 50, ("action_only",))
+    assert cell.name == "transfer_cube_k10_seed1000_equal_time_action_only" and not cell.is_base
+    assert cell.base == sweep.Cell("transfer_cube", 10, 1000) and cell.base.is_base
+    few = sweep.parse_cell("transfer_cube:10:1001:demos=10:steps=12000")
+    assert few.name == "transfer_cube_k10_seed1001_s12000_d10" and few.arms == sweep.ARMS
+    assert sweep.parse_cell(sweep.cell_text(cell)) == cell and sweep.parse_cell(sweep.cell_text(few)) == few
+    assert sweep.parse_cell("insertion:5:1000:arms=action_only+pam").arms == sweep.ARMS  # arms in one order
+    for bad, message in (
+        ("transfer_cube:10:1000:steps=0", "steps must be a positive number"),
+        ("transfer_cube:10:1000:demos=60", "demos must be 1..50"),
+        ("transfer_cube:10:1000:arms=diffusion", "arms must be"),
+        ("transfer_cube:10:1000:lr=3", "option 'lr=3'"),
+        ("transfer_cube:10:1000:demos=10:demos=25", "option 'demos=25'"),
+    ):
+        with pytest.raises(SystemExit, match=message):
+            sweep.parse_cell(bad)
+
+
+def test_a_budget_cells_command_trains_its_arms_on_its_demos_for_its_steps(tmp_path, monkeypatch):
+    monkeypatch.setattr(sweep, "results_path", lambda cell: tmp_path / f"{cell.name}.json")
+
+    def flags(cell):
+        return {a.split("=")[0]: a.split("=", 1)[1] for a in sweep.cell_command(cell, tmp_path)[2:]}
+
+    few = flags(sweep.parse_cell("transfer_cube:10:1000:demos=10:steps=12000"))
+    assert (few["--steps"], few["--episodes"], few["--arms"], few["--checkpoints"]) == (
+        "12000",
+        "10",
+        "pam,action_only",
+        "6",
+    )
+    assert "--episodes" not in flags(sweep.Cell("transfer_cube", 10, 1000))  # the sweep's cells: as they ran
+    equal = sweep.parse_cell("transfer_cube:10:1000:steps=equal:arms=action_only")
+    with pytest.raises(SystemExit, match="needs the base cell transfer_cube_k10_seed1000 finished first"):
+        sweep.cell_command(equal, tmp_path)
+    base = cell_results(1000, 10, pam=[1, 1], action_only=[0, 1])
+    for point in base["arms"]["pam"]["curve"].values():
+        point["train_s"] *= 1.47  # PAM's step costs 1.47x action-only's, side by side
+    (tmp_path / "transfer_cube_k10_seed1000.json").write_text(json.dumps(base))
+    assert flags(equal)["--steps"] == "5900" and flags(equal)["--arms"] == "action_only"
+
+
+def test_report_pairs_an_equal_time_cell_with_pam_at_the_budget(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(sweep, "results_path", lambda cell: tmp_path / f"{cell.name}.json")
+    base = sweep.Cell("transfer_cube", 10, 1000)
+    equal = sweep.parse_cell("transfer_cube:10:1000:steps=equal:arms=action_only")
+    (tmp_path / f"{base.name}.json").write_text(
+        json.dumps(cell_results(1000, 10, pam=[1, 1, 1, 0], action_only=[0, 0, 1, 0]))
+    )
+    longer = cell_results(1000, 10, pam=[], action_only=[1, 0, 1, 0])
+    del longer["arms"]["pam"]
+    longer["arms"]["action_only"]["curve"] = {"6000": {"pc_success": 50.0, "train_s": 900.0}} | {
+        str(s): {"pc_success": 10.0, "train_s": 1.0} for s in (1200, 2400, 3600, 4800)
+    }
+    (tmp_path / f"{equal.name}.json").write_text(json.dumps(longer))
+    summary = tmp_path / "horizon_sweep.json"
+    sweep.report([base, equal], summary)
+    (row,) = json.loads(summary.read_text())["budget_rows"]
+    assert row["comparison"] == "equal wall time (PAM at the budget)"
+    assert row["steps"] == {"pam": [4000], "action_only": [6000]}
+    assert row["paired"]["extra"]["pooled_success"]["mean"] == pytest.approx(0.25)  # 3 of 4 against 2 of 4
+    assert json.loads(summary.read_text())["budget_cells"] == [sweep.cell_text(equal)]
+    assert "equal wall time (PAM at the budget) | 1000 | 4,000 / 6,000 | 75.0" in capsys.readouterr().out
+    assert (tmp_path / "horizon_sweep_budgets.png").exists()

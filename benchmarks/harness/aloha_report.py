@@ -53,21 +53,30 @@ def plot_stages(arms: dict[str, dict], stages: tuple[str, ...], title: str, path
 
 
 def plot_learning_curves(arms: dict[str, dict], path: Path) -> Path:
-    """Success per checkpoint of each arm at `path`, with its 95% Wilson band."""
+    """Success per checkpoint of each arm at `path`, with its 95% Wilson band, against the training step and,
+    where every checkpoint has its training time (``train_s``), against training minutes beside it."""
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(7, 3.6))
-    for arm, result in arms.items():
-        steps = sorted(int(s) for s in result["curve"])
-        rates = [result["curve"][str(s)]["pc_success"] for s in steps]
-        low = [100 * result["curve"][str(s)]["wilson95"][0] for s in steps]
-        high = [100 * result["curve"][str(s)]["wilson95"][1] for s in steps]
-        (line,) = ax.plot(steps, rates, marker="o", color=ARM_COLORS.get(arm), label=arm)
-        ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15)
-    ax.set_xlabel("training step")
-    ax.set_ylabel("success (%)")
-    ax.set_ylim(0, 100)
-    ax.set_title("Learning curves (band: 95% Wilson; earlier points on fewer episodes)")
-    ax.legend()
+    timed = all("train_s" in point for result in arms.values() for point in result["curve"].values())
+    fig, axes = plt.subplots(1, 2 if timed else 1, figsize=(12 if timed else 7, 3.6), squeeze=False)
+    for ax, x_of, label in zip(
+        axes[0],
+        (lambda step, point: step, lambda step, point: point.get("train_s", 0) / 60),
+        ("training step", "training wall time (min)"),
+    ):
+        for arm, result in arms.items():
+            steps = sorted(int(s) for s in result["curve"])
+            points = [result["curve"][str(s)] for s in steps]
+            xs = [x_of(step, point) for step, point in zip(steps, points)]
+            rates = [point["pc_success"] for point in points]
+            low = [100 * point["wilson95"][0] for point in points]
+            high = [100 * point["wilson95"][1] for point in points]
+            (line,) = ax.plot(xs, rates, marker="o", color=ARM_COLORS.get(arm), label=arm)
+            ax.fill_between(xs, low, high, color=line.get_color(), alpha=0.15)
+        ax.set_xlabel(label)
+        ax.set_ylabel("success (%)")
+        ax.set_ylim(0, 100)
+        ax.legend()
+    fig.suptitle("Learning curves (band: 95% Wilson; earlier points on fewer episodes)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -122,7 +131,7 @@ def report_state(path: Path) -> None:
         raise SystemExit(f"No results at {path} yet.")
     print(json.dumps(results.get("protocol", {}), indent=2))
     if "pilot" in results:
-        print("\npilot (action-only):", json.dumps(results["pilot"].get("chosen", {})))
+        print("\npilot:", json.dumps(results["pilot"].get("chosen", {})))
         for name, run in results["pilot"].get("runs", {}).items():
             print(f"  {name}: {run['pc_success']:.0f}% of {run['n_episodes']}")
     arms = results.get("arms", {})
@@ -135,7 +144,8 @@ def report_state(path: Path) -> None:
     print("\nlearning curves (success %):")
     print("\n".join(curve_table(arms)))
     stem = path.with_suffix("")
-    title = f"{GYM_TASKS[task]} (object state): furthest stage per evaluation episode"
+    observed = "top camera" if results["protocol"].get("obs_type") == "camera" else "object state"
+    title = f"{GYM_TASKS[task]} ({observed}): furthest stage per evaluation episode"
     for figure in (
         plot_stages(arms, STAGES[task], title, stem.with_name(stem.name + "_stages.png")),
         plot_learning_curves(arms, stem.with_name(stem.name + "_curve.png")),

@@ -110,7 +110,8 @@ def main(argv: list[str] | None = None) -> int:
         choices=["pusht", "aloha", "aloha_state"],
         default=None,
         help="default: aloha for a 14-d observation.state (aloha_state when it also takes "
-        "observation.environment_state), else pusht",
+        "observation.environment_state, or was trained on lerobot-pam-record-aloha --obs-type camera "
+        "data), else pusht",
     )
     parser.add_argument(
         "--env.task",
@@ -191,7 +192,21 @@ def _env_type_of(checkpoint: Path) -> str:
     features = json.loads((checkpoint / "config.json").read_text()).get("input_features", {})
     if list(features.get("observation.state", {}).get("shape", [])) != [14]:
         return "pusht"
-    return "aloha_state" if "observation.environment_state" in features else "aloha"
+    if "observation.environment_state" in features:
+        return "aloha_state"
+    return "aloha_state" if _recording_of(checkpoint).get("obs_type") == "camera" else "aloha"
+
+
+def _recording_of(checkpoint: Path) -> dict:
+    """lerobot-pam-record-aloha's notes (pam_recording.json) on the checkpoint's training data; {} where
+    the data is not on this machine."""
+    import json
+
+    try:
+        root = Path(json.loads((checkpoint / "train_config.json").read_text())["dataset"]["root"])
+        return json.loads((root / "pam_recording.json").read_text())
+    except (OSError, KeyError, TypeError, ValueError):
+        return {}
 
 
 def _task_of(checkpoint: Path, env_type: str) -> str:
@@ -199,11 +214,19 @@ def _task_of(checkpoint: Path, env_type: str) -> str:
     7 numbers, the cube's pose, for TransferCube; 14, the peg's and the socket's, for Insertion)."""
     import json
 
-    from lerobot_pam.aloha.state_env import ENV_STATE_NAMES
+    from lerobot_pam.aloha.state_env import ENV_STATE_NAMES, task_name
 
     if env_type != "aloha_state":
         return "insertion"
     features = json.loads((checkpoint / "config.json").read_text()).get("input_features", {})
+    if "observation.environment_state" not in features:  # a camera checkpoint: its recording names the task
+        recorded = _recording_of(checkpoint).get("task")
+        if recorded is None:
+            raise ValueError(
+                f"{checkpoint} takes no object state and its training data's pam_recording.json is not on this "
+                "machine, so its task is unknown; pass --env.task=transfer_cube or --env.task=insertion."
+            )
+        return task_name(recorded)
     shape = list(features.get("observation.environment_state", {}).get("shape", []))
     tasks = [task for task, names in ENV_STATE_NAMES.items() if shape == [len(names)]]
     if len(tasks) != 1:

@@ -13,7 +13,10 @@ pixels with a pinhole model. The live simulation is never touched.
 A state checkpoint (``observation.environment_state``, trained on ``--obs-type state`` data)
 rolls out in :class:`lerobot_pam.aloha.state_env.AlohaStateEnv` (``--env.type=aloha_state``,
 with the data's ``--env.action_repeat``); the policy sees no image, and the top camera is
-rendered only for the video, once per control step.
+rendered only for the video, once per control step. A camera checkpoint trained on
+``--obs-type camera`` data (``observation.images.top``, no object state) rolls out in the same env
+observing the top camera at the checkpoint's image size (``--env.obs_type=pixels_agent_pos``); the
+video is drawn on the env's full-size frame.
 
 Orange: the sketch (remaining path of each gripper, never executed); blue: the action chunk.
 """
@@ -148,11 +151,36 @@ def make_aloha_env(task: str):
         return gym.make(ENV_IDS[task], obs_type="pixels_agent_pos")
 
 
-def make_aloha_state_env(task: str, action_repeat: int = 1, action_interpolation: str = "linear"):
-    """The object-state env (no camera in its observations; ``render()`` draws the top camera)."""
+def make_aloha_state_env(
+    task: str,
+    action_repeat: int = 1,
+    action_interpolation: str = "linear",
+    observation_size: tuple[int, int] | None = None,
+):
+    """The object-state env (no camera in its observations; ``render()`` draws the top camera), or with
+    `observation_size` (height, width) the camera env observing the top camera at that size."""
     from lerobot_pam.aloha.state_env import AlohaStateEnv
 
-    return AlohaStateEnv(task, action_repeat=action_repeat, action_interpolation=action_interpolation)
+    if observation_size is None:
+        return AlohaStateEnv(task, action_repeat=action_repeat, action_interpolation=action_interpolation)
+    height, width = observation_size
+    return AlohaStateEnv(
+        task,
+        action_repeat=action_repeat,
+        action_interpolation=action_interpolation,
+        obs_type="pixels_agent_pos",
+        observation_height=height,
+        observation_width=width,
+    )
+
+
+TOP_IMAGE = "observation.images.top"
+
+
+def camera_observation_size(config) -> tuple[int, int] | None:
+    """(height, width) of a checkpoint's top-camera input, or None when it takes no camera."""
+    feature = config.input_features.get(TOP_IMAGE)
+    return None if feature is None else tuple(int(side) for side in feature.shape[1:])
 
 
 def record_aloha_rollout(
@@ -189,11 +217,13 @@ def record_aloha_rollout(
         )
     uses_env_state = "observation.environment_state" in policy.config.input_features
     if env_type == "aloha_state":
-        if not uses_env_state:
+        camera_size = None if uses_env_state else camera_observation_size(policy.config)
+        if not uses_env_state and camera_size is None:
             raise ValueError(
-                "This checkpoint takes no observation.environment_state; roll it out with --env.type=aloha."
+                f"This checkpoint takes neither observation.environment_state nor {TOP_IMAGE} "
+                f"(it takes {sorted(policy.config.input_features)}); roll it out with --env.type=aloha."
             )
-        env = make_aloha_state_env(task, action_repeat, action_interpolation)
+        env = make_aloha_state_env(task, action_repeat, action_interpolation, camera_size)
         fps = env.metadata["render_fps"]
         camera_frame = lambda observation: env.render()  # noqa: E731
     elif env_type == "aloha":
