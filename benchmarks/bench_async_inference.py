@@ -214,16 +214,22 @@ def table(rows: list[dict]) -> list[str]:
 # ---------------------------------------------------------------------------------- task success
 
 
+MODES = ("sync", "rtc", "async")
+SUCCESS_MODES = (*MODES, "async_latest")  # async_latest: the client keeps only the newest chunk's actions
+
+
 def loop_names(args) -> list[str]:
     """The loops of the success protocol, as its results name them."""
-    return [f"async_{args.success_chunk}" if mode == "async" else mode for mode in args.modes]
+    names = {"async": f"async_{args.success_chunk}", "async_latest": f"async_{args.success_chunk}_latest"}
+    return [names.get(mode, mode) for mode in args.modes]
 
 
 def block_command(loop: str, ckpt: Path, first_seed: int, port: int | None, args, summary: Path) -> list[str]:
     """The user's command for `loop` on pusht_sim from seed `first_seed`, until stopped."""
     robot = [f"--robot.seed={first_seed}", f"--robot.episode_length={args.episode_steps}"]
     if loop.startswith("async"):
-        return client_command(ckpt, args.success_chunk, port, args, summary) + robot
+        blend = ["--aggregate_fn_name=latest_only"] if loop.endswith("_latest") else []
+        return client_command(ckpt, args.success_chunk, port, args, summary) + blend + robot
     return rollout_command(ckpt, loop, args.inference_steps, args, summary, duration=0) + robot
 
 
@@ -295,7 +301,13 @@ def run_success(args, log: Path) -> dict:
 def loop_label(loop: str) -> str:
     """A results loop name as the table says it: "async_15" -> "async inference, 15 actions per chunk"."""
     if loop.startswith("async_"):
-        return f"async inference, {loop.removeprefix('async_')} actions per chunk"
+        chunk, _, latest = loop.removeprefix("async_").partition("_")
+        blend = (
+            "newest chunk only (latest_only)"
+            if latest
+            else "overlaps blended (weighted_average, the default)"
+        )
+        return f"async inference, {chunk} actions per chunk, {blend}"
     return f"lerobot-rollout {loop}"
 
 
@@ -363,7 +375,12 @@ def success_table(results: dict) -> list[str]:
 def main() -> None:
     parser = make_parser(__doc__)
     parser.add_argument("--sizes", default="4x128,8x256", help="LAYERSxWIDTH,...")
-    parser.add_argument("--modes", type=parse_list, default=["sync", "rtc", "async"])
+    parser.add_argument(
+        "--modes",
+        type=parse_list,
+        default=list(MODES),
+        help=f"of {list(MODES)}; with --success also async_latest (--aggregate_fn_name=latest_only)",
+    )
     parser.add_argument(
         "--actions-per-chunk",
         type=parse_ints,
@@ -402,6 +419,13 @@ def main() -> None:
     )
     parser.add_argument("--success-output", type=Path, default=SUCCESS_RESULTS)
     args = parser.parse_args()
+    allowed = SUCCESS_MODES if args.success else MODES
+    unknown = [mode for mode in args.modes if mode not in allowed]
+    if unknown:
+        parser.error(
+            f"--modes {unknown}: choose from {list(allowed)}"
+            + ("" if args.success else " (async_latest: with --success)")
+        )
     args.work_dir.mkdir(parents=True, exist_ok=True)
     log = args.work_dir / "log.txt"
     if args.success:

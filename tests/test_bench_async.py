@@ -88,7 +88,9 @@ def test_the_table_pairs_the_initial_conditions_every_loop_finished():
         and "| 50% [" in sync
         and sync.endswith("| 9.80 |")
     )
-    assert async_row.startswith("| async inference, 15 actions per chunk | **0.650**")
+    assert async_row.startswith(
+        "| async inference, 15 actions per chunk, overlaps blended (weighted_average, the default) | **0.650**"
+    )
     assert "| -0.100 [-0.200, +0.000] |" in async_row  # paired: only the two common ICs
     own = np.mean(expected["max_rewards"][:2])
     assert reference.startswith(f"| lerobot-eval (no clock; its 200-IC run) | **{own:.3f}**")
@@ -108,3 +110,21 @@ def test_results_of_other_settings_are_not_mixed_in(tmp_path):
         SystemExit, match=r"other settings.*'checkpoint': \('elsewhere/pam'.*another --success-output"
     ):
         bench.run_success(args, Path(tmp_path / "log.txt"))
+
+
+def test_the_latest_only_loop_asks_the_client_to_keep_the_newest_chunk(tmp_path):
+    args = Namespace(
+        modes=["sync", "async", "async_latest"],
+        success_chunk=15,
+        work_dir=tmp_path,
+        threshold=1.0,
+        fps=10.0,
+        episode_steps=300,
+    )
+    assert bench.loop_names(args) == ["sync", "async_15", "async_15_latest"]
+    latest = bench.block_command("async_15_latest", tmp_path, 300000, 5555, args, tmp_path / "s.json")
+    blended = bench.block_command("async_15", tmp_path, 300000, 5555, args, tmp_path / "s.json")
+    assert "--aggregate_fn_name=latest_only" in latest and not any("aggregate" in a for a in blended)
+    assert "--robot.seed=300000" in latest and "--actions_per_chunk=15" in latest
+    assert "newest chunk only" in bench.loop_label("async_15_latest")
+    assert "weighted_average" in bench.loop_label("async_15")
