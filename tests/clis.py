@@ -80,3 +80,29 @@ def broken_train_seam(folder: Path) -> dict:
         f"local={RENAMED_TRAIN_CFG!r})\n"
     )
     return {**os.environ, "PYTHONPATH": str(folder)}
+
+
+def record_aloha(root: Path, repo_id: str, obs_type: str, episodes: int, subsample: int) -> str:
+    """`lerobot-pam-record-aloha` (in this process) of `episodes` TransferCube demos from seed 0 into `root`;
+    returns what it printed, after checking that it kept every episode it tried."""
+    import contextlib
+    import io
+
+    from lerobot_pam.aloha.record import main
+
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        code = main(
+            [
+                f"--obs-type={obs_type}",
+                f"--repo-id={repo_id}",
+                f"--root={root}",
+                f"--num-episodes={episodes}",
+                "--task=transfer_cube",
+                "--seed=0",
+                f"--subsample={subsample}",
+            ]
+        )
+    printed = stdout.getvalue()
+    assert code == 0 and f"Kept {episodes} successful episodes of {episodes} tried" in printed, printed
+    return printed

@@ -3,14 +3,12 @@ size with cheap settings, the joints, no object pose), its recorder mode, and Le
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import re
 
 import numpy as np
 import pytest
-from clis import BIN, pretrained, run, train_command
+from clis import BIN, pretrained, record_aloha, run, train_command
 
 pytest.importorskip("gym_aloha", reason="gym_aloha is not installed (pip install 'lerobot[aloha]')")
 
@@ -91,27 +89,12 @@ def test_camera_observations_are_rendered_at_their_size_with_the_cheap_settings(
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
-    from lerobot_pam.aloha.record import main
-
     root = tmp_path_factory.mktemp("aloha_camera") / "transfer_cube"
-    stdout = io.StringIO()
-    with contextlib.redirect_stdout(stdout):
-        code = main(
-            [
-                "--obs-type=camera",
-                "--repo-id=local/aloha_camera_test",
-                f"--root={root}",
-                "--num-episodes=1",
-                "--task=transfer_cube",
-                "--seed=0",
-                f"--subsample={REPEAT}",
-            ]
-        )
-    assert code == 0 and "Kept 1 successful episodes of 1 tried" in stdout.getvalue(), stdout.getvalue()
+    printed = record_aloha(root, "local/aloha_camera_test", "camera", 1, REPEAT)
     assert (
         "--env.obs_type=pixels_agent_pos --env.observation_height=96 --env.observation_width=128 "
         f"--env.action_repeat={REPEAT}"
-    ) in stdout.getvalue()
+    ) in printed
     return root
 
 

@@ -7,14 +7,12 @@ cannot render headless here.
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import re
 
 import numpy as np
 import pytest
-from clis import BIN, pretrained, run, train_command
+from clis import BIN, pretrained, record_aloha, run, train_command
 
 pytest.importorskip("gym_aloha", reason="gym_aloha is not installed (pip install 'lerobot[aloha]')")
 
@@ -301,27 +299,12 @@ def test_state_recording_at_k_sends_the_plans_interval_ends_and_k1_is_the_image_
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
-    from lerobot_pam.aloha.record import main
-
     root = tmp_path_factory.mktemp("aloha_state") / "transfer_cube"
-    stdout = io.StringIO()
-    with contextlib.redirect_stdout(stdout):
-        code = main(
-            [
-                "--obs-type=state",
-                "--repo-id=local/aloha_state_test",
-                f"--root={root}",
-                "--num-episodes=2",
-                "--task=transfer_cube",
-                "--seed=0",
-                f"--subsample={REPEAT}",
-            ]
-        )
-    assert code == 0 and "Kept 2 successful episodes of 2 tried" in stdout.getvalue(), stdout.getvalue()
+    printed = record_aloha(root, "local/aloha_state_test", "state", 2, REPEAT)
     assert (
         "--env.type=aloha_state --env.task=AlohaTransferCube-v0 --env.action_repeat=5 "
         "--env.action_interpolation=linear"
-    ) in stdout.getvalue()
+    ) in printed
     return root
 
 
