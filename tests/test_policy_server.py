@@ -16,9 +16,13 @@ from pathlib import Path
 
 import pytest
 from clis import BIN
+from drivers import BENCHMARKS
 from lerobot.utils.feature_utils import hw_to_dataset_features
 from test_e2e import train
 from test_policy import tiny_config
+
+sys.path.insert(0, str(BENCHMARKS))  # the benchmark harness: the robot-process helpers the benchmark uses
+from harness.robot_processes import default_sigint  # noqa: E402
 
 from lerobot_pam.checkpoints import shipped_checkpoint
 from lerobot_pam.datasets import PIXELS
@@ -321,15 +325,6 @@ def free_port() -> int:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         return probe.getsockname()[1]
-
-
-def default_sigint() -> None:
-    """In the child before exec: Ctrl-C back to its default, unblocked. A child inherits SIGINT's disposition
-    when ignored and the signal mask of the thread that started it; with SIGINT ignored Python installs no
-    KeyboardInterrupt handler, and a blocked SIGINT never arrives, so the client would sit through the
-    Ctrl-C that ends its episode (in a full suite run it did, twice; alone the same tests passed)."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 def launch(cmd: list[str], log: Path, cwd: Path) -> subprocess.Popen:

@@ -115,12 +115,17 @@ def test_a_ctrl_c_inside_the_simulator_is_raised_when_its_step_returns(tmp_path)
         return step(action)
 
     robot.env.step = step_with_ctrl_c_in_a_callback
-    with pytest.raises(KeyboardInterrupt):
-        robot.send_action({"x.pos": 100.0, "y.pos": 100.0})
-    assert robot.episodes[-1].steps == 1 and len(robot.action_times) == 1
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Python's own, back in place
-    robot.env.step = step
-    robot.send_action({"x.pos": 100.0, "y.pos": 100.0})  # no interrupt left pending
+    # Python's Ctrl-C handler, as in a terminal (a worker started by `cmd &` inherits SIGINT ignored)
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            robot.send_action({"x.pos": 100.0, "y.pos": 100.0})
+        assert robot.episodes[-1].steps == 1 and len(robot.action_times) == 1
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Python's own, back in place
+        robot.env.step = step
+        robot.send_action({"x.pos": 100.0, "y.pos": 100.0})  # no interrupt left pending
+    finally:
+        signal.signal(signal.SIGINT, inherited)
     robot.disconnect()
 
 

@@ -26,8 +26,19 @@ def free_port() -> int:
         return probe.getsockname()[1]
 
 
+def default_sigint() -> None:
+    """In the child before exec: Ctrl-C back to its default, unblocked. A child inherits SIGINT's disposition
+    when ignored (a shell ignores it for every `cmd &`, so for a `nohup ... &` benchmark and its whole tree)
+    and the signal mask of the thread that started it; with SIGINT ignored Python installs no
+    KeyboardInterrupt handler, and a blocked SIGINT never arrives, so the Ctrl-C that ends a block would be
+    lost and the process killed instead, without its final summary."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 def launch(cmd: list[str], log: Path, cwd: Path, threads: int) -> subprocess.Popen:
-    """Start `cmd` in `cwd` (LeRobot's server and client write ./logs there), output appended to `log`."""
+    """Start `cmd` in `cwd` (LeRobot's server and client write ./logs there), output appended to `log`,
+    with Ctrl-C deliverable (:func:`default_sigint`)."""
     env = {
         **os.environ,
         "OMP_NUM_THREADS": str(threads),
@@ -38,7 +49,9 @@ def launch(cmd: list[str], log: Path, cwd: Path, threads: int) -> subprocess.Pop
     with log.open("a") as handle:
         handle.write(f"\n$ {' '.join(cmd)}\n")
         handle.flush()
-        return subprocess.Popen(cmd, stdout=handle, stderr=subprocess.STDOUT, env=env, cwd=cwd)
+        return subprocess.Popen(
+            cmd, stdout=handle, stderr=subprocess.STDOUT, env=env, cwd=cwd, preexec_fn=default_sigint
+        )
 
 
 def wait_until(condition, timeout: float, what: str, process: subprocess.Popen, log: Path) -> None:
