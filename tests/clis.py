@@ -106,3 +106,24 @@ def record_aloha(root: Path, repo_id: str, obs_type: str, episodes: int, subsamp
     printed = stdout.getvalue()
     assert code == 0 and f"Kept {episodes} successful episodes of {episodes} tried" in printed, printed
     return printed
+
+
+def aloha_eval_command(checkpoint: Path, out: Path, repeat: int, *env_flags: str) -> list[str]:
+    """`lerobot-eval` of `checkpoint` on 2 TransferCube episodes of the `aloha_state` env at `repeat`, with
+    small videos, into `out`; `env_flags` add to or override the env's."""
+    return [
+        str(BIN / "lerobot-eval"),
+        f"--policy.path={checkpoint}",
+        "--env.type=aloha_state",
+        "--env.task=AlohaTransferCube-v0",
+        f"--env.action_repeat={repeat}",
+        "--env.visualization_width=160",
+        "--env.visualization_height=120",
+        *env_flags,
+        "--eval.n_episodes=2",
+        "--eval.batch_size=2",
+        "--eval.use_async_envs=false",
+        "--policy.device=cpu",
+        "--seed=100000",
+        f"--output_dir={out}",
+    ]

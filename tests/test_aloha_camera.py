@@ -8,7 +8,7 @@ import re
 
 import numpy as np
 import pytest
-from clis import BIN, pretrained, record_aloha, run, train_command
+from clis import BIN, aloha_eval_command, pretrained, record_aloha, run, train_command
 
 pytest.importorskip("gym_aloha", reason="gym_aloha is not installed (pip install 'lerobot[aloha]')")
 
@@ -153,23 +153,9 @@ def test_train_from_the_camera_then_eval_in_the_camera_env(recorded, tmp_path):
     assert set(config.image_features) == {"observation.images.top"}
     assert "observation.environment_state" not in config.input_features
     run(
-        [
-            str(BIN / "lerobot-eval"),
-            f"--policy.path={checkpoint}",
-            "--env.type=aloha_state",
-            "--env.task=AlohaTransferCube-v0",
-            "--env.obs_type=pixels_agent_pos",
-            f"--env.action_repeat={REPEAT}",
-            "--env.episode_length=3",
-            "--env.visualization_width=160",
-            "--env.visualization_height=120",
-            "--eval.n_episodes=2",
-            "--eval.batch_size=2",
-            "--eval.use_async_envs=false",
-            "--policy.device=cpu",
-            "--seed=100000",
-            f"--output_dir={tmp_path / 'eval'}",
-        ]
+        aloha_eval_command(
+            checkpoint, tmp_path / "eval", REPEAT, "--env.obs_type=pixels_agent_pos", "--env.episode_length=3"
+        )
     )
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2

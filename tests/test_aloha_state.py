@@ -12,7 +12,7 @@ import re
 
 import numpy as np
 import pytest
-from clis import BIN, pretrained, record_aloha, run, train_command
+from clis import BIN, aloha_eval_command, pretrained, record_aloha, run, train_command
 
 pytest.importorskip("gym_aloha", reason="gym_aloha is not installed (pip install 'lerobot[aloha]')")
 
@@ -406,24 +406,7 @@ def test_train_then_eval_and_visualize_in_the_state_env(recorded, tmp_path):
     assert config.input_features["observation.environment_state"].shape == (7,)
     assert not config.image_features and config.output_features["action"].shape == (14,)
 
-    run(
-        [
-            str(BIN / "lerobot-eval"),
-            f"--policy.path={checkpoint}",
-            "--env.type=aloha_state",
-            "--env.task=AlohaTransferCube-v0",
-            f"--env.action_repeat={REPEAT}",
-            "--env.episode_length=4",
-            "--env.visualization_width=160",
-            "--env.visualization_height=120",
-            "--eval.n_episodes=2",
-            "--eval.batch_size=2",
-            "--eval.use_async_envs=false",
-            "--policy.device=cpu",
-            "--seed=100000",
-            f"--output_dir={tmp_path / 'eval'}",
-        ]
-    )
+    run(aloha_eval_command(checkpoint, tmp_path / "eval", REPEAT, "--env.episode_length=4"))
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 2 and 0.0 <= info["overall"]["avg_max_reward"] <= 4.0
     assert len(info["per_task"][0]["metrics"]["successes"]) == 2

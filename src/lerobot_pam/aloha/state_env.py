@@ -92,21 +92,19 @@ def check_action_repeat(action_repeat: int) -> int:
     return action_repeat
 
 
+def check_choice(name: str, value: str, choices: tuple[str, ...], meaning: str = "") -> str:
+    """`value` if it is one of `choices`, else a ValueError naming the option, the choices and `meaning`."""
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {list(choices)}{meaning}, got {value!r}.")
+    return value
+
+
 def check_interpolation(action_interpolation: str) -> str:
-    if action_interpolation not in INTERPOLATIONS:
-        raise ValueError(
-            f"action_interpolation must be one of {list(INTERPOLATIONS)}, got {action_interpolation!r}."
-        )
-    return action_interpolation
+    return check_choice("action_interpolation", action_interpolation, INTERPOLATIONS)
 
 
 def check_obs_type(obs_type: str) -> str:
-    if obs_type not in OBS_TYPES:
-        raise ValueError(
-            f"obs_type must be one of {list(OBS_TYPES)} (object poses, or the top camera and the joints), "
-            f"got {obs_type!r}."
-        )
-    return obs_type
+    return check_choice("obs_type", obs_type, OBS_TYPES, " (object poses, or the top camera and the joints)")
 
 
 def held_commands(
