@@ -318,6 +318,54 @@ def test_a_call_begun_before_another_robots_ready_changes_nothing_after_it(tmp_p
     assert server.observation_queue.empty() and 9 not in server._predicted_timesteps
 
 
+def test_a_robot_out_of_actions_is_never_left_waiting(tmp_path, monkeypatch):
+    """LeRobot's client flags must-go only on the first observation after its queue runs dry, then repeats
+    that timestep until a chunk arrives. When that observation's chunk is lost (here: its prediction
+    raises), the next repeat goes to the policy, although LeRobot counted the timestep as predicted, the
+    frame is the one it last processed, and PAM's cadence would keep it for the history only."""
+    import pickle
+
+    from lerobot.transport import services_pb2
+
+    server = pam_server(tmp_path, monkeypatch)
+    server.config.inference_latency = 0.0
+    log, a = Recorded(server.logger), FakeContext("a")
+    predict = server.policy.predict_action_chunk
+
+    def lose_the_next_chunk():
+        def fail(*args, **kwargs):
+            server.policy.predict_action_chunk = predict
+            raise RuntimeError("the chunk was lost")
+
+        server.policy.predict_action_chunk = fail
+
+    def chunk_steps() -> list[int]:
+        return [action.get_timestep() for action in pickle.loads(server.GetActions(None, a).data)]
+
+    server.actions_per_chunk = 3  # fewer than n_action_steps (4): the robot runs dry before PAM replans
+    lose_the_next_chunk()  # the robot's very first must-go observation
+    assert server._enqueue_observation(timed(0, must_go=True))
+    assert server.GetActions(None, a) == services_pb2.Empty()
+    assert any("the chunk was lost" in message for message in log.messages)  # LeRobot's error line
+    assert server._enqueue_observation(timed(0))  # the same frame again, not must-go: it goes
+    assert chunk_steps() == [0, 1, 2]
+
+    assert not server._enqueue_observation(timed(1))  # actions left: PAM's history only, as before
+    lose_the_next_chunk()  # dry at 2, before PAM's cadence (every 4 steps) would replan
+    assert server._enqueue_observation(timed(2, must_go=True))
+    assert server.GetActions(None, a) == services_pb2.Empty()
+    server.actions_per_chunk = 8
+    assert server._enqueue_observation(timed(2))  # its repeat goes
+    assert sum("must go: the robot has run out of actions" in message for message in log.messages) == 2
+    steps = chunk_steps()
+    assert steps[0] == 2 and len(steps) > 4
+
+    with server._predicted_timesteps_lock:  # dry again, that timestep's prediction under way
+        server._predicted_timesteps.add(steps[-1])
+    assert not server._enqueue_observation(timed(steps[-1]))  # not predicted twice
+    assert server.observation_queue.empty()
+
+
 # ---------------------------------------------------------------------------------- over loopback
 
 
@@ -369,11 +417,20 @@ def stop(
     raise AssertionError(f"{process.args[:3]} ignored {signal.Signals(sig).name} for {timeout} s{stacks}")
 
 
+NOISE = "Starting receiver"  # LeRobot's server logs it for every observation received
+
+
+def tail(log: Path, lines: int = 80) -> str:
+    """The last `lines` lines of `log` that say something (LeRobot's per-observation line left out)."""
+    kept = [line for line in log.read_text().splitlines() if NOISE not in line]
+    return "\n".join(kept[-lines:])
+
+
 def wait_until(condition, timeout: float, what: str, logs: list[Path]) -> None:
     deadline = time.monotonic() + timeout
     while not condition():
         if time.monotonic() > deadline:
-            tails = "\n".join(f"--- {log.name}\n{log.read_text()[-3000:]}" for log in logs)
+            tails = "\n".join(f"--- {log.parent.name}/{log.name}\n{tail(log)}" for log in logs)
             raise AssertionError(f"timed out after {timeout} s waiting for {what}\n{tails}")
         time.sleep(0.2)
 

@@ -98,7 +98,9 @@ LeRobotPolicyServer = POLICY_SERVER.resolve()  # lerobot.async_inference.policy_
 class PamPolicyServer(LeRobotPolicyServer):
     """LeRobot's ``PolicyServer``. For any policy it applies the server's ``--rename_map`` when the
     client sends none, to the preprocessor (as LeRobot does) and to the cameras' lookup before it
-    (``policy_image_features``), and sends every refusal back as a gRPC INVALID_ARGUMENT naming it.
+    (``policy_image_features``), sends every refusal back as a gRPC INVALID_ARGUMENT naming it, and never
+    leaves a robot that has run out of actions waiting: its observation then goes to the policy even
+    where LeRobot's filter would drop it as predicted already (a chunk that never arrived) or too similar.
     For a PAM checkpoint it also
 
     * refuses one whose input features the robot does not provide, at the handshake (the client
@@ -130,6 +132,7 @@ class PamPolicyServer(LeRobotPolicyServer):
         self._call = threading.local()  # .generation: the Ready the call this thread serves began under
         self._admitted: list[object] = []  # observations queued since the last Ready (the newest few)
         self._last_chunk_step: int | None = None  # the observation timestep of the last chunk served
+        self._served_until: int | None = None  # the timestep of the last action served since the last Ready
         super().__init__(config)
         for seam in (
             SERVER_ACTIONS_PER_CHUNK,
@@ -156,7 +159,7 @@ class PamPolicyServer(LeRobotPolicyServer):
     def _reset_server(self) -> None:
         with self._pam_lock:
             super()._reset_server()
-            self._history, self._last_chunk_step, self._admitted = {}, None, []
+            self._history, self._last_chunk_step, self._served_until, self._admitted = {}, None, None, []
             self.last_processed_obs = None  # LeRobot keeps it: the next robot's would be compared with it
 
     def _begin_call(self, context) -> bool:
@@ -175,14 +178,18 @@ class PamPolicyServer(LeRobotPolicyServer):
         timestep as predicted. Uncount it; and where `obs` is the served robot's (queued since that Ready),
         put it back unless a newer one is waiting, or that robot, whose observation it was, would wait for
         a chunk that never comes (its client sends must-go observations only after receiving one)."""
-        with SERVER_PREDICTED_TIMESTEPS_LOCK.of(self):
-            SERVER_PREDICTED_TIMESTEPS.of(self).discard(obs.get_timestep())
+        self._uncount(obs)
         queue = SERVER_OBSERVATION_QUEUE.of(self)
         if any(admitted is obs for admitted in self._admitted) and queue.empty():
             queue.put_nowait(obs)
         self.logger.info(
             f"Observation #{obs.get_timestep()} was taken by a call begun before the latest Ready"
         )
+
+    def _uncount(self, obs) -> None:
+        """Take `obs`'s timestep off LeRobot's predicted set: no chunk came of it."""
+        with SERVER_PREDICTED_TIMESTEPS_LOCK.of(self):
+            SERVER_PREDICTED_TIMESTEPS.of(self).discard(obs.get_timestep())
 
     def _served(self, context) -> bool:
         """Whether `context`'s peer is the robot being served (else logged once and ignored)."""
@@ -226,12 +233,31 @@ class PamPolicyServer(LeRobotPolicyServer):
         with self._pam_lock:  # against Ready: an observation sent before it is not queued after it
             if not self._call_is_current():
                 return False  # the previous robot's, arrived after another said Ready
+            self._must_go_when_out_of_actions(obs)
             if self._keeps_for_history_only(obs):
                 return False
             queued = super()._enqueue_observation(obs)
             if queued:
                 self._admitted = [*self._admitted[-3:], obs]
             return queued
+
+    def _must_go_when_out_of_actions(self, obs) -> None:
+        """Mark `obs` must-go when the robot has run out of the actions served to it and no prediction for
+        this timestep is under way. LeRobot's client flags only the first observation after its queue runs
+        dry, and then repeats that timestep (the last action it executed) until a chunk arrives: had that
+        one observation's chunk been lost (taken by a call begun before a Ready, a prediction that raised),
+        LeRobot would skip every repeat as predicted already or too similar, and PAM's cadence would keep
+        each one for the history only, so the robot would wait forever."""
+        step = obs.get_timestep()
+        if obs.must_go or (self._served_until is not None and step < self._served_until):
+            return
+        with SERVER_PREDICTED_TIMESTEPS_LOCK.of(self):
+            under_way = step in SERVER_PREDICTED_TIMESTEPS.of(self)
+        if not under_way:
+            obs.must_go = True
+            self.logger.warning(
+                f"Observation #{step} must go: the robot has run out of actions and no chunk is under way for it"
+            )
 
     def _keeps_for_history_only(self, obs) -> bool:
         """PAM's history takes `obs`; whether it is not a replanning step (PAM with n_obs_steps > 1)."""
@@ -350,8 +376,14 @@ class PamPolicyServer(LeRobotPolicyServer):
                 self._return_stale(observation_t)
                 return []  # to the robot no longer served, which LeRobot's client reads as no actions
             start, self._timestep = time.perf_counter(), observation_t.get_timestep()
-            chunk = super()._predict_action_chunk(observation_t)
+            try:
+                chunk = super()._predict_action_chunk(observation_t)
+            except Exception:
+                self._uncount(observation_t)  # no chunk: the timestep may go again (LeRobot logs the error)
+                raise
             self._last_chunk_step = self._timestep
+            if chunk:
+                self._served_until = chunk[-1].get_timestep()
             if isinstance(self.policy, PamPolicy):
                 self._report_chunk(observation_t, len(chunk), (time.perf_counter() - start) * 1e3)
             return chunk
