@@ -384,6 +384,13 @@ def launch(cmd: list[str], log: Path, cwd: Path) -> subprocess.Popen:
 
 
 SWALLOWED = "Exception ignored from cffi callback"  # a KeyboardInterrupt that pymunk's drawing callback ate
+DISCONNECTED = (
+    "Hz achieved"  # pusht_sim's line at disconnect (LeRobot's client.stop() disconnects the robot first)
+)
+# After the robot disconnects, LeRobot's client closes its gRPC channel and joins its action thread; a unary
+# call that thread starts as the channel closes can block for good (gRPC Python's close/call race, e.g.
+# grpc/grpc#19973 and #43455), and the user's second Ctrl-C ends it. Give LeRobot this long to exit first.
+SECOND_CTRL_C_S = 20.0
 
 
 def stop(
@@ -392,18 +399,27 @@ def stop(
     """Signal `process` and wait for it; kill it if it has not exited within `timeout` seconds (the client's
     shutdown took over 30 s once on 2 cores shared with four training and evaluation processes). With the
     process's `log`: signal again when the log shows the interrupt swallowed inside pymunk's cffi drawing
-    callback (never while a shutdown is under way, which a second Ctrl-C would cut short)."""
+    callback (never while a shutdown is under way, which a second Ctrl-C would cut short), and once, as
+    a user would, when the robot disconnected SECOND_CTRL_C_S ago and the client is still joining its action
+    thread (gRPC's close/call race, above)."""
     deadline = time.monotonic() + timeout
-    swallowed = lambda: log.read_text().count(SWALLOWED) if log is not None and log.exists() else 0  # noqa: E731
-    seen = swallowed()
+    text = lambda: log.read_text() if log is not None and log.exists() else ""  # noqa: E731
+    seen, disconnected_at, second = text().count(SWALLOWED), None, False
     if process.poll() is None:
         process.send_signal(sig)
     while process.poll() is None and time.monotonic() < deadline:
         try:
             return process.wait(min(2.0, max(0.0, deadline - time.monotonic())))
         except subprocess.TimeoutExpired:
-            if swallowed() > seen:
-                seen = swallowed()
+            now, current = time.monotonic(), text()
+            if current.count(SWALLOWED) > seen:
+                seen = current.count(SWALLOWED)
+                process.send_signal(sig)
+            if disconnected_at is None and DISCONNECTED in current:
+                disconnected_at = now
+            if not second and disconnected_at is not None and now - disconnected_at > SECOND_CTRL_C_S:
+                second = True
+                print(f"{process.args[:3]}: robot disconnected {SECOND_CTRL_C_S:.0f} s ago; a second Ctrl-C")
                 process.send_signal(sig)
     if process.poll() is not None:
         return process.returncode
@@ -543,7 +559,10 @@ def run_episode(
         wait_until(reached, 120, f"a chunk for step {steps}", [log, server.log])
     finally:
         stop(process, log=log)
-    assert "Client stopped" in log.read_text()  # LeRobot's shutdown ran: robot disconnected, channel closed
+    text = log.read_text()
+    assert DISCONNECTED in text  # LeRobot's shutdown ran: the robot disconnected (and wrote its summary)
+    # and LeRobot logged its end, unless the second Ctrl-C ended its join of the hung action thread
+    assert "Client stopped" in text or ", in join" in text, text[-3000:]
     return json.loads((work / "summary.json").read_text()), server.text(offset)
 
 
