@@ -451,6 +451,19 @@ def wait_until(condition, timeout: float, what: str, logs: list[Path]) -> None:
         time.sleep(0.2)
 
 
+START_S = 240  # a process's start-up (imports, robot, handshake), before its work is timed: 90+ s under load
+CLIENT_STARTED = "Action receiving thread starting"  # LeRobot's client, after Ready and the policy setup
+
+
+def started(process: subprocess.Popen, log: Path, logs: list[Path]) -> None:
+    """Wait until LeRobot's client writing `log` is connected and running (or has exited)."""
+
+    def up() -> bool:
+        return process.poll() is not None or (log.exists() and CLIENT_STARTED in log.read_text())
+
+    wait_until(up, START_S, f"the client of {log.parent.name} to start", logs)
+
+
 @dataclass
 class Server:
     process: subprocess.Popen
@@ -494,7 +507,10 @@ def server(tmp_path_factory):
     )
     try:
         wait_until(
-            lambda: process.poll() is not None or accepts_connections(port), 90, "the server to listen", [log]
+            lambda: process.poll() is not None or accepts_connections(port),
+            START_S,
+            "the server to listen",
+            [log],
         )
         assert process.poll() is None, log.read_text()[-3000:]
         yield Server(process, port, log, sketch_log, checkpoint)
@@ -556,6 +572,7 @@ def run_episode(
 
     process = launch(client(server, work, actions_per_chunk=actions_per_chunk), log, work)
     try:
+        started(process, log, [log, server.log])
         wait_until(reached, 120, f"a chunk for step {steps}", [log, server.log])
     finally:
         stop(process, log=log)
@@ -590,6 +607,7 @@ def test_a_client_that_dies_mid_episode_leaves_the_server_ready_for_the_next(ser
     offset, log = len(server.text()), tmp_path / "dying.log"
     dying = launch(client(server, tmp_path), log, tmp_path)
     try:
+        started(dying, log, [log, server.log])
         wait_until(lambda: len(server.chunks(offset)) >= 2, 120, "two chunks", [log, server.log])
     finally:
         dying.kill()  # no goodbye: the connection just drops mid-episode
@@ -634,6 +652,7 @@ def test_two_robots_at_once_the_last_to_connect_is_served_and_nothing_mixes(serv
     one = launch(client(server, first), first / "client.log", first)
     two = None
     try:
+        started(one, first / "client.log", [first / "client.log", server.log])
         wait_until(
             lambda: len(server.chunks(offset)) >= 2,
             120,
@@ -643,6 +662,7 @@ def test_two_robots_at_once_the_last_to_connect_is_served_and_nothing_mixes(serv
         served = len(server.text())
         two = launch(client(server, second), second / "client.log", second)
         logs = [first / "client.log", second / "client.log", server.log]
+        started(two, second / "client.log", logs)
         wait_until(lambda: "Ignoring ipv" in server.text(served), 120, "the first robot ignored", logs)
         ignored = len(server.text())  # from here on every chunk is the second robot's
         wait_until(lambda: len(server.chunks(ignored)) >= 3, 120, "the second robot's chunks", logs)
