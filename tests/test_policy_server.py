@@ -364,6 +364,11 @@ def test_a_robot_out_of_actions_is_never_left_waiting(tmp_path, monkeypatch):
         server._predicted_timesteps.add(steps[-1])
     assert not server._enqueue_observation(timed(steps[-1]))  # not predicted twice
     assert server.observation_queue.empty()
+    with server._predicted_timesteps_lock:  # dry, its must-go observation waiting in the queue: no alarm
+        server._predicted_timesteps.discard(steps[-1])
+    assert server._enqueue_observation(timed(steps[-1], must_go=True))
+    assert server._enqueue_observation(timed(steps[-1]))  # LeRobot's own rule: the newer frame replaces it
+    assert sum("must go: the robot has run out of actions" in message for message in log.messages) == 2
 
 
 # ---------------------------------------------------------------------------------- over loopback

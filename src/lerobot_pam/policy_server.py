@@ -243,7 +243,7 @@ class PamPolicyServer(LeRobotPolicyServer):
 
     def _must_go_when_out_of_actions(self, obs) -> None:
         """Mark `obs` must-go when the robot has run out of the actions served to it and no prediction for
-        this timestep is under way. LeRobot's client flags only the first observation after its queue runs
+        this timestep is under way or waiting in the queue. LeRobot's client flags only the first observation after its queue runs
         dry, and then repeats that timestep (the last action it executed) until a chunk arrives: had that
         one observation's chunk been lost (taken by a call begun before a Ready, a prediction that raised),
         LeRobot would skip every repeat as predicted already or too similar, and PAM's cadence would keep
@@ -253,7 +253,10 @@ class PamPolicyServer(LeRobotPolicyServer):
             return
         with SERVER_PREDICTED_TIMESTEPS_LOCK.of(self):
             under_way = step in SERVER_PREDICTED_TIMESTEPS.of(self)
-        if not under_way:
+        waiting = any(
+            queued.get_timestep() == step for queued in list(SERVER_OBSERVATION_QUEUE.of(self).queue)
+        )
+        if not (under_way or waiting):
             obs.must_go = True
             self.logger.warning(
                 f"Observation #{step} must go: the robot has run out of actions and no chunk is under way for it"
