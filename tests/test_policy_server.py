@@ -389,9 +389,8 @@ def launch(cmd: list[str], log: Path, cwd: Path) -> subprocess.Popen:
 
 
 SWALLOWED = "Exception ignored from cffi callback"  # a KeyboardInterrupt that pymunk's drawing callback ate
-DISCONNECTED = (
-    "Hz achieved"  # pusht_sim's line at disconnect (LeRobot's client.stop() disconnects the robot first)
-)
+# pusht_sim's line at disconnect (LeRobot's client.stop() disconnects the robot first)
+DISCONNECTED = "Hz achieved"
 # After the robot disconnects, LeRobot's client closes its gRPC channel and joins its action thread; a unary
 # call that thread starts as the channel closes can block for good (gRPC Python's close/call race, e.g.
 # grpc/grpc#19973 and #43455), and the user's second Ctrl-C ends it. Give LeRobot this long to exit first.
