@@ -14,6 +14,10 @@ and precision, so a session on another CPU adds its rows to the same results fil
     python benchmarks/pusht_hour.py                    # both arms, the precision auto picks here
     python benchmarks/pusht_hour.py --precision fp32   # fp32 on this CPU as well
     python benchmarks/pusht_hour.py --report           # the table and the figure from the results
+
+With ``--budget-minutes 60`` each run is the README command with ``--budget_minutes=60``: lerobot-pam-train
+calibrates, then trains the steps that fit the hour on this CPU (its ``budget.json`` says how many); such
+runs get rows of their own (recipe tag ``..._budget60``). ``--final-only`` evaluates only the last checkpoint.
 """
 
 from __future__ import annotations
@@ -99,16 +103,32 @@ def seconds_per_step(run_dir: Path) -> float:
     return statistics.median(per_step[1:])
 
 
+def train_within_budget(run_dir: Path, ceiling: int, command: list[str], cli: str, threads: int) -> int:
+    """Train a ``--budget_minutes`` run (resuming one killed partway, to the steps its plan chose); return the
+    steps it chose (``budget.json``, written by lerobot-pam-train before its first step)."""
+    plan = read_json(run_dir / "budget.json") or {}
+    train_timed(run_dir, plan.get("steps", ceiling), command, cli, threads)
+    plan = read_json(run_dir / "budget.json")
+    if plan is None or "steps" not in plan:
+        raise SystemExit(f"{run_dir} has no budget.json after its run: was --budget_minutes passed on?")
+    return plan["steps"]
+
+
 def run_arm(arm: str, args, cli: str) -> None:
     """Train one arm with the README command (resuming), evaluate each checkpoint, record the run."""
     precision = resolved_precision(args.precision)
-    key = f"{recipe_tag()}/{cpu_tag()}/{precision}/{arm}"
-    run_dir = args.out / f"{recipe_tag()}_{cpu_tag()}_{precision}_{arm}"
+    tag = recipe_tag() + (f"_budget{args.budget_minutes:g}" if args.budget_minutes else "")
+    key = f"{tag}/{cpu_tag()}/{precision}/{arm}"
+    run_dir = args.out / f"{tag}_{cpu_tag()}_{precision}_{arm}"
     steps, save_freq = args.steps or recipe()["steps"], args.save_freq or recipe()["save_freq"]
     extra = [f"--steps={steps}", f"--save_freq={save_freq}", "--log_freq=1"] if args.steps else []
+    extra += [f"--budget_minutes={args.budget_minutes:g}"] if args.budget_minutes else []
     command = train_command(cli, arm, args.precision, run_dir, extra)
     say(f"{key}: training ({as_typed(command)})")
-    train_timed(run_dir, steps, command, cli, args.threads)
+    if args.budget_minutes:
+        steps = train_within_budget(run_dir, steps, command, cli, args.threads)
+    else:
+        train_timed(run_dir, steps, command, cli, args.threads)
     walls = run_wall_times(run_dir)
     config = read_json(run_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model" / "train_config.json")
     record = {
@@ -119,13 +139,14 @@ def run_arm(arm: str, args, cli: str) -> None:
         "threads": args.threads,
         "command": as_typed(command),
         "recipe": str(RECIPE),
-        "recipe_tag": recipe_tag(),
+        "recipe_tag": tag,
         "recipe_spec": recipe(),
+        "budget": read_json(run_dir / "budget.json") if args.budget_minutes else None,
         "train_wall_s": round(walls[steps], 1),
         "s_per_step": round(seconds_per_step(run_dir), 4),
         "checkpoints": {},
     }
-    for step in checkpoint_steps(steps, save_freq):
+    for step in [steps] if args.final_only else checkpoint_steps(steps, save_freq):
         checkpoint = run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
         out = args.out / "evals" / run_dir.name / f"{step:06d}_n{args.eval_episodes}_s{args.eval_seed}"
         say(f"{key}: evaluating step {step} on {args.eval_episodes} episodes")
@@ -282,6 +303,13 @@ def parse_args():
     parser.add_argument("--eval-seed", type=int, default=300000)
     parser.add_argument("--out", type=Path, default=REPO / "bench_runs" / "pusht_hour")
     parser.add_argument("--results", type=Path, default=RESULTS)
+    parser.add_argument(
+        "--budget-minutes",
+        type=float,
+        default=None,
+        help="pass --budget_minutes to lerobot-pam-train: the recipe's steps cut to what fits (a run of its own)",
+    )
+    parser.add_argument("--final-only", action="store_true", help="evaluate only each run's final checkpoint")
     parser.add_argument("--report", action="store_true", help="only print the tables and draw the figure")
     parser.add_argument(
         "--smoke", action="store_true", help="4 steps, 2 episodes, under bench_runs/pusht_hour_smoke"

@@ -6,6 +6,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import psutil
 from drivers import load_driver
@@ -60,3 +61,16 @@ def test_paused_stops_the_trainer_and_lets_it_go_on(tmp_path):
     finally:
         child.kill()
         child.wait()
+
+
+def test_pausing_to_run_a_training_command_does_not_pause_itself(tmp_path):
+    """`pause_training.py -- lerobot-pam-train --output_dir=...` names a trainer in its own command line."""
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "pause_training.py"
+    command = [sys.executable, str(script), "--", sys.executable, "-c", "print('ran')"]
+    result = subprocess.run(
+        [*command, "lerobot-pam-train", f"--output_dir={tmp_path / 'run'}"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 0 and "ran" in result.stdout, result.stderr[-2000:]

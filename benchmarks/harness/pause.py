@@ -48,9 +48,13 @@ def trainer_run_dir(cmdline: list[str]) -> Path | None:
 
 
 def running_trainers() -> list[tuple[psutil.Process, Path]]:
-    """Each training process of this machine with its run's output dir."""
+    """Each training process of this machine with its run's output dir; never this process or one of its
+    parents (``pause_training.py -- lerobot-pam-train ...`` names a trainer in its own command line)."""
+    own_line = {psutil.Process().pid, *(parent.pid for parent in psutil.Process().parents())}
     found = []
     for process in psutil.process_iter(["cmdline", "cwd"]):
+        if process.pid in own_line:
+            continue
         run_dir = trainer_run_dir(process.info["cmdline"] or [])
         if run_dir is not None:
             found.append((process, run_dir if run_dir.is_absolute() else Path(process.info["cwd"]) / run_dir))

@@ -301,6 +301,21 @@ FACTORY_DATASET_CLASS = AttributeSeam(
     "a dataset factory that takes a dataset class",
     "tests/test_fast_dataset.py::test_factory_builds_fast_datasets_with_training_stats",
 )
+# lerobot-pam-train --budget_minutes: a short run of the same command, timed by LeRobot's own loop.
+TRAIN_UPDATE_POLICY = AttributeSeam(
+    "lerobot.scripts.lerobot_train",
+    "update_policy",
+    "--budget_minutes's calibration times the interval between two calls: one training step",
+    "a per-step timing hook in train()'s loop; the loop looks this name up at every step",
+    "tests/test_budget.py::test_a_budget_calibrates_then_trains_the_steps_that_fit",
+)
+TRAIN_SAVE_CHECKPOINT = AttributeSeam(
+    "lerobot.scripts.lerobot_train",
+    "save_checkpoint",
+    "--budget_minutes's calibration times its one checkpoint save",
+    "a checkpoint hook in train(); the loop looks this name up at every save",
+    "tests/test_budget.py::test_a_budget_calibrates_then_trains_the_steps_that_fit",
+)
 RUNTIME_DATASET_META = AttributeSeam(
     "lerobot.configs.policies",
     "PreTrainedConfig._runtime_dataset_meta",
