@@ -205,3 +205,18 @@ def test_camera_mode_refuses_a_crop_larger_than_the_frame(monkeypatch, capsys):
     with pytest.raises(SystemExit):
         bench.parse_args()
     assert "--crop 100x120 does not fit --image-size 96x128" in capsys.readouterr().err
+
+
+def test_training_time_is_read_at_checkpoints_between_log_lines(tmp_path):
+    """A budget cell checkpoints every 1,180 steps and logs every 200; its last 100 steps log no line."""
+    from harness.train_log import train_seconds
+
+    lines = ["$ lerobot-pam-train --steps=590 --log_freq=200"]
+    lines += [f"INFO step:{200 * i} updt_s:{0.1 * i:.1f} data_s:0.0" for i in (1, 2)]  # 0.1 then 0.2 s a step
+    lines += ["Checkpoint policy after step 590"]
+    log = tmp_path / "train.log"
+    log.write_text("\n".join(lines) + "\n")
+    found = train_seconds(log, [200, 300, 400, 590])
+    assert found == {200: 20.0, 300: 40.0, 400: 60.0, 590: 60.0 + 190 * 0.2}
+    with pytest.raises(ValueError, match=r"no interval holding steps \[700\]"):
+        train_seconds(log, [700])

@@ -48,14 +48,25 @@ def interval_times(log: Path) -> tuple[int, dict[int, float]]:
 
 
 def train_seconds(log: Path, steps: list[int]) -> dict[int, float]:
-    """Training time (s) to reach each of `steps` (multiples of the log's --log_freq)."""
+    """Training time (s) to reach each of `steps`. A step inside a logged interval (a checkpoint every 1,180
+    steps, a log line every 200) counts that interval's mean for its part of it; a step past the last logged
+    interval, by less than --log_freq (a run of 5,900 steps logs last at 5,800), counts the last interval's."""
     log_freq, per_step = interval_times(log)
     median = statistics.median(per_step.values())
-    cumulative, total = {}, 0.0
-    for end in sorted(per_step):
-        total += log_freq * min(per_step[end], PAUSE_FACTOR * median)
+    capped = {end: min(seconds, PAUSE_FACTOR * median) for end, seconds in sorted(per_step.items())}
+    cumulative, total = {0: 0.0}, 0.0
+    for end, seconds in capped.items():
+        total += log_freq * seconds
         cumulative[end] = total
-    missing = [s for s in steps if s not in cumulative]
+    last = max(capped)
+    found, missing = {}, []
+    for step in steps:
+        end = last if last < step < last + log_freq else -(-step // log_freq) * log_freq  # its interval
+        start = end - log_freq
+        if end not in capped or start not in cumulative:
+            missing.append(step)
+            continue
+        found[step] = round(cumulative[start] + (step - start) * capped[end], 1)
     if missing:
-        raise ValueError(f"{log} has no interval ending at steps {missing} (log_freq {log_freq}).")
-    return {s: round(cumulative[s], 1) for s in steps}
+        raise ValueError(f"{log} has no interval holding steps {missing} (log_freq {log_freq}).")
+    return found
