@@ -2,22 +2,20 @@
 
 A recipe's step count fits its budget on one CPU and not on another (keypoint Push-T's 7,000 steps: 46
 min with bf16 on an AMX Xeon, about 85 min in fp32 on an AVX2-only EPYC). With ``--budget_minutes`` the
-run measures what a step costs on this machine, with this model, data and precision, and shortens the
-schedule to what the budget buys:
+run measures what a step costs on this machine, with this model, data and precision, and sets the
+schedule's length to what the budget buys:
 
-1. **Calibrate**: the same command runs :data:`CALIBRATION_STEPS` steps in a temporary directory (no
-   wandb, no hub, one checkpoint at its end), timed by LeRobot's own loop: the interval between two
-   ``update_policy`` calls is one step (batch, processor, forward, backward, optimizer), and the one
-   ``save_checkpoint`` call is a checkpoint. Its whole wall time holds everything a run pays once (data
-   load, statistics, policy, ``torch.compile``).
+1. **The first steps, timed**: the command runs its lr warm-up (:func:`first_steps`; the schedule does
+   not depend on the total there) to a checkpoint in its own output directory, timed by LeRobot's own loop: the interval between two ``update_policy`` calls is one step
+   (batch, processor, forward, backward, optimizer), the one ``save_checkpoint`` call a checkpoint.
 2. **Choose**: the most steps, at most the command's ``--steps`` (the recipe's), rounded down to two
-   significant digits, whose predicted end (:func:`predicted_s`) falls within the budget less
-   :data:`MARGIN`, counted from the command's start (the calibration included).
-3. **Run** the command with ``--steps`` set to that: the cosine decays over the steps that fit, instead
-   of being cut off partway. ``budget.json`` in the output directory records the calibration, the choice,
-   the prediction and when the run really ended.
+   significant digits, whose predicted end (:func:`predicted_rest_s`) falls within the budget less
+   :data:`MARGIN`, counted from the command's start.
+3. **Resume** from that checkpoint, in a fresh process, with ``--steps`` set to that: the cosine decays
+   over the steps that fit instead of being cut off partway, and no step is thrown away. ``budget.json``
+   in the output directory records the timing, the choice, the prediction and when the run really ended.
 
-The math here is pure (state passed in); ``lerobot_pam.train`` runs the calibration through LeRobot.
+The math here is pure (state passed in); ``lerobot_pam.train`` runs the two parts through LeRobot.
 """
 
 from __future__ import annotations
@@ -27,7 +25,10 @@ import statistics
 from dataclasses import asdict, dataclass
 
 FLAG = "--budget_minutes"
-CALIBRATION_STEPS = 30  # the calibration run's steps; the first third (compile, caches) is not timed
+FIRST_STEPS = (
+    100  # the timed first part where the lr warm-up's length is not known; its first third is not timed
+)
+MIN_FIRST_STEPS = 6
 MARGIN = 0.05  # the run is planned to end by (1 - MARGIN) of the budget: shared machines are noisy
 
 
@@ -35,17 +36,35 @@ class BudgetError(ValueError):
     """A budget that cannot be kept, or a run it cannot be applied to; the message names the fix."""
 
 
+def first_steps(ceiling: int, warmup: int | None) -> int:
+    """How many steps the timed first part runs: the whole lr warm-up (`warmup` steps; FIRST_STEPS where it is
+    not known), at most half the command's `ceiling`. A long window times the steady step, not the first."""
+    steps = min(warmup or FIRST_STEPS, ceiling // 2)
+    if steps < MIN_FIRST_STEPS:
+        raise BudgetError(
+            f"--steps={ceiling} is too short to time ({MIN_FIRST_STEPS} steps, half the run, at least); "
+            f"leave {FLAG} out."
+        )
+    return steps
+
+
 @dataclass(frozen=True)
 class Calibration:
-    """What a short run of the same command measured on this machine."""
+    """What the first steps of the run measured on this machine."""
 
-    steps: int  # optimizer steps it ran
-    wall_s: float  # its whole run, from the call to its return: start-up, its steps, one checkpoint
+    steps: int  # optimizer steps of the timed first part
+    launch_s: float  # the process's start to the first part's start (imports, the command line)
+    wall_s: float  # the first part, from the call to its return: start-up, its steps, its checkpoint
     step_s: float  # median of its steady steps (one iteration of LeRobot's loop)
     save_s: float  # its one checkpoint save
 
+    @property
+    def restart_s(self) -> float:
+        """What the resumed process pays once: imports, data load, statistics, policy, compile."""
+        return self.launch_s + self.wall_s - self.steps * self.step_s - self.save_s
+
     def as_dict(self) -> dict:
-        return asdict(self)
+        return {**asdict(self), "restart_s": self.restart_s}
 
 
 def steady_step_s(call_times: list[float]) -> float:
@@ -61,12 +80,12 @@ def checkpoints(steps: int, save_freq: int) -> int:
     return steps // save_freq + (1 if steps % save_freq else 0)
 
 
-def predicted_s(calibration: Calibration, steps: int, save_freq: int) -> float:
-    """A run of `steps` from start to return: the calibration's whole run, plus its steps' cost for the steps
-    it did not take, plus its checkpoint's cost for the checkpoints it did not save."""
+def predicted_rest_s(calibration: Calibration, steps: int, save_freq: int) -> float:
+    """Seconds from the end of the first part to the end of a run of `steps`: one restart, the steps and the
+    checkpoints (every `save_freq` steps and the last) the first part did not make."""
     more_steps = steps - calibration.steps
-    more_saves = checkpoints(steps, save_freq) - 1
-    return calibration.wall_s + more_steps * calibration.step_s + more_saves * calibration.save_s
+    more_saves = checkpoints(steps, save_freq) - calibration.steps // save_freq
+    return calibration.restart_s + more_steps * calibration.step_s + more_saves * calibration.save_s
 
 
 def round_down(steps: int) -> int:
@@ -81,31 +100,32 @@ def steps_within(
     budget_s: float, spent_s: float, calibration: Calibration, save_freq: int, ceiling: int
 ) -> int:
     """The most steps, at most `ceiling` and rounded down, that end within `budget_s` (less MARGIN) of the
-    command's start, `spent_s` having gone already. Raises :class:`BudgetError` when not one step fits."""
+    command's start, `spent_s` having gone by the end of the first part. Raises :class:`BudgetError` when the
+    budget buys no step past the first part."""
     deadline_s = budget_s * (1 - MARGIN) - spent_s
-    if predicted_s(calibration, ceiling, save_freq) <= deadline_s:
+    if predicted_rest_s(calibration, ceiling, save_freq) <= deadline_s:
         return ceiling
-    fits, too_many = 0, ceiling  # predicted_s grows with the steps: bisect for the last one that fits
+    fits, too_many = (
+        calibration.steps,
+        ceiling,
+    )  # the rest grows with the steps: bisect for the last that fits
     while too_many - fits > 1:
         middle = (fits + too_many) // 2
-        if predicted_s(calibration, middle, save_freq) <= deadline_s:
+        if predicted_rest_s(calibration, middle, save_freq) <= deadline_s:
             fits = middle
         else:
             too_many = middle
     steps = round_down(fits)
-    if steps < 1:
-        fixed_s = calibration.wall_s - calibration.steps * calibration.step_s
+    if steps <= calibration.steps:
+        least = math.ceil(
+            (spent_s + predicted_rest_s(calibration, 10 * calibration.steps, save_freq)) / 60 / (1 - MARGIN)
+        )
         raise BudgetError(
-            f"{FLAG}={budget_s / 60:g} buys no training step: {spent_s:.0f} s have gone already, and a run's "
-            f"start-up costs {fixed_s:.0f} s and a step {calibration.step_s:.3f} s here. "
-            f"Raise {FLAG} (at least {minimum_minutes(spent_s, calibration, save_freq):g}) or leave it out."
+            f"{FLAG}={budget_s / 60:g} buys no step past the first {calibration.steps}: {spent_s:.0f} s have "
+            f"gone, a restart costs {calibration.restart_s:.0f} s and a step {calibration.step_s:.3f} s here. "
+            f"Raise {FLAG} (at least {least} for {10 * calibration.steps:,} steps), or leave it out."
         )
     return steps
-
-
-def minimum_minutes(spent_s: float, calibration: Calibration, save_freq: int, steps: int = 100) -> float:
-    """The budget, in whole minutes, that buys `steps` steps after `spent_s`."""
-    return math.ceil((spent_s + predicted_s(calibration, steps, save_freq)) / (1 - MARGIN) / 60)
 
 
 def parse_minutes(text: str) -> float:

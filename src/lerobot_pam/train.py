@@ -36,19 +36,20 @@ a ``--config_path`` file or a ``--policy.path`` checkpoint's config.json is reso
 meant to run with it.
 
 One flag is PAM's own, taken off the command line before LeRobot parses it: ``--budget_minutes=N`` fits the
-run into N minutes of wall clock from the command's start. A short calibration run of the same command
-measures the step time here, and the run's ``--steps`` (the schedule's length) becomes what the budget buys,
-at most the command's own (:mod:`lerobot_pam.budget`; ``budget.json`` in the output directory).
+run into N minutes of wall clock from the command's start. The run's first steps, timed, measure the step
+here; the rest of the run resumes from their checkpoint with ``--steps`` (the schedule's length) set to what
+the budget buys, at most the command's own (:mod:`lerobot_pam.budget`; ``budget.json`` in the output
+directory).
 """
 
 from __future__ import annotations
 
-import functools
 import json
 import logging
 import os
+import shutil
+import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import fields
 from pathlib import Path
@@ -58,9 +59,10 @@ from lerobot.configs.train import TrainPipelineConfig
 from lerobot.scripts import lerobot_train
 
 from lerobot_pam import budget
+from lerobot_pam.configuration_pam import PamConfig
 from lerobot_pam.fast_dataset import FastLeRobotDataset
 from lerobot_pam.precision import autocast_pays, cpu_name, native_bf16
-from lerobot_pam.run_context import HELD, hand_over, release
+from lerobot_pam.run_context import hand_over, release
 from lerobot_pam.seams import (
     FACTORY_DATASET_CLASS,
     FACTORY_MAKE_DATASETS,
@@ -174,8 +176,23 @@ def _run_value(argv: list[str], name: str):
     return {field.name: field.default for field in fields(TrainPipelineConfig)}[name]
 
 
+def _warmup_steps(argv: list[str]) -> int | None:
+    """PAM's lr warm-up for this command (``--policy.scheduler_warmup_steps``, the file's, else PamConfig's);
+    None for another policy, whose warm-up the first part's check reads from the parsed config."""
+    found = _flag_value(argv, "--policy.scheduler_warmup_steps")
+    if found is not None:
+        return int(found[1])
+    policy = _config_file_policy(argv)
+    if "scheduler_warmup_steps" in policy:
+        return int(policy["scheduler_warmup_steps"])
+    kind = _flag_value(argv, "--policy.type")
+    if (kind[1] if kind else policy.get("type")) == "pam":
+        return PamConfig.scheduler_warmup_steps
+    return None
+
+
 def _refuse_what_a_budget_cannot_plan(argv: list[str]) -> None:
-    """Before the calibration: a budget applies to one fresh run on one process, nothing else."""
+    """Before anything runs: a budget applies to one fresh run on one process, nothing else."""
     if str(_run_value(argv, "resume")).lower() == "true":
         raise budget.BudgetError(
             f"{budget.FLAG} sets a new run's schedule; a resumed run keeps the schedule it started with. "
@@ -183,19 +200,23 @@ def _refuse_what_a_budget_cannot_plan(argv: list[str]) -> None:
         )
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:
         raise budget.BudgetError(
-            f"{budget.FLAG} calibrates one process; under a {os.environ['WORLD_SIZE']}-process launch each "
-            "would choose its own step count. Give --steps instead."
+            f"{budget.FLAG} times one process; under a {os.environ['WORLD_SIZE']}-process launch each would "
+            "choose its own step count. Give --steps instead."
+        )
+    if str(_run_value(argv, "save_checkpoint")).lower() == "false":
+        raise budget.BudgetError(
+            f"{budget.FLAG} resumes the run from the checkpoint of its first steps; drop --save_checkpoint=false."
         )
     output_dir = _run_value(argv, "output_dir")
     if output_dir is not None and Path(output_dir).is_dir():
         raise budget.BudgetError(
-            f"--output_dir {output_dir} exists, and lerobot-train would refuse it after the calibration. "
-            "Choose a new --output_dir, or --resume=true without the budget."
+            f"--output_dir {output_dir} exists, and lerobot-train refuses it for a new run. Choose a new "
+            "--output_dir, or --resume=true without the budget."
         )
 
 
-def _refuse_evaluations(cfg: TrainPipelineConfig) -> None:
-    """The calibration times training alone: evaluations during the run would fall outside the budget."""
+def _refuse_what_the_first_steps_cannot_time(cfg: TrainPipelineConfig, first: int) -> None:
+    """The first steps time training alone, inside a schedule that does not yet depend on the total."""
     if cfg.env is not None and cfg.env_eval_freq > 0:
         raise budget.BudgetError(
             f"{budget.FLAG} times training steps; the env evaluations every {cfg.env_eval_freq} steps are not "
@@ -206,13 +227,23 @@ def _refuse_evaluations(cfg: TrainPipelineConfig) -> None:
             f"{budget.FLAG} times training steps; the eval-split losses every {cfg.eval_steps} steps are not "
             "in it. Add --eval_steps=0."
         )
+    warmup = getattr(cfg.scheduler, "num_warmup_steps", None)
+    if cfg.scheduler is not None and (warmup is None or warmup < first):
+        raise budget.BudgetError(
+            f"{budget.FLAG} runs the first {first} steps before it knows the total, so they must fall inside "
+            f"the lr warm-up, where the schedule does not depend on it; this {type(cfg.scheduler).__name__} "
+            f"warms up over {warmup} steps. Raise the warm-up (PAM: --policy.scheduler_warmup_steps) to "
+            f"{first} or more, or give --steps instead."
+        )
 
 
-def calibrate(argv: list[str], steps: int) -> budget.Calibration:
-    """Run `argv` for `steps` steps in a temporary directory (no wandb, no hub, one checkpoint), timed by
-    LeRobot's own loop (:mod:`lerobot_pam.budget`, step 1)."""
+def run_first_steps(argv: list[str], first: int) -> tuple[budget.Calibration, dict, Path]:
+    """Train the command's first `first` steps to a checkpoint in its own output directory, timed by LeRobot's
+    loop (:mod:`lerobot_pam.budget`, step 1). Returns the timing, the run's own checkpoint and hub settings
+    (held back for the first part: one checkpoint, nothing pushed) and its output directory."""
     call_times: list[float] = []  # perf_counter at each update_policy call
     save_times: list[float] = []  # seconds of each save_checkpoint call
+    held_back: dict = {}
     update_policy, save_checkpoint = TRAIN_UPDATE_POLICY.resolve(), TRAIN_SAVE_CHECKPOINT.resolve()
 
     def timed_update(*args, **kwargs):
@@ -225,43 +256,44 @@ def calibrate(argv: list[str], steps: int) -> budget.Calibration:
         save_times.append(time.perf_counter() - start)
         return result
 
-    def checked_datasets(cfg: TrainPipelineConfig):
-        _refuse_evaluations(cfg)
+    def first_datasets(cfg: TrainPipelineConfig):
+        _refuse_what_the_first_steps_cannot_time(cfg, first)
+        held_back.update(
+            save_freq=cfg.save_freq,
+            save_checkpoint_to_hub=cfg.save_checkpoint_to_hub,
+            push_to_hub=cfg.policy.push_to_hub,
+            output_dir=Path(cfg.output_dir),
+        )
+        cfg.save_freq, cfg.save_checkpoint_to_hub, cfg.policy.push_to_hub = first, False, False
         return make_train_eval_datasets(cfg)
 
-    with tempfile.TemporaryDirectory(prefix="lerobot-pam-budget-") as folder:
-        sys.argv = [
-            *argv,
-            f"--steps={steps}",
-            f"--save_freq={steps}",
-            "--save_checkpoint=true",
-            "--save_checkpoint_to_hub=false",
-            "--policy.push_to_hub=false",
-            "--wandb.enable=false",
-            f"--output_dir={Path(folder) / 'calibration'}",
-        ]
-        logging.getLogger("lerobot_pam").warning(
-            f"{budget.FLAG}: calibrating, {steps} steps of this command in a temporary directory."
-        )
-        start = time.perf_counter()
-        try:
-            with (
-                TRAIN_MAKE_DATASETS.patched(checked_datasets),
-                TRAIN_UPDATE_POLICY.patched(timed_update),
-                TRAIN_SAVE_CHECKPOINT.patched(timed_save),
-            ):
-                lerobot_train.main()
-        finally:
-            release()
-            sys.argv = argv
-        wall_s = time.perf_counter() - start
+    sys.argv = [*argv, f"--steps={first}"]
+    logging.getLogger("lerobot_pam").warning(f"{budget.FLAG}: timing the run's first {first} steps.")
+    launch_s = seconds_since_start()
+    start = time.perf_counter()
+    try:
+        with (
+            TRAIN_MAKE_DATASETS.patched(first_datasets),
+            TRAIN_UPDATE_POLICY.patched(timed_update),
+            TRAIN_SAVE_CHECKPOINT.patched(timed_save),
+        ):
+            lerobot_train.main()
+    finally:
+        release()
+        sys.argv = argv
+    wall_s = time.perf_counter() - start
     if len(save_times) != 1:
         raise budget.BudgetError(
-            f"the calibration saved {len(save_times)} checkpoints, not 1: LeRobot's loop changed."
+            f"the first part saved {len(save_times)} checkpoints, not 1: LeRobot's loop changed."
         )
-    return budget.Calibration(
-        steps=steps, wall_s=wall_s, step_s=budget.steady_step_s(call_times), save_s=save_times[0]
+    calibration = budget.Calibration(
+        steps=first,
+        launch_s=launch_s,
+        wall_s=wall_s,
+        step_s=budget.steady_step_s(call_times),
+        save_s=save_times[0],
     )
+    return calibration, held_back, held_back.pop("output_dir")
 
 
 def seconds_since_start() -> float:
@@ -269,21 +301,57 @@ def seconds_since_start() -> float:
     return time.time() - psutil.Process().create_time()
 
 
-def plan_within_budget(argv: list[str], minutes: float) -> tuple[list[str], dict]:
-    """Calibrate, choose the steps that fit `minutes` (:mod:`lerobot_pam.budget`), and return the command with
-    that ``--steps`` and the plan (what ``budget.json`` records)."""
-    _refuse_what_a_budget_cannot_plan(argv)
-    ceiling, save_freq = int(_run_value(argv, "steps")), int(_run_value(argv, "save_freq"))
-    calibration = calibrate(argv, min(budget.CALIBRATION_STEPS, ceiling))
-    spent_s = seconds_since_start()
-    steps = budget.steps_within(minutes * 60, spent_s, calibration, save_freq, ceiling)
-    end_s = spent_s + budget.predicted_s(calibration, steps, save_freq)
-    fit = f"all {ceiling:,} steps fit" if steps == ceiling else f"{steps:,} of the {ceiling:,} steps fit"
-    logging.getLogger("lerobot_pam").warning(
-        f"{budget.FLAG}={minutes:g} on {cpu_name()}: a step costs {calibration.step_s:.3f} s here, a checkpoint "
-        f"{calibration.save_s:.1f} s, start-up {calibration.wall_s - calibration.steps * calibration.step_s:.0f} s; "
-        f"{fit}: the run should end {end_s / 60:.1f} min after the command started."
+def budget_path(output_dir: Path) -> Path:
+    return Path(output_dir) / "budget.json"
+
+
+def hand_on(output_dir: Path, first: int, steps: int, held_back: dict) -> Path:
+    """Make the first part's checkpoint the one a run of `steps` would have saved there: its configs get the
+    total and the run's own checkpoint and hub settings back (a plain ``--resume=true`` from it then
+    finishes the run). Returns its ``train_config.json``."""
+    folder = output_dir / "checkpoints" / f"{first:06d}" / "pretrained_model"
+    train_config, policy_config = folder / "train_config.json", folder / "config.json"
+    run, policy = json.loads(train_config.read_text()), json.loads(policy_config.read_text())
+    missing = {"steps", "save_freq", "save_checkpoint_to_hub", "policy"} - set(run)
+    if missing or "push_to_hub" not in policy:
+        raise budget.BudgetError(
+            f"{train_config} lacks {sorted(missing) or ['push_to_hub']}: LeRobot's format changed."
+        )
+    run.update(
+        steps=steps,
+        save_freq=held_back["save_freq"],
+        save_checkpoint_to_hub=held_back["save_checkpoint_to_hub"],
     )
+    run["policy"]["push_to_hub"] = policy["push_to_hub"] = held_back["push_to_hub"]
+    train_config.write_text(json.dumps(run, indent=4) + "\n")
+    policy_config.write_text(json.dumps(policy, indent=4) + "\n")
+    return train_config
+
+
+def resume_command(train_config: Path, output_dir: Path) -> list[str]:
+    """The rest of the run: LeRobot's resume from the first part's checkpoint, in a fresh process."""
+    return [
+        sys.executable,
+        "-m",
+        "lerobot_pam.train",
+        f"--config_path={train_config}",
+        "--resume=true",
+        f"--output_dir={output_dir}",  # the same; named so that tools reading command lines find the run
+    ]
+
+
+def run_within_budget(argv: list[str], minutes: float) -> None:
+    """The whole ``--budget_minutes`` run (:mod:`lerobot_pam.budget`): time the first steps, choose the total,
+    resume to it, record the plan and the end in ``budget.json``."""
+    _refuse_what_a_budget_cannot_plan(argv)
+    ceiling = int(_run_value(argv, "steps"))
+    first = budget.first_steps(ceiling, _warmup_steps(argv))
+    calibration, held_back, output_dir = run_first_steps(argv, first)
+    spent_s = seconds_since_start()
+    save_freq = int(held_back["save_freq"])
+    steps = budget.steps_within(minutes * 60, spent_s, calibration, save_freq, ceiling)
+    end_s = spent_s + budget.predicted_rest_s(calibration, steps, save_freq)
+    fit = f"all {ceiling:,} steps fit" if steps == ceiling else f"{steps:,} of the {ceiling:,} steps fit"
     plan = {
         "budget_minutes": minutes,
         "cpu": cpu_name(),
@@ -292,31 +360,31 @@ def plan_within_budget(argv: list[str], minutes: float) -> tuple[list[str], dict
         "steps_asked": ceiling,
         "steps": steps,
         "save_freq": save_freq,
-        "calibrated_by_s": round(spent_s, 1),
+        "first_part_end_s": round(spent_s, 1),
         "predicted_end_s": round(end_s, 1),
     }
-    return [*argv, f"--steps={steps}"], plan
-
-
-def budget_path(output_dir: Path) -> Path:
-    return Path(output_dir) / "budget.json"
-
-
-def record_plan(plan: dict, cfg: TrainPipelineConfig):
-    """The run's datasets, with its plan written first to ``budget.json`` (a run killed partway keeps it)."""
-    budget_path(cfg.output_dir).parent.mkdir(parents=True, exist_ok=True)
-    budget_path(cfg.output_dir).write_text(json.dumps(plan, indent=2) + "\n")
-    return make_train_eval_datasets(cfg)
-
-
-def record_end(plan: dict, output_dir: Path) -> None:
-    """Add when the run really ended to ``budget.json``."""
+    budget_path(output_dir).write_text(json.dumps(plan, indent=2) + "\n")
+    logging.getLogger("lerobot_pam").warning(
+        f"{budget.FLAG}={minutes:g} on {cpu_name()}: a step costs {calibration.step_s:.3f} s here, a checkpoint "
+        f"{calibration.save_s:.1f} s, a restart {calibration.restart_s:.0f} s; {fit}: resuming to step "
+        f"{steps:,}, to end {end_s / 60:.1f} min after the command started."
+    )
+    command = resume_command(hand_on(output_dir, first, steps, held_back), output_dir)
+    result = subprocess.run(command, check=False)
+    if result.returncode != 0:
+        raise SystemExit(
+            f"lerobot-pam-train: the resumed part of the budgeted run failed (exit {result.returncode}); its "
+            f"checkpoints are in {output_dir / 'checkpoints'}: resume with {' '.join(command[3:])}"
+        )
+    first_checkpoint = output_dir / "checkpoints" / f"{first:06d}"
+    if first % save_freq and first_checkpoint.is_dir():
+        shutil.rmtree(first_checkpoint)  # not one of the run's own checkpoints (every save_freq steps)
     ended_s = seconds_since_start()
-    record = {**plan, "ended_s": round(ended_s, 1), "within_budget": ended_s <= plan["budget_minutes"] * 60}
+    record = {**plan, "ended_s": round(ended_s, 1), "within_budget": ended_s <= minutes * 60}
     budget_path(output_dir).write_text(json.dumps(record, indent=2) + "\n")
     logging.getLogger("lerobot_pam").warning(
-        f"{budget.FLAG}={plan['budget_minutes']:g}: the run ended {ended_s / 60:.1f} min after the command "
-        f"started (planned {plan['predicted_end_s'] / 60:.1f}); {budget_path(output_dir)}."
+        f"{budget.FLAG}={minutes:g}: the run ended {ended_s / 60:.1f} min after the command started (planned "
+        f"{end_s / 60:.1f}); {budget_path(output_dir)}."
     )
 
 
@@ -325,18 +393,15 @@ def main() -> None:
     try:
         argv, minutes = pop_budget(sys.argv)
         argv = resolve_auto_amp(argv)
-        plan = None
         if minutes is not None:
-            argv, plan = plan_within_budget(argv, minutes)
+            run_within_budget(argv, minutes)
+            return
     except budget.BudgetError as error:
         raise SystemExit(f"lerobot-pam-train: {error}") from None
     sys.argv = argv
-    datasets = make_train_eval_datasets if plan is None else functools.partial(record_plan, plan)
     try:
-        with TRAIN_MAKE_DATASETS.patched(datasets):
+        with TRAIN_MAKE_DATASETS.patched(make_train_eval_datasets):
             lerobot_train.main()
-        if plan is not None and HELD.config is not None:
-            record_end(plan, HELD.config.output_dir)
     finally:
         release()  # the run's config is not this process's after its run
 
