@@ -25,10 +25,8 @@ import statistics
 from dataclasses import asdict, dataclass
 
 FLAG = "--budget_minutes"
-FIRST_STEPS = (
-    100  # the timed first part where the lr warm-up's length is not known; its first third is not timed
-)
-MIN_FIRST_STEPS = 6
+FIRST_STEPS = 100  # the timed first part where the warm-up's length is not known
+MIN_FIRST_STEPS = 6  # the first third of the first part is not timed: the compile, the caches
 MARGIN = 0.05  # the run is planned to end by (1 - MARGIN) of the budget: shared machines are noisy
 
 
@@ -71,7 +69,7 @@ def steady_step_s(call_times: list[float]) -> float:
     """Median interval between successive ``update_policy`` calls, leaving out the first third (compile)."""
     intervals = [b - a for a, b in zip(call_times, call_times[1:], strict=False)]
     if len(intervals) < 2:
-        raise BudgetError(f"the calibration timed {len(call_times)} steps; it needs at least 3.")
+        raise BudgetError(f"the first part timed {len(call_times)} steps; it needs at least 3.")
     return statistics.median(intervals[len(intervals) // 3 :])
 
 
@@ -105,10 +103,8 @@ def steps_within(
     deadline_s = budget_s * (1 - MARGIN) - spent_s
     if predicted_rest_s(calibration, ceiling, save_freq) <= deadline_s:
         return ceiling
-    fits, too_many = (
-        calibration.steps,
-        ceiling,
-    )  # the rest grows with the steps: bisect for the last that fits
+    # the rest grows with the steps: bisect for the last step count that fits
+    fits, too_many = calibration.steps, ceiling
     while too_many - fits > 1:
         middle = (fits + too_many) // 2
         if predicted_rest_s(calibration, middle, save_freq) <= deadline_s:
