@@ -52,6 +52,7 @@ from lerobot_pam.precision import cpu_name
 RECIPE = Path("src/lerobot_pam/recipes/pusht_keypoints_cpu_hour.json")  # relative to the repository root
 DATA_ROOT = REPO / "data" / "pusht_keypoints"  # the recipe's --dataset.root
 README_OUTPUT = Path("outputs/pusht_cpu_hour")  # the README command's --output_dir parent
+README_BUDGET_MINUTES = 60  # the README command's --budget_minutes
 ARM_FLAGS = {"pam": [], "action_only": ["--policy.use_sketch=false"]}
 AMP_FLAG = {"auto": "auto", "bf16": "true", "fp32": "false"}
 TARGET, HOUR_S = 0.85, 3600.0
@@ -75,9 +76,11 @@ def train_command(cli: str, arm: str, precision: str, output_dir: Path, extra: l
     ]
 
 
-def readme_command(arm: str) -> str:
-    """The command as the README prints it (the test checks the README holds it)."""
-    return as_typed(train_command("lerobot-pam-train", arm, "auto", README_OUTPUT / arm))
+def readme_command(arm: str, budget_minutes: float | None = README_BUDGET_MINUTES) -> str:
+    """The command as the README prints it (the test checks the README holds it); `budget_minutes` None: as
+    the shipped checkpoint was trained, before ``--budget_minutes`` existed."""
+    extra = [f"--budget_minutes={budget_minutes:g}"] if budget_minutes else []
+    return as_typed(train_command("lerobot-pam-train", arm, "auto", README_OUTPUT / arm, extra))
 
 
 def resolved_precision(precision: str) -> str:

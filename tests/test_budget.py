@@ -73,9 +73,9 @@ def test_a_budget_that_buys_no_step_past_the_first_part_says_what_would():
         budget.steps_within(90, 80, CAL, 1000, ceiling=7000)
 
 
-def test_the_step_time_is_the_median_after_the_first_third():
-    calls = [0.0, 30.0, 31.0, 32.0, 33.5, 34.5, 35.5]  # the first interval compiles
-    assert budget.steady_step_s(calls) == 1.0
+def test_the_step_time_is_the_mean_after_the_first_third():
+    calls = [0.0, 30.0, 31.0, 32.0, 34.0, 35.0, 36.0]  # the first interval compiles; one slow step counts
+    assert budget.steady_step_s(calls) == 1.25
     with pytest.raises(BudgetError, match="at least 3"):
         budget.steady_step_s([0.0, 1.0])
 

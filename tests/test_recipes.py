@@ -185,6 +185,6 @@ def test_the_shipped_recipe_checkpoint_is_its_benchmark_row():
     row = results["runs"][reproduce["run"]]["checkpoints"][str(reproduce["step"])]
     assert reproduce["expected"]["max_rewards"] == row["max_rewards"] and row["avg_max_reward"] >= hour.TARGET
     assert f"--policy.path={folder.relative_to(ROOT)}" in reproduce["eval_command"]
-    assert hour.readme_command("pam") == reproduce["train_command"]
+    assert hour.readme_command("pam", budget_minutes=None) == reproduce["train_command"]
     policy = PamPolicy.from_pretrained(folder)
     assert policy.average is None and policy.config.use_sketch

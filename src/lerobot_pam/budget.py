@@ -53,7 +53,7 @@ class Calibration:
     steps: int  # optimizer steps of the timed first part
     launch_s: float  # the process's start to the first part's start (imports, the command line)
     wall_s: float  # the first part, from the call to its return: start-up, its steps, its checkpoint
-    step_s: float  # median of its steady steps (one iteration of LeRobot's loop)
+    step_s: float  # mean of its steady steps (one iteration of LeRobot's loop)
     save_s: float  # its one checkpoint save
 
     @property
@@ -66,11 +66,12 @@ class Calibration:
 
 
 def steady_step_s(call_times: list[float]) -> float:
-    """Median interval between successive ``update_policy`` calls, leaving out the first third (compile)."""
+    """Mean interval between successive ``update_policy`` calls, leaving out the first third (compile, caches).
+    The mean, not the median: a run's length is the sum of its steps, slow ones included."""
     intervals = [b - a for a, b in zip(call_times, call_times[1:], strict=False)]
     if len(intervals) < 2:
         raise BudgetError(f"the first part timed {len(call_times)} steps; it needs at least 3.")
-    return statistics.median(intervals[len(intervals) // 3 :])
+    return statistics.fmean(intervals[len(intervals) // 3 :])
 
 
 def checkpoints(steps: int, save_freq: int) -> int:
