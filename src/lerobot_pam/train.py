@@ -101,12 +101,24 @@ def _flag_value(argv: list[str], flag: str) -> tuple[int, str] | None:
     return None
 
 
+def _without_flag(argv: list[str], index: int) -> list[str]:
+    """`argv` without the flag at `index` (``--flag=value``, or ``--flag value``: two items)."""
+    return [*argv[:index], *argv[index + (1 if "=" in argv[index] else 2) :]]
+
+
+def _config_file(argv: list[str]) -> dict:
+    """The ``--config_path`` file's contents; {} without one."""
+    config = _flag_value(argv, "--config_path")
+    if config is not None and Path(config[1]).is_file():
+        return json.loads(Path(config[1]).read_text())
+    return {}
+
+
 def _config_file_policy(argv: list[str]) -> dict:
     """The policy config a file gives this run: the ``--config_path`` file's ``policy`` section, else the
     ``--policy.path`` checkpoint's config.json; {} without either."""
-    config = _flag_value(argv, "--config_path")
-    if config is not None and Path(config[1]).is_file():
-        return json.loads(Path(config[1]).read_text()).get("policy", {}) or {}
+    if _flag_value(argv, "--config_path") is not None and _config_file(argv):
+        return _config_file(argv).get("policy", {}) or {}
     checkpoint = _flag_value(argv, "--policy.path")
     if checkpoint is not None and (Path(checkpoint[1]) / "config.json").is_file():
         return json.loads((Path(checkpoint[1]) / "config.json").read_text())
@@ -142,8 +154,8 @@ def resolve_auto_amp(argv: list[str]) -> list[str]:
     use_amp = autocast_pays(device)
     why = f"{cpu_name()}, native bf16: {native_bf16()}" if device == "cpu" else f"device {device}"
     logging.getLogger("lerobot_pam").warning(f"--policy.use_amp=auto -> {str(use_amp).lower()} ({why}).")
-    resolved = [*argv[:index], f"--policy.use_amp={str(use_amp).lower()}"]
-    return resolved + argv[index + (1 if "=" in argv[index] else 2) :]
+    rest = _without_flag(argv, index)
+    return [*rest[:index], f"--policy.use_amp={str(use_amp).lower()}", *rest[index:]]
 
 
 # ── --budget_minutes ─────────────────────────────────────────────────────────────────────
@@ -158,8 +170,9 @@ def pop_budget(argv: list[str]) -> tuple[list[str], float | None]:
         return argv, None
     index, text = found
     minutes = budget.parse_minutes(text)
-    rest = [*argv[:index], *argv[index + (1 if "=" in argv[index] else 2) :]]
-    return pop_budget(rest)[0], minutes  # a repeated flag: the last one counts, none reaches LeRobot
+    return pop_budget(_without_flag(argv, index))[
+        0
+    ], minutes  # a repeated flag: the last one counts, none reaches LeRobot
 
 
 def _run_value(argv: list[str], name: str):
@@ -168,11 +181,8 @@ def _run_value(argv: list[str], name: str):
     found = _flag_value(argv, f"--{name}")
     if found is not None:
         return found[1]
-    config = _flag_value(argv, "--config_path")
-    if config is not None and Path(config[1]).is_file():
-        value = json.loads(Path(config[1]).read_text()).get(name)
-        if value is not None:
-            return value
+    if _config_file(argv).get(name) is not None:
+        return _config_file(argv)[name]
     return {field.name: field.default for field in fields(TrainPipelineConfig)}[name]
 
 
