@@ -636,7 +636,7 @@ def main() -> None:
     report_cells = cells + [c for c in dict.fromkeys(known) if c not in cells]  # the summary holds every cell
     if args.list:
         for cell in report_cells:
-            state = "done" if is_done(read_json(results_path(cell))) else "to run"
+            state = "done" if is_done(read_json(results_path(cell)), cell.arms) else "to run"
             where = results_path(cell).relative_to(REPO)
             how = (
                 f"measured in issue 21: {where}" if (cell.task, cell.repeat, cell.seed) in MEASURED else None
