@@ -480,13 +480,15 @@ def budget_run(cell: Cell) -> dict | None:
     results = read_json(results_path(cell))
     if not is_done(results, cell.arms):
         return None
-    arms = dict(results["arms"])
+    precision = results["protocol"].get("precision", "?")  # each arm's: the machines differ between cells
+    arms = {a: {**arm, "precision": precision} for a, arm in results["arms"].items()}
     missing = [a for a in ARMS if a not in cell.arms]
     if missing:
         base = read_json(results_path(cell.base))
         if not is_done(base, tuple(missing)):
             raise SystemExit(f"{cell.name} is paired with {cell.base.name}, which is not finished; run it.")
-        arms |= {a: base["arms"][a] for a in missing}
+        base_precision = base["protocol"].get("precision", "?")
+        arms |= {a: {**base["arms"][a], "precision": base_precision} for a in missing}
     for arm in ARMS:
         if arms[arm]["extra_eval"].get("first_seed") != arms[ARMS[0]]["extra_eval"].get("first_seed"):
             raise SystemExit(
@@ -515,6 +517,7 @@ def collect_budgets(cells: list[Cell]) -> list[dict]:
                 "seeds": [r["protocol"]["seed"] for r in runs],
                 "steps": {a: [int(max(r["arms"][a]["curve"], key=int)) for r in runs] for a in ARMS},
                 "train_min": {a: [final_train_s(r["arms"][a]) / 60 for r in runs] for a in ARMS},
+                "precision": {a: sorted({r["arms"][a]["precision"] for r in runs}) for a in ARMS},
                 "arms": pooled_arms(runs),
                 "paired": paired(runs),
             }
@@ -534,6 +537,7 @@ def print_budget_table(rows: list[dict]) -> None:
         "PAM - AO, points [95%]",
         "McNemar p",
         "train min PAM / AO",
+        "precision PAM / AO",
     ]
     table = []
     for row in rows:
@@ -551,9 +555,10 @@ def print_budget_table(rows: list[dict]) -> None:
                 f"{100 * d['mean']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]",
                 f"{m['p']:.2g} ({m['first_only']} vs {m['second_only']})",
                 " / ".join(f"{np.median(row['train_min'][a]):.0f}" for a in ARMS),
+                " / ".join(",".join(p.replace(" autocast", "") for p in row["precision"][a]) for a in ARMS),
             ]
         )
-    print("\n".join(markdown_table(header, "lllr" + "r" * (len(header) - 4), table)))
+    print("\n".join(markdown_table(header, "lllr" + "r" * (len(header) - 5) + "l", table)))
 
 
 def plot_budgets(rows: list[dict], base_rows: list[dict], path: Path) -> None:

@@ -108,13 +108,14 @@ def seconds_per_step(run_dir: Path) -> float:
 
 def train_within_budget(run_dir: Path, ceiling: int, command: list[str], cli: str, threads: int) -> int:
     """Train a ``--budget_minutes`` run (resuming one killed partway, to the steps its plan chose); return the
-    steps it chose (``budget.json``, written by lerobot-pam-train before its first step)."""
+    steps it ran (``budget.json``: the plan's, written before the first step, or fewer where the run was
+    shortened to keep the budget)."""
     plan = read_json(run_dir / "budget.json") or {}
-    train_timed(run_dir, plan.get("steps", ceiling), command, cli, threads)
+    train_timed(run_dir, plan.get("steps_run", plan.get("steps", ceiling)), command, cli, threads)
     plan = read_json(run_dir / "budget.json")
     if plan is None or "steps" not in plan:
         raise SystemExit(f"{run_dir} has no budget.json after its run: was --budget_minutes passed on?")
-    return plan["steps"]
+    return plan.get("steps_run", plan["steps"])
 
 
 def run_arm(arm: str, args, cli: str) -> None:

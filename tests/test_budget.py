@@ -4,11 +4,16 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
+import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
+import torch
 from clis import pretrained, run, train_command
+from lerobot.scripts import lerobot_train
 
 from lerobot_pam import budget, train
 from lerobot_pam.budget import BudgetError, Calibration
@@ -146,6 +151,176 @@ def test_the_first_part_refuses_what_it_cannot_time():
     check(_cfg(scheduler=None), 100)  # a constant lr does not depend on the total
 
 
+# ── keeping the deadline ───────────────────────────────────────────────────────────────────
+
+
+def test_no_checkpoint_but_the_last_where_save_freq_is_not_positive():
+    assert budget.checkpoints(7000, 0) == budget.checkpoints(7000, -1) == 1
+    assert budget.saved_by(700, 0) == 0 and budget.saved_by(700, 300) == 2
+    assert budget.predicted_rest_s(CAL, 1000, 0) == 28.0 + 900 * 0.5 + 2.0
+
+
+def test_the_pace_is_the_mean_of_the_recent_steps():
+    assert budget.recent_step_s([9.0] + [1.0] * budget.WINDOW) == 1.0
+    assert budget.recent_step_s([1.0, 2.0, 3.0], window=2) == 2.5
+    with pytest.raises(BudgetError):
+        budget.recent_step_s([])
+    assert [budget.check_every(n) for n in (500, 100, 12)] == [100, 20, budget.MIN_FIRST_STEPS]
+
+
+def test_a_run_on_pace_keeps_its_total_and_a_slower_one_ends_inside_the_budget():
+    # at step 1,000 of 3,000, 1,000 s in, a checkpoint every 1,000 steps (2 to make, 10 s each), budget 3,600 s
+    keep = dict(
+        budget_s=3600.0, now_s=1000.0, step=1000, total=3000, save_s=10.0, save_freq=1000, ceiling=3000
+    )
+    assert budget.kept_steps(step_s=1.2, **keep) == 3000  # ends at 3,420 s: within 97.5%
+    assert budget.kept_steps(step_s=1.25, **keep) < 3000  # 3,520 s: past 97.5% of 3,600
+    steps = budget.kept_steps(step_s=1.5, **keep)
+    end_s = 1000 + (steps - 1000) * 1.5 + (budget.checkpoints(steps, 1000) - 1) * 10
+    assert end_s <= 3600 * (1 - budget.MARGIN) < end_s + 1.5 + 10  # the most steps that end by 95%
+    assert budget.kept_steps(step_s=1.5, **{**keep, "now_s": 3500.0}) == 1000  # no step fits: end now
+
+
+def test_a_run_that_sped_up_again_gets_steps_back_up_to_the_plans_total():
+    # shortened to 2,500 earlier; at 1.0 s a step it would now end at 2,520 s, before 90% of the budget
+    keep = dict(budget_s=3600.0, now_s=1000.0, step=1000, total=2500, save_s=10.0, save_freq=1000)
+    steps = budget.kept_steps(step_s=1.0, ceiling=4000, **keep)
+    assert 2500 < steps < 4000
+    assert 1000 + (steps - 1000) + (budget.checkpoints(steps, 1000) - 1) * 10 <= 3600 * (1 - budget.MARGIN)
+    assert budget.kept_steps(step_s=0.5, ceiling=3000, **keep) == 3000  # never past the loop's end
+    assert budget.kept_steps(step_s=0.5, ceiling=2500, **keep) == 2500  # at it already: kept
+    assert budget.kept_steps(step_s=1.5, ceiling=4000, **keep) == 2500  # 3,270 s: inside the band, kept
+
+
+def test_a_shortened_schedule_is_continuous_and_still_ends_at_its_floor():
+    total, at, new_total = 1000, 400, 700
+
+    def cosine(step):
+        return 0.5 * (1 + math.cos(math.pi * min(step, total) / total))
+
+    factor = budget.rest_of_schedule(cosine, at, total, new_total)
+    assert [factor(s) for s in range(at + 1)] == [cosine(s) for s in range(at + 1)]
+    values = [factor(s) for s in range(at, new_total + 50)]
+    assert max(abs(b - a) for a, b in zip(values, values[1:])) < 0.01  # no jump where it was cut
+    assert all(b <= a for a, b in zip(values, values[1:]))
+    assert factor(new_total) == pytest.approx(cosine(total)) == factor(new_total + 10)
+
+
+class _Clock:
+    def __init__(self, now: float):
+        self.now = now
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def _loop(first: int, total: int, save_freq: int, step_s, plan: dict, clock: _Clock):
+    """LeRobot's training loop as train() runs it (update, step, should-save, save), on a clock that moves by
+    `step_s(step)` a step and 1 s a checkpoint; returns the keeper's record, the saved steps and lr factors."""
+    parameter = torch.nn.Parameter(torch.zeros(1))
+    optimizer = torch.optim.SGD([parameter], lr=1.0)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, total) / total))
+    )
+    for _ in range(first):  # the first part's steps
+        optimizer.step()
+        scheduler.step()
+    saved, factors = [], []
+
+    def update_policy(tracker, *args, lr_scheduler=None, **kwargs):
+        clock.now += step_s(lr_scheduler.last_epoch)
+        optimizer.step()
+        lr_scheduler.step()
+        factors.append(optimizer.param_groups[0]["lr"])
+        return tracker, {}
+
+    def save_checkpoint(step, **kwargs):
+        clock.now += 1.0
+        saved.append(step)
+
+    with (
+        train.TRAIN_UPDATE_POLICY.patched(update_policy),
+        train.TRAIN_SAVE_CHECKPOINT.patched(save_checkpoint),
+        train.keep_deadline(plan, first, clock=clock) as kept,
+    ):
+        step = first
+        try:
+            for _ in range(step, total):  # the loop's range is fixed when it starts, as in train()
+                lerobot_train.update_policy(None, lr_scheduler=scheduler)
+                step += 1
+                if lerobot_train.should_save_checkpoint(step, save_freq, total):
+                    lerobot_train.save_checkpoint(step=step)
+        except train._RunEndedError:
+            pass
+    return kept, saved, factors
+
+
+def _plan(steps: int, first: int, save_freq: int) -> dict:
+    calibration = {"steps": first, "step_s": 0.05, "save_s": 1.0}
+    return dict(
+        budget_minutes=100 / 60,
+        started_at=0.0,
+        steps=steps,
+        save_freq=save_freq,
+        check_every=20,
+        calibration=calibration,
+    )
+
+
+def test_a_run_as_fast_as_planned_runs_its_total():
+    clock = _Clock(10.0)
+    kept, saved, _ = _loop(100, 1000, 200, lambda step: 0.05, _plan(1000, 100, 200), clock)
+    assert kept == {"steps": 1000, "changes": []} and saved == [200, 400, 600, 800, 1000]
+    assert clock.now < 100 * (1 - budget.MARGIN)
+
+
+def test_a_machine_that_slows_down_ends_the_run_early_within_the_budget():
+    """Planned at 0.05 s a step (ends at 60 s of 100); from step 400 a step takes 0.15 s (the whole run: 116 s)."""
+    clock = _Clock(10.0)
+    kept, saved, factors = _loop(
+        100, 1000, 200, lambda step: 0.05 if step < 400 else 0.15, _plan(1000, 100, 200), clock
+    )
+    assert 400 < kept["steps"] < 1000 and kept["changes"] and kept["changes"][0]["from"] == 1000
+    assert saved[-1] == kept["steps"] and saved[:2] == [200, 400]  # the last step saved its checkpoint
+    assert clock.now <= 100  # within the budget
+    assert len(factors) == kept["steps"] - 100  # no step past the new end
+    assert factors[-1] == pytest.approx(0.0, abs=1e-6)  # the lr decayed to the schedule's floor
+    assert max(abs(b - a) for a, b in zip(factors, factors[1:])) < 0.02  # and never jumped
+
+
+def test_a_slow_spell_is_given_back_when_the_pace_recovers():
+    """Planned at 0.08 s a step (ends at 87 s of 100); steps 300-399 take 0.3 s (a noisy neighbour): the run is
+    shortened while the spell lasts, then lengthened again as the pace recovers, and ends near the target."""
+    clock = _Clock(10.0)
+    kept, saved, factors = _loop(
+        100, 1000, 200, lambda step: 0.3 if 300 <= step < 400 else 0.08, _plan(1000, 100, 200), clock
+    )
+    directions = [change["to"] > change["from"] for change in kept["changes"]]
+    assert False in directions and True in directions  # shortened, then lengthened
+    assert kept["steps"] < 1000 and saved[-1] == kept["steps"]
+    assert 100 * (1 - 2 * budget.MARGIN) <= clock.now <= 100  # the budget used, and kept
+    assert factors[-1] == pytest.approx(0.0, abs=1e-6)
+    assert max(abs(b - a) for a, b in zip(factors, factors[1:])) < 0.02
+
+
+def test_a_schedule_without_lr_factors_cannot_be_shortened():
+    with pytest.raises(BudgetError, match="StepLR has none"):
+        train._lambda_scheduler(
+            SimpleNamespace(
+                scheduler=torch.optim.lr_scheduler.StepLR(
+                    torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0), step_size=10
+                )
+            )
+        )
+    assert train._lambda_scheduler(None) is None
+
+
+def test_the_resumed_parts_flag_is_taken_off_before_lerobot_parses():
+    argv, plan = train.pop_plan(["x", "--resume=true", "--budget_plan=/runs/a/budget.json"])
+    assert argv == ["x", "--resume=true"] and plan == Path("/runs/a/budget.json")
+    assert train.pop_plan(["x"]) == (["x"], None)
+
+
 # ── end to end ─────────────────────────────────────────────────────────────────────────────
 
 
@@ -163,6 +338,7 @@ def test_a_budget_calibrates_then_trains_the_steps_that_fit(tmp_path):
     assert calibration["restart_s"] > 0  # imports, start-up and compile are in it
     assert (record["steps_asked"], record["steps"], record["save_freq"]) == (24, 24, 6)
     assert record["ended_s"] >= record["first_part_end_s"] and record["within_budget"]
+    assert record["kept"] == {"steps": 24, "changes": []} and record["steps_run"] == 24  # on pace
     assert "all 24 steps fit" in result.stderr and "budget.json" in result.stderr
     assert sorted(p.name for p in (output / "checkpoints").iterdir()) == [
         "000012",
@@ -177,5 +353,41 @@ def test_a_budget_calibrates_then_trains_the_steps_that_fit(tmp_path):
         24,
         6,
     )  # handed on: a plain --resume=true finishes the run
+    step = json.loads((output / "checkpoints" / "last" / "training_state" / "training_step.json").read_text())
+    assert step["step"] == 24
+
+
+def test_a_slower_machine_ends_the_run_early_at_a_checkpoint_within_the_budget(tmp_path):
+    """The resumed part of a budgeted run whose budget has all but gone (a machine far slower than its first
+    steps said): LeRobot's loop ends at its first check, at a checkpoint that says so; budget.json has why."""
+    output = tmp_path / "train"
+    repo_id, root = EMBEDDED_REPO_IDS[KEYPOINTS], embedded_dataset_root(KEYPOINTS)
+    run(train_command(repo_id, root, output, 12, cli="lerobot-pam-train", save_freq=12))
+    held_back = {"save_freq": 10, "save_checkpoint_to_hub": False, "push_to_hub": False}
+    train_config = train.hand_on(output, 12, 60, held_back)  # as the first part of a 60-step plan hands it on
+    plan = {
+        "budget_minutes": 1.0,
+        "started_at": time.time() - 59,  # 59 s of the minute gone: no step past the first check fits
+        "steps": 60,
+        "save_freq": 10,
+        "check_every": 6,
+        "calibration": {"steps": 12, "step_s": 0.01, "save_s": 0.5},
+    }
+    (output / "budget.json").write_text(json.dumps(plan))
+    resume = train.resume_command(train_config, output)
+    result = run([*resume, f"--budget_plan={output / 'budget.json'}"])
+    kept = json.loads((output / "budget.json").read_text())["kept"]
+    assert kept["steps"] == 24 and [(c["at_step"], c["from"], c["to"]) for c in kept["changes"]] == [
+        (24, 60, 24)
+    ]  # the first check: 6 steps timed after the first 6 of the resumed part
+    assert "ending at step 24" in result.stderr
+    assert sorted(p.name for p in (output / "checkpoints").iterdir()) == [
+        "000012",
+        "000020",
+        "000024",
+        "last",
+    ]
+    final = json.loads((pretrained(output, 24) / "train_config.json").read_text())
+    assert final["steps"] == 24  # a --resume=true from it has no step left
     step = json.loads((output / "checkpoints" / "last" / "training_state" / "training_step.json").read_text())
     assert step["step"] == 24

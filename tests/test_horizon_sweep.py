@@ -173,6 +173,7 @@ def test_report_pairs_an_equal_time_cell_with_pam_at_the_budget(tmp_path, monkey
     )
     longer = cell_results(1000, 10, pam=[], action_only=[1, 0, 1, 0])
     del longer["arms"]["pam"]
+    longer["protocol"]["precision"] = "fp32"  # trained on another machine than the base cell
     longer["arms"]["action_only"]["curve"] = {"6000": {"pc_success": 50.0, "train_s": 900.0}} | {
         str(s): {"pc_success": 10.0, "train_s": 1.0} for s in (1200, 2400, 3600, 4800)
     }
@@ -182,6 +183,7 @@ def test_report_pairs_an_equal_time_cell_with_pam_at_the_budget(tmp_path, monkey
     (row,) = json.loads(summary.read_text())["budget_rows"]
     assert row["comparison"] == "equal wall time (PAM at the budget)"
     assert row["steps"] == {"pam": [4000], "action_only": [6000]}
+    assert row["precision"] == {"pam": ["?"], "action_only": ["fp32"]}  # each arm's own run's
     assert row["paired"]["extra"]["pooled_success"]["mean"] == pytest.approx(0.25)  # 3 of 4 against 2 of 4
     assert json.loads(summary.read_text())["budget_cells"] == [sweep.cell_text(equal)]
     assert "equal wall time (PAM at the budget) | 1000 | 4,000 / 6,000 | 75.0" in capsys.readouterr().out

@@ -14,6 +14,10 @@ schedule's length to what the budget buys:
 3. **Resume** from that checkpoint, in a fresh process, with ``--steps`` set to that: the cosine decays
    over the steps that fit instead of being cut off partway, and no step is thrown away. ``budget.json``
    in the output directory records the timing, the choice, the prediction and when the run really ended.
+4. **Keep the deadline**: the resumed part checks its own pace as it runs (:func:`kept_steps`); where the
+   machine slowed down enough that the total would end past the budget, it ends the run earlier, at a
+   checkpoint, with the lr decayed over the steps that were left (:func:`rest_of_schedule`); where it sped
+   up again, it gives back steps, up to the plan's total.
 
 The math here is pure (state passed in); ``lerobot_pam.train`` runs the two parts through LeRobot.
 """
@@ -75,15 +79,23 @@ def steady_step_s(call_times: list[float]) -> float:
 
 
 def checkpoints(steps: int, save_freq: int) -> int:
-    """How many checkpoints LeRobot saves in a run of `steps`: every `save_freq` steps, and the last one."""
+    """How many checkpoints LeRobot saves in a run of `steps`: every `save_freq` steps (none where it is not
+    positive), and the last one."""
+    if save_freq <= 0:
+        return 1
     return steps // save_freq + (1 if steps % save_freq else 0)
+
+
+def saved_by(step: int, save_freq: int) -> int:
+    """The periodic checkpoints a run has saved by `step` (every `save_freq` steps; none where not positive)."""
+    return step // save_freq if save_freq > 0 else 0
 
 
 def predicted_rest_s(calibration: Calibration, steps: int, save_freq: int) -> float:
     """Seconds from the end of the first part to the end of a run of `steps`: one restart, the steps and the
     checkpoints (every `save_freq` steps and the last) the first part did not make."""
     more_steps = steps - calibration.steps
-    more_saves = checkpoints(steps, save_freq) - calibration.steps // save_freq
+    more_saves = checkpoints(steps, save_freq) - saved_by(calibration.steps, save_freq)
     return calibration.restart_s + more_steps * calibration.step_s + more_saves * calibration.save_s
 
 
@@ -134,3 +146,79 @@ def parse_minutes(text: str) -> float:
     if not math.isfinite(minutes) or minutes <= 0:
         raise BudgetError(f"{FLAG}={text!r}: give the run's wall-clock budget in minutes, e.g. {FLAG}=60.")
     return minutes
+
+
+# ── keeping the deadline while the rest runs ───────────────────────────────────────────────────────────
+# A plan made from the first steps cannot see the machine's pace change later (a shared VM's steps drift by
+# a third within an hour). The resumed part checks its own pace every `check_every` steps; where the
+# current total would end outside a band around the plan's target (past the budget less MARGIN / 2, or
+# before the budget less 2 MARGIN), it re-plans to the steps that end by the budget less MARGIN, at most
+# the plan's total (LeRobot's loop runs to that), and decays the lr over the steps left.
+
+WINDOW = (
+    200  # the pace is the mean of the last WINDOW steps: recent enough to see a slowdown, long enough to hold
+)
+
+
+def check_every(first: int) -> int:
+    """How often (steps) the resumed part checks its pace: every 100 steps, sooner in a short run (a fifth of
+    its timed first part, at least MIN_FIRST_STEPS)."""
+    return max(MIN_FIRST_STEPS, min(100, first // 5))
+
+
+def recent_step_s(step_seconds: list[float], window: int = WINDOW) -> float:
+    """Mean of the last `window` step times (seconds; checkpoint saves taken out)."""
+    if not step_seconds:
+        raise BudgetError("no step timed yet")
+    return statistics.fmean(step_seconds[-window:])
+
+
+def kept_steps(
+    budget_s: float,
+    now_s: float,
+    step: int,
+    total: int,
+    step_s: float,
+    save_s: float,
+    save_freq: int,
+    ceiling: int,
+) -> int:
+    """The total a run at `step` of `total` keeps, `now_s` after the command's start, at `step_s` a step and
+    `save_s` a checkpoint: `total` where it ends between the budget less 2 MARGIN and the budget less
+    MARGIN / 2; else the most steps, at most `ceiling`, that end by the budget less MARGIN (`step`, stop now,
+    where none does)."""
+
+    def end_s(steps: int) -> float:
+        saves = checkpoints(steps, save_freq) - saved_by(step, save_freq)
+        return now_s + (steps - step) * step_s + saves * save_s
+
+    if budget_s * (1 - 2 * MARGIN) <= end_s(total) <= budget_s * (1 - MARGIN / 2) or (
+        total >= ceiling and end_s(total) <= budget_s * (1 - MARGIN / 2)
+    ):
+        return total
+    if end_s(ceiling) <= budget_s * (1 - MARGIN):
+        return ceiling
+    fits, too_many = step, ceiling
+    while too_many - fits > 1:
+        middle = (fits + too_many) // 2
+        if end_s(middle) <= budget_s * (1 - MARGIN):
+            fits = middle
+        else:
+            too_many = middle
+    return fits
+
+
+def rest_of_schedule(lr_lambda, at: int, total: int, new_total: int):
+    """`lr_lambda` (LambdaLR's factor of the step) for a run re-planned at step `at` from `total` steps to
+    `new_total` (fewer or more): unchanged before `at`, then a half cosine from its factor at `at` to its
+    factor at `total` (the schedule's floor) over the `new_total - at` steps left: the lr stays continuous
+    and still ends at the floor."""
+    start, floor, span = lr_lambda(at), lr_lambda(total), new_total - at
+
+    def factor(step: int) -> float:
+        if step <= at:
+            return lr_lambda(step)
+        done = min(step - at, span) / span if span > 0 else 1.0
+        return floor + (start - floor) * 0.5 * (1 + math.cos(math.pi * done))
+
+    return factor

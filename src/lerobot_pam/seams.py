@@ -316,6 +316,14 @@ TRAIN_SAVE_CHECKPOINT = AttributeSeam(
     "a checkpoint hook in train(); the loop looks this name up at every save",
     "tests/test_budget.py::test_a_budget_calibrates_then_trains_the_steps_that_fit",
 )
+TRAIN_SHOULD_SAVE = AttributeSeam(
+    "lerobot.scripts.lerobot_train",
+    "should_save_checkpoint",
+    "--budget_minutes's resumed part checks its pace at each step and saves the last checkpoint of a run it "
+    "shortened to keep the budget",
+    "a per-step hook in train()'s loop that knows the step; the loop looks this name up at every step",
+    "tests/test_budget.py::test_a_slower_machine_ends_the_run_early_at_a_checkpoint_within_the_budget",
+)
 RUNTIME_DATASET_META = AttributeSeam(
     "lerobot.configs.policies",
     "PreTrainedConfig._runtime_dataset_meta",

@@ -38,8 +38,9 @@ meant to run with it.
 One flag is PAM's own, taken off the command line before LeRobot parses it: ``--budget_minutes=N`` fits the
 run into N minutes of wall clock from the command's start. The run's first steps, timed, measure the step
 here; the rest of the run resumes from their checkpoint with ``--steps`` (the schedule's length) set to what
-the budget buys, at most the command's own (:mod:`lerobot_pam.budget`; ``budget.json`` in the output
-directory).
+the budget buys, at most the command's own, and keeps the deadline as it runs: where the machine slows down,
+it ends the run earlier at a checkpoint, its lr decayed over the steps left (:mod:`lerobot_pam.budget`;
+``budget.json`` in the output directory).
 """
 
 from __future__ import annotations
@@ -48,9 +49,11 @@ import json
 import logging
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import fields
 from pathlib import Path
 
@@ -68,6 +71,7 @@ from lerobot_pam.seams import (
     FACTORY_MAKE_DATASETS,
     TRAIN_MAKE_DATASETS,
     TRAIN_SAVE_CHECKPOINT,
+    TRAIN_SHOULD_SAVE,
     TRAIN_UPDATE_POLICY,
     require_supported_lerobot,
 )
@@ -350,6 +354,145 @@ def resume_command(train_config: Path, output_dir: Path) -> list[str]:
     ]
 
 
+# ── the resumed part: keeping the deadline (budget.py, step 4) ────────────────────────────────────────
+
+PLAN_FLAG = "--budget_plan"  # the resumed part's: the budget.json whose deadline it keeps
+
+
+class _RunEndedError(Exception):
+    """Raised at the first step past a shortened run's end, after its last checkpoint: ends LeRobot's loop."""
+
+
+def _lambda_scheduler(lr_scheduler):
+    """The LambdaLR under accelerate's wrapper (None: a constant lr); raises where the factors cannot be read."""
+    inner = getattr(lr_scheduler, "scheduler", lr_scheduler)
+    if inner is not None and not hasattr(inner, "lr_lambdas"):
+        raise budget.BudgetError(
+            f"{budget.FLAG} shortens a run by its lr factors; a {type(inner).__name__} has none. Give --steps "
+            "instead."
+        )
+    return inner
+
+
+@contextmanager
+def keep_deadline(plan: dict, first_step: int, clock=time.time):
+    """Bind LeRobot's loop so that the resumed part, from `first_step`, keeps `plan`'s deadline: every
+    ``check_every`` steps its recent pace (saves taken out) predicts the end (:func:`budget.kept_steps`);
+    where the run would end past the budget it is shortened (or, sped up again, lengthened up to the plan's
+    total, the loop's end): the lr decays over the steps left (:func:`budget.rest_of_schedule`), the new last
+    step saves a checkpoint, and the next step ends the loop (:class:`_RunEndedError`). `clock`: unix seconds (the plan's ``started_at`` is one). Yields the record: the
+    total kept and each change."""
+    update_policy, save_checkpoint = TRAIN_UPDATE_POLICY.resolve(), TRAIN_SAVE_CHECKPOINT.resolve()
+    should_save = TRAIN_SHOULD_SAVE.resolve()
+    budget_s, started_at = plan["budget_minutes"] * 60, plan["started_at"]
+    save_freq, check_every = plan["save_freq"], plan["check_every"]
+    kept = {"steps": plan["steps"], "changes": []}
+    step_seconds: list[float] = []  # each step's seconds after the first few (compile), saves taken out
+    save_seconds = [plan["calibration"]["save_s"]]
+    run = {"step": first_step, "last": None, "saved": 0.0, "scheduler": None}
+
+    def kept_update(*args, **kwargs):
+        if run["step"] >= kept["steps"]:
+            raise _RunEndedError
+        run["scheduler"] = _lambda_scheduler(kwargs.get("lr_scheduler"))
+        return update_policy(*args, **kwargs)
+
+    def kept_save(*args, **kwargs):
+        start = clock()
+        result = save_checkpoint(*args, **kwargs)
+        save_seconds.append(clock() - start)
+        run["saved"] += save_seconds[-1]
+        return result
+
+    def kept_should_save(step: int, freq: int, total: int) -> bool:
+        now = clock()
+        if run["last"] is not None and step - first_step > budget.MIN_FIRST_STEPS:
+            step_seconds.append(now - run["last"] - run["saved"])
+        run.update(step=step, last=now, saved=0.0)
+        if step % check_every == 0 and len(step_seconds) >= check_every and step < kept["steps"]:
+            replan(step)
+        return should_save(step, freq, kept["steps"])
+
+    def replan(step: int) -> None:
+        step_s, save_s = budget.recent_step_s(step_seconds), statistics.fmean(save_seconds)
+        now_s = clock() - started_at
+        total = kept["steps"]
+        steps = budget.kept_steps(
+            budget_s, now_s, step, total, step_s, save_s, save_freq, ceiling=plan["steps"]
+        )
+        if steps == total:
+            return
+        scheduler = run["scheduler"]
+        if scheduler is not None:
+            scheduler.lr_lambdas = [
+                budget.rest_of_schedule(factor, step, total, max(steps, step + 1))
+                for factor in scheduler.lr_lambdas
+            ]
+        verdict = "would end past the budget: ending at" if steps < total else "would end early: going on to"
+        logging.getLogger("lerobot_pam").warning(
+            f"{budget.FLAG}={plan['budget_minutes']:g}: at step {step:,}, {now_s / 60:.1f} min in, a step costs "
+            f"{step_s:.3f} s (planned {plan['calibration']['step_s']:.3f}); {total:,} steps {verdict} step "
+            f"{steps:,}, the lr decaying over the steps left."
+        )
+        change = {
+            "at_step": step,
+            "at_s": round(now_s, 1),
+            "step_s": round(step_s, 4),
+            "from": total,
+            "to": steps,
+        }
+        kept["changes"].append(change)
+        kept["steps"] = steps
+
+    with (
+        TRAIN_UPDATE_POLICY.patched(kept_update),
+        TRAIN_SAVE_CHECKPOINT.patched(kept_save),
+        TRAIN_SHOULD_SAVE.patched(kept_should_save),
+    ):
+        yield kept
+
+
+def pop_plan(argv: list[str]) -> tuple[list[str], Path | None]:
+    """`argv` without ``--budget_plan`` (the resumed part's own flag), and its path (None: absent)."""
+    found = _flag_value(argv, PLAN_FLAG)
+    if found is None:
+        return argv, None
+    return _without_flag(argv, found[0]), Path(found[1])
+
+
+def finish_within_budget(argv: list[str], plan_path: Path) -> None:
+    """The resumed part of a ``--budget_minutes`` run: LeRobot's resume, keeping the plan's deadline. A run it
+    shortened ends at its last checkpoint, whose config then says that total; ``budget.json`` gets ``kept``."""
+    plan = json.loads(plan_path.read_text())
+    sys.argv = argv
+    try:
+        with (
+            TRAIN_MAKE_DATASETS.patched(make_train_eval_datasets),
+            keep_deadline(plan, plan["calibration"]["steps"]) as kept,
+        ):
+            try:
+                lerobot_train.main()
+            except _RunEndedError:
+                ended_early(plan_path.parent, kept["steps"])
+    finally:
+        release()
+    plan_path.write_text(json.dumps({**plan, "kept": kept}, indent=2) + "\n")
+
+
+def ended_early(output_dir: Path, steps: int) -> None:
+    """A shortened run's last checkpoint: its config gets the total it ran (a ``--resume=true`` from it has no
+    step left); LeRobot's end of run (its hub push) did not run, so say how to push it."""
+    folder = output_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model"
+    train_config = folder / "train_config.json"
+    run = json.loads(train_config.read_text())
+    train_config.write_text(json.dumps({**run, "steps": steps}, indent=4) + "\n")
+    if run.get("policy", {}).get("push_to_hub"):
+        logging.getLogger("lerobot_pam").warning(
+            f"{budget.FLAG}: the run ended at step {steps:,} to keep its budget, before LeRobot's end-of-run push "
+            f"to the Hub. Push it with: hf upload {run['policy'].get('repo_id')} {folder}"
+        )
+
+
 def run_within_budget(argv: list[str], minutes: float) -> None:
     """The whole ``--budget_minutes`` run (:mod:`lerobot_pam.budget`): time the first steps, choose the total,
     resume to it, record the plan and the end in ``budget.json``."""
@@ -372,6 +515,8 @@ def run_within_budget(argv: list[str], minutes: float) -> None:
         "save_freq": save_freq,
         "first_part_end_s": round(spent_s, 1),
         "predicted_end_s": round(end_s, 1),
+        "started_at": psutil.Process().create_time(),  # the command's start (unix time): the budget's origin
+        "check_every": budget.check_every(first),
     }
     budget_path(output_dir).write_text(json.dumps(plan, indent=2) + "\n")
     logging.getLogger("lerobot_pam").warning(
@@ -380,21 +525,29 @@ def run_within_budget(argv: list[str], minutes: float) -> None:
         f"{steps:,}, to end {end_s / 60:.1f} min after the command started."
     )
     command = resume_command(hand_on(output_dir, first, steps, held_back), output_dir)
-    result = subprocess.run(command, check=False)
+    result = subprocess.run([*command, f"{PLAN_FLAG}={budget_path(output_dir)}"], check=False)
     if result.returncode != 0:
         raise SystemExit(
             f"lerobot-pam-train: the resumed part of the budgeted run failed (exit {result.returncode}); its "
-            f"checkpoints are in {output_dir / 'checkpoints'}: resume with {' '.join(command[3:])}"
+            f"checkpoints are in {output_dir / 'checkpoints'}: resume with lerobot-pam-train {' '.join(command[3:])}"
         )
     first_checkpoint = output_dir / "checkpoints" / f"{first:06d}"
-    if first % save_freq and first_checkpoint.is_dir():
+    if save_freq > 0 and first % save_freq and first_checkpoint.is_dir():
         shutil.rmtree(first_checkpoint)  # not one of the run's own checkpoints (every save_freq steps)
     ended_s = seconds_since_start()
-    record = {**plan, "ended_s": round(ended_s, 1), "within_budget": ended_s <= minutes * 60}
+    kept = json.loads(budget_path(output_dir).read_text()).get("kept", {"steps": steps, "changes": []})
+    record = {
+        **plan,
+        "kept": kept,
+        "steps_run": kept["steps"],
+        "ended_s": round(ended_s, 1),
+        "within_budget": ended_s <= minutes * 60,
+    }
     budget_path(output_dir).write_text(json.dumps(record, indent=2) + "\n")
+    shortened = f", shortened to {kept['steps']:,} steps to keep the budget" if kept["steps"] < steps else ""
     logging.getLogger("lerobot_pam").warning(
         f"{budget.FLAG}={minutes:g}: the run ended {ended_s / 60:.1f} min after the command started (planned "
-        f"{end_s / 60:.1f}); {budget_path(output_dir)}."
+        f"{end_s / 60:.1f}{shortened}); {budget_path(output_dir)}."
     )
 
 
@@ -402,9 +555,13 @@ def main() -> None:
     require_supported_lerobot()
     try:
         argv, minutes = pop_budget(sys.argv)
+        argv, plan = pop_plan(argv)
         argv = resolve_auto_amp(argv)
         if minutes is not None:
             run_within_budget(argv, minutes)
+            return
+        if plan is not None:
+            finish_within_budget(argv, plan)
             return
     except budget.BudgetError as error:
         raise SystemExit(f"lerobot-pam-train: {error}") from None
