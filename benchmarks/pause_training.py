@@ -18,8 +18,10 @@ def main() -> int:
     args = sys.argv[1:]
     if args[:1] == ["--"]:
         args = args[1:]
-    if not args:
-        raise SystemExit("usage: python benchmarks/pause_training.py -- COMMAND [ARGS...]")
+    if not args or args[0] in ("-h", "--help"):
+        raise SystemExit(
+            __doc__ if args else "usage: python benchmarks/pause_training.py -- COMMAND [ARGS...]"
+        )
     with paused(shlex.join(args)) as runs:
         say(f"paused {len(runs)} training run(s): {', '.join(r.name for r in runs) or 'none running'}")
         code = subprocess.call(args)

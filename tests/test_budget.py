@@ -214,9 +214,13 @@ class _Clock:
         return self.now
 
 
-def _loop(first: int, total: int, save_freq: int, step_s, plan: dict, clock: _Clock):
+def _loop(
+    first: int, total: int, save_freq: int, step_s, plan: dict, clock: _Clock, stop_at=None, on_change=None
+):
     """LeRobot's training loop as train() runs it (update, step, should-save, save), on a clock that moves by
-    `step_s(step)` a step and 1 s a checkpoint; returns the keeper's record, the saved steps and lr factors."""
+    `step_s(step)` a step and 1 s a checkpoint; returns the keeper's record, the saved steps and lr factors
+    (the lr after each step). `first`: the step it resumes from, with LeRobot's schedule rebuilt for `total`;
+    `stop_at`: the process dies after that step."""
     parameter = torch.nn.Parameter(torch.zeros(1))
     optimizer = torch.optim.SGD([parameter], lr=1.0)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
@@ -241,7 +245,7 @@ def _loop(first: int, total: int, save_freq: int, step_s, plan: dict, clock: _Cl
     with (
         train.TRAIN_UPDATE_POLICY.patched(update_policy),
         train.TRAIN_SAVE_CHECKPOINT.patched(save_checkpoint),
-        train.keep_deadline(plan, first, clock=clock) as kept,
+        train.keep_deadline(plan, first, clock=clock, on_change=on_change) as kept,
     ):
         step = first
         try:
@@ -250,6 +254,8 @@ def _loop(first: int, total: int, save_freq: int, step_s, plan: dict, clock: _Cl
                 step += 1
                 if lerobot_train.should_save_checkpoint(step, save_freq, total):
                     lerobot_train.save_checkpoint(step=step)
+                if step == stop_at:
+                    break
         except train._RunEndedError:
             pass
     return kept, saved, factors
@@ -301,6 +307,40 @@ def test_a_slow_spell_is_given_back_when_the_pace_recovers():
     assert 100 * (1 - 2 * budget.MARGIN) <= clock.now <= 100  # the budget used, and kept
     assert factors[-1] == pytest.approx(0.0, abs=1e-6)
     assert max(abs(b - a) for a, b in zip(factors, factors[1:])) < 0.02
+
+
+def test_a_part_that_stops_after_a_replan_resumes_with_its_lr_and_its_deadline():
+    """The machine slows from step 400 (the run is shortened), the process dies at step 700 after its
+    checkpoint at 600, and is resumed from 600 (LeRobot rebuilds the plan's cosine): the changes recorded so
+    far are replayed, so the lr goes on as it was, and the run still ends inside the budget, at the floor."""
+    slow = lambda step: 0.05 if step < 400 else 0.15  # noqa: E731
+    plan = _plan(1000, 100, 200)
+    _, _, unbroken = _loop(100, 1000, 200, slow, dict(plan), _Clock(10.0))
+    records = []
+    clock = _Clock(10.0)
+    kept, saved, before = _loop(
+        100, 1000, 200, slow, dict(plan), clock, stop_at=700, on_change=records.append
+    )
+    assert saved == [200, 400, 600] and kept["changes"] and records[-1] == kept
+    clock.now += 3.0  # the restart
+    resumed_plan = {**plan, "kept": json.loads(json.dumps(records[-1]))}  # as budget.json holds it
+    kept_again, saved_again, after = _loop(600, 1000, 200, slow, resumed_plan, clock)
+    assert after[:40] == pytest.approx(before[500:540])  # the lr goes on where the checkpoint left it
+    assert after[:40] == pytest.approx(unbroken[500:540])  # until its own first check
+    assert kept_again["changes"][: len(kept["changes"])] == kept["changes"]
+    assert saved_again[-1] == kept_again["steps"] and clock.now <= 100
+    assert after[-1] == pytest.approx(0.0, abs=1e-6)
+    assert max(abs(b - a) for a, b in zip(after, after[1:])) < 0.02
+
+
+def test_a_resume_of_a_budgeted_run_is_read_from_its_checkpoint_folder(tmp_path):
+    folder = tmp_path / "checkpoints" / "000600" / "pretrained_model"
+    folder.mkdir(parents=True)
+    (tmp_path / "checkpoints" / "last").symlink_to("000600")
+    last = tmp_path / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    assert train.resumed_step(["x", f"--config_path={last}", "--resume=true"]) == 600
+    with pytest.raises(BudgetError, match="checkpoints/last/pretrained_model"):
+        train.resumed_step(["x", "--config_path=recipe.json", "--resume=true"])
 
 
 def test_a_schedule_without_lr_factors_cannot_be_shortened():

@@ -374,19 +374,29 @@ def _lambda_scheduler(lr_scheduler):
     return inner
 
 
+def _replanned(lr_lambdas: list, change: dict) -> list:
+    """The scheduler's factors after one re-plan (a ``kept["changes"]`` entry): each spliced at its step."""
+    at, total, steps = change["at_step"], change["from"], change["to"]
+    return [budget.rest_of_schedule(factor, at, total, max(steps, at + 1)) for factor in lr_lambdas]
+
+
 @contextmanager
-def keep_deadline(plan: dict, first_step: int, clock=time.time):
+def keep_deadline(plan: dict, first_step: int, clock=time.time, on_change=None):
     """Bind LeRobot's loop so that the resumed part, from `first_step`, keeps `plan`'s deadline: every
     ``check_every`` steps its recent pace (saves taken out) predicts the end (:func:`budget.kept_steps`);
     where the run would end past the budget it is shortened (or, sped up again, lengthened up to the plan's
     total, the loop's end): the lr decays over the steps left (:func:`budget.rest_of_schedule`), the new last
-    step saves a checkpoint, and the next step ends the loop (:class:`_RunEndedError`). `clock`: unix seconds (the plan's ``started_at`` is one). Yields the record: the
-    total kept and each change."""
+    step saves a checkpoint, and the next step ends the loop (:class:`_RunEndedError`). `clock`: unix seconds
+    (the plan's ``started_at`` is one). A plan that already holds ``kept`` (a resumed part that stopped and
+    was resumed again) starts from it: its changes are replayed on LeRobot's rebuilt schedule, so the lr goes
+    on where it was. `on_change(kept)` is called after each change. Yields the record: the total kept and
+    each change."""
     update_policy, save_checkpoint = TRAIN_UPDATE_POLICY.resolve(), TRAIN_SAVE_CHECKPOINT.resolve()
     should_save = TRAIN_SHOULD_SAVE.resolve()
     budget_s, started_at = plan["budget_minutes"] * 60, plan["started_at"]
     save_freq, check_every = plan["save_freq"], plan["check_every"]
-    kept = {"steps": plan["steps"], "changes": []}
+    earlier = plan.get("kept") or {"steps": plan["steps"], "changes": []}
+    kept = {"steps": earlier["steps"], "changes": list(earlier["changes"])}
     step_seconds: list[float] = []  # each step's seconds after the first few (compile), saves taken out
     save_seconds = [plan["calibration"]["save_s"]]
     run = {"step": first_step, "last": None, "saved": 0.0, "scheduler": None}
@@ -394,7 +404,10 @@ def keep_deadline(plan: dict, first_step: int, clock=time.time):
     def kept_update(*args, **kwargs):
         if run["step"] >= kept["steps"]:
             raise _RunEndedError
-        run["scheduler"] = _lambda_scheduler(kwargs.get("lr_scheduler"))
+        if run["scheduler"] is None:
+            run["scheduler"] = _lambda_scheduler(kwargs.get("lr_scheduler"))
+            for change in kept["changes"] if run["scheduler"] is not None else ():
+                run["scheduler"].lr_lambdas = _replanned(run["scheduler"].lr_lambdas, change)
         return update_policy(*args, **kwargs)
 
     def kept_save(*args, **kwargs):
@@ -422,12 +435,6 @@ def keep_deadline(plan: dict, first_step: int, clock=time.time):
         )
         if steps == total:
             return
-        scheduler = run["scheduler"]
-        if scheduler is not None:
-            scheduler.lr_lambdas = [
-                budget.rest_of_schedule(factor, step, total, max(steps, step + 1))
-                for factor in scheduler.lr_lambdas
-            ]
         verdict = "would end past the budget: ending at" if steps < total else "would end early: going on to"
         logging.getLogger("lerobot_pam").warning(
             f"{budget.FLAG}={plan['budget_minutes']:g}: at step {step:,}, {now_s / 60:.1f} min in, a step costs "
@@ -441,8 +448,12 @@ def keep_deadline(plan: dict, first_step: int, clock=time.time):
             "from": total,
             "to": steps,
         }
+        if run["scheduler"] is not None:
+            run["scheduler"].lr_lambdas = _replanned(run["scheduler"].lr_lambdas, change)
         kept["changes"].append(change)
         kept["steps"] = steps
+        if on_change is not None:
+            on_change(kept)
 
     with (
         TRAIN_UPDATE_POLICY.patched(kept_update),
@@ -464,11 +475,15 @@ def finish_within_budget(argv: list[str], plan_path: Path) -> None:
     """The resumed part of a ``--budget_minutes`` run: LeRobot's resume, keeping the plan's deadline. A run it
     shortened ends at its last checkpoint, whose config then says that total; ``budget.json`` gets ``kept``."""
     plan = json.loads(plan_path.read_text())
+
+    def record(kept: dict) -> None:  # each change at once: a part that stops and is resumed replays them
+        plan_path.write_text(json.dumps({**plan, "kept": kept}, indent=2) + "\n")
+
     sys.argv = argv
     try:
         with (
             TRAIN_MAKE_DATASETS.patched(make_train_eval_datasets),
-            keep_deadline(plan, plan["calibration"]["steps"]) as kept,
+            keep_deadline(plan, resumed_step(argv), on_change=record) as kept,
         ):
             try:
                 lerobot_train.main()
@@ -476,7 +491,20 @@ def finish_within_budget(argv: list[str], plan_path: Path) -> None:
                 ended_early(plan_path.parent, kept["steps"])
     finally:
         release()
-    plan_path.write_text(json.dumps({**plan, "kept": kept}, indent=2) + "\n")
+    record(kept)
+
+
+def resumed_step(argv: list[str]) -> int:
+    """The step a resume starts from: its checkpoint folder's name (LeRobot's ``checkpoints/NNNNNN``, or
+    ``last``, a link to one), read from ``--config_path``."""
+    found = _flag_value(argv, "--config_path")
+    folder = Path(found[1]).resolve().parent.parent if found is not None else None
+    if folder is None or not folder.name.isdigit():
+        raise budget.BudgetError(
+            f"{PLAN_FLAG} resumes a budgeted run from one of its checkpoints: give --config_path="
+            "<output_dir>/checkpoints/last/pretrained_model/train_config.json and --resume=true."
+        )
+    return int(folder.name)
 
 
 def ended_early(output_dir: Path, steps: int) -> None:
@@ -525,11 +553,15 @@ def run_within_budget(argv: list[str], minutes: float) -> None:
         f"{steps:,}, to end {end_s / 60:.1f} min after the command started."
     )
     command = resume_command(hand_on(output_dir, first, steps, held_back), output_dir)
-    result = subprocess.run([*command, f"{PLAN_FLAG}={budget_path(output_dir)}"], check=False)
+    plan_flag = f"{PLAN_FLAG}={budget_path(output_dir)}"
+    result = subprocess.run([*command, plan_flag], check=False)
     if result.returncode != 0:
+        last = output_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+        again = resume_command(last, output_dir)[3:]
         raise SystemExit(
             f"lerobot-pam-train: the resumed part of the budgeted run failed (exit {result.returncode}); its "
-            f"checkpoints are in {output_dir / 'checkpoints'}: resume with lerobot-pam-train {' '.join(command[3:])}"
+            f"checkpoints are in {output_dir / 'checkpoints'}. Resume from the last one, keeping the deadline "
+            f"and the lr schedule it had: lerobot-pam-train {' '.join(again)} {plan_flag}"
         )
     first_checkpoint = output_dir / "checkpoints" / f"{first:06d}"
     if save_freq > 0 and first % save_freq and first_checkpoint.is_dir():
