@@ -597,6 +597,77 @@ def plot_budgets(rows: list[dict], base_rows: list[dict], path: Path) -> None:
     save_figure(fig, path)
 
 
+def demo_curves(cells: list[Cell]) -> dict:
+    """The budget cells' learning curves, per (task, k) and demonstration count: for each run (its steps
+    option, its arm) the mean success on the 50 over seeds at each checkpoint, against the median training
+    minutes there, and the final success on the 200 x seeds. Only cells trained here (not the sweep's own),
+    so every curve of a panel comes from one CPU kind's runs."""
+    panels: dict[tuple, dict] = {}
+    for cell in cells:
+        results = read_json(results_path(cell))
+        if cell.is_base or not is_done(results, cell.arms):
+            continue
+        for arm in cell.arms:
+            run = panels.setdefault((cell.task, cell.repeat), {}).setdefault(cell.demos, {})
+            run.setdefault((cell.steps, arm), []).append(results["arms"][arm])
+    out: dict[tuple, dict] = {}
+    for key, by_demos in panels.items():
+        for demos, runs in by_demos.items():
+            for (steps, arm), seeds in runs.items():
+                # the i-th checkpoint of each seed (the steps differ where the seeds' step counts do)
+                curves = [[r["curve"][c] for c in sorted(r["curve"], key=int)] for r in seeds]
+                extra = [r["extra_eval"]["successes"] for r in seeds]
+                out.setdefault(key, {}).setdefault(demos, []).append(
+                    {
+                        "arm": arm,
+                        "steps": steps,
+                        "seeds": len(seeds),
+                        "minutes": [
+                            float(np.median([point["train_s"] / 60 for point in points]))
+                            for points in zip(*curves)
+                        ],
+                        "success_50": [
+                            float(np.mean([point["pc_success"] for point in points]))
+                            for points in zip(*curves)
+                        ],
+                        "success_200": 100 * sum(map(sum, extra)) / sum(map(len, extra)),
+                    }
+                )
+    return out
+
+
+def plot_demos(curves: dict, path: Path) -> None:
+    """Success against training wall time per demonstration count (issue 39's figure): one panel per count,
+    both arms; lines are the curves on the 50, the large marker the final checkpoint on the 200 x seeds."""
+    plt = pyplot()
+    keys = [
+        (key, demos) for key in sorted(curves) if set(curves[key]) != {DEMOS} for demos in sorted(curves[key])
+    ]
+    fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.6), squeeze=False, sharey=True)
+    for ax, ((task, repeat), demos) in zip(axes[0], keys):
+        for run in sorted(curves[(task, repeat)][demos], key=lambda r: (r["arm"], str(r["steps"]))):
+            equal = run["steps"] == EQUAL_TIME
+            label = f"{run['arm']}" + (", equal wall time" if equal else "")
+            ls = "--" if equal else "-"
+            ax.plot(
+                run["minutes"],
+                run["success_50"],
+                ls,
+                marker="o",
+                ms=3,
+                color=ARM_COLORS[run["arm"]],
+                label=label,
+            )
+            ax.plot(run["minutes"][-1], run["success_200"], "*", ms=11, color=ARM_COLORS[run["arm"]])
+        ax.set_title(f"{GYM_TASKS[task]}, k = {repeat}: {demos} demos", fontsize=9)
+        ax.set_xlabel("training wall time (min, median over seeds)")
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    axes[0, 0].set_ylabel("success %: lines on the 50, stars on the 200")
+    save_figure(fig, path)
+
+
 def report(cells: list[Cell], summary: Path) -> None:
     rows = collect(cells)
     if not rows:
@@ -619,6 +690,9 @@ def report(cells: list[Cell], summary: Path) -> None:
         print("\nbudget cells (issue 39):")
         print_budget_table(budget_rows)
         plot_budgets(budget_rows, rows, summary.with_name(summary.stem + "_budgets.png"))
+    curves = demo_curves(cells)
+    if any(demos != DEMOS for by_demos in curves.values() for demos in by_demos):
+        plot_demos(curves, summary.with_name(summary.stem + "_demos.png"))
 
 
 def main() -> None:

@@ -188,3 +188,28 @@ def test_report_pairs_an_equal_time_cell_with_pam_at_the_budget(tmp_path, monkey
     assert json.loads(summary.read_text())["budget_cells"] == [sweep.cell_text(equal)]
     assert "equal wall time (PAM at the budget) | 1000 | 4,000 / 6,000 | 75.0" in capsys.readouterr().out
     assert (tmp_path / "horizon_sweep_budgets.png").exists()
+
+
+def test_demo_curves_average_the_seeds_checkpoint_by_checkpoint_and_draw_one_panel_per_count(
+    tmp_path, monkeypatch
+):
+    monkeypatch.setattr(sweep, "results_path", lambda cell: tmp_path / f"{cell.name}.json")
+    few = [sweep.parse_cell(f"transfer_cube:10:{seed}:demos=10") for seed in (1000, 1001)]
+    full = sweep.parse_cell("transfer_cube:10:1000:steps=4000")
+    for cell, pam in zip([*few, full], ([1, 1, 1, 0], [1, 0, 0, 0], [1, 1, 1, 1])):
+        results = cell_results(cell.seed, 10, pam=pam, action_only=[0, 0, 1, 0])
+        if cell.seed == 1001:
+            for point in results["arms"]["pam"]["curve"].values():
+                point["pc_success"] += 20.0  # seed 1001's PAM 20 points higher at every checkpoint
+                point["train_s"] *= 3.0
+        (tmp_path / f"{cell.name}.json").write_text(json.dumps(results))
+    unfinished = sweep.parse_cell("transfer_cube:10:1000:demos=25")
+    (tmp_path / f"{unfinished.name}.json").write_text(json.dumps({"protocol": {}, "arms": {}}))
+    curves = sweep.demo_curves([sweep.Cell("transfer_cube", 10, 1000), *few, full, unfinished])
+    assert sorted(curves[("transfer_cube", 10)]) == [10, 50]  # the base cell and the unfinished one left out
+    pam = next(r for r in curves[("transfer_cube", 10)][10] if r["arm"] == "pam")
+    assert pam["seeds"] == 2 and pam["success_50"] == [20.0, 30.0, 40.0, 50.0, 60.0]  # means of the seeds
+    assert pam["minutes"] == [2.0, 4.0, 6.0, 8.0, 10.0]  # medians: (1 + 3) / 2 min at the first checkpoint
+    assert pam["success_200"] == pytest.approx(100 * 4 / 8)
+    sweep.plot_demos(curves, tmp_path / "demos.png")
+    assert (tmp_path / "demos.png").stat().st_size > 0
