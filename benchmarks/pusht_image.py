@@ -128,8 +128,15 @@ def plan(args) -> list[dict]:
         length = [f"--steps={steps}", f"--save_freq={save_freq}"]
         cells = [(f"pilot/{name}_{steps}steps", CANDIDATES[name] + length) for name in args.candidates]
     else:
-        steps, save_freq = spec["steps"], spec["save_freq"]
-        cells = [(f"main/{recipe_tag()}", [])]
+        steps = getattr(args, "steps", None) or spec["steps"]
+        save_freq = getattr(args, "save_freq", None) or spec["save_freq"]
+        # another length than the recipe's is its own run (key), its cosine over its own steps
+        length = (
+            []
+            if (steps, save_freq) == (spec["steps"], spec["save_freq"])
+            else [f"--steps={steps}", f"--save_freq={save_freq}"]
+        )
+        cells = [(f"main/{steps}steps_b{spec['batch_size']}", length)]
     runs = []
     for base, flags in cells:
         for arm in args.arms:
@@ -399,6 +406,18 @@ def parse_args():
     parser.add_argument("--pilot-steps", type=int, default=2000)
     parser.add_argument("--pilot-save-freq", type=int, default=1000)
     parser.add_argument("--arms", type=parse_list, default=["pam", "action_only"])
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="main runs: this many steps (the cosine over them), not the recipe's",
+    )
+    parser.add_argument(
+        "--save-freq",
+        type=int,
+        default=None,
+        help="main runs: a checkpoint (and its curve point) every N steps",
+    )
     parser.add_argument("--seed", type=int, default=None, help="training seed (default: the recipe's)")
     parser.add_argument(
         "--parallel",
@@ -437,6 +456,17 @@ def parse_args():
         parser.error("--parallel must be >= 1")
     if args.pilot and (args.ship or args.from_shipped):
         parser.error("--ship and --from-shipped are for the main runs; drop --pilot")
+    if args.pilot and (args.steps or args.save_freq):
+        parser.error(
+            "--steps and --save-freq are the main runs'; the pilot's are --pilot-steps, --pilot-save-freq"
+        )
+    if any(n is not None and n < 1 for n in (args.steps, args.save_freq)):
+        parser.error("--steps and --save-freq must be positive")
+    if (args.ship or args.from_shipped) and (args.steps or args.save_freq):
+        parser.error(
+            "--ship and --from-shipped take the shipped recipe's run; to ship a longer one, set its steps in "
+            "pusht_image_cpu.json"
+        )
     return args
 
 

@@ -82,6 +82,25 @@ def test_the_main_runs_are_the_recipe_as_shipped():
     assert driver.plan(_args(seed=1))[0]["flags"] == ["--seed=1"]
 
 
+def test_a_longer_main_run_is_its_own_run_with_its_own_cosine(monkeypatch, capsys):
+    spec = driver.recipe()
+    (pam, _) = driver.plan(_args(steps=20000))
+    assert pam["steps"] == 20000 and pam["flags"] == ["--steps=20000", f"--save_freq={spec['save_freq']}"]
+    assert pam["key"].startswith(
+        f"main/20000steps_b{spec['batch_size']}/"
+    )  # beside the recipe's, not over it
+    assert driver.plan(_args(steps=spec["steps"]))[0]["key"] == driver.plan(_args())[0]["key"]
+    for argv, message in (
+        (["--pilot", "--steps", "100"], "pilot-steps"),
+        (["--steps", "0"], "positive"),
+        (["--ship", "--steps", "20000"], "pusht_image_cpu.json"),
+    ):
+        monkeypatch.setattr(sys, "argv", ["pusht_image.py", *argv])
+        with pytest.raises(SystemExit):
+            driver.parse_args()
+        assert message in capsys.readouterr().err
+
+
 def test_evaluation_uses_the_pixel_env():
     command = driver.eval_command(Path("ckpt"), Path("out"), 50, 100000, 50)
     assert "--env.obs_type=pixels_agent_pos" in command and "--seed=100000" in command
