@@ -2,6 +2,7 @@
 runs' wall times (harness/pause.py). Its exit status is the command's.
 
     python benchmarks/pause_training.py -- .venv/bin/python -m pytest tests/test_pusht_image.py
+    python benchmarks/pause_training.py --under bench_runs/horizon -- COMMAND   # only the runs in that folder
 """
 
 from __future__ import annotations
@@ -9,20 +10,25 @@ from __future__ import annotations
 import shlex
 import subprocess
 import sys
+from pathlib import Path
 
 from harness.pause import paused
 from harness.runs import say
 
 
 def main() -> int:
-    args = sys.argv[1:]
+    args, under = sys.argv[1:], None
+    if args[:1] == ["--under"] and len(args) > 1:
+        under, args = Path(args[1]).resolve(), args[2:]
     if args[:1] == ["--"]:
         args = args[1:]
     if not args or args[0] in ("-h", "--help"):
         raise SystemExit(
-            __doc__ if args else "usage: python benchmarks/pause_training.py -- COMMAND [ARGS...]"
+            __doc__
+            if args
+            else "usage: python benchmarks/pause_training.py [--under DIR] -- COMMAND [ARGS...]"
         )
-    with paused(shlex.join(args)) as runs:
+    with paused(shlex.join(args), under=under) as runs:
         say(f"paused {len(runs)} training run(s): {', '.join(r.name for r in runs) or 'none running'}")
         code = subprocess.call(args)
     say(f"continued {len(runs)} training run(s)")

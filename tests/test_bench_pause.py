@@ -64,9 +64,19 @@ def test_paused_stops_the_trainer_and_lets_it_go_on(tmp_path):
 
 
 def test_pausing_to_run_a_training_command_does_not_pause_itself(tmp_path):
-    """`pause_training.py -- lerobot-pam-train --output_dir=...` names a trainer in its own command line."""
+    """`pause_training.py -- lerobot-pam-train --output_dir=...` names a trainer in its own command line.
+    `--under` keeps it off this machine's real training runs (a benchmark the suite runs beside)."""
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "pause_training.py"
-    command = [sys.executable, str(script), "--", sys.executable, "-c", "print('ran')"]
+    command = [
+        sys.executable,
+        str(script),
+        "--under",
+        str(tmp_path),
+        "--",
+        sys.executable,
+        "-c",
+        "print('ran')",
+    ]
     result = subprocess.run(
         [*command, "lerobot-pam-train", f"--output_dir={tmp_path / 'run'}"],
         capture_output=True,
