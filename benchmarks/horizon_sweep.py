@@ -608,8 +608,8 @@ def demo_curves(cells: list[Cell]) -> dict:
         if cell.is_base or not is_done(results, cell.arms):
             continue
         for arm in cell.arms:
-            run = panels.setdefault((cell.task, cell.repeat), {}).setdefault(cell.demos, {})
-            run.setdefault((cell.steps, arm), []).append(results["arms"][arm])
+            runs = panels.setdefault((cell.task, cell.repeat), {}).setdefault(cell.demos, {})
+            runs.setdefault((cell.steps, arm), []).append(results["arms"][arm])
     out: dict[tuple, dict] = {}
     for key, by_demos in panels.items():
         for demos, runs in by_demos.items():

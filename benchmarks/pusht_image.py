@@ -128,15 +128,14 @@ def plan(args) -> list[dict]:
         length = [f"--steps={steps}", f"--save_freq={save_freq}"]
         cells = [(f"pilot/{name}_{steps}steps", CANDIDATES[name] + length) for name in args.candidates]
     else:
-        steps = getattr(args, "steps", None) or spec["steps"]
-        save_freq = getattr(args, "save_freq", None) or spec["save_freq"]
+        steps, save_freq = args.steps or spec["steps"], args.save_freq or spec["save_freq"]
         # another length than the recipe's is its own run (key), its cosine over its own steps
         length = (
             []
             if (steps, save_freq) == (spec["steps"], spec["save_freq"])
             else [f"--steps={steps}", f"--save_freq={save_freq}"]
         )
-        cells = [(f"main/{steps}steps_b{spec['batch_size']}", length)]
+        cells = [(f"main/{recipe_tag(steps)}", length)]
     runs = []
     for base, flags in cells:
         for arm in args.arms:
@@ -149,9 +148,10 @@ def plan(args) -> list[dict]:
     return runs
 
 
-def recipe_tag() -> str:
+def recipe_tag(steps: int | None = None) -> str:
+    """A main run's name: its steps (the recipe's unless given) and batch."""
     spec = recipe()
-    return f"{spec['steps']}steps_b{spec['batch_size']}"
+    return f"{steps or spec['steps']}steps_b{spec['batch_size']}"
 
 
 def train_and_evaluate(run: dict, args, cli: str, threads: int) -> None:

@@ -56,7 +56,7 @@ def test_the_recipe_builds_a_pam_on_the_pixel_features():
 
 def _args(**overrides):
     base = dict(pilot=False, candidates=list(driver.CANDIDATES), pilot_steps=1500, pilot_save_freq=750,
-                arms=["pam", "action_only"], seed=0, out=Path("/tmp/x"))  # fmt: skip
+                arms=["pam", "action_only"], seed=0, out=Path("/tmp/x"), steps=None, save_freq=None)  # fmt: skip
     return types.SimpleNamespace(**{**base, **overrides})
 
 
@@ -150,7 +150,7 @@ def test_an_unknown_candidate_is_refused(monkeypatch):
 
 def _main_args(tmp_path, **overrides):
     base = dict(pilot=False, arms=["pam", "action_only"], seed=0, out=tmp_path / "runs", eval_batch=50,
-                results=tmp_path / "pusht_image.json", from_shipped=True, curve_episodes=50)  # fmt: skip
+                results=tmp_path / "pusht_image.json", from_shipped=True, curve_episodes=50, steps=None, save_freq=None)  # fmt: skip
     return types.SimpleNamespace(**{**base, **overrides})
 
 

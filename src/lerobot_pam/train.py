@@ -404,10 +404,10 @@ def keep_deadline(plan: dict, first_step: int, clock=time.time, on_change=None):
     def kept_update(*args, **kwargs):
         if run["step"] >= kept["steps"]:
             raise _RunEndedError
-        if run["scheduler"] is None:
-            run["scheduler"] = _lambda_scheduler(kwargs.get("lr_scheduler"))
-            for change in kept["changes"] if run["scheduler"] is not None else ():
-                run["scheduler"].lr_lambdas = _replanned(run["scheduler"].lr_lambdas, change)
+        if run["scheduler"] is None:  # the first update (or a constant lr): replay the recorded changes
+            run["scheduler"] = scheduler = _lambda_scheduler(kwargs.get("lr_scheduler"))
+            for change in kept["changes"] if scheduler is not None else []:
+                scheduler.lr_lambdas = _replanned(scheduler.lr_lambdas, change)
         return update_policy(*args, **kwargs)
 
     def kept_save(*args, **kwargs):
