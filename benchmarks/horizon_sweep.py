@@ -204,6 +204,13 @@ def cell_steps(cell: Cell) -> int:
     return equal_time_steps(cell) if cell.steps == EQUAL_TIME else cell.steps
 
 
+def checkpoints(steps: int) -> int:
+    """A budget cell's checkpoints: at least 5 (the learning curve), a point every 1,000 steps at most
+    (12,000 steps: 12, so a curve's steps to 80% are read to 1,000). The equal-time cells of 2026-12-22/23
+    ran with a point every 2,000 at most (5 checkpoints); their results files say so."""
+    return max(5, steps // 1000)
+
+
 def cell_command(cell: Cell, work_root: Path) -> list[str]:
     """The bench_aloha_state.py command that measures `cell` (its arms)."""
     steps = cell_steps(cell)
@@ -226,7 +233,7 @@ def cell_command(cell: Cell, work_root: Path) -> list[str]:
         command += [
             f"--episodes={cell.demos}",
             f"--arms={','.join(cell.arms)}",
-            f"--checkpoints={max(5, steps // 2000)}",  # a point every 2,000 steps at most
+            f"--checkpoints={checkpoints(steps)}",
         ]
     return command
 
@@ -497,6 +504,25 @@ def budget_run(cell: Cell) -> dict | None:
     return {"protocol": results["protocol"], "arms": arms}
 
 
+REACH = 80.0  # success % on the 50 whose first checkpoint a convergence row reports (issue 39)
+
+
+def first_reaching(result: dict, threshold: float = REACH) -> dict | None:
+    """An arm's first checkpoint at `threshold` % success on the 50: its step and training minutes (pauses
+    left out); None where no checkpoint reached it."""
+    for step in sorted(result["curve"], key=int):
+        point = result["curve"][step]
+        if point["pc_success"] >= threshold:
+            return {"step": int(step), "minutes": point.get("train_s", 0.0) / 60}
+    return None
+
+
+def last_points(result: dict, count: int = 3) -> list[float]:
+    """An arm's success on the 50 at its last `count` checkpoints (is the curve flat at the end?)."""
+    curve = result["curve"]
+    return [curve[step]["pc_success"] for step in sorted(curve, key=int)[-count:]]
+
+
 def collect_budgets(cells: list[Cell]) -> list[dict]:
     """One row per budget comparison (task, k, steps, demos, arms) with at least one finished seed."""
     groups: dict[tuple, list[Cell]] = {}
@@ -517,12 +543,18 @@ def collect_budgets(cells: list[Cell]) -> list[dict]:
                 "seeds": [r["protocol"]["seed"] for r in runs],
                 "steps": {a: [int(max(r["arms"][a]["curve"], key=int)) for r in runs] for a in ARMS},
                 "train_min": {a: [final_train_s(r["arms"][a]) / 60 for r in runs] for a in ARMS},
+                "reach": {a: [first_reaching(r["arms"][a]) for r in runs] for a in ARMS},
+                "last_points": {a: [last_points(r["arms"][a]) for r in runs] for a in ARMS},
                 "precision": {a: sorted({r["arms"][a]["precision"] for r in runs}) for a in ARMS},
                 "arms": pooled_arms(runs),
                 "paired": paired(runs),
             }
         )
     return rows
+
+
+def reached(point: dict | None) -> str:
+    return "not reached" if point is None else f"{point['step']:,} ({point['minutes']:.0f})"
 
 
 def print_budget_table(rows: list[dict]) -> None:
@@ -537,6 +569,7 @@ def print_budget_table(rows: list[dict]) -> None:
         "PAM - AO, points [95%]",
         "McNemar p",
         "train min PAM / AO",
+        f"to {REACH:.0f}% on the 50, PAM / AO: step (min) per seed",
         "precision PAM / AO",
     ]
     table = []
@@ -555,6 +588,7 @@ def print_budget_table(rows: list[dict]) -> None:
                 f"{100 * d['mean']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}]",
                 f"{m['p']:.2g} ({m['first_only']} vs {m['second_only']})",
                 " / ".join(f"{np.median(row['train_min'][a]):.0f}" for a in ARMS),
+                " / ".join(", ".join(map(reached, row["reach"][a])) for a in ARMS),
                 " / ".join(",".join(p.replace(" autocast", "") for p in row["precision"][a]) for a in ARMS),
             ]
         )
@@ -647,7 +681,8 @@ def plot_demos(curves: dict, path: Path) -> None:
     for ax, ((task, repeat), demos) in zip(axes[0], keys):
         for run in sorted(curves[(task, repeat)][demos], key=lambda r: (r["arm"], str(r["steps"]))):
             equal = run["steps"] == EQUAL_TIME
-            label = f"{run['arm']}" + (", equal wall time" if equal else "")
+            steps = STEPS[task] if run["steps"] is None else run["steps"]
+            label = f"{run['arm']}, " + ("equal wall time" if equal else f"{steps:,} steps")
             ls = "--" if equal else "-"
             ax.plot(
                 run["minutes"],

@@ -151,7 +151,7 @@ def test_a_budget_cells_command_trains_its_arms_on_its_demos_for_its_steps(tmp_p
         "12000",
         "10",
         "pam,action_only",
-        "6",
+        "12",  # a point every 1,000 steps: steps to 80% read to 1,000
     )
     assert "--episodes" not in flags(sweep.Cell("transfer_cube", 10, 1000))  # the sweep's cells: as they ran
     equal = sweep.parse_cell("transfer_cube:10:1000:steps=equal:arms=action_only")
@@ -213,3 +213,31 @@ def test_demo_curves_average_the_seeds_checkpoint_by_checkpoint_and_draw_one_pan
     assert pam["success_200"] == pytest.approx(100 * 4 / 8)
     sweep.plot_demos(curves, tmp_path / "demos.png")
     assert (tmp_path / "demos.png").stat().st_size > 0
+
+
+def test_a_convergence_row_reports_each_seeds_first_checkpoint_at_80_percent_and_its_last_points(
+    tmp_path, monkeypatch, capsys
+):
+    monkeypatch.setattr(sweep, "results_path", lambda cell: tmp_path / f"{cell.name}.json")
+    cells = [sweep.parse_cell(f"transfer_cube:10:{seed}:steps=12000") for seed in (1000, 1001)]
+    climbs = {"pam": [40, 85, 90, 92], "action_only": [20, 60, 79, 81]}
+    for cell, late in zip(cells, (0, 1)):
+        results = cell_results(cell.seed, 10, pam=[1, 1, 0, 0], action_only=[1, 0, 0, 0])
+        for arm, successes in climbs.items():
+            curve = {
+                str(3000 * i): {"pc_success": float(s - 30 * late), "train_s": 600.0 * i}
+                for i, s in enumerate(successes, 1)
+            } | {"1000": {"pc_success": 0.0, "train_s": 200.0}}
+            results["arms"][arm]["curve"] = curve
+        (tmp_path / f"{cell.name}.json").write_text(json.dumps(results))
+    base = sweep.Cell("transfer_cube", 10, 1000)
+    (tmp_path / f"{base.name}.json").write_text(json.dumps(cell_results(1000, 10, [1, 0], [0, 0])))
+    assert sweep.first_reaching(results["arms"]["pam"], 60.0) == {"step": 9000, "minutes": 30.0}
+    assert sweep.first_reaching(results["arms"]["pam"]) is None  # seed 1001 peaks at 62
+    sweep.report([base, *cells], tmp_path / "horizon_sweep.json")
+    rows = json.loads((tmp_path / "horizon_sweep.json").read_text())["budget_rows"]
+    (row,) = [r for r in rows if r["comparison"] == "12,000 steps"]
+    assert row["reach"]["pam"] == [{"step": 6000, "minutes": 20.0}, None]
+    assert row["reach"]["action_only"] == [{"step": 12000, "minutes": 40.0}, None]
+    assert row["last_points"]["action_only"] == [[60.0, 79.0, 81.0], [30.0, 49.0, 51.0]]
+    assert "6,000 (20), not reached / 12,000 (40), not reached" in capsys.readouterr().out
