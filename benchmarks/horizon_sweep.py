@@ -206,9 +206,10 @@ def cell_steps(cell: Cell) -> int:
 
 def checkpoints(steps: int) -> int:
     """A budget cell's checkpoints: at least 5 (the learning curve), a point every 1,000 steps at most
-    (12,000 steps: 12, so a curve's steps to 80% are read to 1,000). The equal-time cells of 2026-12-22/23
-    ran with a point every 2,000 at most (5 checkpoints); their results files say so."""
-    return max(5, steps // 1000)
+    (12,000 steps: 12, so a curve's steps to 80% are read to 1,000), and 12 at most (each costs an
+    evaluation on the 50). The equal-time cells of 2026-12-22/23 ran with a point every 2,000 at most (5
+    checkpoints); their results files say so."""
+    return max(5, min(12, steps // 1000))
 
 
 def cell_command(cell: Cell, work_root: Path) -> list[str]:

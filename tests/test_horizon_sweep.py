@@ -153,6 +153,7 @@ def test_a_budget_cells_command_trains_its_arms_on_its_demos_for_its_steps(tmp_p
         "pam,action_only",
         "12",  # a point every 1,000 steps: steps to 80% read to 1,000
     )
+    assert [sweep.checkpoints(steps) for steps in (4000, 6100, 12000, 16000)] == [5, 6, 12, 12]
     assert "--episodes" not in flags(sweep.Cell("transfer_cube", 10, 1000))  # the sweep's cells: as they ran
     equal = sweep.parse_cell("transfer_cube:10:1000:steps=equal:arms=action_only")
     with pytest.raises(SystemExit, match="needs the base cell transfer_cube_k10_seed1000 finished first"):
