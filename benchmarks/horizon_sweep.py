@@ -673,7 +673,8 @@ def demo_curves(cells: list[Cell]) -> dict:
 
 def plot_demos(curves: dict, path: Path) -> None:
     """Success against training wall time per demonstration count (issue 39's figure): one panel per count,
-    both arms; lines are the curves on the 50, the large marker the final checkpoint on the 200 x seeds."""
+    both arms; lines are the curves on the 50 (solid: the task's budget, dashed: equal wall time, dotted: a
+    longer budget), the large marker the final checkpoint on the 200 x seeds."""
     plt = pyplot()
     keys = [
         (key, demos) for key in sorted(curves) if set(curves[key]) != {DEMOS} for demos in sorted(curves[key])
@@ -684,7 +685,7 @@ def plot_demos(curves: dict, path: Path) -> None:
             equal = run["steps"] == EQUAL_TIME
             steps = STEPS[task] if run["steps"] is None else run["steps"]
             label = f"{run['arm']}, " + ("equal wall time" if equal else f"{steps:,} steps")
-            ls = "--" if equal else "-"
+            ls = "--" if equal else ("-" if steps == STEPS[task] else ":")  # dotted: a longer budget
             ax.plot(
                 run["minutes"],
                 run["success_50"],
