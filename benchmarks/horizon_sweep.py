@@ -155,9 +155,10 @@ def parse_cell(text: str) -> Cell:
 
 
 def results_path(cell: Cell) -> Path:
-    return REPO / MEASURED.get(
-        (cell.task, cell.repeat, cell.seed), f"benchmarks/results/horizon/{cell.name}.json"
-    )
+    """A cell's results file: issue 21's for the sweep's own Insertion cells at k = 5, the sweep's folder for
+    every other cell (a budget cell of the same task, rate and seed is its own run, never issue 21's)."""
+    measured = MEASURED.get((cell.task, cell.repeat, cell.seed)) if cell.is_base else None
+    return REPO / (measured or f"benchmarks/results/horizon/{cell.name}.json")
 
 
 def is_done(results: dict | None, arms: tuple[str, ...] = ARMS) -> bool:
@@ -755,7 +756,9 @@ def main() -> None:
             state = "done" if is_done(read_json(results_path(cell)), cell.arms) else "to run"
             where = results_path(cell).relative_to(REPO)
             how = (
-                f"measured in issue 21: {where}" if (cell.task, cell.repeat, cell.seed) in MEASURED else None
+                f"measured in issue 21: {where}"
+                if cell.is_base and (cell.task, cell.repeat, cell.seed) in MEASURED
+                else None
             )
             print(f"{cell.name}: {state}\n    {how or as_typed(cell_command(cell, args.work_root))}")
         return

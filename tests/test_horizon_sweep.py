@@ -37,6 +37,8 @@ def test_every_cell_of_a_task_has_the_same_budget_and_protocol(tmp_path):
     measured = sweep.results_path(sweep.Cell("insertion", 5, 1001))
     assert measured == ROOT / "benchmarks/results/aloha_state_insertion_seed1001.json"  # issue 21's seed
     assert sweep.results_path(sweep.Cell("insertion", 2, 1001)).name == "insertion_k2_seed1001.json"
+    longer = sweep.parse_cell("insertion:5:1001:steps=16000")  # a budget cell: its own run, not issue 21's
+    assert sweep.results_path(longer) == ROOT / "benchmarks/results/horizon/insertion_k5_seed1001_s16000.json"
 
 
 def cell_results(seed: int, repeat: int, pam: list[int], action_only: list[int]) -> dict:
