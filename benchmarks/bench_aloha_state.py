@@ -30,7 +30,10 @@ Stages (each skipped when its output exists, so rerunning the same command resum
      --env.action_interpolation=<interpolation>` (its videos of the first 10 episodes at 240x320
      without shadows, the cheap render) on the
      final checkpoint, --eval-episodes episodes with env seeds --eval-seed.. (100000..100049),
-     and on every earlier checkpoint with the first --curve-episodes of those seeds.
+     and on every earlier checkpoint with the first --curve-episodes of those seeds. Each training and
+     each evaluation holds one core of as many as arms side by side: once an arm has finished, the
+     other's saved checkpoints are evaluated while it trains, and what is left after training runs on
+     every free core (each evaluation logged to <work-dir>/eval/<arm>/<checkpoint>.log).
 Results go to --results (benchmarks/results/aloha_state_<task>.json) after every stage;
 `--report` prints the table (success with a 95% Wilson interval, episodes per furthest reward
 stage) and writes the stage histogram and learning curves next to the results.
@@ -47,6 +50,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -246,14 +250,14 @@ def camera_env_flags(args) -> list[str]:
 
 
 def evaluate(args, repeat: int, run: str, checkpoint: Path, out: str, episodes: int, seed: int) -> dict:
-    """`lerobot-eval` of `checkpoint` into <work-dir>/eval/<out>, logged to <work-dir>/<run>.eval.log
-    (skipped when the folder already holds this evaluation)."""
+    """`lerobot-eval` of `checkpoint` into <work-dir>/eval/<out>, logged to <work-dir>/eval/<out>.log (an
+    arm's evaluations may run at once; skipped when the folder already holds this evaluation)."""
     out_dir = args.work_dir / "eval" / out
     info = finished_eval(out_dir, episodes)
     if info is None:
         say(f"evaluating {out} on {episodes} episodes (env seeds {seed}..{seed + episodes - 1})")
         command = eval_command(str(BIN / "lerobot-eval"), checkpoint, out_dir, args, repeat, episodes, seed)
-        run_logged(command, args.work_dir / f"{run}.eval.log", args.threads)
+        run_logged(command, out_dir.with_name(out_dir.name + ".log"), args.threads)
         info = json.loads((out_dir / "eval_info.json").read_text())
     return success_record(info, seed)
 
@@ -295,7 +299,7 @@ def pilot(args, audits: dict[int, dict]) -> dict:
         best_of = {k: max(scored[(k, arm)]["pc_success"] for arm in args.pilot_arms) for k in args.repeats}
         best = max(args.repeats, key=lambda k: (best_of[k], -k))
         chosen = {"repeat": best, "steps": budget, "pc_success": best_of[best]}
-        if scored[best]["pc_success"] >= 100 * args.target:
+        if best_of[best] >= 100 * args.target:  # scored is keyed by (k, arm)
             chosen["reached_target"] = True
             break
         chosen["reached_target"] = False
@@ -310,31 +314,100 @@ def pilot(args, audits: dict[int, dict]) -> dict:
 # ----------------------------------------------------------------------------- final arms
 
 
-def run_arm(arm: str, args, repeat: int, steps: int, num_control_points: int) -> dict:
-    """Train `arm`, evaluate its final and earlier checkpoints (and the extra episodes), record it."""
+POLL_S = 20.0  # how often an arm in training looks for a saved checkpoint to evaluate on a free core
+
+
+class EarlyEvaluations:
+    """While an arm trains, evaluate its saved curve checkpoints on cores the other runs leave free.
+
+    Each training and each evaluation holds one of `cores` (a slot per arm trained side by side, --threads
+    torch threads each), so nothing runs on a core another run holds: an arm evaluates early only once the
+    other arm has finished, where that core would otherwise idle until this arm's training ends. A checkpoint
+    is taken once the next one is saved (its files are complete). Leaving the block waits for the
+    evaluation in flight, so none runs twice; what is left is evaluated after training."""
+
+    def __init__(self, steps: list[int], saved, evaluate, cores: threading.Semaphore):
+        self.pending, self.saved, self.evaluate, self.cores = list(steps), saved, evaluate, cores
+        self.stop, self.thread = threading.Event(), threading.Thread(target=self._loop, daemon=True)
+        self.error: BaseException | None = None
+
+    def __enter__(self) -> EarlyEvaluations:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        self.thread.join()
+        if self.error is not None and exc[0] is None:
+            raise self.error
+
+    def _loop(self) -> None:
+        while self.pending and not self.stop.wait(POLL_S):
+            ready = [step for step in self.pending if self.saved(step)]
+            while ready and not self.stop.is_set() and self.cores.acquire(blocking=False):
+                step = ready.pop(0)
+                try:
+                    self.evaluate(step)
+                    self.pending.remove(step)
+                except BaseException as error:  # raised again when the training ends; training goes on
+                    self.error = error
+                    return
+                finally:
+                    self.cores.release()
+
+
+def run_arm(
+    arm: str, args, repeat: int, steps: int, num_control_points: int, cores: threading.Semaphore
+) -> dict:
+    """Train `arm`, evaluate its final and earlier checkpoints (and the extra episodes), record it. It
+    trains on one of `cores`; its evaluations run on free ones (early, while it trains, and after it)."""
     run_dir = args.work_dir / arm
     wall = dict(load_results(args.results).get("arms", {}).get(arm, {}).get("wall_s", {}))
-    start = time.time()
-    final = train(args, arm, arm, repeat, steps, num_control_points)
-    add_stage_wall(wall, "train", start)
-    start = time.time()
+    saved_steps = checkpoint_steps(steps, max(1, steps // args.checkpoints))
+
+    def model(step: int) -> Path:
+        return run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
 
     def evaluate_arm(checkpoint: Path, out: str, episodes: int, seed: int) -> dict:
         return evaluate(args, repeat, arm, checkpoint, f"{arm}/{out}", episodes, seed)
 
-    result = evaluate_arm(final, "final", args.eval_episodes, args.eval_seed)
-    curve = {}
-    for step in checkpoint_steps(steps, max(1, steps // args.checkpoints))[:-1]:
-        checkpoint = run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
+    def curve_point(step: int) -> dict:
         out = f"{step:06d}_n{args.curve_episodes}"
-        curve[str(step)] = success_summary(evaluate_arm(checkpoint, out, args.curve_episodes, args.eval_seed))
+        return success_summary(evaluate_arm(model(step), out, args.curve_episodes, args.eval_seed))
+
+    def on_a_core(function, *arguments):
+        with cores:
+            return function(*arguments)
+
+    def saved(step: int) -> bool:  # the next checkpoint is on disk, so this one's files are complete
+        return (model(saved_steps[saved_steps.index(step) + 1]) / "model.safetensors").exists()
+
+    start = time.time()
+    with cores, EarlyEvaluations(saved_steps[:-1], saved, curve_point, cores):
+        final = train(args, arm, arm, repeat, steps, num_control_points)
+    add_stage_wall(wall, "train", start)
+    start = time.time()  # what is left, each evaluation on a free core, the final ones first
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        first = pool.submit(on_a_core, evaluate_arm, final, "final", args.eval_episodes, args.eval_seed)
+        extra = None
+        if (
+            args.extra_eval_episodes
+        ):  # the final checkpoint on further initial conditions, paired between arms
+            out, episodes, seed = (
+                f"final_seed{args.extra_eval_seed}",
+                args.extra_eval_episodes,
+                args.extra_eval_seed,
+            )
+            extra = pool.submit(on_a_core, evaluate_arm, final, out, episodes, seed)
+        points = {step: pool.submit(on_a_core, curve_point, step) for step in saved_steps[:-1]}
+        result = first.result()
+        curve = {str(step): point.result() for step, point in points.items()}
+        if extra is not None:
+            result["extra_eval"] = extra.result()
     curve[str(steps)] = success_summary(result)
     train_log = args.work_dir / f"{arm}.train.log"
     for step, seconds in train_seconds(train_log, [int(s) for s in curve]).items():
         curve[str(step)]["train_s"] = seconds
-    if args.extra_eval_episodes:  # the final checkpoint on further initial conditions, paired between arms
-        out = f"final_seed{args.extra_eval_seed}"
-        result["extra_eval"] = evaluate_arm(final, out, args.extra_eval_episodes, args.extra_eval_seed)
     add_stage_wall(wall, "eval", start)
     result.update(
         curve=curve,
@@ -592,8 +665,11 @@ def run(args) -> None:
     update_results(
         args.results, protocol=protocol(args, repeat, steps, num_control_points, datas[repeat], choice)
     )
+    cores = threading.BoundedSemaphore(
+        len(arms)
+    )  # one per arm trained side by side (--threads torch threads each)
     with ThreadPoolExecutor(max_workers=len(arms)) as pool:
-        futures = [pool.submit(run_arm, arm, args, repeat, steps, num_control_points) for arm in arms]
+        futures = [pool.submit(run_arm, arm, args, repeat, steps, num_control_points, cores) for arm in arms]
         for future in futures:
             future.result()
     update_results(args.results, wall_s_last_invocation=round(time.time() - start))

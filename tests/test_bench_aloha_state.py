@@ -220,3 +220,114 @@ def test_training_time_is_read_at_checkpoints_between_log_lines(tmp_path):
     assert found == {200: 20.0, 300: 40.0, 400: 60.0, 590: 60.0 + 190 * 0.2}
     with pytest.raises(ValueError, match=r"no interval holding steps \[700\]"):
         train_seconds(log, [700])
+
+
+def test_an_arm_evaluates_its_saved_checkpoints_on_the_core_the_other_arm_freed(tmp_path, monkeypatch):
+    import threading
+    import time
+
+    from harness.evals import success_record
+
+    monkeypatch.setattr(bench, "POLL_S", 0.01)
+    monkeypatch.setattr(bench, "train_seconds", lambda log, steps: {s: float(s) for s in steps})
+    lock, busy, peak = threading.Lock(), [0], [0]  # trainings and evaluations running at once
+    evaluated: list[tuple[str, bool]] = []  # (evaluation folder, while PAM trained)
+    pam_training, action_only_trained = threading.Event(), threading.Event()
+
+    def holding_a_core(work):
+        with lock:
+            busy[0] += 1
+            peak[0] = max(peak[0], busy[0])
+        try:
+            return work()
+        finally:
+            with lock:
+                busy[0] -= 1
+
+    def train(args, name, arm, repeat, steps, num_control_points):
+        def run():
+            for step in (100, 200, 300, 400, 500):
+                model = args.work_dir / arm / "checkpoints" / f"{step:06d}" / "pretrained_model"
+                model.mkdir(parents=True)
+                (model / "model.safetensors").write_text("weights")
+                if arm == "pam" and step == 300:  # 100 and 200 are complete: wait for their early evaluation
+                    deadline = time.time() + 20
+                    while len([o for o, early in evaluated if early]) < 2 and time.time() < deadline:
+                        time.sleep(0.01)
+            return model
+
+        if arm == "pam":
+            pam_training.set()
+        try:
+            return holding_a_core(run)
+        finally:
+            (pam_training.clear if arm == "pam" else action_only_trained.set)()
+
+    def evaluate(args, repeat, run, checkpoint, out, episodes, seed):
+        if out not in [o for o, _ in evaluated]:  # bench_aloha_state skips a finished evaluation
+            assert checkpoint.parent.name in out or "final" in out
+            early = pam_training.is_set() and out.startswith("pam/")
+            assert action_only_trained.is_set() or not early, "an early evaluation took a training's core"
+            evaluated.append((out, early))
+            holding_a_core(lambda: time.sleep(0.05))
+        metrics = {"successes": [True, False], "max_rewards": [4.0, 2.0]}
+        return success_record({"per_task": [{"metrics": metrics}]}, seed)
+
+    monkeypatch.setattr(bench, "train", train)
+    monkeypatch.setattr(bench, "evaluate", evaluate)
+    args = argparse.Namespace(
+        work_dir=tmp_path,
+        results=tmp_path / "results.json",
+        checkpoints=5,
+        curve_episodes=2,
+        eval_episodes=2,
+        eval_seed=100000,
+        extra_eval_episodes=2,
+        extra_eval_seed=300000,
+        heldout_episodes=0,
+    )
+    cores = threading.BoundedSemaphore(2)
+    with bench.ThreadPoolExecutor(max_workers=2) as pool:
+        runs = [pool.submit(bench.run_arm, arm, args, 10, 500, 12, cores) for arm in ("pam", "action_only")]
+        results = dict(zip(("pam", "action_only"), (run.result(timeout=60) for run in runs)))
+    early = [out for out, while_training in evaluated if while_training]
+    assert early == ["pam/000100_n2", "pam/000200_n2"]  # on action-only's core, once the next was saved
+    assert peak[0] == 2  # never more runs than cores
+    outs = [out for out, _ in evaluated]
+    assert len(outs) == len(set(outs)) == 2 * (4 + 2)  # each curve checkpoint, final and extra, once
+    assert list(results["pam"]["curve"]) == ["100", "200", "300", "400", "500"]
+    assert results["pam"]["extra_eval"]["first_seed"] == 300000
+    assert json.loads(args.results.read_text())["arms"].keys() == {"pam", "action_only"}
+
+
+def test_the_pilot_stops_at_the_first_budget_where_an_arm_reaches_the_target(tmp_path, monkeypatch):
+    from harness.evals import success_record
+
+    trained = []
+
+    def train(args, name, arm, repeat, steps, num_control_points):
+        trained.append(name)
+        return tmp_path / name
+
+    def evaluate(args, repeat, run, checkpoint, out, episodes, seed):
+        solved = run == "pilot_k10_s200"  # only action-only at k = 10 after 200 steps
+        metrics = {"successes": [solved, solved], "max_rewards": [4.0, 4.0]}
+        return success_record({"per_task": [{"metrics": metrics}]}, seed)
+
+    monkeypatch.setattr(bench, "train", train)
+    monkeypatch.setattr(bench, "evaluate", evaluate)
+    monkeypatch.setattr(bench, "control_points", lambda args, audit: 12)
+    args = argparse.Namespace(
+        results=tmp_path / "results.json",
+        repeats=[5, 10],
+        pilot_arms=["pam", "action_only"],
+        pilot_budgets=[100, 200, 400],
+        pilot_episodes=2,
+        pilot_seed=200000,
+        parallel=2,
+        target=0.5,
+    )
+    chosen = bench.pilot(args, {5: {}, 10: {}})
+    assert (chosen["repeat"], chosen["steps"], chosen["reached_target"]) == (10, 200, True)
+    assert not [name for name in trained if name.endswith("_s400")]  # stopped at the budget that reached it
+    assert len(json.loads(args.results.read_text())["pilot"]["runs"]) == 2 * 2 * 2  # budgets x k x arms
