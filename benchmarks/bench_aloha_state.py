@@ -68,6 +68,7 @@ from harness import (
 )
 from harness.aloha import GYM_TASKS, ensure_audit, ensure_recording
 from harness.aloha_report import report_state
+from harness.early import POLL_S, EarlyEvaluations, free_core
 from harness.evals import finished_eval, success_record, success_summary
 from harness.results import add_stage_wall
 from harness.runs import start_command, train_resumable
@@ -314,48 +315,6 @@ def pilot(args, audits: dict[int, dict]) -> dict:
 # ----------------------------------------------------------------------------- final arms
 
 
-POLL_S = 20.0  # how often an arm in training looks for a saved checkpoint to evaluate on a free core
-
-
-class EarlyEvaluations:
-    """While an arm trains, evaluate its saved curve checkpoints on cores the other runs leave free.
-
-    Each training and each evaluation holds one of `cores` (a slot per arm trained side by side, --threads
-    torch threads each), so nothing runs on a core another run holds: an arm evaluates early only once the
-    other arm has finished, where that core would otherwise idle until this arm's training ends. A checkpoint
-    is taken once the next one is saved (its files are complete). Leaving the block waits for the
-    evaluation in flight, so none runs twice; what is left is evaluated after training."""
-
-    def __init__(self, steps: list[int], saved, evaluate, cores: threading.Semaphore):
-        self.pending, self.saved, self.evaluate, self.cores = list(steps), saved, evaluate, cores
-        self.stop, self.thread = threading.Event(), threading.Thread(target=self._loop, daemon=True)
-        self.error: BaseException | None = None
-
-    def __enter__(self) -> EarlyEvaluations:
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop.set()
-        self.thread.join()
-        if self.error is not None and exc[0] is None:
-            raise self.error
-
-    def _loop(self) -> None:
-        while self.pending and not self.stop.wait(POLL_S):
-            ready = [step for step in self.pending if self.saved(step)]
-            while ready and not self.stop.is_set() and self.cores.acquire(blocking=False):
-                step = ready.pop(0)
-                try:
-                    self.evaluate(step)
-                    self.pending.remove(step)
-                except BaseException as error:  # raised again when the training ends; training goes on
-                    self.error = error
-                    return
-                finally:
-                    self.cores.release()
-
-
 def run_arm(
     arm: str, args, repeat: int, steps: int, num_control_points: int, cores: threading.Semaphore
 ) -> dict:
@@ -383,7 +342,7 @@ def run_arm(
         return (model(saved_steps[saved_steps.index(step) + 1]) / "model.safetensors").exists()
 
     start = time.time()
-    with cores, EarlyEvaluations(saved_steps[:-1], saved, curve_point, cores):
+    with cores, EarlyEvaluations(saved_steps[:-1], saved, curve_point, free_core(cores), POLL_S):
         final = train(args, arm, arm, repeat, steps, num_control_points)
     add_stage_wall(wall, "train", start)
     start = time.time()  # what is left, each evaluation on a free core, the final ones first

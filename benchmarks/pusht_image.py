@@ -16,6 +16,9 @@ each: more steps an hour in all than one two-thread run after the other), in the
 (each arm owns both cores, so its wall time is what a user's run takes; one arm fits a 3-hour
 session). A checkpoint's training wall time counts from its run's start (imports, data,
 statistics, compile) to the checkpoint on disk, with its twin beside it when ``--parallel`` is 2.
+A main run (``--parallel`` 1) evaluates each saved checkpoint on the 50 while it trains, the training
+paused meanwhile (``harness/pause.py``: the pause is left out of its wall times), and records its curve
+so far (``"train_wall_s": null`` until it has trained), so a session that ends mid-run commits it.
 Resumable: rerun the same command; finished runs and evaluations are kept (``bench_runs/pusht_image``).
 
     python benchmarks/pusht_image.py --pilot            # the encoder pilot, both arms per candidate
@@ -25,8 +28,8 @@ Resumable: rerun the same command; finished runs and evaluations are kept (``ben
     python benchmarks/pusht_image.py --ship             # final checkpoints -> benchmarks/checkpoints/pusht_image/
     python benchmarks/pusht_image.py --arms pam --from-shipped  # its final 200 from the shipped export
 
-A run is recorded in the results file as soon as it has trained, and again after each evaluation, so
-a session that ends part-way commits what it measured. Ship a run's final checkpoint as soon as it
+A run is recorded in the results file after each evaluation (a main run's from its first saved
+checkpoint on), so a session that ends part-way commits what it measured. Ship a run's final checkpoint as soon as it
 is trained (the row comes later: ``"expected": null`` until the 200 are measured); a later session on
 another machine, where ``bench_runs/`` is gone, measures the 200 on the shipped export with
 ``--from-shipped`` (the same EMA weights) and ``--ship`` writes the row into its reproduce.json.
@@ -41,8 +44,10 @@ from pathlib import Path
 
 import numpy as np
 from harness.cli import as_typed, make_parser, parse_list
+from harness.early import EarlyEvaluations
 from harness.evals import cached_eval, eval_record
 from harness.machine import auto_precision, cpu_tag
+from harness.pause import paused
 from harness.pusht import ZARR
 from harness.pusht import eval_command as pusht_eval_command
 from harness.report import ARM_COLORS, fmt, markdown_table, pyplot, save_figure
@@ -52,6 +57,7 @@ from harness.runs import (
     REPO,
     checkpoint_steps,
     lock_out_dir,
+    record_checkpoints,
     resolve_cli,
     run_wall_times,
     say,
@@ -156,15 +162,14 @@ def recipe_tag(steps: int | None = None) -> str:
 
 def train_and_evaluate(run: dict, args, cli: str, threads: int) -> None:
     """Train one run (resuming), then evaluate each checkpoint, recording the run in the results file after
-    training and after each evaluation (a session that ends mid-way keeps what it measured).
+    training and after each evaluation (a session that ends mid-way keeps what it measured). A main run that
+    owns every core (--parallel 1) evaluates each saved checkpoint while it trains, paused meanwhile (the
+    pause kept out of its wall times), so its curve is on record as it grows.
     --from-shipped, with the run's directory gone: only the final evaluation, of its shipped checkpoint."""
     if args.from_shipped and not args.pilot and not (run["run_dir"] / "checkpoints").exists():
         evaluate_shipped(run, args, threads)
         return
     command = train_command(cli, run["arm"], run["run_dir"], run["flags"])
-    say(f"{run['key']}: training ({as_typed(command)})")
-    train_timed(run["run_dir"], run["steps"], command, cli, threads)
-    walls = run_wall_times(run["run_dir"])
     record = {
         "arm": run["arm"],
         "cpu": cpu_name(),
@@ -174,19 +179,37 @@ def train_and_evaluate(run: dict, args, cli: str, threads: int) -> None:
         "parallel": args.parallel,
         "command": as_typed(command),
         "steps": run["steps"],
-        "train_wall_s": round(walls[run["steps"]], 1),
-        "checkpoints": {},
+        "train_wall_s": None,  # until the run has trained
+        "checkpoints": load_results(args.results).get("runs", {}).get(run["key"], {}).get("checkpoints", {}),
     }
-    set_result(args.results, ["runs", run["key"]], record)
-    for step in checkpoint_steps(run["steps"], run["save_freq"]):
+    steps = checkpoint_steps(run["steps"], run["save_freq"])
+
+    def curve_point(step: int) -> None:
+        record_checkpoints(run["run_dir"])  # a checkpoint saved while the driver looks is timed now
+        walls = run_wall_times(run["run_dir"])
         record["checkpoints"][str(step)] = {
             "train_wall_s": round(walls[step], 1),
             **evaluate(run, checkpoint_of(run, step), step, args.curve_episodes, CURVE_SEED, args, threads),
         }
         set_result(args.results, ["runs", run["key"]], record)
+
+    def saved(step: int) -> bool:  # the next checkpoint is on disk, so this one's files are complete
+        return (checkpoint_of(run, steps[steps.index(step) + 1]) / "model.safetensors").exists()
+
+    def training_paused():
+        return paused(f"pusht_image.py: evaluating a saved checkpoint of {run['key']}", under=run["run_dir"])
+
+    say(f"{run['key']}: training ({as_typed(command)})")
+    alone = args.parallel == 1  # a twin side by side would go on training through the evaluation
+    with EarlyEvaluations(steps[:-1] if alone else [], saved, curve_point, training_paused):
+        train_timed(run["run_dir"], run["steps"], command, cli, threads)
+    record["train_wall_s"] = round(run_wall_times(run["run_dir"])[run["steps"]], 1)
+    set_result(args.results, ["runs", run["key"]], record)
+    for step in steps:
+        curve_point(step)
     last = record["checkpoints"][str(run["steps"])]
     say(
-        f"{run['key']}: coverage {last['avg_max_reward']:.3f} on the curve ICs after {walls[run['steps']] / 60:.1f} min"
+        f"{run['key']}: coverage {last['avg_max_reward']:.3f} on the curve ICs after {record['train_wall_s'] / 60:.1f} min"
     )
     if not args.pilot:
         final = checkpoint_of(run, run["steps"])
@@ -220,7 +243,10 @@ def main_records(args) -> dict[str, dict]:
     return {
         key: run
         for key, run in runs.items()
-        if key.startswith(base) and run["arm"] in args.arms and key.endswith(f"/seed{args.seed}/{run['arm']}")
+        if key.startswith(base)
+        and run["arm"] in args.arms
+        and key.endswith(f"/seed{args.seed}/{run['arm']}")
+        and run["train_wall_s"] is not None  # trained, not a run still training
     }
 
 
@@ -304,14 +330,16 @@ def run_rows(runs: dict) -> list[list[str]]:
             continue
         last = points[-1][1]
         final = run.get("final")
+        trained = run["train_wall_s"] is not None  # else still training: its curve so far
+        wall, done = (run["train_wall_s"], run["steps"]) if trained else (last["train_wall_s"], points[-1][0])
         rows.append(
             [
                 key.rsplit("/", 3)[0],
                 "PAM" if run["arm"] == "pam" else "action-only",
                 f"{run['cpu']} ({run['cpu_tag']}, {run['precision']}, {run['threads']} thr x {run['parallel']})",
-                str(run["steps"]),
-                f"{run['train_wall_s'] / run['steps']:.2f}",
-                f"{run['train_wall_s'] / 60:.0f}",
+                str(run["steps"]) if trained else f"{done} of {run['steps']} (training)",
+                f"{wall / done:.2f}",
+                f"{wall / 60:.0f}",
                 *(fmt(time_to(run, t), ".0f") for t in TARGETS),
                 f"{max(c['avg_max_reward'] for _, c in points):.3f}",
                 f"{last['avg_max_reward']:.3f} / {last['pc_success']:.0f}%",

@@ -219,6 +219,74 @@ def test_the_final_from_a_shipped_checkpoint_needs_one(tmp_path, monkeypatch):
         driver.train_and_evaluate(run, _main_args(tmp_path), "lerobot-pam-train", 2)
 
 
+def test_a_main_run_evaluates_each_saved_checkpoint_while_it_trains_paused_and_records_the_curve_so_far(
+    tmp_path, monkeypatch
+):
+    import threading
+    import time
+    from contextlib import contextmanager
+
+    import harness.early
+    from harness.results import read_json, write_json
+
+    monkeypatch.setattr(harness.early, "POLL_S", 0.01)
+    args = _main_args(tmp_path, arms=["pam"], from_shipped=False, parallel=1, steps=400, save_freq=100)
+    (run,) = driver.plan(args)
+    training, paused_now = threading.Event(), threading.Event()
+    events: list[tuple] = []  # what happened, in order
+    seen_mid_run: list[dict] = []  # the results file as a session ending mid-run would leave it
+
+    def curve_on_record() -> dict:
+        return read_json(args.results, {}).get("runs", {}).get(run["key"], {}).get("checkpoints", {})
+
+    def train_timed(run_dir, steps, command, cli, threads):
+        training.set()
+        for step in (100, 200, 300, 400):
+            (driver.checkpoint_of(run, step)).mkdir(parents=True)
+            (driver.checkpoint_of(run, step) / "model.safetensors").write_text("weights")
+            events.append(("saved", step))
+            if step == 300:  # 100 and 200 are complete: wait until both are on record
+                deadline = time.time() + 20
+                while len(curve_on_record()) < 2 and time.time() < deadline:
+                    time.sleep(0.01)
+                seen_mid_run.append(read_json(args.results)["runs"][run["key"]])
+        training.clear()
+
+    @contextmanager
+    def paused(why, under=None):
+        assert under == run["run_dir"] and "evaluating" in why
+        paused_now.set()
+        try:
+            yield [under]
+        finally:
+            paused_now.clear()
+
+    def evaluate(run_, checkpoint, step, episodes, seed, args_, threads):
+        events.append(("evaluated", step, episodes, training.is_set(), paused_now.is_set()))
+        return {"avg_max_reward": step / 1000, "pc_success": 0.0, "n": episodes, "max_rewards": [0.1] * episodes,
+                "successes": [False] * episodes, "first_env_seed": seed, "eval_s": 1.0}  # fmt: skip
+
+    monkeypatch.setattr(driver, "train_timed", train_timed)
+    monkeypatch.setattr(driver, "paused", paused)
+    monkeypatch.setattr(driver, "evaluate", evaluate)
+    monkeypatch.setattr(driver, "record_checkpoints", lambda run_dir: None)
+    monkeypatch.setattr(driver, "run_wall_times", lambda run_dir: {s: 6.0 * s for s in (100, 200, 300, 400)})
+    driver.train_and_evaluate(run, args, "lerobot-pam-train", 2)
+
+    early = [e[1] for e in events if e[0] == "evaluated" and e[3]]
+    assert early == [100, 200]  # each once the next was saved, with the training paused meanwhile
+    assert all(e[4] for e in events if e[0] == "evaluated" and e[3])
+    (mid_run,) = seen_mid_run
+    assert mid_run["train_wall_s"] is None and list(mid_run["checkpoints"]) == ["100", "200"]
+    assert driver.run_rows({run["key"]: mid_run})[0][3:6] == ["200 of 400 (training)", "6.00", "20"]
+    shipped_recipe = _main_args(tmp_path / "recipe", arms=["pam"])
+    write_json(shipped_recipe.results, {"runs": {f"main/{driver.recipe_tag()}/avx2_fp32/seed0/pam": mid_run}})
+    assert driver.main_records(shipped_recipe) == {}  # a run still training is not shipped
+    record = read_json(args.results)["runs"][run["key"]]
+    assert record["train_wall_s"] == 2400.0 and list(record["checkpoints"]) == ["100", "200", "300", "400"]
+    assert record["final"]["n"] == 200
+
+
 def test_the_report_skips_a_run_with_no_evaluated_checkpoint_yet():
     run = _run("pam", [0.5], [60])
     run["checkpoints"] = {}

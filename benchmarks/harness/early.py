@@ -1,0 +1,82 @@
+"""Evaluating a run's saved checkpoints while it trains, so the curve grows with the run.
+
+Two drivers use it, with two ways to make room for an evaluation:
+- runs side by side, one core each (`bench_aloha_state.py`): an evaluation takes a core another run has
+  freed (`free_core`), and waits while every core trains;
+- one run owning every core (`pusht_image.py`): the training is paused while the checkpoint is evaluated
+  (`harness.pause.paused`, the pause kept out of its wall times), so a session that ends mid-run has
+  the curve so far on record.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from contextlib import AbstractContextManager, contextmanager
+
+POLL_S = 20.0  # how often a run in training is looked at for a saved checkpoint to evaluate
+
+
+class EarlyEvaluations:
+    """While a run trains, evaluate its saved curve checkpoints whenever `hold()` makes room.
+
+    `saved(step)` says the checkpoint's files are complete (in practice: the next one is on disk).
+    `hold()` returns a context manager to evaluate inside (a free core, or the training paused), or
+    None when there is no room now. Leaving the block waits for the evaluation in flight, so none runs
+    twice; what is left is evaluated after training. An evaluation's error is raised again on leaving
+    (training goes on meanwhile)."""
+
+    def __init__(
+        self,
+        steps: list[int],
+        saved: Callable[[int], bool],
+        evaluate: Callable[[int], object],
+        hold: Callable[[], AbstractContextManager | None],
+        poll_s: float | None = None,
+    ):
+        self.pending, self.saved, self.evaluate, self.hold = list(steps), saved, evaluate, hold
+        self.poll_s = POLL_S if poll_s is None else poll_s
+        self.stop, self.thread = threading.Event(), threading.Thread(target=self._loop, daemon=True)
+        self.error: BaseException | None = None
+
+    def __enter__(self) -> EarlyEvaluations:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        self.thread.join()
+        if self.error is not None and exc[0] is None:
+            raise self.error
+
+    def _loop(self) -> None:
+        while self.pending and not self.stop.wait(self.poll_s):
+            ready = [step for step in self.pending if self.saved(step)]
+            while ready and not self.stop.is_set():
+                room = self.hold()
+                if room is None:
+                    break
+                step = ready.pop(0)
+                try:
+                    with room:
+                        self.evaluate(step)
+                    self.pending.remove(step)
+                except BaseException as error:  # raised again when the training ends
+                    self.error = error
+                    return
+
+
+def free_core(cores: threading.Semaphore) -> Callable[[], AbstractContextManager | None]:
+    """A `hold` for runs side by side: one of `cores` when one is free now (released after), else None."""
+
+    @contextmanager
+    def holding():
+        try:
+            yield
+        finally:
+            cores.release()
+
+    def hold() -> AbstractContextManager | None:
+        return holding() if cores.acquire(blocking=False) else None
+
+    return hold
