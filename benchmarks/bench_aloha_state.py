@@ -49,6 +49,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
 import sys
 import threading
 import time
@@ -64,6 +66,7 @@ from harness import (
     parse_ints,
     run_logged,
     say,
+    set_result,
     update_results,
 )
 from harness.aloha import GYM_TASKS, ensure_audit, ensure_recording
@@ -191,11 +194,9 @@ def policy_flags(args, num_control_points: int) -> list[str]:
     ]
 
 
-def train(args, name: str, arm: str, repeat: int, steps: int, num_control_points: int) -> Path:
-    """The final checkpoint of run <work-dir>/<name>: `arm` trained on the k=`repeat` data for `steps` steps
-    (resumed if interrupted), logged to <work-dir>/<name>.train.log."""
-    run_dir = args.work_dir / name
-    fresh = [
+def train_command(args, name: str, arm: str, repeat: int, steps: int, num_control_points: int) -> list[str]:
+    """The command that trains run <work-dir>/<name> from scratch: `arm` on the k=`repeat` data, `steps` steps."""
+    return [
         str(BIN / args.train_cli),
         f"--dataset.repo_id={repo_id(args, repeat)}",
         f"--dataset.root={data_root(args, repeat)}",
@@ -208,11 +209,42 @@ def train(args, name: str, arm: str, repeat: int, steps: int, num_control_points
         f"--log_freq={max(1, min(200, steps // 10))}",
         "--num_workers=0",
         f"--seed={args.seed}",
-        f"--output_dir={run_dir}",
+        f"--output_dir={args.work_dir / name}",
         "--wandb.enable=false",
     ]
+
+
+def train(args, name: str, arm: str, repeat: int, steps: int, num_control_points: int) -> Path:
+    """The final checkpoint of run <work-dir>/<name>: `arm` trained on the k=`repeat` data for `steps` steps
+    (resumed if interrupted), logged to <work-dir>/<name>.train.log."""
+    fresh = train_command(args, name, arm, repeat, steps, num_control_points)
     log = args.work_dir / f"{name}.train.log"
-    return train_resumable(run_dir, steps, str(BIN / args.train_cli), fresh, log, args.threads)
+    return train_resumable(args.work_dir / name, steps, str(BIN / args.train_cli), fresh, log, args.threads)
+
+
+def adopt_pilot_run(args, arm: str, repeat: int, steps: int, num_control_points: int) -> str | None:
+    """The pilot's run of `arm` at the chosen k and budget, taken as the arm's final run when it was started
+    with the same command but its output dir (the same data, flags, budget, checkpoints and seed; the pilot
+    trains its arms side by side as the final runs do): its checkpoints are hard-linked into <work-dir>/<arm>
+    and its log copied, so it is not trained twice. Returns the pilot run's name, None when not adopted."""
+    name = f"pilot_{pilot_name(arm, repeat, steps)}"
+    pilot_dir, run_dir = args.work_dir / name, args.work_dir / arm
+    pilot_log = args.work_dir / f"{name}.train.log"
+    final = pilot_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model" / "model.safetensors"
+    if run_dir.exists() or not (final.exists() and pilot_log.exists()):
+        return None
+
+    def but_output_dir(cmd: list[str]) -> list[str]:
+        return [part for part in cmd if not part.startswith("--output_dir=")]
+
+    wanted = train_command(args, arm, arm, repeat, steps, num_control_points)
+    if but_output_dir(start_command(pilot_log)) != but_output_dir(wanted):
+        return None
+    shutil.copytree(pilot_dir, run_dir, symlinks=True, copy_function=os.link)
+    shutil.copyfile(pilot_log, args.work_dir / f"{arm}.train.log")
+    set_result(args.results, ["adopted_pilot_runs", arm], name)
+    say(f"{arm}: the pilot's {name} is this arm's run (the same command); not trained again")
+    return name
 
 
 def eval_command(
@@ -341,6 +373,8 @@ def run_arm(
     def saved(step: int) -> bool:  # the next checkpoint is on disk, so this one's files are complete
         return (model(saved_steps[saved_steps.index(step) + 1]) / "model.safetensors").exists()
 
+    if adopt_pilot_run(args, arm, repeat, steps, num_control_points):  # its training time: the pilot log's
+        wall.setdefault("train", round(train_seconds(args.work_dir / f"{arm}.train.log", [steps])[steps]))
     start = time.time()
     with cores, EarlyEvaluations(saved_steps[:-1], saved, curve_point, free_core(cores), POLL_S):
         final = train(args, arm, arm, repeat, steps, num_control_points)

@@ -331,3 +331,41 @@ def test_the_pilot_stops_at_the_first_budget_where_an_arm_reaches_the_target(tmp
     assert (chosen["repeat"], chosen["steps"], chosen["reached_target"]) == (10, 200, True)
     assert not [name for name in trained if name.endswith("_s400")]  # stopped at the budget that reached it
     assert len(json.loads(args.results.read_text())["pilot"]["runs"]) == 2 * 2 * 2  # budgets x k x arms
+
+
+def test_the_pilots_run_at_the_chosen_budget_is_the_arms_run_when_its_command_matches(tmp_path, monkeypatch):
+    """The camera pilot trains both arms as the final runs would (same flags, budget, seed, side by side):
+    the final arm takes the pilot's checkpoints (hard links) and log instead of training them again."""
+    import shutil
+
+    monkeypatch.setattr(sys, "argv", ["bench_aloha_state.py", "--obs-type=camera", f"--work-dir={tmp_path}"])
+    args = bench.parse_args()
+    args.results = tmp_path / "results.json"
+    name = f"pilot_{bench.pilot_name('pam', 10, 4000)}"
+    weights = tmp_path / name / "checkpoints" / "004000" / "pretrained_model" / "model.safetensors"
+    weights.parent.mkdir(parents=True)
+    weights.write_text("weights")
+    (tmp_path / name / "checkpoints" / "last").symlink_to("004000")
+    log = tmp_path / f"{name}.train.log"
+
+    def logged(cmd: list[str]) -> None:
+        log.write_text(f"\n$ {' '.join(cmd)}\nINFO step:400 updt_s:1.3 data_s:0.0\n")
+
+    logged(bench.train_command(args, name, "pam", 10, 4000, 12))
+    assert bench.adopt_pilot_run(args, "pam", 10, 3000, 12) is None  # another budget: no such pilot run
+    assert bench.adopt_pilot_run(args, "pam", 10, 4000, 4) is None  # another M: another command
+    assert not (tmp_path / "pam").exists()
+    assert bench.adopt_pilot_run(args, "pam", 10, 4000, 12) == name
+    adopted = tmp_path / "pam" / "checkpoints" / "004000" / "pretrained_model" / "model.safetensors"
+    assert (
+        adopted.samefile(weights) and (tmp_path / "pam" / "checkpoints" / "last").resolve().name == "004000"
+    )
+    assert (tmp_path / "pam.train.log").read_text() == log.read_text()
+    assert json.loads(args.results.read_text())["adopted_pilot_runs"] == {"pam": name}
+    assert bench.adopt_pilot_run(args, "pam", 10, 4000, 12) is None  # once: the arm's run is there now
+    shutil.rmtree(tmp_path / "pam")
+    (tmp_path / "pam.train.log").unlink()
+    args.seed = 7  # a pilot trained with another seed is not the arm's run
+    logged(bench.train_command(args, name, "pam", 10, 4000, 12))
+    args.seed = 1000
+    assert bench.adopt_pilot_run(args, "pam", 10, 4000, 12) is None and not (tmp_path / "pam").exists()

@@ -29,6 +29,18 @@ def test_a_training_command_line_names_its_run():
     )
     assert trainer_run_dir(["lerobot-eval", "--output_dir=o/eval"]) is None  # not a trainer
     assert trainer_run_dir(["lerobot-train", "--steps=3"]) is None  # no run dir to record in
+    resumed = [
+        "/x/bin/lerobot-pam-train",
+        "--config_path=/abs/run/checkpoints/last/pretrained_model/train_config.json",
+        "--resume=true",
+        "--policy.device=cpu",
+    ]  # fmt: skip  (harness.runs.resume_command)
+    assert trainer_run_dir(resumed).as_posix() == "/abs/run"
+    assert trainer_run_dir(["lerobot-train", "--config_path=recipes/x.json", "--resume=true"]) is None
+    assert (
+        trainer_run_dir(["lerobot-train", "--config_path=/r/checkpoints/last/pretrained_model/c.json"])
+        is None
+    )
 
 
 def test_wall_times_leave_out_the_pauses_inside_each_checkpoint():

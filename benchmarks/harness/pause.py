@@ -40,11 +40,19 @@ def paused_seconds(pauses: list[dict], start: float, end: float) -> float:
 
 
 def trainer_run_dir(cmdline: list[str]) -> Path | None:
-    """The output dir of a training command line (a LeRobot trainer with --output_dir=...), else None."""
+    """The output dir of a training command line (a LeRobot trainer with --output_dir=...; a resumed one,
+    `--resume=true --config_path=<run>/checkpoints/<step>/pretrained_model/train_config.json`, names only
+    its checkpoint's config), else None."""
     if not any(Path(arg).name in TRAINERS or arg in TRAINERS for arg in cmdline):
         return None
     dirs = [arg.split("=", 1)[1] for arg in cmdline if arg.startswith("--output_dir=")]
-    return Path(dirs[-1]) if dirs else None
+    if dirs:
+        return Path(dirs[-1])
+    configs = [Path(arg.split("=", 1)[1]) for arg in cmdline if arg.startswith("--config_path=")]
+    if "--resume=true" in cmdline and configs and len(configs[-1].parents) > 3:
+        checkpoints = configs[-1].parents[2]  # <run>/checkpoints/<step>/pretrained_model/train_config.json
+        return checkpoints.parent if checkpoints.name == "checkpoints" else None
+    return None
 
 
 def running_trainers() -> list[tuple[psutil.Process, Path]]:
