@@ -21,7 +21,9 @@ Stages (each skipped when its output exists, so rerunning the same command resum
      with env seeds --pilot-seed.. (disjoint from the final evaluation's seeds). The first
      budget where some k (and some pilot arm) reaches --target success is chosen, with the k that scored best there
      (ties: the higher control rate). If no budget reaches it, the largest budget and its best
-     k are used, and the report says so. --repeat and --steps skip the pilot.
+     k are used, and the report says so. --repeat and --steps skip the pilot. A pilot run of an arm at
+     the chosen k and budget, started with the final run's command, is that arm's final run (not
+     trained again: the camera pilot trains both arms).
   4. train: both arms (pam, action_only = `--policy.use_sketch=false`) on the chosen data, same
      backbone, optimizer, budget, batch and seed, side by side (--threads torch threads each);
      --checkpoints evenly spaced checkpoints (>= 5, the learning curve). Interrupted runs resume
@@ -530,7 +532,11 @@ def parse_args() -> argparse.Namespace:
         help="pilot: candidate action repeats k (default 5,10; camera: 10)",
     )
     parser.add_argument(
-        "--pilot-budgets", type=parse_ints, default=[4000, 8000, 16000], help="pilot: steps, tried in order"
+        "--pilot-budgets",
+        type=parse_ints,
+        default=None,
+        help="pilot: steps, tried in order (default 4000,8000,16000; camera: 4000,8000, where a step "
+        "costs 1.1-1.3 s and 8,000 fill the 3 h a camera arm may train)",
     )
     add_flags(parser, int, pilot_episodes=20, pilot_seed=200000)
     parser.add_argument("--target", type=float, default=0.5, help="pilot: action-only success to reach")
@@ -606,6 +612,7 @@ def parse_args() -> argparse.Namespace:
         args.amp = native_bf16()
     camera = args.obs_type == "camera"
     args.repeats = args.repeats or ([10] if camera else [5, 10])
+    args.pilot_budgets = args.pilot_budgets or ([4000, 8000] if camera else [4000, 8000, 16000])
     args.pilot_arms = (args.pilot_arms or ("pam,action_only" if camera else "action_only")).split(",")
     unknown = [arm for arm in args.pilot_arms if arm not in ARMS]
     if unknown:

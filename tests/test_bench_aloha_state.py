@@ -156,6 +156,7 @@ def test_camera_mode_records_trains_and_evaluates_through_the_camera_env(tmp_pat
     monkeypatch.setattr(sys, "argv", ["bench_aloha_state.py", "--obs-type=camera"])
     args = bench.parse_args()
     assert (args.repeats, args.pilot_arms) == ([10], ["pam", "action_only"])
+    assert args.pilot_budgets == [4000, 8000]  # 8,000 camera steps side by side fill about 3 h
     assert args.work_dir.name == "aloha_camera_transfer_cube"
     assert args.results.name == "aloha_camera_transfer_cube.json"
     assert bench.repo_id(args, 10) == "local/aloha_camera_transfer_cube_k10"
@@ -188,10 +189,11 @@ def test_camera_mode_records_trains_and_evaluates_through_the_camera_env(tmp_pat
 
     monkeypatch.setattr(sys, "argv", ["bench_aloha_state.py"])  # object state: as the sweep ran it
     state = bench.parse_args()
-    assert (state.repeats, state.pilot_arms, state.work_dir.name) == (
+    assert (state.repeats, state.pilot_arms, state.work_dir.name, state.pilot_budgets) == (
         [5, 10],
         ["action_only"],
         "aloha_state_transfer_cube",
+        [4000, 8000, 16000],
     )
     assert not any("obs_type" in flag for flag in bench.eval_command("e", "c", "o", state, 5, 2, 0))
     assert (
