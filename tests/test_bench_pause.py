@@ -64,6 +64,10 @@ def test_paused_stops_the_trainer_and_lets_it_go_on(tmp_path):
         with paused("a test", under=tmp_path) as runs:
             assert runs == [run_dir]
             assert process.status() == psutil.STATUS_STOPPED  # paused() waits until it is
+            with paused("inside", under=tmp_path) as inner:  # already paused: not this one's to continue
+                assert inner == []
+            time.sleep(0.2)
+            assert process.status() == psutil.STATUS_STOPPED
         deadline = time.time() + 5
         while process.status() == psutil.STATUS_STOPPED and time.time() < deadline:  # SIGCONT lands async
             time.sleep(0.01)

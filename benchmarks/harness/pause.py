@@ -75,6 +75,12 @@ def _signal_tree(process: psutil.Process, sig: int) -> None:
             member.send_signal(sig)
 
 
+def _stopped(process: psutil.Process) -> bool:
+    with suppress(psutil.NoSuchProcess):
+        return process.status() == psutil.STATUS_STOPPED
+    return False
+
+
 def _wait_until_stopped(process: psutil.Process, timeout: float = 2.0) -> None:
     """A SIGSTOP takes effect asynchronously: wait (briefly) until the kernel reports the process stopped."""
     deadline = time.time() + timeout
@@ -87,8 +93,13 @@ def _wait_until_stopped(process: psutil.Process, timeout: float = 2.0) -> None:
 def paused(why: str, under: Path | None = None) -> Iterator[list[Path]]:
     """Stop every training run of this machine (or those with their output dir `under` a folder), their
     workers with them, for the duration, then continue them; each pause is appended to its run's pauses
-    file. Yields the run dirs paused."""
-    trainers = [(p, d) for p, d in running_trainers() if under is None or d.is_relative_to(under)]
+    file. A run already stopped (paused by another `paused`, whose SIGCONT is its to send, and whose record
+    covers the time) is left alone. Yields the run dirs paused."""
+    trainers = [
+        (p, d)
+        for p, d in running_trainers()
+        if (under is None or d.is_relative_to(under)) and not _stopped(p)
+    ]
     for process, _ in trainers:
         _signal_tree(process, signal.SIGSTOP)
         _wait_until_stopped(process)
