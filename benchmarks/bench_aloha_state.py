@@ -73,7 +73,7 @@ from harness import (
 )
 from harness.aloha import GYM_TASKS, ensure_audit, ensure_recording
 from harness.aloha_report import report_state
-from harness.early import POLL_S, EarlyEvaluations, free_core
+from harness.early import POLL_S, EarlyEvaluations, checkpoint_saved, free_core
 from harness.evals import finished_eval, success_record, success_summary
 from harness.results import add_stage_wall
 from harness.runs import start_command, train_resumable
@@ -372,8 +372,8 @@ def run_arm(
         with cores:
             return function(*arguments)
 
-    def saved(step: int) -> bool:  # the next checkpoint is on disk, so this one's files are complete
-        return (model(saved_steps[saved_steps.index(step) + 1]) / "model.safetensors").exists()
+    def saved(step: int) -> bool:
+        return checkpoint_saved(run_dir / "checkpoints", step)
 
     if adopt_pilot_run(args, arm, repeat, steps, num_control_points):  # its training time: the pilot log's
         wall.setdefault("train", round(train_seconds(args.work_dir / f"{arm}.train.log", [steps])[steps]))

@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 from harness.cli import as_typed, make_parser, parse_list
-from harness.early import EarlyEvaluations
+from harness.early import EarlyEvaluations, checkpoint_saved
 from harness.evals import cached_eval, eval_record
 from harness.machine import auto_precision, cpu_tag
 from harness.pause import paused
@@ -193,8 +193,8 @@ def train_and_evaluate(run: dict, args, cli: str, threads: int) -> None:
         }
         set_result(args.results, ["runs", run["key"]], record)
 
-    def saved(step: int) -> bool:  # the next checkpoint is on disk, so this one's files are complete
-        return (checkpoint_of(run, steps[steps.index(step) + 1]) / "model.safetensors").exists()
+    def saved(step: int) -> bool:
+        return checkpoint_saved(run["run_dir"] / "checkpoints", step)
 
     def training_paused():
         return paused(f"pusht_image.py: evaluating a saved checkpoint of {run['key']}", under=run["run_dir"])

@@ -19,3 +19,16 @@ def load_driver(name: str):
     sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
+
+
+def save_like_lerobot(checkpoints: Path, step: int) -> Path:
+    """A fake checkpoint saved the way `lerobot_train.py` saves one: its files first, then `last` moved to
+    it. Returns its pretrained_model folder."""
+    model = checkpoints / f"{step:06d}" / "pretrained_model"
+    model.mkdir(parents=True)
+    (model / "model.safetensors").write_text("weights")
+    last = checkpoints / "last"
+    if last.is_symlink():
+        last.unlink()
+    last.symlink_to(f"{step:06d}")
+    return model

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from drivers import load_driver
+from drivers import load_driver, save_like_lerobot
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))  # the driver imports the harness and bench_aloha
@@ -249,12 +249,10 @@ def test_an_arm_evaluates_its_saved_checkpoints_on_the_core_the_other_arm_freed(
     def train(args, name, arm, repeat, steps, num_control_points):
         def run():
             for step in (100, 200, 300, 400, 500):
-                model = args.work_dir / arm / "checkpoints" / f"{step:06d}" / "pretrained_model"
-                model.mkdir(parents=True)
-                (model / "model.safetensors").write_text("weights")
-                if arm == "pam" and step == 300:  # 100 and 200 are complete: wait for their early evaluation
+                model = save_like_lerobot(args.work_dir / arm / "checkpoints", step)
+                if arm == "pam" and step == 300:  # 100 to 300 are complete: wait for their early evaluation
                     deadline = time.time() + 20
-                    while len([o for o, early in evaluated if early]) < 2 and time.time() < deadline:
+                    while len([o for o, early in evaluated if early]) < 3 and time.time() < deadline:
                         time.sleep(0.01)
             return model
 
@@ -293,7 +291,9 @@ def test_an_arm_evaluates_its_saved_checkpoints_on_the_core_the_other_arm_freed(
         runs = [pool.submit(bench.run_arm, arm, args, 10, 500, 12, cores) for arm in ("pam", "action_only")]
         results = dict(zip(("pam", "action_only"), (run.result(timeout=60) for run in runs)))
     early = [out for out, while_training in evaluated if while_training]
-    assert early == ["pam/000100_n2", "pam/000200_n2"]  # on action-only's core, once the next was saved
+    # on action-only's core, once LeRobot's `last` named each (400 too if a poll caught it before 500)
+    assert early[:3] == ["pam/000100_n2", "pam/000200_n2", "pam/000300_n2"]
+    assert set(early) <= {"pam/000100_n2", "pam/000200_n2", "pam/000300_n2", "pam/000400_n2"}
     assert peak[0] == 2  # never more runs than cores
     outs = [out for out, _ in evaluated]
     assert len(outs) == len(set(outs)) == 2 * (4 + 2)  # each curve checkpoint, final and extra, once

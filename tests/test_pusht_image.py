@@ -9,7 +9,7 @@ from pathlib import Path
 
 import draccus
 import pytest
-from drivers import load_driver
+from drivers import load_driver, save_like_lerobot
 
 import lerobot_policy_pam  # noqa: F401 (registers --policy.type=pam)
 from lerobot_pam.recipes import recipe_path
@@ -219,6 +219,20 @@ def test_the_final_from_a_shipped_checkpoint_needs_one(tmp_path, monkeypatch):
         driver.train_and_evaluate(run, _main_args(tmp_path), "lerobot-pam-train", 2)
 
 
+def test_a_checkpoint_counts_as_saved_once_lerobots_last_link_names_it_or_a_later_one(tmp_path):
+    from harness.early import checkpoint_saved
+
+    checkpoints = tmp_path / "checkpoints"
+    assert not checkpoint_saved(checkpoints, 2000)  # nothing on disk yet
+    save_like_lerobot(checkpoints, 2000)
+    (checkpoints / "004000" / "pretrained_model").mkdir(parents=True)  # being written: `last` still at 2000
+    assert checkpoint_saved(checkpoints, 2000) and not checkpoint_saved(checkpoints, 4000)
+    (checkpoints / "last").unlink()
+    (checkpoints / "last").symlink_to("004000")  # a run resumed from 4000 names it at once
+    assert checkpoint_saved(checkpoints, 2000) and checkpoint_saved(checkpoints, 4000)
+    assert not checkpoint_saved(checkpoints, 3000)  # never saved: no folder
+
+
 def test_a_main_run_evaluates_each_saved_checkpoint_while_it_trains_paused_and_records_the_curve_so_far(
     tmp_path, monkeypatch
 ):
@@ -242,12 +256,11 @@ def test_a_main_run_evaluates_each_saved_checkpoint_while_it_trains_paused_and_r
     def train_timed(run_dir, steps, command, cli, threads):
         training.set()
         for step in (100, 200, 300, 400):
-            (driver.checkpoint_of(run, step)).mkdir(parents=True)
-            (driver.checkpoint_of(run, step) / "model.safetensors").write_text("weights")
+            save_like_lerobot(run["run_dir"] / "checkpoints", step)
             events.append(("saved", step))
-            if step == 300:  # 100 and 200 are complete: wait until both are on record
+            if step == 300:  # 100 to 300 are complete: wait until all three are on record
                 deadline = time.time() + 20
-                while len(curve_on_record()) < 2 and time.time() < deadline:
+                while len(curve_on_record()) < 3 and time.time() < deadline:
                     time.sleep(0.01)
                 seen_mid_run.append(read_json(args.results)["runs"][run["key"]])
         training.clear()
@@ -274,11 +287,11 @@ def test_a_main_run_evaluates_each_saved_checkpoint_while_it_trains_paused_and_r
     driver.train_and_evaluate(run, args, "lerobot-pam-train", 2)
 
     early = [e[1] for e in events if e[0] == "evaluated" and e[3]]
-    assert early == [100, 200]  # each once the next was saved, with the training paused meanwhile
+    assert early == [100, 200, 300]  # each once LeRobot's `last` named it, with the training paused meanwhile
     assert all(e[4] for e in events if e[0] == "evaluated" and e[3])
     (mid_run,) = seen_mid_run
-    assert mid_run["train_wall_s"] is None and list(mid_run["checkpoints"]) == ["100", "200"]
-    assert driver.run_rows({run["key"]: mid_run})[0][3:6] == ["200 of 400 (training)", "6.00", "20"]
+    assert mid_run["train_wall_s"] is None and list(mid_run["checkpoints"]) == ["100", "200", "300"]
+    assert driver.run_rows({run["key"]: mid_run})[0][3:6] == ["300 of 400 (training)", "6.00", "30"]
     shipped_recipe = _main_args(tmp_path / "recipe", arms=["pam"])
     write_json(shipped_recipe.results, {"runs": {f"main/{driver.recipe_tag()}/avx2_fp32/seed0/pam": mid_run}})
     assert driver.main_records(shipped_recipe) == {}  # a run still training is not shipped

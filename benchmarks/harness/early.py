@@ -10,9 +10,11 @@ Two drivers use it, with two ways to make room for an evaluation:
 
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Callable
 from contextlib import AbstractContextManager, contextmanager
+from pathlib import Path
 
 POLL_S = 20.0  # how often a run in training is looked at for a saved checkpoint to evaluate
 
@@ -20,7 +22,7 @@ POLL_S = 20.0  # how often a run in training is looked at for a saved checkpoint
 class EarlyEvaluations:
     """While a run trains, evaluate its saved curve checkpoints whenever `hold()` makes room.
 
-    `saved(step)` says the checkpoint's files are complete (in practice: the next one is on disk).
+    `saved(step)` says the checkpoint's files are complete (`checkpoint_saved`).
     `hold()` returns a context manager to evaluate inside (a free core, or the training paused), or
     None when there is no room now. Leaving the block waits for the evaluation in flight, so none runs
     twice; what is left is evaluated after training. An evaluation's error is raised again on leaving
@@ -80,3 +82,14 @@ def free_core(cores: threading.Semaphore) -> Callable[[], AbstractContextManager
         return holding() if cores.acquire(blocking=False) else None
 
     return hold
+
+
+def checkpoint_saved(checkpoints: Path, step: int) -> bool:
+    """Whether LeRobot has finished writing `checkpoints/<step>`: `lerobot_train.py` points `checkpoints/last`
+    at a checkpoint only after `save_checkpoint` wrote it, so `step` is complete once `last` names it or a
+    later step (a resumed run's `last` names the checkpoint it resumed from)."""
+    last = checkpoints / "last"
+    if not last.is_symlink():
+        return False
+    newest = Path(os.readlink(last)).name
+    return newest.isdigit() and int(newest) >= step and (checkpoints / f"{step:06d}").is_dir()
