@@ -377,7 +377,7 @@ def paired_rows(runs: dict) -> list[list[str]]:
 def plot(runs: dict, path: Path) -> None:
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
-    styles = ["-", "--", ":", "-."]
+    styles, markers = ["-", "--", ":", "-."], ["o", "s", "^", "x"]  # one (style, marker) per recipe: 16 apart
     bases = sorted({key.rsplit("/", 3)[0] for key in runs})
     for key, run in runs.items():
         base = key.rsplit("/", 3)[0]
@@ -391,7 +391,7 @@ def plot(runs: dict, path: Path) -> None:
             label=label,
             color=ARM_COLORS[run["arm"]],
             linestyle=styles[bases.index(base) % len(styles)],
-            marker="o",
+            marker=markers[bases.index(base) // len(styles) % len(markers)],
             ms=3,
         )
     for target in TARGETS:
