@@ -3,6 +3,7 @@ goes on, and its wall times leave the pause out."""
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import time
@@ -100,3 +101,36 @@ def test_pausing_to_run_a_training_command_does_not_pause_itself(tmp_path):
         timeout=120,
     )
     assert result.returncode == 0 and "ran" in result.stdout, result.stderr[-2000:]
+
+
+def test_pause_training_terminated_itself_continues_the_runs_and_records_the_pause(tmp_path):
+    """Killing `pause_training.py` (pkill, a session's end) must not leave the training run stopped."""
+    run_dir = tmp_path / "run"
+    code = "import time\nwhile True: time.sleep(0.01)"
+    trainer = subprocess.Popen([sys.executable, "-c", code, "lerobot-pam-train", f"--output_dir={run_dir}"])
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "pause_training.py"
+    pauser = None
+    try:
+        process = psutil.Process(trainer.pid)
+        deadline = time.time() + 30
+        while "lerobot-pam-train" not in process.cmdline() and time.time() < deadline:
+            time.sleep(0.05)
+        sleeper = [sys.executable, "-c", "import time; time.sleep(600)"]
+        pauser = subprocess.Popen([sys.executable, str(script), "--under", str(tmp_path), "--", *sleeper])
+        deadline = time.time() + 60
+        while process.status() != psutil.STATUS_STOPPED and time.time() < deadline:
+            time.sleep(0.05)
+        assert process.status() == psutil.STATUS_STOPPED
+        pauser.terminate()
+        assert pauser.wait(timeout=30) == 128 + signal.SIGTERM
+        deadline = time.time() + 5
+        while process.status() == psutil.STATUS_STOPPED and time.time() < deadline:
+            time.sleep(0.01)
+        assert process.status() != psutil.STATUS_STOPPED
+        (pause,) = read_pauses(run_dir)
+        assert "time.sleep(600)" in pause["why"]
+    finally:
+        for child in (trainer, pauser):
+            if child is not None and child.poll() is None:
+                child.kill()
+                child.wait()
