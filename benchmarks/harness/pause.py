@@ -100,15 +100,17 @@ def paused(why: str, under: Path | None = None) -> Iterator[list[Path]]:
         for p, d in running_trainers()
         if (under is None or d.is_relative_to(under)) and not _stopped(p)
     ]
-    for process, _ in trainers:
-        _signal_tree(process, signal.SIGSTOP)
-        _wait_until_stopped(process)
+    stopped: list[tuple[psutil.Process, Path]] = []  # those sent SIGSTOP: continued whatever happens next
     start = time.time()
     try:
+        for process, run_dir in trainers:
+            stopped.append((process, run_dir))  # first: a SIGCONT to a run not stopped yet is harmless
+            _signal_tree(process, signal.SIGSTOP)
+            _wait_until_stopped(process)  # an exit raised while waiting (a signal) still continues it
         yield [run_dir for _, run_dir in trainers]
     finally:
         end = time.time()
-        for process, run_dir in trainers:
+        for process, run_dir in stopped:
             _signal_tree(process, signal.SIGCONT)
             write_json(
                 pauses_path(run_dir), [*read_pauses(run_dir), {"start": start, "end": end, "why": why}]
