@@ -25,8 +25,8 @@ class EarlyEvaluations:
     `saved(step)` says the checkpoint's files are complete (`checkpoint_saved`).
     `hold()` returns a context manager to evaluate inside (a free core, or the training paused), or
     None when there is no room now. Leaving the block waits for the evaluation in flight, so none runs
-    twice; what is left is evaluated after training. An evaluation's error is raised again on leaving
-    (training goes on meanwhile)."""
+    twice; what is left is evaluated after training. An error (of an evaluation, or of `saved`) is raised
+    again on leaving (training goes on meanwhile)."""
 
     def __init__(
         self,
@@ -52,20 +52,23 @@ class EarlyEvaluations:
             raise self.error
 
     def _loop(self) -> None:
-        while self.pending and not self.stop.wait(self.poll_s):
-            ready = [step for step in self.pending if self.saved(step)]
-            while ready and not self.stop.is_set():
-                room = self.hold()
-                if room is None:
-                    break
-                step = ready.pop(0)
-                try:
-                    with room:
-                        self.evaluate(step)
-                    self.pending.remove(step)
-                except BaseException as error:  # raised again when the training ends
-                    self.error = error
-                    return
+        try:
+            while self.pending and not self.stop.wait(self.poll_s):
+                self._evaluate_ready()
+        except BaseException as error:  # raised again when the training ends
+            self.error = error
+
+    def _evaluate_ready(self) -> None:
+        """Evaluate the saved checkpoints, one at a time, while `hold()` gives room."""
+        ready = [step for step in self.pending if self.saved(step)]
+        while ready and not self.stop.is_set():
+            room = self.hold()
+            if room is None:
+                return
+            step = ready.pop(0)
+            with room:
+                self.evaluate(step)
+            self.pending.remove(step)
 
 
 def free_core(cores: threading.Semaphore) -> Callable[[], AbstractContextManager | None]:
@@ -88,8 +91,8 @@ def checkpoint_saved(checkpoints: Path, step: int) -> bool:
     """Whether LeRobot has finished writing `checkpoints/<step>`: `lerobot_train.py` points `checkpoints/last`
     at a checkpoint only after `save_checkpoint` wrote it, so `step` is complete once `last` names it or a
     later step (a resumed run's `last` names the checkpoint it resumed from)."""
-    last = checkpoints / "last"
-    if not last.is_symlink():
+    try:
+        newest = Path(os.readlink(checkpoints / "last")).name
+    except OSError:  # no `last` yet, or LeRobot between unlinking it and linking it again: not now
         return False
-    newest = Path(os.readlink(last)).name
     return newest.isdigit() and int(newest) >= step and (checkpoints / f"{step:06d}").is_dir()
