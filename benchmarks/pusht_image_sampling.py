@@ -28,9 +28,9 @@ from harness.machine import cpu_tag
 from harness.pusht import eval_command
 from harness.report import markdown_table
 from harness.results import load_results, set_result
+from harness.runs import BIN
 from harness.stats import paired_difference
 
-BIN = Path(__file__).resolve().parents[1] / ".venv" / "bin"
 OBS_TYPE = "pixels_agent_pos"
 BASELINE = "ddim16"
 SETTINGS = {  # name -> the --policy.* overrides of lerobot-eval

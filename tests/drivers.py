@@ -22,13 +22,12 @@ def load_driver(name: str):
 
 
 def save_like_lerobot(checkpoints: Path, step: int) -> Path:
-    """A fake checkpoint saved the way `lerobot_train.py` saves one: its files first, then `last` moved to
-    it. Returns its pretrained_model folder."""
+    """A fake checkpoint saved the way `lerobot_train.py` saves one: its files first, then LeRobot's own
+    `update_last_checkpoint` moves `last` to it. Returns its pretrained_model folder."""
+    from lerobot.common.train_utils import update_last_checkpoint
+
     model = checkpoints / f"{step:06d}" / "pretrained_model"
     model.mkdir(parents=True)
     (model / "model.safetensors").write_text("weights")
-    last = checkpoints / "last"
-    if last.is_symlink():
-        last.unlink()
-    last.symlink_to(f"{step:06d}")
+    update_last_checkpoint(model.parent)
     return model

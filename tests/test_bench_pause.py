@@ -53,15 +53,21 @@ def test_wall_times_leave_out_the_pauses_inside_each_checkpoint():
     assert train_wall_times(segments, {"10": 130.0}) == {10: 30.0}  # no pauses: as before
 
 
-def test_paused_stops_the_trainer_and_lets_it_go_on(tmp_path):
-    run_dir = tmp_path / "run"
+def _fake_trainer(run_dir: Path) -> tuple[subprocess.Popen, psutil.Process]:
+    """A process whose command line names a lerobot-pam-train run in `run_dir`, once it shows."""
     code = "import time\nwhile True: time.sleep(0.01)"
     child = subprocess.Popen([sys.executable, "-c", code, "lerobot-pam-train", f"--output_dir={run_dir}"])
+    process = psutil.Process(child.pid)
+    deadline = time.time() + 30
+    while "lerobot-pam-train" not in process.cmdline() and time.time() < deadline:
+        time.sleep(0.05)
+    return child, process
+
+
+def test_paused_stops_the_trainer_and_lets_it_go_on(tmp_path):
+    run_dir = tmp_path / "run"
+    child, process = _fake_trainer(run_dir)
     try:
-        process = psutil.Process(child.pid)
-        deadline = time.time() + 30
-        while "lerobot-pam-train" not in process.cmdline() and time.time() < deadline:
-            time.sleep(0.05)
         with paused("a test", under=tmp_path) as runs:
             assert runs == [run_dir]
             assert process.status() == psutil.STATUS_STOPPED  # paused() waits until it is
@@ -106,15 +112,10 @@ def test_pausing_to_run_a_training_command_does_not_pause_itself(tmp_path):
 def test_pause_training_terminated_itself_continues_the_runs_and_records_the_pause(tmp_path):
     """Killing `pause_training.py` (pkill, a session's end) must not leave the training run stopped."""
     run_dir = tmp_path / "run"
-    code = "import time\nwhile True: time.sleep(0.01)"
-    trainer = subprocess.Popen([sys.executable, "-c", code, "lerobot-pam-train", f"--output_dir={run_dir}"])
+    trainer, process = _fake_trainer(run_dir)
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "pause_training.py"
     pauser = None
     try:
-        process = psutil.Process(trainer.pid)
-        deadline = time.time() + 30
-        while "lerobot-pam-train" not in process.cmdline() and time.time() < deadline:
-            time.sleep(0.05)
         sleeper = [sys.executable, "-c", "import time; time.sleep(600)"]
         pauser = subprocess.Popen([sys.executable, str(script), "--under", str(tmp_path), "--", *sleeper])
         deadline = time.time() + 60

@@ -16,6 +16,8 @@ from collections.abc import Callable
 from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 
+from lerobot.utils.constants import LAST_CHECKPOINT_LINK
+
 POLL_S = 20.0  # how often a run in training is looked at for a saved checkpoint to evaluate
 
 
@@ -92,7 +94,7 @@ def checkpoint_saved(checkpoints: Path, step: int) -> bool:
     at a checkpoint only after `save_checkpoint` wrote it, so `step` is complete once `last` names it or a
     later step (a resumed run's `last` names the checkpoint it resumed from)."""
     try:
-        newest = Path(os.readlink(checkpoints / "last")).name
+        newest = Path(os.readlink(checkpoints / LAST_CHECKPOINT_LINK)).name
     except OSError:  # no `last` yet, or LeRobot between unlinking it and linking it again: not now
         return False
     return newest.isdigit() and int(newest) >= step and (checkpoints / f"{step:06d}").is_dir()
