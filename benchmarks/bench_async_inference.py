@@ -62,7 +62,8 @@ REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 RESULTS = REPO / "benchmarks" / "results" / "async_inference.json"
 SUCCESS_RESULTS = REPO / "benchmarks" / "results" / "async_success.json"
-SHIPPED_IMAGE = REPO / "benchmarks" / "checkpoints" / "pusht_image" / "pam"
+# the image PAM the success table was measured on: the 12,000-step recipe's (the shipped recipe now runs 20,000)
+SHIPPED_IMAGE = REPO / "benchmarks" / "checkpoints" / "pusht_image_12000steps" / "pam"
 RENAME = '{"observation.images.top": "observation.image"}'
 CHUNK_MARKER = "PAM chunk for observation #"
 RUN_KEYS = ("achieved_hz", "actions", "interval_ms_median", "interval_ms_p90", "interval_ms_max")

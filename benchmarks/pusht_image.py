@@ -22,10 +22,11 @@ so far (``"train_wall_s": null`` until it has trained), so a session that ends m
 Resumable: rerun the same command; finished runs and evaluations are kept (``bench_runs/pusht_image``).
 
     python benchmarks/pusht_image.py --pilot            # the encoder pilot, both arms per candidate
-    python benchmarks/pusht_image.py --arms pam         # a main run (about 2.5 h with its evaluations)
+    python benchmarks/pusht_image.py --arms pam         # a main run (2-3 h on 2 AVX2 cores, its evaluations in)
     python benchmarks/pusht_image.py --arms action_only # its twin; without --arms: both, one after the other
     python benchmarks/pusht_image.py --report           # tables and the figure from the results
     python benchmarks/pusht_image.py --ship             # final checkpoints -> benchmarks/checkpoints/pusht_image/
+                                                        # (the recipe's length; an earlier one's: pusht_image_12000steps/)
     python benchmarks/pusht_image.py --arms pam --from-shipped  # its final 200 from the shipped export
 
 A run is recorded in the results file after each evaluation (a main run's from its first saved
@@ -306,7 +307,10 @@ def ship(args) -> None:
         else:
             write_json(dest / REPRODUCE_FILE, reproduce)
         size = (dest / "model.safetensors").stat().st_size / 1e6
-        say(f"{key}: shipped to {shown} ({size:.1f} MB), final row {'pending' if final is None else 'in'}")
+        replaced = f", in place of {shipped_run}" if shipped_run not in (None, key) else ""
+        say(
+            f"{key}: shipped to {shown} ({size:.1f} MB{replaced}), final row {'pending' if final is None else 'in'}"
+        )
 
 
 # ── Report ───────────────────────────────────────────────────────────────────────────────
@@ -350,22 +354,28 @@ def run_rows(runs: dict) -> list[list[str]]:
 
 
 def paired_rows(runs: dict) -> list[list[str]]:
-    """PAM - action-only on the final checkpoints' 200 (main) or last checkpoints' 50 (pilot) ICs."""
+    """PAM - action-only on the final checkpoints' 200 (main) or, before both have one (a pilot, a run still
+    training), on the 50 at the last step both arms evaluated: equal steps, never one arm's later checkpoint."""
     rows = []
     for key, run in runs.items():
         twin = runs.get(key.rsplit("/", 1)[0] + "/action_only")
-        if run["arm"] != "pam" or twin is None or not (curve(run) and curve(twin)):
+        if run["arm"] != "pam" or twin is None:
             continue
-        which = "final" if "final" in run and "final" in twin else None
-        pam = run["final"] if which else curve(run)[-1][1]
-        ao = twin["final"] if which else curve(twin)[-1][1]
+        if "final" in run and "final" in twin:
+            pam, ao, which = run["final"], twin["final"], "final"
+        else:
+            common = sorted(set(run["checkpoints"]) & set(twin["checkpoints"]), key=int)
+            if not common:
+                continue
+            pam, ao = run["checkpoints"][common[-1]], twin["checkpoints"][common[-1]]
+            which = f"step {int(common[-1]):,}"
         cov = paired_difference(np.array(pam["max_rewards"]), np.array(ao["max_rewards"]))
         win = paired_difference(np.array(pam["successes"], float), np.array(ao["successes"], float))
         test = mcnemar_exact(np.array(pam["successes"]), np.array(ao["successes"]))
         rows.append(
             [
                 key.rsplit("/", 3)[0],
-                f"{pam['n']} ({'final' if which else 'last checkpoint'})",
+                f"{pam['n']} ({which})",
                 f"{cov['mean']:+.3f} [{cov['ci95'][0]:+.3f}, {cov['ci95'][1]:+.3f}]",
                 f"{100 * win['mean']:+.1f} [{100 * win['ci95'][0]:+.1f}, {100 * win['ci95'][1]:+.1f}]",
                 f"{test['p']:.2f} ({test['first_only']} vs {test['second_only']})",

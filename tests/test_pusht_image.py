@@ -84,10 +84,14 @@ def test_the_main_runs_are_the_recipe_as_shipped():
 
 def test_a_longer_main_run_is_its_own_run_with_its_own_cosine(monkeypatch, capsys):
     spec = driver.recipe()
-    (pam, _) = driver.plan(_args(steps=20000))
-    assert pam["steps"] == 20000 and pam["flags"] == ["--steps=20000", f"--save_freq={spec['save_freq']}"]
+    longer = spec["steps"] + 8000
+    (pam, _) = driver.plan(_args(steps=longer))
+    assert pam["steps"] == longer and pam["flags"] == [
+        f"--steps={longer}",
+        f"--save_freq={spec['save_freq']}",
+    ]
     assert pam["key"].startswith(
-        f"main/20000steps_b{spec['batch_size']}/"
+        f"main/{longer}steps_b{spec['batch_size']}/"
     )  # beside the recipe's, not over it
     assert driver.plan(_args(steps=spec["steps"]))[0]["key"] == driver.plan(_args())[0]["key"]
     for argv, message in (
@@ -140,6 +144,14 @@ def test_the_report_pairs_the_arms_on_the_final_evaluation(tmp_path):
     write_json(results, {"runs": runs})
     driver.report(results)
     assert results.with_suffix(".png").exists()
+
+
+def test_before_both_finals_the_report_pairs_the_arms_at_the_last_step_both_evaluated():
+    key = "main/16000steps_b64/avx2_fp32/seed0"
+    runs = {f"{key}/pam": _run("pam", [0.3, 0.5, 0.9], [30, 60, 90], [0.7]),  # trained and evaluated
+            f"{key}/action_only": _run("action_only", [0.2, 0.4], [20, 40])}  # still training  # fmt: skip
+    ((_, which, coverage, _, _),) = driver.paired_rows(runs)
+    assert which == "4 (step 2,000)" and coverage.startswith("+0.100")  # 0.5 - 0.4, not the 0.9 of 3,000
 
 
 def test_an_unknown_candidate_is_refused(monkeypatch):
@@ -306,10 +318,11 @@ def test_the_report_skips_a_run_with_no_evaluated_checkpoint_yet():
     assert driver.run_rows({"main/x/avx2_fp32/seed0/pam": run}) == []
 
 
-SHIPPED = sorted(path.parent for path in driver.SHIP_DIR.glob("*/reproduce.json"))
+# the recipe's (pusht_image/) and an earlier length's (pusht_image_12000steps/, which the async success table used)
+SHIPPED = sorted(path.parent for path in driver.SHIP_DIR.parent.glob("pusht_image*/*/reproduce.json"))
 
 
-@pytest.mark.parametrize("folder", SHIPPED, ids=[path.name for path in SHIPPED])
+@pytest.mark.parametrize("folder", SHIPPED, ids=[f"{path.parent.name}/{path.name}" for path in SHIPPED])
 def test_a_shipped_image_checkpoint_is_its_benchmark_run_small_and_ema_only(folder):
     import json
 
@@ -320,6 +333,12 @@ def test_a_shipped_image_checkpoint_is_its_benchmark_run_small_and_ema_only(fold
     assert reproduce["step"] == record["steps"] and record["arm"] == folder.name
     assert f"--policy.path={folder.relative_to(ROOT)}" in reproduce["eval_command"]
     assert "--env.obs_type=pixels_agent_pos" in reproduce["eval_command"]
+    # its train command trains its run: another length than the recipe's names its steps
+    steps = [] if record["steps"] == driver.recipe()["steps"] else [f"--steps={record['steps']}"]
+    train = driver.train_command(
+        "lerobot-pam-train", record["arm"], Path("outputs") / "pusht_image" / record["arm"], steps
+    )
+    assert sorted(reproduce["train_command"].split()) == sorted(driver.as_typed(train).split())
     if reproduce["expected"] is not None:  # measured: the row is the results' final, value for value
         assert reproduce["expected"]["max_rewards"] == record["final"]["max_rewards"]
     assert (folder / "model.safetensors").stat().st_size <= 25e6

@@ -11,8 +11,10 @@ BENCHMARKS.md, "Push-T within an hour on a 2-core CPU".
 ``pusht_image_cpu.json``: image Push-T (``--obs-type pixels_agent_pos --root data/pusht``), all 206
 demonstrations, the CPU encoder (one observation frame, 64 x 64 resize then 56 x 56 crops, ResNet18 at
 width 32: 6.25x cheaper a step than the paper's on 2 AVX2 cores), the 4 x 128 PAM, batch 64, lr 3e-4
-with 500 warm-up steps and a cosine over 12,000 steps (each arm with its evaluations fits one 3-hour session), a checkpoint every 2,000 steps; eager (torch.compile
-does not pay on images). BENCHMARKS.md, "Image Push-T on a CPU".
+with 500 warm-up steps and a cosine over 20,000 steps (50 epochs; about 2.5 h on 2 AVX2 cores in fp32,
+better than 12,000 by +0.076 coverage on the 200), a checkpoint every 2,000 steps; eager (torch.compile
+does not pay on images). Run it with ``--budget_minutes=180`` where the CPU may be slower. BENCHMARKS.md,
+"Image Push-T on a CPU".
 """
 
 from pathlib import Path
