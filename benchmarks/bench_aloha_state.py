@@ -45,6 +45,10 @@ stage) and writes the stage histogram and learning curves next to the results.
     .venv/bin/python benchmarks/bench_aloha_state.py --report
     .venv/bin/python benchmarks/bench_aloha_state.py --ship      # final checkpoints -> benchmarks/checkpoints/
     .venv/bin/python benchmarks/bench_aloha_state.py --smoke --work-dir /tmp/aloha_state_smoke     # minutes
+
+On a GPU machine, `--device cuda` trains and evaluates there (bf16 autocast by default), `--jobs` runs that
+many trainings and evaluations at once and `--num-workers` feeds each training; the device calls that carry
+the wheels and the recording are in BENCHMARKS.md ("Bimanual from cameras", the GPU command).
 """
 
 from __future__ import annotations
@@ -76,11 +80,11 @@ from harness.aloha_report import report_state
 from harness.early import POLL_S, EarlyEvaluations, checkpoint_saved, free_core
 from harness.evals import finished_eval, success_record, success_summary
 from harness.results import add_stage_wall
-from harness.runs import start_command, train_resumable
+from harness.runs import resolve_cli, start_command, train_resumable
 from harness.ship import export_checkpoint
 from harness.train_log import train_seconds
 
-from lerobot_pam.precision import cpu_name, native_bf16
+from lerobot_pam.precision import autocast_pays, cpu_name
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -123,7 +127,7 @@ def ensure_data(args, repeat: int, heldout: bool = False) -> dict:
         wanted["image_size"] = list(args.image_size)
         camera = [f"--image-size={size_flag(args.image_size)}"]
     cmd = [
-        str(BIN / "lerobot-pam-record-aloha"),
+        resolve_cli("lerobot-pam-record-aloha"),
         f"--obs-type={args.obs_type}",
         *camera,
         f"--repo-id={repo_id(args, repeat)}{tag}",
@@ -183,7 +187,7 @@ def policy_flags(args, num_control_points: int) -> list[str]:
         camera.append(f"--policy.vision_backbone_width={args.encoder_width}")
     return [
         "--policy.type=pam",
-        "--policy.device=cpu",
+        f"--policy.device={args.device}",
         f"--policy.num_control_points={num_control_points}",
         f"--policy.n_layers={args.layers}",
         f"--policy.dim_model={args.dim}",
@@ -192,6 +196,7 @@ def policy_flags(args, num_control_points: int) -> list[str]:
         f"--policy.scheduler_warmup_steps={args.warmup}",
         f"--policy.optimizer_lr={args.lr}",
         f"--policy.use_amp={str(args.amp).lower()}",
+        *(["--policy.amp_dtype=bfloat16"] if args.amp and args.device != "cpu" else []),  # not CUDA's fp16
         *camera,
     ]
 
@@ -199,7 +204,7 @@ def policy_flags(args, num_control_points: int) -> list[str]:
 def train_command(args, name: str, arm: str, repeat: int, steps: int, num_control_points: int) -> list[str]:
     """The command that trains run <work-dir>/<name> from scratch: `arm` on the k=`repeat` data, `steps` steps."""
     return [
-        str(BIN / args.train_cli),
+        resolve_cli(args.train_cli),
         f"--dataset.repo_id={repo_id(args, repeat)}",
         f"--dataset.root={data_root(args, repeat)}",
         *policy_flags(args, num_control_points),
@@ -209,7 +214,7 @@ def train_command(args, name: str, arm: str, repeat: int, steps: int, num_contro
         f"--save_freq={max(1, steps // args.checkpoints)}",
         "--env_eval_freq=0",
         f"--log_freq={max(1, min(200, steps // 10))}",
-        "--num_workers=0",
+        f"--num_workers={args.num_workers}",
         f"--seed={args.seed}",
         f"--output_dir={args.work_dir / name}",
         "--wandb.enable=false",
@@ -221,7 +226,7 @@ def train(args, name: str, arm: str, repeat: int, steps: int, num_control_points
     (resumed if interrupted), logged to <work-dir>/<name>.train.log."""
     fresh = train_command(args, name, arm, repeat, steps, num_control_points)
     log = args.work_dir / f"{name}.train.log"
-    return train_resumable(args.work_dir / name, steps, str(BIN / args.train_cli), fresh, log, args.threads)
+    return train_resumable(args.work_dir / name, steps, resolve_cli(args.train_cli), fresh, log, args.threads)
 
 
 def adopt_pilot_run(args, arm: str, repeat: int, steps: int, num_control_points: int) -> str | None:
@@ -255,7 +260,7 @@ def eval_command(
     return [
         cli,
         f"--policy.path={checkpoint}",
-        "--policy.device=cpu",
+        f"--policy.device={args.device}",
         "--env.type=aloha_state",
         f"--env.task={GYM_TASKS[args.task]}",
         f"--env.action_repeat={repeat}",
@@ -291,7 +296,7 @@ def evaluate(args, repeat: int, run: str, checkpoint: Path, out: str, episodes: 
     info = finished_eval(out_dir, episodes)
     if info is None:
         say(f"evaluating {out} on {episodes} episodes (env seeds {seed}..{seed + episodes - 1})")
-        command = eval_command(str(BIN / "lerobot-eval"), checkpoint, out_dir, args, repeat, episodes, seed)
+        command = eval_command(resolve_cli("lerobot-eval"), checkpoint, out_dir, args, repeat, episodes, seed)
         run_logged(command, out_dir.with_name(out_dir.name + ".log"), args.threads)
         info = json.loads((out_dir / "eval_info.json").read_text())
     return success_record(info, seed)
@@ -375,14 +380,15 @@ def run_arm(
     def saved(step: int) -> bool:
         return checkpoint_saved(run_dir / "checkpoints", step)
 
-    if adopt_pilot_run(args, arm, repeat, steps, num_control_points):  # its training time: the pilot log's
+    adopted = adopt_pilot_run(args, arm, repeat, steps, num_control_points)
+    if adopted or model(steps).exists():  # trained by an earlier invocation: its training time is the log's
         wall.setdefault("train", round(train_seconds(args.work_dir / f"{arm}.train.log", [steps])[steps]))
     start = time.time()
     with cores, EarlyEvaluations(saved_steps[:-1], saved, curve_point, free_core(cores), POLL_S):
         final = train(args, arm, arm, repeat, steps, num_control_points)
     add_stage_wall(wall, "train", start)
     start = time.time()  # what is left, each evaluation on a free core, the final ones first
-    with ThreadPoolExecutor(max_workers=2) as pool:
+    with ThreadPoolExecutor(max_workers=max(2, args.jobs)) as pool:
         first = pool.submit(on_a_core, evaluate_arm, final, "final", args.eval_episodes, args.eval_seed)
         extra = None
         if (
@@ -423,12 +429,19 @@ def run_arm(
 
 
 def ship(args) -> None:
-    """Each evaluated arm's final checkpoint, exported (EMA only), with its commands and per-episode results."""
+    """Each evaluated arm's final checkpoint (of --arms), exported (EMA only) to
+    benchmarks/checkpoints/<--ship-name>/<arm>_k<k>, with its commands and per-episode results."""
     results = load_results(args.results)
     chosen = results.get("pilot", {}).get("chosen") or {"repeat": args.repeat}
     repeat = chosen["repeat"]
+    if repeat is None:
+        raise SystemExit(f"{args.results} records no pilot choice: pass the runs' --repeat with --ship.")
+    folder = args.ship_name or f"aloha_{args.obs_type}_{args.task}"
+    wanted = args.arms.split(",")
     for arm, result in results.get("arms", {}).items():
-        dest = REPO / "benchmarks" / "checkpoints" / f"aloha_{args.obs_type}_{args.task}" / f"{arm}_k{repeat}"
+        if arm not in wanted:
+            continue
+        dest = REPO / "benchmarks" / "checkpoints" / folder / f"{arm}_k{repeat}"
         out = f"outputs/eval/aloha_{args.obs_type}_{args.task}_{arm}"
         export_checkpoint(
             REPO / result["checkpoint"],
@@ -467,7 +480,9 @@ def protocol(
         "train": f"{steps} steps, batch {args.batch_size}, lr {args.lr} cosine, warmup {args.warmup}, seed {args.seed}; "
         f"{args.checkpoints} checkpoints",
         "pilot": pilot_choice or "skipped (--repeat and --steps given)",
-        "cpu_budget": f"{args.threads} torch thread(s) per run, arms side by side, on a 2-core shared CPU VM",
+        "cpu_budget": f"{args.threads} torch thread(s) per run, arms side by side, on a 2-core shared CPU VM"
+        if args.device == "cpu"
+        else f"--device {args.device}, arms side by side, {max(2, args.jobs)} jobs at once",
         "cpu": cpu_name(),
         "trainer": args.train_cli,
         "precision": "bf16 autocast" if args.amp else "fp32",
@@ -589,12 +604,24 @@ def parse_args() -> argparse.Namespace:
         "--amp",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="bf16 autocast in training; default: on only where the CPU has native bf16 (AMX, AVX512-BF16)",
+        help="autocast in training; default: on CUDA, and on a CPU only where it has native bf16 (AMX, AVX512-BF16)",
     )
     parser.add_argument(
         "--train-cli", default="lerobot-pam-train", help="lerobot-pam-train, or lerobot-train"
     )
     parser.add_argument("--parallel", type=int, default=2, help="pilot runs side by side")
+    parser.add_argument(
+        "--device",
+        default="cpu",
+        help="--policy.device of training and evaluation (cuda: the GPU command, BENCHMARKS.md)",
+    )
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=0,
+        help="trainings + evaluations at once (default: one per arm; more where cores are free, a GPU machine's 16)",
+    )
+    add_flags(parser, int, num_workers=0)
     parser.add_argument("--arms", default="pam,action_only")
     parser.add_argument(
         "--smoke",
@@ -605,11 +632,16 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument(
         "--ship",
         action="store_true",
-        help="export the arms' final checkpoints to benchmarks/checkpoints/ with their commands",
+        help="export the final checkpoints of --arms to benchmarks/checkpoints/ with their commands",
+    )
+    parser.add_argument(
+        "--ship-name",
+        default=None,
+        help="--ship: the folder under benchmarks/checkpoints/ (default aloha_<obs-type>_<task>)",
     )
     args = parser.parse_args()
     if args.amp is None:
-        args.amp = native_bf16()
+        args.amp = autocast_pays(args.device)
     camera = args.obs_type == "camera"
     args.repeats = args.repeats or ([10] if camera else [5, 10])
     args.pilot_budgets = args.pilot_budgets or ([4000, 8000] if camera else [4000, 8000, 16000])
@@ -665,9 +697,8 @@ def run(args) -> None:
     update_results(
         args.results, protocol=protocol(args, repeat, steps, num_control_points, datas[repeat], choice)
     )
-    cores = threading.BoundedSemaphore(
-        len(arms)
-    )  # one per arm trained side by side (--threads torch threads each)
+    # one per arm trained side by side (--threads torch threads each), or --jobs where more cores are free
+    cores = threading.BoundedSemaphore(max(len(arms), args.jobs))
     with ThreadPoolExecutor(max_workers=len(arms)) as pool:
         futures = [pool.submit(run_arm, arm, args, repeat, steps, num_control_points, cores) for arm in arms]
         for future in futures:

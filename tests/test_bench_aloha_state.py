@@ -59,6 +59,9 @@ def test_ship_exports_each_arm_with_the_commands_it_ran_and_its_episodes(tmp_pat
         interpolation="linear",
         episode_seconds=8,
         eval_batch=10,
+        arms="pam,action_only",
+        ship_name=None,
+        device="cpu",
     )
     bench.ship(args)
 
@@ -98,14 +101,17 @@ def test_start_command_is_the_last_fresh_start_of_the_log(tmp_path):
     assert bench.start_command(log) == ["lerobot-pam-train", "--policy.num_control_points=12", "--steps=10"]
 
 
-SHIPPED_STATE = sorted((ROOT / "benchmarks" / "checkpoints").glob("aloha_state_*/*_k*"))
+SHIPPED_ALOHA = sorted((ROOT / "benchmarks" / "checkpoints").glob("aloha_*/*_k*"))
 
 
-@pytest.mark.parametrize("folder", SHIPPED_STATE, ids=[f"{p.parent.name}/{p.name}" for p in SHIPPED_STATE])
-def test_shipped_state_checkpoints_are_the_benchmark_rows_and_name_their_training(folder):
+@pytest.mark.parametrize("folder", SHIPPED_ALOHA, ids=[f"{p.parent.name}/{p.name}" for p in SHIPPED_ALOHA])
+def test_shipped_aloha_checkpoints_are_the_benchmark_rows_and_name_their_training(folder):
+    """Each shipped state or camera checkpoint: its results file is benchmarks/results/<its folder>.json."""
     reproduce = json.loads((folder / "reproduce.json").read_text())
-    task, arm = folder.parent.name.removeprefix("aloha_state_"), folder.name.rsplit("_k", 1)[0]
-    row = json.loads((ROOT / "benchmarks" / "results" / f"aloha_state_{task}.json").read_text())["arms"][arm]
+    arm = folder.name.rsplit("_k", 1)[0]
+    row = json.loads((ROOT / "benchmarks" / "results" / f"{folder.parent.name}.json").read_text())["arms"][
+        arm
+    ]
     expected = reproduce["expected"]
     assert (expected["successes"], expected["max_rewards"]) == (row["successes"], row["max_rewards"])
     assert f"--policy.path={folder.relative_to(ROOT)}" in reproduce["eval_command"]
@@ -209,6 +215,35 @@ def test_camera_mode_refuses_a_crop_larger_than_the_frame(monkeypatch, capsys):
     assert "--crop 100x120 does not fit --image-size 96x128" in capsys.readouterr().err
 
 
+def test_the_gpu_command_trains_and_evaluates_on_the_device_in_bf16_and_the_cpu_command_is_unchanged(
+    monkeypatch,
+):
+    """--device cuda (BENCHMARKS.md's GPU command): both the training and the evaluation name the device,
+    autocast defaults on in bf16 (not CUDA's fp16 default), and the dataloader workers follow the flag; the
+    default keeps the CPU runs' commands as they ran (a pilot run is adopted only on an identical command)."""
+    monkeypatch.setattr(sys, "argv", ["bench_aloha_state.py", "--obs-type=camera"])
+    cpu = bench.parse_args()
+    cpu_train = bench.train_command(cpu, "pam", "pam", 10, 4000, 12)
+    assert "--policy.device=cpu" in cpu_train and "--num_workers=0" in cpu_train
+    assert not any(flag.startswith("--policy.amp_dtype") for flag in cpu_train)
+    monkeypatch.setattr(
+        sys, "argv", ["bench_aloha_state.py", "--obs-type=camera", "--device=cuda", "--num-workers=4"]
+    )
+    gpu = bench.parse_args()
+    train = bench.train_command(gpu, "pam", "pam", 10, 4000, 12)
+    for flag in (
+        "--policy.device=cuda",
+        "--policy.use_amp=true",
+        "--policy.amp_dtype=bfloat16",
+        "--num_workers=4",
+    ):
+        assert flag in train
+    assert "--policy.device=cuda" in bench.eval_command("lerobot-eval", "c", "o", gpu, 10, 50, 100000)
+    assert [f for f in train if "device" not in f and "amp" not in f and "workers" not in f] == [
+        f for f in cpu_train if "device" not in f and "amp" not in f and "workers" not in f
+    ]
+
+
 def test_training_time_is_read_at_checkpoints_between_log_lines(tmp_path):
     """A budget cell checkpoints every 1,180 steps and logs every 200; its last 100 steps log no line."""
     from harness.train_log import train_seconds
@@ -285,6 +320,7 @@ def test_an_arm_evaluates_its_saved_checkpoints_on_the_core_the_other_arm_freed(
         extra_eval_episodes=2,
         extra_eval_seed=300000,
         heldout_episodes=0,
+        jobs=0,
     )
     cores = threading.BoundedSemaphore(2)
     with bench.ThreadPoolExecutor(max_workers=2) as pool:

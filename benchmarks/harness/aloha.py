@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .results import read_json
-from .runs import BIN, run_logged, say
+from .runs import resolve_cli, run_logged, say
 
 GYM_TASKS = {"transfer_cube": "AlohaTransferCube-v0", "insertion": "AlohaInsertion-v0"}
 STAGES = {  # gym_aloha's reward stages, 0..4
@@ -38,7 +38,7 @@ def ensure_audit(data_root: Path, out: Path, message: str, log: Path, threads: i
     if not path.exists():
         say(message)
         cmd = [
-            str(BIN / "lerobot-pam-audit"),
+            resolve_cli("lerobot-pam-audit"),
             f"--dataset.root={data_root}",
             f"--num-control-points={AUDITED_CONTROL_POINTS}",
             f"--output-dir={out}",

@@ -6,10 +6,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 from .aloha import GYM_TASKS, PAPER, STAGES
 from .report import ARM_COLORS, markdown_table, pyplot, stage_counts
 from .results import load_results
 from .runs import REPO
+from .stats import mcnemar_exact, paired_difference
 
 
 def shown(path: Path) -> Path:
@@ -83,8 +86,8 @@ def plot_learning_curves(arms: dict[str, dict], path: Path) -> Path:
     return path
 
 
-def success_table(arms: dict[str, dict]) -> list[str]:
-    """Per arm: success with its Wilson interval, mean max reward, episodes per stage, wall times."""
+def success_table(arms: dict[str, dict], walls: bool = True) -> list[str]:
+    """Per arm: success with its Wilson interval, mean max reward, episodes per stage, wall times (`walls`)."""
     header = [
         "arm",
         "success",
@@ -92,8 +95,6 @@ def success_table(arms: dict[str, dict]) -> list[str]:
         "episodes",
         "avg max reward (0-4)",
         "episodes per furthest stage 0/1/2/3/4",
-        "train wall",
-        "eval wall",
     ]
     rows = [
         [
@@ -103,12 +104,29 @@ def success_table(arms: dict[str, dict]) -> list[str]:
             r["n_episodes"],
             f"{r['avg_max_reward']:.2f}",
             "/".join(map(str, stage_counts(r["max_rewards"]))),
-            wall_minutes(r, "train"),
-            wall_minutes(r, "eval"),
+            *([wall_minutes(r, "train"), wall_minutes(r, "eval")] if walls else []),
         ]
         for arm, r in arms.items()
     ]
-    return markdown_table(header, "lrrrrlrr", rows)
+    header += ["train wall", "eval wall"] if walls else []
+    return markdown_table(header, "lrrrrl" + ("rr" if walls else ""), rows)
+
+
+def paired_success(arms: dict[str, dict], first: str = "pam", second: str = "action_only") -> str | None:
+    """`first` - `second` success over the same initial conditions (paired bootstrap 95%) and the exact
+    McNemar test, as one line; None unless both arms were evaluated on the same episodes."""
+    if first not in arms or second not in arms:
+        return None
+    a, b = arms[first], arms[second]
+    if (a["first_seed"], a["n_episodes"]) != (b["first_seed"], b["n_episodes"]):
+        return None
+    diff = paired_difference(100.0 * np.asarray(a["successes"]), 100.0 * np.asarray(b["successes"]))
+    test = mcnemar_exact(np.asarray(a["successes"]), np.asarray(b["successes"]))
+    return (
+        f"paired {first} - {second}: {diff['mean']:+.1f} points [{diff['ci95'][0]:+.1f}, {diff['ci95'][1]:+.1f}] "
+        f"(bootstrap 95%, {diff['n']} initial conditions); McNemar p = {test['p']:.2g} "
+        f"({test['first_only']} solved by {first} only, {test['second_only']} by {second} only)"
+    )
 
 
 def curve_table(arms: dict[str, dict]) -> list[str]:
@@ -141,13 +159,24 @@ def report_state(path: Path) -> None:
     print()
     print("\n".join(success_table(arms)))
     print(f"\n{stages_legend(task)}")
+    extra = {arm: r["extra_eval"] for arm, r in arms.items() if "extra_eval" in r}
+    if extra:
+        first = next(iter(extra.values()))
+        print(
+            f"\nthe final checkpoints on {first['n_episodes']} further episodes (env seeds {first['first_seed']}..):"
+        )
+        print("\n".join(success_table(extra, walls=False)))
+        paired = paired_success(extra)
+        if paired is not None:
+            print(paired)
     print("\nlearning curves (success %):")
     print("\n".join(curve_table(arms)))
     stem = path.with_suffix("")
     observed = "top camera" if results["protocol"].get("obs_type") == "camera" else "object state"
-    title = f"{GYM_TASKS[task]} ({observed}): furthest stage per evaluation episode"
+    shown_arms, on = (extra, f", {first['n_episodes']} paired") if len(extra) == len(arms) else (arms, "")
+    title = f"{GYM_TASKS[task]} ({observed}): furthest stage per episode{on}"
     for figure in (
-        plot_stages(arms, STAGES[task], title, stem.with_name(stem.name + "_stages.png")),
+        plot_stages(shown_arms, STAGES[task], title, stem.with_name(stem.name + "_stages.png")),
         plot_learning_curves(arms, stem.with_name(stem.name + "_curve.png")),
     ):
         print(f"figure: {shown(figure)}")

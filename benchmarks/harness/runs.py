@@ -68,15 +68,14 @@ def run_logged(cmd: list[str], log: Path, threads: int) -> float:
 
 
 def resolve_cli(name: str) -> str:
-    """The path of CLI `name`: next to this Python, else on PATH."""
+    """The path of CLI `name`: next to this Python, else on PATH (a `pip install --target` puts it in
+    <target>/bin, which the device machine's commands put on PATH)."""
     path = BIN / name if (BIN / name).exists() else shutil.which(name)
     if path is None:
-        hint = (
-            " (it lands with the training-throughput issue; until then pass --train-cli lerobot-train)"
-            if name == "lerobot-pam-train"
-            else ""
+        raise SystemExit(
+            f"CLI {name!r} not found next to {sys.executable} or on PATH; install the project "
+            "(pip install -e .) or put the folder of its console scripts on PATH."
         )
-        raise SystemExit(f"Training CLI {name!r} not found next to {sys.executable} or on PATH{hint}.")
     return str(path)
 
 
