@@ -80,7 +80,7 @@ from harness.aloha_report import report_state
 from harness.early import POLL_S, EarlyEvaluations, checkpoint_saved, free_core
 from harness.evals import finished_eval, success_record, success_summary
 from harness.results import add_stage_wall
-from harness.runs import resolve_cli, start_command, train_resumable
+from harness.runs import lock_out_dir, resolve_cli, start_command, train_resumable
 from harness.ship import export_checkpoint
 from harness.train_log import train_seconds
 
@@ -682,6 +682,7 @@ def run(args) -> None:
     if args.checkpoints < 5 and not args.smoke:
         raise SystemExit("--checkpoints must be >= 5 (the learning curve).")
     args.work_dir.mkdir(parents=True, exist_ok=True)
+    lock = lock_out_dir(args.work_dir, "bench_aloha_state.py", "--work-dir")  # noqa: F841 (held until exit)
     start = time.time()
     repeats = [args.repeat] if args.repeat is not None else args.repeats
     datas = {k: ensure_data(args, k) for k in repeats}

@@ -244,6 +244,25 @@ def test_the_gpu_command_trains_and_evaluates_on_the_device_in_bf16_and_the_cpu_
     ]
 
 
+def test_a_second_driver_on_the_same_work_dir_is_refused_naming_the_flag(tmp_path, monkeypatch):
+    """Two drivers on one work dir would start two trainers on the same run: the second exits, naming
+    --work-dir, before it records or trains anything."""
+    from harness.runs import lock_out_dir
+
+    held = lock_out_dir(tmp_path, "bench_aloha_state.py", "--work-dir")
+    monkeypatch.setattr(
+        sys, "argv", ["bench_aloha_state.py", f"--work-dir={tmp_path}", "--repeat=10", "--steps=40"]
+    )
+    monkeypatch.setattr(
+        bench, "ensure_data", lambda *a, **k: pytest.fail("recorded while another driver ran")
+    )
+    with pytest.raises(
+        SystemExit, match="Another bench_aloha_state.py is running on .*pass another --work-dir"
+    ):
+        bench.run(bench.parse_args())
+    held.close()
+
+
 def test_training_time_is_read_at_checkpoints_between_log_lines(tmp_path):
     """A budget cell checkpoints every 1,180 steps and logs every 200; its last 100 steps log no line."""
     from harness.train_log import train_seconds

@@ -79,9 +79,9 @@ def resolve_cli(name: str) -> str:
     return str(path)
 
 
-def lock_out_dir(out: Path, driver: str):
-    """One `driver` per work dir `out`: a second one would start a second trainer on the same run dir.
-    Returns the open lock file; the lock holds while it stays open."""
+def lock_out_dir(out: Path, driver: str, flag: str = "--out"):
+    """One `driver` per work dir `out` (given by `flag`): a second one would start a second trainer on the
+    same run dir. Returns the open lock file; the lock holds while it stays open."""
     import fcntl
 
     handle = (out / ".driver.lock").open("w")
@@ -89,7 +89,7 @@ def lock_out_dir(out: Path, driver: str):
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         raise SystemExit(
-            f"Another {driver} is running on {out}; wait for it or pass another --out."
+            f"Another {driver} is running on {out}; wait for it or pass another {flag}."
         ) from None
     return handle
 
