@@ -57,7 +57,6 @@ import argparse
 import json
 import os
 import shutil
-import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -87,7 +86,6 @@ from harness.train_log import train_seconds
 from lerobot_pam.precision import autocast_pays, cpu_name
 
 REPO = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
 ARMS: dict[str, list[str]] = {"pam": [], "action_only": ["--policy.use_sketch=false"]}
 SHIPPED_KEYS = ("pc_success", "wilson95", "n_episodes", "first_seed", "successes", "max_rewards")
 
@@ -219,6 +217,12 @@ def train_command(args, name: str, arm: str, repeat: int, steps: int, num_contro
         f"--output_dir={args.work_dir / name}",
         "--wandb.enable=false",
     ]
+
+
+def jobs_at_once(args) -> int:
+    """Trainings + evaluations run at once: one per arm trained side by side (--threads torch threads
+    each), or --jobs where more cores are free."""
+    return max(len(args.arms.split(",")), args.jobs)
 
 
 def train(args, name: str, arm: str, repeat: int, steps: int, num_control_points: int) -> Path:
@@ -388,7 +392,7 @@ def run_arm(
         final = train(args, arm, arm, repeat, steps, num_control_points)
     add_stage_wall(wall, "train", start)
     start = time.time()  # what is left, each evaluation on a free core, the final ones first
-    with ThreadPoolExecutor(max_workers=max(2, args.jobs)) as pool:
+    with ThreadPoolExecutor(max_workers=jobs_at_once(args)) as pool:
         first = pool.submit(on_a_core, evaluate_arm, final, "final", args.eval_episodes, args.eval_seed)
         extra = None
         if (
@@ -482,7 +486,7 @@ def protocol(
         "pilot": pilot_choice or "skipped (--repeat and --steps given)",
         "cpu_budget": f"{args.threads} torch thread(s) per run, arms side by side, on a 2-core shared CPU VM"
         if args.device == "cpu"
-        else f"--device {args.device}, arms side by side, {max(2, args.jobs)} jobs at once",
+        else f"--device {args.device}, arms side by side, {jobs_at_once(args)} jobs at once",
         "cpu": cpu_name(),
         "trainer": args.train_cli,
         "precision": "bf16 autocast" if args.amp else "fp32",
@@ -698,8 +702,7 @@ def run(args) -> None:
     update_results(
         args.results, protocol=protocol(args, repeat, steps, num_control_points, datas[repeat], choice)
     )
-    # one per arm trained side by side (--threads torch threads each), or --jobs where more cores are free
-    cores = threading.BoundedSemaphore(max(len(arms), args.jobs))
+    cores = threading.BoundedSemaphore(jobs_at_once(args))
     with ThreadPoolExecutor(max_workers=len(arms)) as pool:
         futures = [pool.submit(run_arm, arm, args, repeat, steps, num_control_points, cores) for arm in arms]
         for future in futures:

@@ -19,6 +19,7 @@ bench = load_driver("bench_aloha_state")
 
 
 def test_ship_exports_each_arm_with_the_commands_it_ran_and_its_episodes(tmp_path, monkeypatch):
+    from harness.runs import BIN
     from test_export import trained_checkpoint
 
     from lerobot_pam.modeling_pam import PamPolicy
@@ -27,8 +28,8 @@ def test_ship_exports_each_arm_with_the_commands_it_ran_and_its_episodes(tmp_pat
     work = tmp_path / "bench_runs" / "aloha_state_transfer_cube"
     trained_checkpoint(work / "pam" / "checkpoints" / "000040" / "pretrained_model")
     (work / "pam.train.log").write_text(
-        f"\n$ {bench.BIN}/lerobot-train --output_dir={work / 'pam'} --steps=40\nlog\n"
-        f"$ {bench.BIN}/lerobot-train --resume=true\n"
+        f"\n$ {BIN}/lerobot-train --output_dir={work / 'pam'} --steps=40\nlog\n"
+        f"$ {BIN}/lerobot-train --resume=true\n"
     )
     results = tmp_path / "results.json"
     results.write_text(
@@ -340,6 +341,7 @@ def test_an_arm_evaluates_its_saved_checkpoints_on_the_core_the_other_arm_freed(
         extra_eval_seed=300000,
         heldout_episodes=0,
         jobs=0,
+        arms="pam,action_only",
     )
     cores = threading.BoundedSemaphore(2)
     with bench.ThreadPoolExecutor(max_workers=2) as pool:
