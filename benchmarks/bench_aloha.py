@@ -31,6 +31,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from harness import (
+    checkpoint_dir,
     load_results,
     make_parser,
     markdown_table,
@@ -91,7 +92,7 @@ def policy_flags(args, num_control_points: int) -> list[str]:
 
 def train(arm: str, args, num_control_points: int) -> Path:
     run_dir = args.work_dir / arm
-    final = run_dir / "checkpoints" / f"{args.steps:06d}" / "pretrained_model"
+    final = checkpoint_dir(run_dir, args.steps) / "pretrained_model"
     if final.exists():
         return final
     last = run_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"

@@ -79,7 +79,7 @@ from harness.aloha_report import report_state
 from harness.early import POLL_S, EarlyEvaluations, checkpoint_saved, free_core
 from harness.evals import finished_eval, success_record, success_summary
 from harness.results import add_stage_wall
-from harness.runs import lock_out_dir, resolve_cli, start_command, train_resumable
+from harness.runs import checkpoint_dir, lock_out_dir, resolve_cli, start_command, train_resumable
 from harness.ship import export_checkpoint
 from harness.train_log import train_seconds
 
@@ -241,7 +241,7 @@ def adopt_pilot_run(args, arm: str, repeat: int, steps: int, num_control_points:
     name = f"pilot_{pilot_name(arm, repeat, steps)}"
     pilot_dir, run_dir = args.work_dir / name, args.work_dir / arm
     pilot_log = args.work_dir / f"{name}.train.log"
-    final = pilot_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model" / "model.safetensors"
+    final = checkpoint_dir(pilot_dir, steps) / "pretrained_model" / "model.safetensors"
     if run_dir.exists() or not (final.exists() and pilot_log.exists()):
         return None
 
@@ -368,7 +368,7 @@ def run_arm(
     saved_steps = checkpoint_steps(steps, max(1, steps // args.checkpoints))
 
     def model(step: int) -> Path:
-        return run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
+        return checkpoint_dir(run_dir, step) / "pretrained_model"
 
     def evaluate_arm(checkpoint: Path, out: str, episodes: int, seed: int) -> dict:
         return evaluate(args, repeat, arm, checkpoint, f"{arm}/{out}", episodes, seed)
@@ -382,7 +382,7 @@ def run_arm(
             return function(*arguments)
 
     def saved(step: int) -> bool:
-        return checkpoint_saved(run_dir / "checkpoints", step)
+        return checkpoint_saved(run_dir, step)
 
     adopted = adopt_pilot_run(args, arm, repeat, steps, num_control_points)
     if adopted or model(steps).exists():  # trained by an earlier invocation: its training time is the log's

@@ -27,7 +27,7 @@ from pathlib import Path
 from harness.cli import make_parser
 from harness.pusht import ensure_pusht
 from harness.results import write_json
-from harness.runs import BIN, REPO, run_logged, say
+from harness.runs import BIN, REPO, checkpoint_dir, run_logged, say
 from harness.train_log import INTERVAL
 
 from lerobot_pam.precision import cpu_name
@@ -83,7 +83,7 @@ def measure(setting: str, args) -> dict:
     ]
     say(f"{setting}: fresh, {args.steps} steps")
     first = timed(fresh, args.work_dir / f"{setting}_fresh.log", args.threads, SETTINGS[setting])
-    config = out / "checkpoints" / f"{half:06d}" / "pretrained_model" / "train_config.json"
+    config = checkpoint_dir(out, half) / "pretrained_model" / "train_config.json"
     resumed = [
         str(BIN / "lerobot-pam-train"),
         f"--config_path={config}",

@@ -79,6 +79,7 @@ from harness.runs import (  # noqa: E402
     POLL_S,
     REPO,
     check_resumable,
+    checkpoint_dir,
     checkpoint_steps,
     lock_out_dir,
     record_checkpoints,
@@ -363,7 +364,7 @@ def ship_run(job: Job, args, results: dict) -> Path | None:
             for sampler, row in rows.items()
         },
     }
-    pretrained = job.run_dir / "checkpoints" / f"{job.steps:06d}" / "pretrained_model"
+    pretrained = checkpoint_dir(job.run_dir, job.steps) / "pretrained_model"
     return export_checkpoint(pretrained, dest, reproduce)
 
 

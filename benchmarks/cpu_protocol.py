@@ -25,7 +25,7 @@ from pathlib import Path
 from harness import ARM_COLORS, load_results, make_parser, markdown_table, run_logged, write_json
 from harness.pusht import OBS_TYPE, ensure_pusht
 from harness.results import RESULTS_LOCK
-from harness.runs import BIN, REPO, resume_command
+from harness.runs import BIN, REPO, checkpoint_dir, resume_command
 
 ARMS: dict[str, list[str]] = {
     "pam": [],
@@ -51,7 +51,7 @@ def backbone_flags(args) -> list[str]:
 
 
 def train(arm: str, seed: int, args, run_dir: Path) -> None:
-    final = run_dir / "checkpoints" / f"{args.steps:06d}"
+    final = checkpoint_dir(run_dir, args.steps)
     if final.exists():
         return
     cmd = resume_command(run_dir, str(BIN / "lerobot-train")) or [
@@ -105,7 +105,7 @@ def run_one(arm: str, seed: int, args) -> dict:
     train(source_arm, seed, args, run_dir)
     curve = {}
     for step in range(args.save_freq, args.steps + 1, args.save_freq):
-        checkpoint = run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
+        checkpoint = checkpoint_dir(run_dir, step) / "pretrained_model"
         eval_dir = args.out / "evals" / f"{arm}_seed{seed}" / f"{step:06d}"
         curve[step] = evaluate(checkpoint, eval_dir, extra, args, args.out / f"{arm}_seed{seed}.eval.log")
         save_result(args, arm, seed, curve)

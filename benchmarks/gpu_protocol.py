@@ -57,7 +57,7 @@ import sys
 import time
 from pathlib import Path
 
-from harness import make_parser, write_json
+from harness import checkpoint_dir, make_parser, write_json
 
 REPO = Path(__file__).resolve().parents[1]
 PIXELS = "pixels_agent_pos"
@@ -269,9 +269,7 @@ def main() -> None:
         eval_began = time.monotonic()
         processes = {
             arm: start(
-                eval_command(
-                    runs[arm] / "checkpoints" / f"{step:06d}" / "pretrained_model", args, eval_dirs[arm]
-                ),
+                eval_command(checkpoint_dir(runs[arm], step) / "pretrained_model", args, eval_dirs[arm]),
                 logs[f"{arm}_eval"],
                 env,
             )

@@ -27,16 +27,16 @@ import statistics
 import time
 from pathlib import Path
 
-import numpy as np
 from harness.cli import as_typed, make_parser, parse_list
 from harness.evals import cached_eval, eval_record
 from harness.machine import auto_precision, cpu_tag
-from harness.pusht import ensure_pusht, eval_command
+from harness.pusht import ensure_pusht, eval_command, paired_cells
 from harness.report import ARM_COLORS, fmt, markdown_table, pyplot, save_figure
 from harness.results import load_results, read_json, set_result, update_results
 from harness.runs import (
     BIN,
     REPO,
+    checkpoint_dir,
     checkpoint_steps,
     lock_out_dir,
     resolve_cli,
@@ -44,7 +44,7 @@ from harness.runs import (
     say,
     train_timed,
 )
-from harness.stats import mcnemar_exact, paired_difference, wilson
+from harness.stats import wilson
 from harness.train_log import INTERVAL
 
 from lerobot_pam.precision import cpu_name
@@ -134,7 +134,7 @@ def run_arm(arm: str, args, cli: str) -> None:
     else:
         train_timed(run_dir, steps, command, cli, args.threads)
     walls = run_wall_times(run_dir)
-    config = read_json(run_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model" / "train_config.json")
+    config = read_json(checkpoint_dir(run_dir, steps) / "pretrained_model" / "train_config.json")
     record = {
         "arm": arm,
         "precision": "bf16" if config["policy"]["use_amp"] else "fp32",
@@ -151,7 +151,7 @@ def run_arm(arm: str, args, cli: str) -> None:
         "checkpoints": {},
     }
     for step in [steps] if args.final_only else checkpoint_steps(steps, save_freq):
-        checkpoint = run_dir / "checkpoints" / f"{step:06d}" / "pretrained_model"
+        checkpoint = checkpoint_dir(run_dir, step) / "pretrained_model"
         out = args.out / "evals" / run_dir.name / f"{step:06d}_n{args.eval_episodes}_s{args.eval_seed}"
         say(f"{key}: evaluating step {step} on {args.eval_episodes} episodes")
         info, wall = cached_eval(
@@ -229,17 +229,7 @@ def paired_rows(runs: dict) -> list[str]:
         if run["arm"] != "pam" or (other := runs.get(key.rsplit("/", 1)[0] + "/action_only")) is None:
             continue
         pam, ao = milestones(run)["final"], milestones(other)["final"]
-        cov = paired_difference(np.array(pam["max_rewards"]), np.array(ao["max_rewards"]))
-        win = paired_difference(np.array(pam["successes"], float), np.array(ao["successes"], float))
-        test = mcnemar_exact(np.array(pam["successes"]), np.array(ao["successes"]))
-        rows.append(
-            [
-                kind_of(run),
-                f"{cov['mean']:+.3f} [{cov['ci95'][0]:+.3f}, {cov['ci95'][1]:+.3f}]",
-                f"{100 * win['mean']:+.1f} [{100 * win['ci95'][0]:+.1f}, {100 * win['ci95'][1]:+.1f}]",
-                f"{test['p']:.2f} ({test['first_only']} vs {test['second_only']})",
-            ]
-        )
+        rows.append([kind_of(run), *paired_cells(pam, ao)])
     header = [
         "recipe, CPU, precision",
         "coverage PAM - AO [95%]",

@@ -43,19 +43,19 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import numpy as np
 from harness.cli import as_typed, make_parser, parse_list
 from harness.early import EarlyEvaluations, checkpoint_saved
 from harness.evals import cached_eval, eval_record
 from harness.machine import auto_precision, cpu_tag
 from harness.pause import paused
-from harness.pusht import ZARR
+from harness.pusht import ZARR, paired_cells
 from harness.pusht import eval_command as pusht_eval_command
 from harness.report import ARM_COLORS, fmt, markdown_table, pyplot, save_figure
 from harness.results import load_results, read_json, set_result, update_results, write_json
 from harness.runs import (
     BIN,
     REPO,
+    checkpoint_dir,
     checkpoint_steps,
     lock_out_dir,
     record_checkpoints,
@@ -65,7 +65,6 @@ from harness.runs import (
     train_timed,
 )
 from harness.ship import REPRODUCE_FILE, export_checkpoint
-from harness.stats import mcnemar_exact, paired_difference
 
 from lerobot_pam.precision import cpu_name
 
@@ -195,7 +194,7 @@ def train_and_evaluate(run: dict, args, cli: str, threads: int) -> None:
         set_result(args.results, ["runs", run["key"]], record)
 
     def saved(step: int) -> bool:
-        return checkpoint_saved(run["run_dir"] / "checkpoints", step)
+        return checkpoint_saved(run["run_dir"], step)
 
     def training_paused():
         return paused(f"pusht_image.py: evaluating a saved checkpoint of {run['key']}", under=run["run_dir"])
@@ -219,7 +218,7 @@ def train_and_evaluate(run: dict, args, cli: str, threads: int) -> None:
 
 
 def checkpoint_of(run: dict, step: int) -> Path:
-    return run["run_dir"] / "checkpoints" / f"{step:06d}" / "pretrained_model"
+    return checkpoint_dir(run["run_dir"], step) / "pretrained_model"
 
 
 def evaluate(run: dict, checkpoint: Path, step: int, episodes: int, seed: int, args, threads: int) -> dict:
@@ -276,9 +275,7 @@ def ship(args) -> None:
     for key, record in main_records(args).items():
         arm = record["arm"]
         dest = ship_dir(arm)
-        pretrained = (
-            args.out / key.replace("/", "_") / "checkpoints" / f"{record['steps']:06d}" / "pretrained_model"
-        )
+        pretrained = checkpoint_dir(args.out / key.replace("/", "_"), record["steps"]) / "pretrained_model"
         shipped_run = read_json(dest / REPRODUCE_FILE, {}).get("run")
         if not pretrained.exists() and shipped_run != key:
             say(f"{key}: its final checkpoint is gone and {dest} ships {shipped_run}; skipped")
@@ -369,18 +366,7 @@ def paired_rows(runs: dict) -> list[list[str]]:
                 continue
             pam, ao = run["checkpoints"][common[-1]], twin["checkpoints"][common[-1]]
             which = f"step {int(common[-1]):,}"
-        cov = paired_difference(np.array(pam["max_rewards"]), np.array(ao["max_rewards"]))
-        win = paired_difference(np.array(pam["successes"], float), np.array(ao["successes"], float))
-        test = mcnemar_exact(np.array(pam["successes"]), np.array(ao["successes"]))
-        rows.append(
-            [
-                key.rsplit("/", 3)[0],
-                f"{pam['n']} ({which})",
-                f"{cov['mean']:+.3f} [{cov['ci95'][0]:+.3f}, {cov['ci95'][1]:+.3f}]",
-                f"{100 * win['mean']:+.1f} [{100 * win['ci95'][0]:+.1f}, {100 * win['ci95'][1]:+.1f}]",
-                f"{test['p']:.2f} ({test['first_only']} vs {test['second_only']})",
-            ]
-        )
+        rows.append([key.rsplit("/", 3)[0], f"{pam['n']} ({which})", *paired_cells(pam, ao)])
     return rows
 
 

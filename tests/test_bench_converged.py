@@ -23,6 +23,7 @@ from harness.pusht import DROP_N_LAST_FRAMES, dp_split, dp_val_mask  # noqa: E40
 from harness.recipe import Recipe, parse_grid, steps_for  # noqa: E402
 from harness.results import read_json, write_json  # noqa: E402
 from harness.runs import (  # noqa: E402
+    checkpoint_dir,
     checkpoint_mtimes,
     checkpoint_steps,
     fresh_checkpoint_times,
@@ -66,6 +67,14 @@ def test_steps_and_checkpoints():
     assert steps_for(200, 10726, 256) == 8380
     assert checkpoint_steps(8380, 419) == [419 * k for k in range(1, 21)]
     assert checkpoint_steps(7, 2) == [2, 4, 6, 7]
+
+
+def test_checkpoint_dir_names_a_step_as_lerobot_train_saves_it(tmp_path):
+    from lerobot.common.train_utils import get_step_checkpoint_dir
+
+    for step, total in [(800, 0), (800, 8000), (20000, 20000), (5, 1_234_567), (1_234_567, 1_234_567)]:
+        assert checkpoint_dir(tmp_path, step, total) == get_step_checkpoint_dir(tmp_path, max(total, 1), step)
+    assert checkpoint_dir(tmp_path, 1600) == tmp_path / "checkpoints" / "001600"
 
 
 def test_parse_grid_overrides_base_and_rejects_unknown_keys():

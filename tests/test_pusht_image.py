@@ -235,14 +235,14 @@ def test_a_checkpoint_counts_as_saved_once_lerobots_last_link_names_it_or_a_late
     from harness.early import checkpoint_saved
 
     checkpoints = tmp_path / "checkpoints"
-    assert not checkpoint_saved(checkpoints, 2000)  # nothing on disk yet
+    assert not checkpoint_saved(tmp_path, 2000)  # nothing on disk yet
     save_like_lerobot(checkpoints, 2000)
     (checkpoints / "004000" / "pretrained_model").mkdir(parents=True)  # being written: `last` still at 2000
-    assert checkpoint_saved(checkpoints, 2000) and not checkpoint_saved(checkpoints, 4000)
+    assert checkpoint_saved(tmp_path, 2000) and not checkpoint_saved(tmp_path, 4000)
     (checkpoints / "last").unlink()
     (checkpoints / "last").symlink_to("004000")  # a run resumed from 4000 names it at once
-    assert checkpoint_saved(checkpoints, 2000) and checkpoint_saved(checkpoints, 4000)
-    assert not checkpoint_saved(checkpoints, 3000)  # never saved: no folder
+    assert checkpoint_saved(tmp_path, 2000) and checkpoint_saved(tmp_path, 4000)
+    assert not checkpoint_saved(tmp_path, 3000)  # never saved: no folder
 
 
 def test_a_main_run_evaluates_each_saved_checkpoint_while_it_trains_paused_and_records_the_curve_so_far(

@@ -17,13 +17,14 @@ from .cli import (
 )
 from .report import ARM_COLORS, fmt, markdown_table, stage_counts
 from .results import load_results, read_json, set_result, update_results, write_json
-from .runs import checkpoint_steps, run_logged, say
+from .runs import checkpoint_dir, checkpoint_steps, run_logged, say
 from .stats import wilson
 
 __all__ = [
     "ARM_COLORS",
     "add_flags",
     "as_typed",
+    "checkpoint_dir",
     "checkpoint_steps",
     "fmt",
     "load_results",

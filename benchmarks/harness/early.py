@@ -18,6 +18,8 @@ from pathlib import Path
 
 from lerobot.utils.constants import LAST_CHECKPOINT_LINK
 
+from .runs import checkpoint_dir
+
 POLL_S = 20.0  # how often a run in training is looked at for a saved checkpoint to evaluate
 
 
@@ -89,12 +91,12 @@ def free_core(cores: threading.Semaphore) -> Callable[[], AbstractContextManager
     return hold
 
 
-def checkpoint_saved(checkpoints: Path, step: int) -> bool:
-    """Whether LeRobot has finished writing `checkpoints/<step>`: `lerobot_train.py` points `checkpoints/last`
-    at a checkpoint only after `save_checkpoint` wrote it, so `step` is complete once `last` names it or a
-    later step (a resumed run's `last` names the checkpoint it resumed from)."""
+def checkpoint_saved(run_dir: Path, step: int) -> bool:
+    """Whether LeRobot has finished writing `run_dir`'s checkpoint of `step`: `lerobot_train.py` points
+    `checkpoints/last` at a checkpoint only after `save_checkpoint` wrote it, so `step` is complete once `last`
+    names it or a later step (a resumed run's `last` names the checkpoint it resumed from)."""
     try:
-        newest = Path(os.readlink(checkpoints / LAST_CHECKPOINT_LINK)).name
+        newest = Path(os.readlink(run_dir / "checkpoints" / LAST_CHECKPOINT_LINK)).name
     except OSError:  # no `last` yet, or LeRobot between unlinking it and linking it again: not now
         return False
-    return newest.isdigit() and int(newest) >= step and (checkpoints / f"{step:06d}").is_dir()
+    return newest.isdigit() and int(newest) >= step and checkpoint_dir(run_dir, step).is_dir()

@@ -42,6 +42,24 @@ def eval_command(
     ]
 
 
+def paired_cells(pam: dict, ao: dict) -> list[str]:
+    """PAM - action-only on two evaluation records of the same initial conditions, as table cells: coverage
+    (max reward) and success in points, each with its paired bootstrap 95% interval, and the exact McNemar
+    test of the successes (solved by PAM only vs by action-only only)."""
+    from harness.stats import mcnemar_exact, paired_difference
+
+    cov = paired_difference(np.array(pam["max_rewards"]), np.array(ao["max_rewards"]))
+    win = paired_difference(
+        100.0 * np.array(pam["successes"], float), 100.0 * np.array(ao["successes"], float)
+    )
+    test = mcnemar_exact(np.array(pam["successes"]), np.array(ao["successes"]))
+    return [
+        f"{cov['mean']:+.3f} [{cov['ci95'][0]:+.3f}, {cov['ci95'][1]:+.3f}]",
+        f"{win['mean']:+.1f} [{win['ci95'][0]:+.1f}, {win['ci95'][1]:+.1f}]",
+        f"{test['p']:.2f} ({test['first_only']} vs {test['second_only']})",
+    ]
+
+
 def ensure_pusht(root: Path) -> float | None:
     """Port keypoint Push-T into `root` if absent; returns the port's wall time (None when already there)."""
     if (root / "meta" / "info.json").exists():

@@ -97,6 +97,12 @@ def lock_out_dir(out: Path, driver: str, flag: str = "--out"):
 # ── Checkpoints ──────────────────────────────────────────────────────────────────────────
 
 
+def checkpoint_dir(run_dir: Path, step: int, total_steps: int = 0) -> Path:
+    """The folder lerobot-train saves `run_dir`'s step `step` in: zero-padded to six digits, more where the
+    run's `total_steps` has more (train_utils.get_step_identifier; not imported, it pulls in the trainer)."""
+    return run_dir / "checkpoints" / f"{step:0{max(6, len(str(total_steps)))}d}"
+
+
 def checkpoint_steps(steps: int, save_freq: int) -> list[int]:
     """The steps lerobot-train saves at: every save_freq and always the last (train_utils.should_save_checkpoint)."""
     saved = list(range(save_freq, steps + 1, save_freq))
@@ -115,7 +121,7 @@ def train_resumable(run_dir: Path, steps: int, cli: str, fresh: list[str], log: 
     """The final pretrained_model of `run_dir`, training it first: resumed from checkpoints/last with `cli`,
     else (after removing a run killed before its first checkpoint: lerobot-train refuses an existing output
     dir) started with the command `fresh`; output appended to `log`."""
-    final = run_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model"
+    final = checkpoint_dir(run_dir, steps) / "pretrained_model"
     if final.exists():
         return final
     cmd = resume_command(run_dir, cli)
@@ -176,7 +182,7 @@ def checkpoint_mtimes(run_dir: Path) -> dict[str, float]:
 def wait_for_checkpoint(run_dir: Path, step: int, trainer: Future | None, poll_s: float = POLL_S) -> Path:
     """The step's pretrained_model once lerobot-train has finished that checkpoint, waiting while `trainer`
     runs (looking every `poll_s` seconds). No trainer: it must be on disk already."""
-    checkpoint = run_dir / "checkpoints" / f"{step:06d}"
+    checkpoint = checkpoint_dir(run_dir, step)
     while last_complete_step(run_dir) < step or not checkpoint.exists():
         if trainer is None or trainer.done():
             if trainer is not None:
@@ -266,7 +272,7 @@ def train_timed(run_dir: Path, steps: int, command: list[str], cli: str, threads
     logging to `<run>.log` and timing each segment; done when the final checkpoint is there."""
     run_dir.parent.mkdir(parents=True, exist_ok=True)
     with RUN_LOCKS.setdefault(str(run_dir), threading.Lock()):
-        final = run_dir / "checkpoints" / f"{steps:06d}" / "pretrained_model" / "model.safetensors"
+        final = checkpoint_dir(run_dir, steps) / "pretrained_model" / "model.safetensors"
         if final.exists():
             return
         cmd = resume_command(run_dir, cli)
