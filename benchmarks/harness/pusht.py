@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .stats import mcnemar_exact, paired_difference
+
 REPO = Path(__file__).resolve().parents[2]
 ZARR = REPO.parent / "shared" / "data" / "pusht_cchi_v7_replay.zarr"
 REPO_ID = "local/pusht_keypoints"
@@ -46,8 +48,6 @@ def paired_cells(pam: dict, ao: dict) -> list[str]:
     """PAM - action-only on two evaluation records of the same initial conditions, as table cells: coverage
     (max reward) and success in points, each with its paired bootstrap 95% interval, and the exact McNemar
     test of the successes (solved by PAM only vs by action-only only)."""
-    from harness.stats import mcnemar_exact, paired_difference
-
     cov = paired_difference(np.array(pam["max_rewards"]), np.array(ao["max_rewards"]))
     win = paired_difference(
         100.0 * np.array(pam["successes"], float), 100.0 * np.array(ao["successes"], float)
