@@ -121,7 +121,7 @@ def train_within_budget(run_dir: Path, ceiling: int, command: list[str], cli: st
 def run_arm(arm: str, args, cli: str) -> None:
     """Train one arm with the README command (resuming), evaluate each checkpoint, record the run."""
     precision = resolved_precision(args.precision)
-    tag = recipe_tag() + (f"_budget{args.budget_minutes:g}" if args.budget_minutes else "")
+    tag = recipe_tag() + (f"_budget{args.budget_minutes:g}" if args.budget_minutes else "") + args.suffix
     key = f"{tag}/{cpu_tag()}/{precision}/{arm}"
     run_dir = args.out / f"{tag}_{cpu_tag()}_{precision}_{arm}"
     steps, save_freq = args.steps or recipe()["steps"], args.save_freq or recipe()["save_freq"]
@@ -304,6 +304,11 @@ def parse_args():
         help="pass --budget_minutes to lerobot-pam-train: the recipe's steps cut to what fits (a run of its own)",
     )
     parser.add_argument("--final-only", action="store_true", help="evaluate only each run's final checkpoint")
+    parser.add_argument(
+        "--suffix",
+        default="",
+        help="appended to the run's name: keeps apart two machines of one CPU kind (e.g. _epyc_f23m1)",
+    )
     parser.add_argument("--report", action="store_true", help="only print the tables and draw the figure")
     parser.add_argument(
         "--smoke", action="store_true", help="4 steps, 2 episodes, under bench_runs/pusht_hour_smoke"
@@ -317,6 +322,8 @@ def parse_args():
     unknown = set(args.arms) - set(ARM_FLAGS)
     if unknown:
         parser.error(f"unknown arms {sorted(unknown)}: choose from {sorted(ARM_FLAGS)}")
+    if args.suffix and not args.suffix.replace("_", "").replace("-", "").isalnum():
+        parser.error(f"--suffix {args.suffix!r}: letters, digits, '_' and '-' only (it names a directory)")
     return args
 
 

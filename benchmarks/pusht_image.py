@@ -28,6 +28,8 @@ Resumable: rerun the same command; finished runs and evaluations are kept (``ben
     python benchmarks/pusht_image.py --ship             # final checkpoints -> benchmarks/checkpoints/pusht_image/
                                                         # (the recipe's length; an earlier one's: pusht_image_12000steps/)
     python benchmarks/pusht_image.py --arms pam --from-shipped  # its final 200 from the shipped export
+    python benchmarks/pusht_image.py --arms pam --candidate w32_96px_obs1 --steps 10000  # another encoder's main
+                                                        # run, its own key (main/<candidate>_<steps>...), not shipped
 
 A run is recorded in the results file after each evaluation (a main run's from its first saved
 checkpoint on), so a session that ends part-way commits what it measured. Ship a run's final checkpoint as soon as it
@@ -79,6 +81,8 @@ CANDIDATES = {
     "w32_64px_obs1": [],
     "w32_64px_obs2": ["--policy.n_obs_steps=2"],
     "r18_64px_obs1": ["--policy.vision_backbone_width=64"],
+    # the native 96 x 96 frames, 84 x 84 crops (the paper's input; the camera ALOHA recipe's kind)
+    "w32_96px_obs1": ["--policy.resize_shape=null", "--policy.crop_shape=[84,84]"],
 }
 PILOT_CANDIDATES = ["w32_64px_obs1", "w32_64px_obs2"]
 TARGETS = (0.6, 0.7)
@@ -141,7 +145,9 @@ def plan(args) -> list[dict]:
             if (steps, save_freq) == (spec["steps"], spec["save_freq"])
             else [f"--steps={steps}", f"--save_freq={save_freq}"]
         )
-        cells = [(f"main/{recipe_tag(steps)}", length)]
+        # a candidate encoder's main run is its own run (key), beside the recipe's
+        name = f"{args.candidate}_{recipe_tag(steps)}" if args.candidate else recipe_tag(steps)
+        cells = [(f"main/{name}", (CANDIDATES[args.candidate] if args.candidate else []) + length)]
     runs = []
     for base, flags in cells:
         for arm in args.arms:
@@ -431,6 +437,11 @@ def parse_args():
     parser.add_argument("--pilot-save-freq", type=int, default=1000)
     parser.add_argument("--arms", type=parse_list, default=["pam", "action_only"])
     parser.add_argument(
+        "--candidate",
+        default=None,
+        help="main runs: a candidate encoder's flags on top of the recipe (its own run, never shipped)",
+    )
+    parser.add_argument(
         "--steps",
         type=int,
         default=None,
@@ -469,7 +480,8 @@ def parse_args():
     args = parser.parse_args()
     if args.seed is None:
         args.seed = recipe()["seed"]
-    unknown = (set(args.arms) - set(ARM_FLAGS)) | (set(args.candidates) - set(CANDIDATES))
+    candidates = set(args.candidates) | ({args.candidate} if args.candidate else set())
+    unknown = (set(args.arms) - set(ARM_FLAGS)) | (candidates - set(CANDIDATES))
     if unknown:
         parser.error(
             f"unknown arms or candidates {sorted(unknown)}: arms {list(ARM_FLAGS)}, candidates {list(CANDIDATES)}"
@@ -480,6 +492,10 @@ def parse_args():
         parser.error("--parallel must be >= 1")
     if args.pilot and (args.ship or args.from_shipped):
         parser.error("--ship and --from-shipped are for the main runs; drop --pilot")
+    if args.candidate and (args.pilot or args.ship or args.from_shipped):
+        parser.error(
+            "--candidate names a main run's encoder; the pilot's are --candidates, and only the recipe ships"
+        )
     if args.pilot and (args.steps or args.save_freq):
         parser.error(
             "--steps and --save-freq are the main runs'; the pilot's are --pilot-steps, --pilot-save-freq"

@@ -63,6 +63,12 @@ def test_a_budget_too_short_for_the_ceiling_buys_the_steps_that_end_inside_it():
     assert steps == budget.round_down(steps) == 6600  # 6,656 fit
 
 
+def test_a_budget_that_cuts_the_run_says_what_would_run_all_of_it():
+    minutes = budget.minutes_for(9000, 100, CAL, 1000)
+    assert budget.steps_within(minutes * 60, 100, CAL, 1000, ceiling=9000) == 9000
+    assert budget.steps_within((minutes - 1) * 60, 100, CAL, 1000, ceiling=9000) < 9000
+
+
 def test_the_checkpoint_a_step_past_save_freq_adds_is_counted():
     cal = Calibration(steps=100, launch_s=0.0, wall_s=150.0, step_s=1.0, save_s=50.0)  # restart 0
     assert budget.predicted_rest_s(cal, 1000, 1000) == 900 + 50  # the step-1,000 checkpoint

@@ -56,7 +56,7 @@ def test_the_recipe_builds_a_pam_on_the_pixel_features():
 
 def _args(**overrides):
     base = dict(pilot=False, candidates=list(driver.CANDIDATES), pilot_steps=1500, pilot_save_freq=750,
-                arms=["pam", "action_only"], seed=0, out=Path("/tmp/x"), steps=None, save_freq=None)  # fmt: skip
+                arms=["pam", "action_only"], seed=0, out=Path("/tmp/x"), steps=None, save_freq=None, candidate=None)  # fmt: skip
     return types.SimpleNamespace(**{**base, **overrides})
 
 
@@ -98,6 +98,33 @@ def test_a_longer_main_run_is_its_own_run_with_its_own_cosine(monkeypatch, capsy
         (["--pilot", "--steps", "100"], "pilot-steps"),
         (["--steps", "0"], "positive"),
         (["--ship", "--steps", "20000"], "pusht_image_cpu.json"),
+    ):
+        monkeypatch.setattr(sys, "argv", ["pusht_image.py", *argv])
+        with pytest.raises(SystemExit):
+            driver.parse_args()
+        assert message in capsys.readouterr().err
+
+
+def test_a_candidate_encoders_main_run_is_its_own_run_on_the_recipe_and_never_ships(monkeypatch, capsys):
+    spec = driver.recipe()
+    (pam, ao) = driver.plan(_args(candidate="w32_96px_obs1", steps=12000))
+    assert pam["key"].startswith(f"main/w32_96px_obs1_12000steps_b{spec['batch_size']}/")
+    assert pam["flags"] == [
+        *driver.CANDIDATES["w32_96px_obs1"],
+        "--steps=12000",
+        f"--save_freq={spec['save_freq']}",
+    ]
+    policy = _parse("--policy.use_amp=false", *pam["flags"]).policy
+    assert (policy.resize_shape, policy.crop_shape) == (None, (84, 84))  # the native 96 x 96 frames
+    assert policy.vision_backbone_width == 32 and policy.n_obs_steps == 1  # the rest is the recipe's
+    recipe_run = {"arm": "pam", "train_wall_s": 1.0}
+    records = {pam["key"]: recipe_run, driver.plan(_args())[0]["key"]: recipe_run}
+    monkeypatch.setattr(driver, "load_results", lambda path: {"runs": records})
+    assert list(driver.main_records(_args(results=None))) == [driver.plan(_args())[0]["key"]]
+    for argv, message in (
+        (["--candidate", "resnet152"], "unknown"),
+        (["--candidate", "w32_96px_obs1", "--ship"], "only the recipe ships"),
+        (["--candidate", "w32_96px_obs1", "--pilot"], "--candidates"),
     ):
         monkeypatch.setattr(sys, "argv", ["pusht_image.py", *argv])
         with pytest.raises(SystemExit):
@@ -162,7 +189,8 @@ def test_an_unknown_candidate_is_refused(monkeypatch):
 
 def _main_args(tmp_path, **overrides):
     base = dict(pilot=False, arms=["pam", "action_only"], seed=0, out=tmp_path / "runs", eval_batch=50,
-                results=tmp_path / "pusht_image.json", from_shipped=True, curve_episodes=50, steps=None, save_freq=None)  # fmt: skip
+                results=tmp_path / "pusht_image.json", from_shipped=True, curve_episodes=50, steps=None, save_freq=None,
+                candidate=None)  # fmt: skip
     return types.SimpleNamespace(**{**base, **overrides})
 
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import draccus
@@ -174,6 +175,15 @@ def test_the_report_pairs_the_arms_and_draws_the_figure(tmp_path):
     results.write_text(json.dumps({"runs": runs}))
     hour.report(results)
     assert (tmp_path / "pusht_hour.png").stat().st_size > 10_000
+
+
+def test_a_suffix_names_a_run_apart_and_must_be_a_directory_name(monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", ["pusht_hour.py", "--suffix", "_epyc-f23m1"])
+    assert hour.parse_args().suffix == "_epyc-f23m1"
+    monkeypatch.setattr(sys, "argv", ["pusht_hour.py", "--suffix", "../x"])
+    with pytest.raises(SystemExit):
+        hour.parse_args()
+    assert "names a directory" in capsys.readouterr().err
 
 
 def test_the_shipped_recipe_checkpoint_is_its_benchmark_row():

@@ -99,6 +99,12 @@ def predicted_rest_s(calibration: Calibration, steps: int, save_freq: int) -> fl
     return calibration.restart_s + more_steps * calibration.step_s + more_saves * calibration.save_s
 
 
+def minutes_for(steps: int, spent_s: float, calibration: Calibration, save_freq: int) -> int:
+    """The least whole ``--budget_minutes`` a run of `steps` is planned to fit (MARGIN kept), `spent_s` having
+    gone by the end of the first part: what to pass for a run the budget cut short."""
+    return math.ceil((spent_s + predicted_rest_s(calibration, steps, save_freq)) / 60 / (1 - MARGIN))
+
+
 def round_down(steps: int) -> int:
     """`steps` rounded down to two significant digits (4,637 -> 4,600; 537 -> 530; 53 -> 53)."""
     if steps < 100:
@@ -126,9 +132,7 @@ def steps_within(
             too_many = middle
     steps = round_down(fits)
     if steps <= calibration.steps:
-        least = math.ceil(
-            (spent_s + predicted_rest_s(calibration, 10 * calibration.steps, save_freq)) / 60 / (1 - MARGIN)
-        )
+        least = minutes_for(10 * calibration.steps, spent_s, calibration, save_freq)
         raise BudgetError(
             f"{FLAG}={budget_s / 60:g} buys no step past the first {calibration.steps}: {spent_s:.0f} s have "
             f"gone, a restart costs {calibration.restart_s:.0f} s and a step {calibration.step_s:.3f} s here. "

@@ -532,7 +532,12 @@ def run_within_budget(argv: list[str], minutes: float) -> None:
     save_freq = int(held_back["save_freq"])
     steps = budget.steps_within(minutes * 60, spent_s, calibration, save_freq, ceiling)
     end_s = spent_s + budget.predicted_rest_s(calibration, steps, save_freq)
-    fit = f"all {ceiling:,} steps fit" if steps == ceiling else f"{steps:,} of the {ceiling:,} steps fit"
+    minutes_for_all = budget.minutes_for(ceiling, spent_s, calibration, save_freq)
+    fit = (
+        f"all {ceiling:,} steps fit"
+        if steps == ceiling
+        else f"{steps:,} of the {ceiling:,} steps fit (all {ceiling:,} need {budget.FLAG}={minutes_for_all} here)"
+    )
     plan = {
         "budget_minutes": minutes,
         "cpu": cpu_name(),
@@ -540,6 +545,7 @@ def run_within_budget(argv: list[str], minutes: float) -> None:
         "margin": budget.MARGIN,
         "steps_asked": ceiling,
         "steps": steps,
+        "minutes_for_all": minutes_for_all,  # the budget that would have run all steps_asked
         "save_freq": save_freq,
         "first_part_end_s": round(spent_s, 1),
         "predicted_end_s": round(end_s, 1),
