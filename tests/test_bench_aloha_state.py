@@ -290,6 +290,7 @@ def test_an_arm_evaluates_its_saved_checkpoints_on_the_core_the_other_arm_freed(
     lock, busy, peak = threading.Lock(), [0], [0]  # trainings and evaluations running at once
     evaluated: list[tuple[str, bool]] = []  # (evaluation folder, while PAM trained)
     pam_training, action_only_trained = threading.Event(), threading.Event()
+    action_only_training = threading.Event()  # its core held: real checkpoints come minutes after both start
 
     def holding_a_core(work):
         with lock:
@@ -303,6 +304,8 @@ def test_an_arm_evaluates_its_saved_checkpoints_on_the_core_the_other_arm_freed(
 
     def train(args, name, arm, repeat, steps, num_control_points):
         def run():
+            if arm == "pam":  # a loaded machine may start action-only's thread late: the core is not yet free
+                action_only_training.wait(20)
             for step in (100, 200, 300, 400, 500):
                 model = save_like_lerobot(args.work_dir / arm / "checkpoints", step)
                 if arm == "pam" and step == 300:  # 100 to 300 are complete: wait for their early evaluation
@@ -311,8 +314,7 @@ def test_an_arm_evaluates_its_saved_checkpoints_on_the_core_the_other_arm_freed(
                         time.sleep(0.01)
             return model
 
-        if arm == "pam":
-            pam_training.set()
+        (pam_training if arm == "pam" else action_only_training).set()
         try:
             return holding_a_core(run)
         finally:
