@@ -28,7 +28,7 @@ Resumable: rerun the same command; finished runs and evaluations are kept (``ben
     python benchmarks/pusht_image.py --ship             # final checkpoints -> benchmarks/checkpoints/pusht_image/
                                                         # (the recipe's length; an earlier one's: pusht_image_12000steps/)
     python benchmarks/pusht_image.py --arms pam --from-shipped  # its final 200 from the shipped export
-    python benchmarks/pusht_image.py --arms pam --candidate w32_96px_obs1 --steps 10000  # another encoder's main
+    python benchmarks/pusht_image.py --arms pam --candidate w32_96px_obs1 --steps 15000  # another encoder's main
                                                         # run, its own key (main/<candidate>_<steps>...), not shipped
 
 A run is recorded in the results file after each evaluation (a main run's from its first saved

@@ -304,7 +304,7 @@ def test_an_arm_evaluates_its_saved_checkpoints_on_the_core_the_other_arm_freed(
 
     def train(args, name, arm, repeat, steps, num_control_points):
         def run():
-            if arm == "pam":  # a loaded machine may start action-only's thread late: the core is not yet free
+            if arm == "pam":  # a loaded machine may start action-only's thread late: its core still untaken
                 action_only_training.wait(20)
             for step in (100, 200, 300, 400, 500):
                 model = save_like_lerobot(args.work_dir / arm / "checkpoints", step)
