@@ -106,9 +106,22 @@ def test_bf16_on_a_cpu_without_native_bf16_warns_with_the_measured_slowdown(monk
     with caplog.at_level(logging.WARNING, logger="lerobot_pam"):
         assert precision.warn_if_slow_bf16(True, "cpu")
     assert "about 10x slower per training step" in caplog.text and "--policy.use_amp=false" in caplog.text
+    assert "to lerobot-eval" in caplog.text  # the fix for an evaluation too, not only for training
     assert not precision.warn_if_slow_bf16(False, "cpu") and not precision.warn_if_slow_bf16(True, "cuda")
     monkeypatch.setattr(precision, "native_bf16", lambda: True)
     assert not precision.warn_if_slow_bf16(True, "cpu")
+
+
+def test_the_demo_evaluates_in_fp32_only_where_bf16_is_emulated(monkeypatch):
+    from lerobot_pam.demo import eval_command
+
+    monkeypatch.setattr(precision, "native_bf16", lambda: False)
+    command = eval_command(Path("ckpt"), Path("out"), 10)
+    assert "--policy.use_amp=false" in command  # lerobot-eval's flag overrides the checkpoint's config.json
+    monkeypatch.setattr(precision, "native_bf16", lambda: True)
+    assert not any(
+        flag.startswith("--policy.use_amp") for flag in eval_command(Path("ckpt"), Path("out"), 10)
+    )
 
 
 def test_native_bf16_follows_the_cpu_flags(monkeypatch):

@@ -18,6 +18,7 @@ import pytest
 
 from lerobot_pam.checkpoints import CONVERGED_PUSHT, shipped_checkpoint
 from lerobot_pam.modeling_pam import PamPolicy
+from lerobot_pam.precision import cpu_flags, fp32_where_bf16_is_emulated, native_bf16
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -28,7 +29,7 @@ SHIPPED = sorted(
 FIRST_BATCH = 10  # the benchmark evaluates in batches of 10: its first batch replays exactly on its own
 # The rows were measured with bf16 autocast on AMX. Another CPU rounds bf16 (and even fp32) differently, and
 # Push-T's contacts grow a 1-ulp difference into another trajectory: there the replay is statistical, not exact.
-SAME_KERNELS = "amx_bf16" in Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else False
+SAME_KERNELS = "amx_bf16" in cpu_flags() and native_bf16()  # AMX, and oneDNN not capped below it
 CONVERGED_MARGIN = (
     0.1  # a 10-episode mean of a converged policy, elsewhere: within 0.1 of the row's (untrained: ~0.1)
 )
@@ -79,6 +80,7 @@ def test_lerobot_eval_on_the_packaged_checkpoint_replays_the_rows_first_batch(tm
         f"--output_dir={tmp_path / 'eval'}",
         f"--eval.n_episodes={FIRST_BATCH}",
         *args,
+        *fp32_where_bf16_is_emulated(),  # a statistical replay there in any case, 2x faster in fp32
     ]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=env)

@@ -62,6 +62,8 @@ def train_command(output_dir: Path, steps: int, batch_size: int, seed: int) -> l
 
 
 def eval_command(checkpoint: Path, output_dir: Path, episodes: int, obs_type: str = KEYPOINTS) -> list[str]:
+    from lerobot_pam.precision import fp32_where_bf16_is_emulated
+
     return [
         str(BIN / "lerobot-eval"),
         f"--policy.path={checkpoint}",
@@ -73,6 +75,7 @@ def eval_command(checkpoint: Path, output_dir: Path, episodes: int, obs_type: st
         "--eval.use_async_envs=false",
         f"--seed={EVAL_SEED}",
         f"--output_dir={output_dir}",
+        *fp32_where_bf16_is_emulated(),  # the packaged PAM was trained in bf16 on AMX
     ]
 
 

@@ -80,9 +80,19 @@ def warn_if_slow_bf16(use_amp: bool, device: str | None) -> bool:
     logging.getLogger("lerobot_pam").warning(
         f"--policy.use_amp=true on a CPU without native bf16 ({cpu_name()}: no {' or '.join(BF16_CPU_FLAGS)}): "
         f"bf16 autocast is emulated there, {SLOWDOWN_WITHOUT_NATIVE_BF16} than fp32 (measured). "
-        "Train with --policy.use_amp=false on this CPU."
+        "Pass --policy.use_amp=false to lerobot-train and to lerobot-eval on this CPU: a checkpoint trained "
+        "in bf16 evaluates in fp32 alike."
     )
     return True
+
+
+def fp32_where_bf16_is_emulated() -> list[str]:
+    """The flags that evaluate a checkpoint in fp32 on a CPU without native bf16, none elsewhere.
+
+    A checkpoint trained with ``use_amp`` on a CPU with AMX stores ``use_amp: true``, and ``lerobot-eval``
+    autocasts to bf16 wherever its config says so: emulated on an AVX2-only CPU, and slower than fp32 there.
+    Where bf16 is native the checkpoint's own precision is kept, so its rows replay exactly on their CPU."""
+    return [] if native_bf16() else ["--policy.use_amp=false"]
 
 
 def training_dtype(use_amp: bool, amp_dtype: str | None, device: str | None) -> str | None:
