@@ -80,7 +80,7 @@ from harness.early import POLL_S, EarlyEvaluations, checkpoint_saved, free_core
 from harness.evals import finished_eval, success_record, success_summary
 from harness.results import add_stage_wall
 from harness.runs import checkpoint_dir, lock_out_dir, resolve_cli, start_command, train_resumable
-from harness.ship import export_checkpoint
+from harness.ship import export_checkpoint, measured_on
 from harness.train_log import train_seconds
 
 from lerobot_pam.precision import autocast_pays, cpu_name
@@ -458,10 +458,16 @@ def ship(args) -> None:
                     ),
                     REPO,
                 ),
+                "measured_on": measured_on(results.get("protocol", {}), source_config(result)["use_amp"]),
                 "expected": {k: result[k] for k in SHIPPED_KEYS},
             },
         )
         say(f"{arm}: shipped to {dest.relative_to(REPO)}")
+
+
+def source_config(result: dict) -> dict:
+    """The config.json of an arm's evaluated checkpoint."""
+    return json.loads((REPO / result["checkpoint"] / "config.json").read_text())
 
 
 # ----------------------------------------------------------------------------- protocol and command line
@@ -488,6 +494,7 @@ def protocol(
         if args.device == "cpu"
         else f"--device {args.device}, arms side by side, {jobs_at_once(args)} jobs at once",
         "cpu": cpu_name(),
+        "threads": args.threads if args.device == "cpu" else None,
         "trainer": args.train_cli,
         "precision": "bf16 autocast" if args.amp else "fp32",
         "eval": f"final: {args.eval_episodes} episodes, env seeds {args.eval_seed}..{args.eval_seed + args.eval_episodes - 1}; "

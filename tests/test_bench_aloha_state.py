@@ -36,6 +36,7 @@ def test_ship_exports_each_arm_with_the_commands_it_ran_and_its_episodes(tmp_pat
         json.dumps(
             {
                 "pilot": {"chosen": {"repeat": 10, "steps": 40}},
+                "protocol": {"cpu": "AMD EPYC", "cpu_budget": "1 torch thread(s) per run, arms side by side"},
                 "arms": {
                     "pam": {
                         "checkpoint": "bench_runs/aloha_state_transfer_cube/pam/checkpoints/000040/pretrained_model",
@@ -87,6 +88,30 @@ def test_ship_exports_each_arm_with_the_commands_it_ran_and_its_episodes(tmp_pat
     ):
         assert flag in command
     assert reproduce["expected"]["successes"] == [True, False]
+    use_amp = json.loads((dest / "config.json").read_text())["use_amp"]
+    assert (
+        reproduce["measured_on"] == f"AMD EPYC, OMP_NUM_THREADS=1, {'bf16 autocast' if use_amp else 'fp32'}"
+    )
+
+
+def test_measured_on_names_the_cpu_the_threads_and_the_precision():
+    from harness.ship import measured_on
+
+    assert (
+        measured_on({"cpu": "Intel Xeon", "threads": 2}, True)
+        == "Intel Xeon, OMP_NUM_THREADS=2, bf16 autocast"
+    )
+    old_run = {
+        "cpu": None,
+        "cpu_budget": "1 torch thread(s) per run, arms side by side, on a 2-core shared CPU VM",
+    }
+    assert measured_on(old_run, False) == "a CPU not recorded, OMP_NUM_THREADS=1, fp32"
+    on_gpu = {
+        "cpu": "AMD EPYC",
+        "threads": None,
+        "cpu_budget": "--device cuda, arms side by side, 2 jobs at once",
+    }
+    assert measured_on(on_gpu, False) == "AMD EPYC, --device cuda, arms side by side, 2 jobs at once, fp32"
 
 
 def test_start_command_is_the_last_fresh_start_of_the_log(tmp_path):
@@ -110,13 +135,16 @@ def test_shipped_aloha_checkpoints_are_the_benchmark_rows_and_name_their_trainin
     """Each shipped state or camera checkpoint: its results file is benchmarks/results/<its folder>.json."""
     reproduce = json.loads((folder / "reproduce.json").read_text())
     arm = folder.name.rsplit("_k", 1)[0]
-    row = json.loads((ROOT / "benchmarks" / "results" / f"{folder.parent.name}.json").read_text())["arms"][
-        arm
-    ]
+    results = json.loads((ROOT / "benchmarks" / "results" / f"{folder.parent.name}.json").read_text())
+    row = results["arms"][arm]
     expected = reproduce["expected"]
     assert (expected["successes"], expected["max_rewards"]) == (row["successes"], row["max_rewards"])
     assert f"--policy.path={folder.relative_to(ROOT)}" in reproduce["eval_command"]
     config = json.loads((folder / "config.json").read_text())
+    from harness.ship import measured_on
+
+    assert reproduce["measured_on"] == measured_on(results["protocol"], config["use_amp"])  # threads: one
+    assert "OMP_NUM_THREADS=1" in reproduce["measured_on"]
     train = reproduce["train_command"]
     assert f"--policy.num_control_points={config['num_control_points']}" in train
     assert ("--policy.use_sketch=false" in train) == (not config["use_sketch"]) == (arm == "action_only")

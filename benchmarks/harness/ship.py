@@ -9,12 +9,26 @@ link to it, so the reproduce commands keep their path.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 from pathlib import Path
 
 from .results import write_json
 
 REPRODUCE_FILE = "reproduce.json"
+
+
+def measured_on(protocol: dict, use_amp: bool) -> str:
+    """reproduce.json's "measured_on" for a row of a driver's `protocol`: the CPU, the torch threads its
+    evaluations ran with and the precision (the checkpoint's `use_amp`, which lerobot-eval follows). A replay
+    is exact only on a like CPU with the same thread count: the threads set the order of the sums."""
+    threads = protocol.get("threads")
+    if threads is None:  # runs recorded before "threads": their budget line says it
+        found = re.match(r"(\d+) torch thread", protocol.get("cpu_budget") or "")
+        threads = int(found.group(1)) if found else None
+    cpu = protocol.get("cpu") or "a CPU not recorded"
+    where = f"OMP_NUM_THREADS={threads}" if threads else protocol.get("cpu_budget", "threads not recorded")
+    return f"{cpu}, {where}, {'bf16 autocast' if use_amp else 'fp32'}"
 
 
 def export_checkpoint(pretrained: Path, dest: Path, reproduce: dict) -> Path:
