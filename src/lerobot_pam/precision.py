@@ -3,7 +3,8 @@
 Measured on this project's 2-vCPU machines (BENCHMARKS.md, "Precision and the CPU"): with AMX a
 bf16 autocast training step is 1.3-1.4x faster than fp32; on an AVX2-only CPU (no AMX, no
 avx512_bf16) it is about 10x *slower*, and a bf16 evaluation about 4x slower. So
-`--policy.use_amp=true` warns on such a CPU, and the benchmark drivers default to fp32 there.
+`--policy.use_amp=true` warns on such a CPU, the benchmark drivers default to fp32 there, and the demo
+evaluates a bf16-trained checkpoint in fp32 there (:func:`fp32_where_bf16_is_emulated`).
 
 Which precision training runs in: LeRobot's ``lerobot-train`` builds its ``Accelerator`` from the
 policy config's ``dtype`` where it has one (``PamConfig.dtype``, :func:`training_dtype`): with
