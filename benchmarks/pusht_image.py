@@ -66,7 +66,7 @@ from harness.runs import (
     say,
     train_timed,
 )
-from harness.ship import REPRODUCE_FILE, export_checkpoint
+from harness.ship import REPRODUCE_FILE, export_checkpoint, measured_on
 
 from lerobot_pam.precision import cpu_name
 
@@ -295,7 +295,10 @@ def ship(args) -> None:
             "run": key,
             "step": record["steps"],
             "recipe": str(RECIPE),
-            "measured_on": f"{record['cpu']} ({record['cpu_tag']}), {record['threads']} threads, {record['precision']}",
+            "measured_on": measured_on(
+                {"cpu": f"{record['cpu']} ({record['cpu_tag']})", "threads": record["threads"]},
+                use_amp=record["precision"] == "bf16",
+            ),
             "train_command": as_typed(train_command("lerobot-pam-train", arm, user_out, seed)),
             "train_wall_s": record["train_wall_s"],
             "eval_command": as_typed(
