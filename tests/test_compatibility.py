@@ -159,6 +159,17 @@ def test_a_onednn_isa_cap_below_bf16_counts_as_no_native_bf16(monkeypatch):
     assert precision.native_bf16()
 
 
+def test_cpu_name_tells_apart_cpus_a_virtual_machine_names_alike(tmp_path):
+    """Two EPYCs 2.6x apart in step time both call themselves "AMD EPYC": the family and model say which."""
+    block = "processor\t: {n}\ncpu family\t: {family}\nmodel\t\t: {model}\nmodel name\t: AMD EPYC\nflags\t\t: avx2\n"
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text(block.format(n=0, family=23, model=1) + "\n" + block.format(n=1, family=99, model=9))
+    assert precision.cpu_name(cpuinfo) == "AMD EPYC (family 23, model 1)"  # the first processor's block
+    cpuinfo.write_text("processor\t: 0\nmodel name\t: Some ARM core\n")
+    assert precision.cpu_name(cpuinfo) == "Some ARM core"
+    assert precision.cpu_name(tmp_path / "absent")  # platform's name, never empty
+
+
 def test_camera_sizes_may_differ_from_the_training_data(tmp_path):
     """An env renders at its own size and the policy resizes: only non-camera shapes must match."""
     from lerobot_pam.compatibility import require_matching_features
