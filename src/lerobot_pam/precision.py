@@ -28,29 +28,31 @@ BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")  # /proc/cpuinfo flags of native bf
 SLOWDOWN_WITHOUT_NATIVE_BF16 = "about 10x slower per training step, 4x slower to evaluate"
 
 
+CPUINFO = Path("/proc/cpuinfo")
+
+
+def first_processor(cpuinfo: Path = CPUINFO) -> dict[str, str]:
+    """The first processor's block of `cpuinfo` as {field: value} (empty where there is no such file)."""
+    fields: dict[str, str] = {}
+    if cpuinfo.exists():
+        for line in cpuinfo.read_text().splitlines():
+            key, _, value = line.partition(":")
+            if not key.strip():  # the first processor's block ends here
+                break
+            fields.setdefault(key.strip(), value.strip())
+    return fields
+
+
 def cpu_flags() -> set[str]:
     """The first processor's flags from /proc/cpuinfo (empty where there is none)."""
-    path = Path("/proc/cpuinfo")
-    if not path.exists():
-        return set()
-    for line in path.read_text().splitlines():
-        if line.startswith("flags"):
-            return set(line.split(":", 1)[1].split())
-    return set()
+    return set(first_processor().get("flags", "").split())
 
 
-def cpu_name(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+def cpu_name(cpuinfo: Path = CPUINFO) -> str:
     """The CPU's model name with its family and model numbers (`cpuinfo`), else what `platform` knows.
     The numbers tell apart CPUs a virtual machine names alike ("AMD EPYC" is Zen 1 in family 23, model 1
     and Zen 3 in family 25, model 1; a step costs 2.6x more on the first)."""
-    if not cpuinfo.exists():
-        return platform.processor() or platform.machine()
-    fields = {}
-    for line in cpuinfo.read_text().splitlines():
-        key, _, value = line.partition(":")
-        if not key.strip():  # the first processor's block ends here
-            break
-        fields.setdefault(key.strip(), value.strip())
+    fields = first_processor(cpuinfo)
     name = fields.get("model name") or platform.processor() or platform.machine()
     if "cpu family" in fields and "model" in fields:
         return f"{name} (family {fields['cpu family']}, model {fields['model']})"
