@@ -30,6 +30,8 @@ Resumable: rerun the same command; finished runs and evaluations are kept (``ben
     python benchmarks/pusht_image.py --arms pam --from-shipped  # its final 200 from the shipped export
     python benchmarks/pusht_image.py --arms pam --candidate w32_96px_obs1 --steps 15000  # another encoder's main
                                                         # run, its own key (main/<candidate>_<steps>...), not shipped
+    python benchmarks/pusht_image.py --arms pam --continue-shipped --steps 4000   # train on from the shipped
+                                                        # checkpoint, its own cosine (--lr, --warmup); not shipped
 
 A run is recorded in the results file after each evaluation (a main run's from its first saved
 checkpoint on), so a session that ends part-way commits what it measured. Ship a run's final checkpoint as soon as it
@@ -147,6 +149,8 @@ def plan(args) -> list[dict]:
         )
         # a candidate encoder's main run is its own run (key), beside the recipe's
         name = f"{args.candidate}_{recipe_tag(steps)}" if args.candidate else recipe_tag(steps)
+        if args.continue_shipped:
+            name = f"continued_{recipe_tag(steps)}_lr{args.lr:g}"
         cells = [(f"main/{name}", (CANDIDATES[args.candidate] if args.candidate else []) + length)]
     runs = []
     for base, flags in cells:
@@ -154,10 +158,35 @@ def plan(args) -> list[dict]:
             key = f"{base}/{cpu_tag()}_{auto_precision()}/seed{args.seed}/{arm}"
             run_dir = args.out / key.replace("/", "_")
             seed = [] if args.seed == spec["seed"] else [f"--seed={args.seed}"]
+            start = continue_flags(arm, args) if args.continue_shipped else []
             runs.append(
-                dict(key=key, arm=arm, run_dir=run_dir, flags=flags + seed, steps=steps, save_freq=save_freq)
+                dict(
+                    key=key,
+                    arm=arm,
+                    run_dir=run_dir,
+                    flags=flags + start + seed,
+                    steps=steps,
+                    save_freq=save_freq,
+                    continues=read_json(ship_dir(arm) / REPRODUCE_FILE)["run"] if start else None,
+                )
             )
     return runs
+
+
+def continue_flags(arm: str, args) -> list[str]:
+    """Train on from `arm`'s shipped checkpoint (its EMA weights: LeRobot's fine-tuning path, the average
+    restarted from them), under a warm-up and cosine of its own over --steps, peaking at --lr."""
+    shipped = ship_dir(arm)
+    if read_json(shipped / REPRODUCE_FILE) is None:
+        raise SystemExit(
+            f"--continue-shipped: no shipped {arm} checkpoint at {shipped}; train the recipe first."
+        )
+    return [
+        f"--policy.path={shipped.relative_to(REPO)}",
+        "--policy.use_ema=true",
+        f"--policy.optimizer_lr={args.lr:g}",
+        f"--policy.scheduler_warmup_steps={args.warmup}",
+    ]
 
 
 def recipe_tag(steps: int | None = None) -> str:
@@ -186,6 +215,9 @@ def train_and_evaluate(run: dict, args, cli: str, threads: int) -> None:
         "command": as_typed(command),
         "steps": run["steps"],
         "train_wall_s": None,  # until the run has trained
+        **(
+            {"continues": run["continues"]} if run.get("continues") else {}
+        ),  # its steps and minutes add to that run's
         "checkpoints": load_results(args.results).get("runs", {}).get(run["key"], {}).get("checkpoints", {}),
     }
     steps = checkpoint_steps(run["steps"], run["save_freq"])
@@ -379,6 +411,24 @@ def paired_rows(runs: dict) -> list[list[str]]:
     return rows
 
 
+def continued_rows(runs: dict) -> list[list[str]]:
+    """A run trained on from a shipped checkpoint against that checkpoint's own run, on the final 200."""
+    rows = []
+    for key, run in runs.items():
+        base = runs.get(run.get("continues", ""))
+        if base is None or "final" not in run or "final" not in base:
+            continue
+        label = f"{key.rsplit('/', 3)[0]} − {run['continues'].rsplit('/', 3)[0]}"
+        rows.append(
+            [
+                label,
+                "PAM" if run["arm"] == "pam" else "action-only",
+                *paired_cells(run["final"], base["final"]),
+            ]
+        )
+    return rows
+
+
 def plot(runs: dict, path: Path) -> None:
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
@@ -387,7 +437,7 @@ def plot(runs: dict, path: Path) -> None:
     for key, run in runs.items():
         base = key.rsplit("/", 3)[0]
         points = curve(run)
-        if not points:
+        if not points or "continues" in run:  # a continued run's minutes start at its base run's end
             continue
         label = f"{'PAM' if run['arm'] == 'pam' else 'action-only'}, {base}"
         ax.plot(
@@ -421,6 +471,17 @@ def report(path: Path) -> None:
     print()
     header = ["run", "ICs", "coverage PAM - AO [95%]", "success PAM - AO, points [95%]", "McNemar p"]
     print("\n".join(markdown_table(header, "lrrrr", paired_rows(runs))))
+    continued = continued_rows(runs)
+    if continued:
+        print()
+        header = [
+            "continued − its start, on the 200",
+            "arm",
+            "coverage [95%]",
+            "success, points [95%]",
+            "McNemar p",
+        ]
+        print("\n".join(markdown_table(header, "llrrr", continued)))
     for key, run in runs.items():
         cells = ", ".join(
             f"{s}: {c['avg_max_reward']:.3f} @ {c['train_wall_s'] / 60:.0f} min" for s, c in curve(run)
@@ -456,6 +517,13 @@ def parse_args():
         default=None,
         help="main runs: a checkpoint (and its curve point) every N steps",
     )
+    parser.add_argument(
+        "--continue-shipped",
+        action="store_true",
+        help="main runs: train each arm on from its shipped checkpoint for --steps more (own warm-up and cosine)",
+    )
+    parser.add_argument("--lr", type=float, default=1e-4, help="--continue-shipped: the cosine's peak")
+    parser.add_argument("--warmup", type=int, default=100, help="--continue-shipped: warm-up steps")
     parser.add_argument("--seed", type=int, default=None, help="training seed (default: the recipe's)")
     parser.add_argument(
         "--parallel",
@@ -498,6 +566,12 @@ def parse_args():
     if args.candidate and (args.pilot or args.ship or args.from_shipped):
         parser.error(
             "--candidate names a main run's encoder; the pilot's are --candidates, and only the recipe ships"
+        )
+    if args.continue_shipped and (
+        args.pilot or args.ship or args.from_shipped or args.candidate or not args.steps
+    ):
+        parser.error(
+            "--continue-shipped is a main run of --steps more steps of the recipe; drop the other modes"
         )
     if args.pilot and (args.steps or args.save_freq):
         parser.error(

@@ -3,6 +3,7 @@ pixel features, the pilot and main runs are the recipe's command, and the report
 
 from __future__ import annotations
 
+import json
 import sys
 import types
 from pathlib import Path
@@ -56,7 +57,8 @@ def test_the_recipe_builds_a_pam_on_the_pixel_features():
 
 def _args(**overrides):
     base = dict(pilot=False, candidates=list(driver.CANDIDATES), pilot_steps=1500, pilot_save_freq=750,
-                arms=["pam", "action_only"], seed=0, out=Path("/tmp/x"), steps=None, save_freq=None, candidate=None)  # fmt: skip
+                arms=["pam", "action_only"], seed=0, out=Path("/tmp/x"), steps=None, save_freq=None, candidate=None,
+                continue_shipped=False, lr=1e-4, warmup=100)  # fmt: skip
     return types.SimpleNamespace(**{**base, **overrides})
 
 
@@ -132,6 +134,51 @@ def test_a_candidate_encoders_main_run_is_its_own_run_on_the_recipe_and_never_sh
         assert message in capsys.readouterr().err
 
 
+def test_a_continued_run_trains_on_from_each_arms_shipped_checkpoint_under_its_own_cosine(
+    monkeypatch, capsys
+):
+    (pam, ao) = driver.plan(_args(continue_shipped=True, steps=4000, lr=5e-5, warmup=50))
+    assert pam["key"].startswith("main/continued_4000steps_b64_lr5e-05/") and pam["key"].endswith(
+        "/seed0/pam"
+    )
+    for run in (pam, ao):
+        shipped = driver.ship_dir(run["arm"])
+        assert run["flags"] == [
+            "--steps=4000",
+            f"--save_freq={driver.recipe()['save_freq']}",
+            f"--policy.path={shipped.relative_to(driver.REPO)}",  # each arm from its own checkpoint
+            "--policy.use_ema=true",
+            "--policy.optimizer_lr=5e-05",
+            "--policy.scheduler_warmup_steps=50",
+        ]
+        assert run["continues"] == json.loads((shipped / "reproduce.json").read_text())["run"]
+    assert not driver.main_records(_args(results=driver.RESULTS)).keys() & {
+        pam["key"],
+        ao["key"],
+    }  # never ships
+    for argv in (
+        ["--continue-shipped"],
+        ["--continue-shipped", "--steps", "10", "--candidate", "w32_96px_obs1"],
+    ):
+        monkeypatch.setattr(sys, "argv", ["pusht_image.py", *argv])
+        with pytest.raises(SystemExit):
+            driver.parse_args()
+        assert "--continue-shipped" in capsys.readouterr().err
+
+
+def test_the_report_pairs_a_continued_run_with_the_run_it_continues_and_leaves_it_off_the_figure():
+    start = "main/20000steps_b64/avx2_fp32/seed0/pam"
+    continued = {**_run("pam", [0.6, 0.7], [30, 60], [0.75]), "continues": start}
+    runs = {
+        start: _run("pam", [0.5, 0.6], [60, 120], [0.65]),
+        "main/continued_4000steps_b64_lr0.0001/avx2_fp32/seed0/pam": continued,
+    }
+    ((label, arm, coverage, _, _),) = driver.continued_rows(runs)
+    assert label == "main/continued_4000steps_b64_lr0.0001 − main/20000steps_b64" and arm == "PAM"
+    assert coverage.startswith("+0.100")
+    assert driver.continued_rows({start: runs[start]}) == []  # nothing continued, no row
+
+
 def test_evaluation_uses_the_pixel_env():
     command = driver.eval_command(Path("ckpt"), Path("out"), 50, 100000, 50)
     assert "--env.obs_type=pixels_agent_pos" in command and "--seed=100000" in command
@@ -190,7 +237,7 @@ def test_an_unknown_candidate_is_refused(monkeypatch):
 def _main_args(tmp_path, **overrides):
     base = dict(pilot=False, arms=["pam", "action_only"], seed=0, out=tmp_path / "runs", eval_batch=50,
                 results=tmp_path / "pusht_image.json", from_shipped=True, curve_episodes=50, steps=None, save_freq=None,
-                candidate=None)  # fmt: skip
+                candidate=None, continue_shipped=False, lr=1e-4, warmup=100)  # fmt: skip
     return types.SimpleNamespace(**{**base, **overrides})
 
 
