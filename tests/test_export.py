@@ -1,6 +1,7 @@
 """lerobot-pam-export: the inference-only (EMA) copy samples exactly what the source samples."""
 
 import json
+import logging
 
 import pytest
 import torch
@@ -82,16 +83,19 @@ def same_weights(a: torch.nn.Module, b: torch.nn.Module) -> bool:
     )
 
 
-def test_an_export_loaded_with_ema_on_averages_from_its_own_weights(tmp_path):
+def test_an_export_loaded_with_ema_on_averages_from_its_own_weights(tmp_path, caplog):
     """`--policy.use_ema=true` on an EMA-only export: the average starts from the export's weights, not
-    from the freshly built model's random ones (which the decay would then keep for thousands of steps)."""
+    from the freshly built model's random ones (which the decay would then keep for thousands of steps),
+    and LeRobot warns of no missing keys (the average's are expected to be absent)."""
     source = trained_checkpoint(tmp_path / "source")
     export(tmp_path / "source", tmp_path / "export")
     config = PamPolicy.config_class.from_pretrained(tmp_path / "export")
     config.use_ema = True
-    loaded = PamPolicy.from_pretrained(tmp_path / "export", config=config)
+    with caplog.at_level(logging.WARNING):
+        loaded = PamPolicy.from_pretrained(tmp_path / "export", config=config)
     assert loaded.average is not None
     assert same_weights(loaded.average, source.average) and same_weights(loaded.model, source.average)
+    assert not [r for r in caplog.records if "key(s) when loading" in r.getMessage()], caplog.text
 
 
 @pytest.mark.parametrize("resume", [False, True])

@@ -467,16 +467,25 @@ class PamPolicy(PreTrainedPolicy):
         cls, model: PamPolicy, model_file: str, map_location: str, strict: bool
     ) -> PamPolicy:
         """LeRobot's loading, plus: an unreadable, altered or non-finite file, or a checkpoint of another
-        robot's features, is an error naming it."""
+        robot's features, is an error naming it. An EMA-only export loaded with use_ema=true starts its
+        average from the export's weights, and LeRobot is not shown the average's keys as missing (a
+        warning naming every weight of the model twice over, for what is the expected case)."""
         require_matching_features(Path(model_file).parent, model.config)
         try:
             require_intact_file(model_file)
-            model = super()._load_as_safetensor(model, model_file, map_location, strict)
             with safe_open(model_file, "pt") as weights:
                 has_average = any(key.startswith("average.") for key in weights.keys())  # noqa: SIM118
+            average = model.average if not has_average else None
+            if average is not None:
+                model.average = None  # LeRobot then expects the weights the export holds, no more
+            try:
+                model = super()._load_as_safetensor(model, model_file, map_location, strict)
+            finally:
+                if average is not None:
+                    model.average = average
         except UNREADABLE as error:
             raise unreadable_file(model_file, error) from error
-        if model.average is not None and not has_average:  # an EMA-only export loaded with use_ema=true
-            model.average.load_state_dict(model.model.state_dict())  # not the fresh model's random weights
+        if average is not None:
+            average.load_state_dict(model.model.state_dict())  # not the fresh model's random weights
         require_finite_weights(model, model_file)
         return model
