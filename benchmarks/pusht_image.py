@@ -205,6 +205,7 @@ def train_and_evaluate(run: dict, args, cli: str, threads: int) -> None:
         evaluate_shipped(run, args, threads)
         return
     command = train_command(cli, run["arm"], run["run_dir"], run["flags"])
+    continued = {"continues": run["continues"]} if run.get("continues") else {}  # its steps add to that run's
     record = {
         "arm": run["arm"],
         "cpu": cpu_name(),
@@ -215,9 +216,7 @@ def train_and_evaluate(run: dict, args, cli: str, threads: int) -> None:
         "command": as_typed(command),
         "steps": run["steps"],
         "train_wall_s": None,  # until the run has trained
-        **(
-            {"continues": run["continues"]} if run.get("continues") else {}
-        ),  # its steps and minutes add to that run's
+        **continued,
         "checkpoints": load_results(args.results).get("runs", {}).get(run["key"], {}).get("checkpoints", {}),
     }
     steps = checkpoint_steps(run["steps"], run["save_freq"])
