@@ -13,6 +13,8 @@ import os
 
 import pytest
 
+from lerobot_pam.scheduling import kept_scheduling
+
 
 def pytest_configure(config):
     workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
@@ -33,3 +35,11 @@ def _no_training_run_left_over():
     from lerobot_pam.run_context import release
 
     release()
+
+
+@pytest.fixture(autouse=True)
+def _kept_scheduling():
+    """A test that writes a dataset through LeRobot itself, run as root, leaves its worker at SCHED_FIFO 99
+    (SVT-AV1: lerobot_pam.scheduling), which every CLI a later test starts would inherit: put it back."""
+    with kept_scheduling():
+        yield

@@ -11,6 +11,7 @@ Groups:
 from __future__ import annotations
 
 import json
+import os
 import socket
 from importlib import metadata
 from pathlib import Path
@@ -392,8 +393,11 @@ def test_port_two_episodes_keypoints(tmp_path, synthetic_zarr, keypoints_ds):
 
 
 def test_port_two_episodes_pixels(tmp_path, synthetic_zarr):
-    """A pixels port writes a decodable uint8 video matching the source images, in order."""
+    """A pixels port writes a decodable uint8 video matching the source images, in order, and leaves the
+    process's scheduling as it found it (run as root, SVT-AV1 raises it to SCHED_FIFO 99)."""
+    scheduling = os.sched_getscheduler(0), os.sched_getparam(0)
     out = port_pusht(synthetic_zarr, "test/px", tmp_path / "px", PIXELS, episodes=[1, 0], progress=False)
+    assert (os.sched_getscheduler(0), os.sched_getparam(0)) == scheduling
     assert list(out.meta.episodes["length"]) == [EMBEDDED_LENGTHS[3], EMBEDDED_LENGTHS[2]]  # reordered
     source = pusht.open_replay(synthetic_zarr)
     decoded = decode_video(tmp_path / "px/videos/observation.image/chunk-000/file-000.mp4")

@@ -35,6 +35,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from lerobot_pam.scheduling import kept_scheduling
+
 if TYPE_CHECKING:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -478,7 +480,7 @@ def port_pusht(
     )
     logger.info("Porting %d Push-T episodes (%s) from %s to %s", len(selected), obs_type, zarr_path, root)
     bar = tqdm(selected, desc=f"Porting Push-T ({obs_type})", unit="ep", disable=not progress)
-    with _skip_noop_image_embedding(), _quiet_libraries():
+    with kept_scheduling(), _skip_noop_image_embedding(), _quiet_libraries():
         try:
             for episode in bar:
                 for frame in _frame_dicts(episode_frames(replay, episode, obs_type)):
