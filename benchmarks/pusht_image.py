@@ -158,7 +158,7 @@ def plan(args) -> list[dict]:
             key = f"{base}/{cpu_tag()}_{auto_precision()}/seed{args.seed}/{arm}"
             run_dir = args.out / key.replace("/", "_")
             seed = [] if args.seed == spec["seed"] else [f"--seed={args.seed}"]
-            start = continue_flags(arm, args) if args.continue_shipped else []
+            start, continues = continue_flags(arm, args) if args.continue_shipped else ([], None)
             runs.append(
                 dict(
                     key=key,
@@ -167,17 +167,19 @@ def plan(args) -> list[dict]:
                     flags=flags + start + seed,
                     steps=steps,
                     save_freq=save_freq,
-                    continues=read_json(ship_dir(arm) / REPRODUCE_FILE)["run"] if start else None,
+                    continues=continues,
                 )
             )
     return runs
 
 
-def continue_flags(arm: str, args) -> list[str]:
-    """Train on from `arm`'s shipped checkpoint (its EMA weights: LeRobot's fine-tuning path, the average
-    restarted from them), under a warm-up and cosine of its own over --steps, peaking at --lr."""
+def continue_flags(arm: str, args) -> tuple[list[str], str]:
+    """The flags that train on from `arm`'s shipped checkpoint (its EMA weights: LeRobot's fine-tuning path,
+    the average restarted from them), under a warm-up and cosine of its own over --steps, peaking at --lr;
+    and the run that checkpoint comes from."""
     shipped = ship_dir(arm)
-    if read_json(shipped / REPRODUCE_FILE) is None:
+    reproduce = read_json(shipped / REPRODUCE_FILE)
+    if reproduce is None:
         raise SystemExit(
             f"--continue-shipped: no shipped {arm} checkpoint at {shipped}; train the recipe first."
         )
@@ -186,7 +188,7 @@ def continue_flags(arm: str, args) -> list[str]:
         "--policy.use_ema=true",
         f"--policy.optimizer_lr={args.lr:g}",
         f"--policy.scheduler_warmup_steps={args.warmup}",
-    ]
+    ], reproduce["run"]
 
 
 def recipe_tag(steps: int | None = None) -> str:

@@ -230,8 +230,7 @@ def record(
     from tqdm import tqdm
 
     from lerobot_pam.aloha.env import make_env
-    from lerobot_pam.datasets.pusht import _quiet_libraries, _skip_noop_image_embedding, prepare_root
-    from lerobot_pam.scheduling import kept_scheduling
+    from lerobot_pam.datasets.pusht import prepare_root, writing_dataset
 
     if task not in TASKS:
         raise ValueError(f"Unknown task {task!r}; choose one of {sorted(TASKS)}.")
@@ -280,7 +279,7 @@ def record(
     kept, failed, tried = [], [], 0
     start = time.perf_counter()
     bar = tqdm(total=num_episodes, desc=f"Recording {TASKS[task]}", unit="ep", disable=not progress)
-    with kept_scheduling(), _skip_noop_image_embedding(), _quiet_libraries():
+    with writing_dataset():
         try:
             while len(kept) < num_episodes and tried < max_tries:
                 episode_seed = seed + tried

@@ -391,6 +391,15 @@ def _frame_dicts(frames: dict[str, np.ndarray]) -> Iterator[dict]:
 
 
 @contextlib.contextmanager
+def writing_dataset() -> Iterator[None]:
+    """What PAM's dataset writers (this porter, the ALOHA recorder) run LeRobot's writer inside: the caller's
+    CPU scheduling kept (SVT-AV1, run as root, raises it to SCHED_FIFO 99), the no-op image embedding
+    skipped, the libraries' per-episode chatter hidden."""
+    with kept_scheduling(), _skip_noop_image_embedding(), _quiet_libraries():
+        yield
+
+
+@contextlib.contextmanager
 def _skip_noop_image_embedding() -> Iterator[None]:
     """Skip LeRobot's per-row image embedding when a dataset has nothing to embed.
 
@@ -480,7 +489,7 @@ def port_pusht(
     )
     logger.info("Porting %d Push-T episodes (%s) from %s to %s", len(selected), obs_type, zarr_path, root)
     bar = tqdm(selected, desc=f"Porting Push-T ({obs_type})", unit="ep", disable=not progress)
-    with kept_scheduling(), _skip_noop_image_embedding(), _quiet_libraries():
+    with writing_dataset():
         try:
             for episode in bar:
                 for frame in _frame_dicts(episode_frames(replay, episode, obs_type)):
