@@ -149,8 +149,8 @@ def plan(args) -> list[dict]:
         )
         # a candidate encoder's main run is its own run (key), beside the recipe's
         name = f"{args.candidate}_{recipe_tag(steps)}" if args.candidate else recipe_tag(steps)
-        if args.continue_shipped:
-            name = f"continued_{recipe_tag(steps)}_lr{args.lr:g}"
+        if args.continue_shipped:  # on from the shipped checkpoint, under a candidate's input if one is named
+            name = f"continued_{args.candidate + '_' if args.candidate else ''}{recipe_tag(steps)}_lr{args.lr:g}"
         cells = [(f"main/{name}", (CANDIDATES[args.candidate] if args.candidate else []) + length)]
     runs = []
     for base, flags in cells:
@@ -568,11 +568,10 @@ def parse_args():
         parser.error(
             "--candidate names a main run's encoder; the pilot's are --candidates, and only the recipe ships"
         )
-    if args.continue_shipped and (
-        args.pilot or args.ship or args.from_shipped or args.candidate or not args.steps
-    ):
+    if args.continue_shipped and (args.pilot or args.ship or args.from_shipped or not args.steps):
         parser.error(
-            "--continue-shipped is a main run of --steps more steps of the recipe; drop the other modes"
+            "--continue-shipped is a main run of --steps more steps of the recipe (or of a --candidate); "
+            "drop the other modes"
         )
     if args.pilot and (args.steps or args.save_freq):
         parser.error(

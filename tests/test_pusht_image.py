@@ -156,9 +156,14 @@ def test_a_continued_run_trains_on_from_each_arms_shipped_checkpoint_under_its_o
         pam["key"],
         ao["key"],
     }  # never ships
+    (pam,) = driver.plan(_args(continue_shipped=True, steps=4000, arms=["pam"], candidate="w32_96px_obs1"))
+    assert pam["key"].startswith("main/continued_w32_96px_obs1_4000steps_b64_lr0.0001/")
+    assert pam["flags"][:2] == driver.CANDIDATES["w32_96px_obs1"]  # its input, on the shipped weights
+    assert f"--policy.path={driver.ship_dir('pam').relative_to(driver.REPO)}" in pam["flags"]
     for argv in (
         ["--continue-shipped"],
-        ["--continue-shipped", "--steps", "10", "--candidate", "w32_96px_obs1"],
+        ["--continue-shipped", "--steps", "10", "--ship"],
+        ["--continue-shipped", "--steps", "10", "--pilot"],
     ):
         monkeypatch.setattr(sys, "argv", ["pusht_image.py", *argv])
         with pytest.raises(SystemExit):

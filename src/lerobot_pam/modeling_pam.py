@@ -49,6 +49,7 @@ from lerobot_pam.run_context import training_config
 from lerobot_pam.sampler import continuous_schedule, discrete_schedule, staggered_sample
 from lerobot_pam.seams import RUNTIME_DATASET_META
 from lerobot_pam.sketch import SketchNormalizer, basis_matrix, phase_grid
+from lerobot_pam.vision import grids_of_checkpoint
 
 SKETCH_DECODE_PHASES = 64  # points of the decoded sketch path handed to callers
 
@@ -467,7 +468,8 @@ class PamPolicy(PreTrainedPolicy):
         cls, model: PamPolicy, model_file: str, map_location: str, strict: bool
     ) -> PamPolicy:
         """LeRobot's loading, plus: an unreadable, altered or non-finite file, or a checkpoint of another
-        robot's features, is an error naming it. An EMA-only export loaded with use_ema=true starts its
+        robot's features, is an error naming it. A checkpoint trained at another image size loads, each
+        spatial softmax keeping this config's grid (``vision.grids_of_checkpoint``). An EMA-only export loaded with use_ema=true starts its
         average from the export's weights, and LeRobot is not shown the average's keys as missing (a
         warning naming every weight of the model twice over, for what is the expected case)."""
         require_matching_features(Path(model_file).parent, model.config)
@@ -475,14 +477,27 @@ class PamPolicy(PreTrainedPolicy):
             require_intact_file(model_file)
             with safe_open(model_file, "pt") as weights:
                 has_average = any(key.startswith("average.") for key in weights.keys())  # noqa: SIM118
+                grid_shapes = {
+                    key: tuple(weights.get_slice(key).get_shape())
+                    for key in weights.keys()  # noqa: SIM118
+                    if key.endswith(".pos_grid")
+                }
             average = model.average if not has_average else None
             if average is not None:
                 model.average = None  # LeRobot then expects the weights the export holds, no more
             try:
-                model = super()._load_as_safetensor(model, model_file, map_location, strict)
+                with grids_of_checkpoint(model, grid_shapes) as regridded:
+                    model = super()._load_as_safetensor(model, model_file, map_location, strict)
             finally:
                 if average is not None:
                     model.average = average
+            if regridded:
+                logging.info(
+                    "%s was trained at another image size (crop_shape/resize_shape): its weights load, and "
+                    "the spatial softmax of %s takes this config's feature-map grid",
+                    model_file,
+                    ", ".join(regridded),
+                )
         except UNREADABLE as error:
             raise unreadable_file(model_file, error) from error
         if average is not None:

@@ -17,6 +17,9 @@ torchvision's ``BasicBlock`` and initialized as torchvision initializes a ResNet
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import torch
 import torchvision
 from lerobot.policies.diffusion.modeling_diffusion import SpatialSoftmax
@@ -128,3 +131,25 @@ class RgbEncoder(nn.Module):
             image = image.contiguous(memory_format=torch.channels_last)
         feature_map = self.backbone(image)  # (B, C', h, w)
         return self.relu(self.out(torch.flatten(self.pool(feature_map), start_dim=1)))
+
+
+@contextmanager
+def grids_of_checkpoint(model: nn.Module, saved_shapes: dict[str, tuple[int, ...]]) -> Iterator[list[str]]:
+    """While a checkpoint trained at another input size loads into `model`: each spatial softmax whose
+    ``pos_grid`` the checkpoint saved in another shape takes that shape, so the weights load; on leaving,
+    it gets back the grid of `model`'s own input size. The grid is not learned (it is the (h * w, 2)
+    coordinates in [-1, 1] of the last feature map's cells), so the weights keep their meaning: each
+    keypoint is still a softmax-weighted mean position on the map, now over more (or fewer) cells.
+
+    `saved_shapes`: the checkpoint's key -> shape. Yields the names of the modules whose grid differs."""
+    kept = {}
+    for name, module in model.named_modules():
+        saved = saved_shapes.get(f"{name}.pos_grid")
+        if isinstance(module, SpatialSoftmax) and saved is not None and tuple(saved) != module.pos_grid.shape:
+            kept[name] = module.pos_grid
+            module.pos_grid = torch.empty(tuple(saved), dtype=module.pos_grid.dtype)
+    try:
+        yield sorted(kept)
+    finally:
+        for name, grid in kept.items():
+            model.get_submodule(name).pos_grid = grid
