@@ -162,3 +162,27 @@ def test_n_fine_tuning_steps_leave_the_ema_a_fresh_run_would_have():
     assert int(policy.ema_step) == 8
     assert same_weights(policy.average, fresh)
     assert not same_weights(policy.average, policy.model)
+
+
+def test_a_checkpoint_trained_at_another_image_size_loads_with_this_configs_grid(tmp_path, caplog):
+    """Fine-tuning at a larger input (e.g. 84 x 84 crops after 56 x 56 ones): every learned weight loads, and
+    each spatial softmax keeps the coordinate grid of the new feature map, not the checkpoint's."""
+    torch.manual_seed(0)
+    source = PamPolicy(tiny_config(images=True, crop_shape=(32, 32), vision_backbone_stages=3))  # a 2 x 2 map
+    source.save_pretrained(tmp_path / "small")
+    config = PamPolicy.config_class.from_pretrained(tmp_path / "small")
+    config.crop_shape = None  # the whole 64 x 64 frame: a 4 x 4 map
+    with caplog.at_level(logging.INFO):
+        loaded = PamPolicy.from_pretrained(tmp_path / "small", config=config)
+    fresh = PamPolicy(config)
+    saved, kept = source.state_dict(), loaded.state_dict()
+    grids = [key for key in saved if key.endswith(".pos_grid")]  # the model's and its average's
+    assert grids and all(saved[key].shape == (4, 2) and kept[key].shape == (16, 2) for key in grids)
+    assert all(torch.equal(kept[key], fresh.state_dict()[key]) for key in grids)
+    assert all(torch.equal(kept[key], value) for key, value in saved.items() if key not in grids)
+    assert "trained at another image size" in caplog.text
+    chunk(loaded)  # and it samples at the new size
+    caplog.clear()
+    with caplog.at_level(logging.INFO):
+        PamPolicy.from_pretrained(tmp_path / "small")
+    assert "another image size" not in caplog.text
