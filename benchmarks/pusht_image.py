@@ -150,7 +150,9 @@ def plan(args) -> list[dict]:
         # a candidate encoder's main run is its own run (key), beside the recipe's
         name = f"{args.candidate}_{recipe_tag(steps)}" if args.candidate else recipe_tag(steps)
         if args.continue_shipped:  # on from the shipped checkpoint, under a candidate's input if one is named
-            name = f"continued_{args.candidate + '_' if args.candidate else ''}{recipe_tag(steps)}_lr{args.lr:g}"
+            name = (
+                f"continued_{args.candidate + '_' if args.candidate else ''}{recipe_tag(steps)}_lr{args.lr:g}"
+            )
         cells = [(f"main/{name}", (CANDIDATES[args.candidate] if args.candidate else []) + length)]
     runs = []
     for base, flags in cells:
