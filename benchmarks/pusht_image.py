@@ -32,6 +32,8 @@ Resumable: rerun the same command; finished runs and evaluations are kept (``ben
                                                         # run, its own key (main/<candidate>_<steps>...), not shipped
     python benchmarks/pusht_image.py --arms pam --continue-shipped --steps 4000   # train on from the shipped
                                                         # checkpoint, its own cosine (--lr, --warmup); not shipped
+    python benchmarks/pusht_image.py --arms pam --continue-shipped --steps 4000 --candidate w32_96px_obs1
+                                                        # the same, the encoder fed the candidate's input
 
 A run is recorded in the results file after each evaluation (a main run's from its first saved
 checkpoint on), so a session that ends part-way commits what it measured. Ship a run's final checkpoint as soon as it
