@@ -469,9 +469,10 @@ class PamPolicy(PreTrainedPolicy):
     ) -> PamPolicy:
         """LeRobot's loading, plus: an unreadable, altered or non-finite file, or a checkpoint of another
         robot's features, is an error naming it. A checkpoint trained at another image size loads, each
-        spatial softmax keeping this config's grid (``vision.grids_of_checkpoint``). An EMA-only export loaded with use_ema=true starts its
-        average from the export's weights, and LeRobot is not shown the average's keys as missing (a
-        warning naming every weight of the model twice over, for what is the expected case)."""
+        spatial softmax keeping this config's grid (``vision.grids_of_checkpoint``). An EMA-only export
+        loaded with use_ema=true starts its average from the export's weights, and LeRobot is not shown
+        the average's keys as missing (a warning naming every weight of the model twice over, for what is
+        the expected case)."""
         require_matching_features(Path(model_file).parent, model.config)
         try:
             require_intact_file(model_file)
