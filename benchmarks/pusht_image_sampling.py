@@ -6,7 +6,9 @@ overrides, so each row is one command a user can run. Settings:
 - `ddim16`: the recipe's own (DDIM, 16 steps, the sketch lead 1/8): the baseline;
 - `ddim32`, `ddpm100`: more denoising steps (DDPM with the training's 100 steps, as Diffusion Policy samples);
 - `replan4`, `replan12`: `n_action_steps` 4 or 12 of the 16-step chunk executed before the next replan
-  (the recipe: 8).
+  (the recipe: 8);
+- `lead0`, `lead1_4`, `lead1`: DDIM-16 with the sketch lead eta 0, 1/4 or 1 (k_lead 0, 4, 16; NFE 16, 20,
+  32) instead of the recipe's 1/8 (k_lead 2, NFE 18): the paper's Table 6 sweep.
 
     python benchmarks/pusht_image_sampling.py --policy.path=benchmarks/checkpoints/pusht_image/pam
     python benchmarks/pusht_image_sampling.py --policy.path=... --settings ddim16,ddpm100 --episodes 200 --seed 300000
@@ -39,6 +41,9 @@ SETTINGS = {  # name -> the --policy.* overrides of lerobot-eval
     "ddpm100": ["--policy.sampler=ddpm", "--policy.num_inference_steps=100"],
     "replan4": ["--policy.sampler=ddim", "--policy.num_inference_steps=16", "--policy.n_action_steps=4"],
     "replan12": ["--policy.sampler=ddim", "--policy.num_inference_steps=16", "--policy.n_action_steps=12"],
+    "lead0": ["--policy.sampler=ddim", "--policy.num_inference_steps=16", "--policy.sketch_lead=0"],
+    "lead1_4": ["--policy.sampler=ddim", "--policy.num_inference_steps=16", "--policy.sketch_lead=0.25"],
+    "lead1": ["--policy.sampler=ddim", "--policy.num_inference_steps=16", "--policy.sketch_lead=1"],
 }
 
 

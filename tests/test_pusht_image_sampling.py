@@ -53,3 +53,18 @@ def test_an_unknown_setting_or_a_folder_without_config_exits_naming_the_fix(tmp_
         driver.parse_args([f"--policy.path={_checkpoint(tmp_path)}", "--settings=ddim16,ddim8"])
     with pytest.raises(SystemExit, match="holds no config.json: pass a pretrained_model folder"):
         driver.parse_args([f"--policy.path={tmp_path / 'nothing'}"])
+
+
+@pytest.mark.parametrize(("setting", "k_lead"), [("ddim16", 2), ("lead0", 0), ("lead1_4", 4), ("lead1", 16)])
+def test_the_lead_settings_give_the_papers_offsets_and_nfe(setting, k_lead):
+    """Table 6's sweep: DDIM-16 with eta 0, 1/8 (the recipe), 1/4 and 1 makes K + k_lead model calls."""
+    from lerobot_pam.configuration_pam import PamConfig
+    from lerobot_pam.sampler import discrete_schedule
+
+    fields = {
+        flag.split("=")[0].removeprefix("--policy."): flag.split("=")[1] for flag in driver.SETTINGS[setting]
+    }
+    config = PamConfig(device="cpu", sampler=fields["sampler"], num_inference_steps=int(fields["num_inference_steps"]),
+                       sketch_lead=float(fields.get("sketch_lead", PamConfig.sketch_lead)))  # fmt: skip
+    assert config.sketch_lead_offset == k_lead
+    assert len(discrete_schedule(list(range(15, -1, -1)), config.sketch_lead)) == 16 + k_lead
