@@ -35,15 +35,16 @@ from harness.stats import paired_difference
 
 OBS_TYPE = "pixels_agent_pos"
 BASELINE = "ddim16"
+DDIM16 = ["--policy.sampler=ddim", "--policy.num_inference_steps=16"]  # the recipe's sampler
 SETTINGS = {  # name -> the --policy.* overrides of lerobot-eval
-    "ddim16": ["--policy.sampler=ddim", "--policy.num_inference_steps=16"],
+    "ddim16": DDIM16,
     "ddim32": ["--policy.sampler=ddim", "--policy.num_inference_steps=32"],
     "ddpm100": ["--policy.sampler=ddpm", "--policy.num_inference_steps=100"],
-    "replan4": ["--policy.sampler=ddim", "--policy.num_inference_steps=16", "--policy.n_action_steps=4"],
-    "replan12": ["--policy.sampler=ddim", "--policy.num_inference_steps=16", "--policy.n_action_steps=12"],
-    "lead0": ["--policy.sampler=ddim", "--policy.num_inference_steps=16", "--policy.sketch_lead=0"],
-    "lead1_4": ["--policy.sampler=ddim", "--policy.num_inference_steps=16", "--policy.sketch_lead=0.25"],
-    "lead1": ["--policy.sampler=ddim", "--policy.num_inference_steps=16", "--policy.sketch_lead=1"],
+    "replan4": DDIM16 + ["--policy.n_action_steps=4"],
+    "replan12": DDIM16 + ["--policy.n_action_steps=12"],
+    "lead0": DDIM16 + ["--policy.sketch_lead=0"],
+    "lead1_4": DDIM16 + ["--policy.sketch_lead=0.25"],
+    "lead1": DDIM16 + ["--policy.sketch_lead=1"],
 }
 
 
