@@ -246,6 +246,14 @@ def test_sketch_error_wall_time_survives_a_rerun_that_finds_everything_cached(tm
     assert bench.sketch_errors(job, args, previous={"wall_s": 999.0})["wall_s"] == 320.0
 
 
+def test_write_json_replaces_the_file_whole_and_ends_it_with_a_newline(tmp_path):
+    path = tmp_path / "results" / "runs.json"
+    write_json(path, {"runs": {"a": 1}})
+    write_json(path, {"runs": {"a": 2}})
+    assert path.read_text().endswith("}\n") and read_json(path) == {"runs": {"a": 2}}
+    assert not path.with_name("runs.json.tmp").exists()
+
+
 def test_eval_record_reads_lerobot_eval_per_episode_values():
     info = {
         "per_task": [

@@ -11,11 +11,11 @@ RESULTS_LOCK = threading.Lock()  # stages finish in parallel threads; one read-m
 
 
 def write_json(path: Path, payload: dict) -> None:
-    """Write `payload` (indent 2) to `path`, parents made, through a temporary file beside it
-    (`<name>.tmp`): an interrupted run leaves the previous results, never half a file."""
+    """Write `payload` (indent 2, a final newline) to `path`, parents made, through a temporary file
+    beside it (`<name>.tmp`): an interrupted run leaves the previous results, never half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=2))
+    tmp.write_text(json.dumps(payload, indent=2) + "\n")
     tmp.replace(path)
 
 
