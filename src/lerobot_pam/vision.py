@@ -147,7 +147,9 @@ def grids_of_checkpoint(model: nn.Module, saved_shapes: dict[str, tuple[int, ...
         saved = saved_shapes.get(f"{name}.pos_grid")
         if isinstance(module, SpatialSoftmax) and saved is not None and tuple(saved) != module.pos_grid.shape:
             kept[name] = module.pos_grid
-            module.pos_grid = torch.empty(tuple(saved), dtype=module.pos_grid.dtype)
+            module.pos_grid = torch.empty(
+                tuple(saved), dtype=module.pos_grid.dtype, device=module.pos_grid.device
+            )
     try:
         yield sorted(kept)
     finally:
