@@ -49,6 +49,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import numpy as np
 from harness.cli import as_typed, make_parser, parse_list
 from harness.early import EarlyEvaluations, checkpoint_saved
 from harness.evals import cached_eval, eval_record
@@ -71,6 +72,7 @@ from harness.runs import (
     train_timed,
 )
 from harness.ship import REPRODUCE_FILE, export_checkpoint, measured_on
+from harness.stats import stratified_paired_difference
 
 from lerobot_pam.precision import cpu_name
 
@@ -359,6 +361,13 @@ def ship(args) -> None:
 # ── Report ───────────────────────────────────────────────────────────────────────────────
 
 
+def run_label(key: str) -> str:
+    """A run's name in the tables and the figure: its cell (main/20000steps_b64, ...), and its training seed
+    where that is not the recipe's (seed 1's run of the recipe is not its seed-0 row)."""
+    base, _, seed, _ = key.rsplit("/", 3)
+    return base if seed == f"seed{recipe()['seed']}" else f"{base}, {seed.replace('seed', 'seed ')}"
+
+
 def curve(run: dict) -> list[tuple[int, dict]]:
     return sorted(((int(s), c) for s, c in run["checkpoints"].items()), key=lambda p: p[0])
 
@@ -381,7 +390,7 @@ def run_rows(runs: dict) -> list[list[str]]:
         wall, done = (run["train_wall_s"], run["steps"]) if trained else (last["train_wall_s"], points[-1][0])
         rows.append(
             [
-                key.rsplit("/", 3)[0],
+                run_label(key),
                 "PAM" if run["arm"] == "pam" else "action-only",
                 f"{run['cpu']} ({run['cpu_tag']}, {run['precision']}, {run['threads']} thr x {run['parallel']})",
                 str(run["steps"]) if trained else f"{done} of {run['steps']} (training)",
@@ -412,7 +421,7 @@ def paired_rows(runs: dict) -> list[list[str]]:
                 continue
             pam, ao = run["checkpoints"][common[-1]], twin["checkpoints"][common[-1]]
             which = f"step {int(common[-1]):,}"
-        rows.append([key.rsplit("/", 3)[0], f"{pam['n']} ({which})", *paired_cells(pam, ao)])
+        rows.append([run_label(key), f"{pam['n']} ({which})", *paired_cells(pam, ao)])
     return rows
 
 
@@ -423,7 +432,7 @@ def continued_rows(runs: dict) -> list[list[str]]:
         base = runs.get(run.get("continues", ""))
         if base is None or "final" not in run or "final" not in base:
             continue
-        label = f"{key.rsplit('/', 3)[0]} − {run['continues'].rsplit('/', 3)[0]}"
+        label = f"{run_label(key)} − {run_label(run['continues'])}"
         rows.append(
             [
                 label,
@@ -434,17 +443,68 @@ def continued_rows(runs: dict) -> list[list[str]]:
     return rows
 
 
+def seed_rows(runs: dict) -> list[list[str]]:
+    """Each cell trained with more than one seed, on the final 200: per arm, each seed's coverage and their
+    mean (every seed weighs the same); and PAM - action-only pooled over the seeds both arms have (the mean of
+    the seeds' paired differences, its interval bootstrapped within each seed: evaluation noise, not the
+    spread between seeds)."""
+    finals: dict[str, dict[str, dict[str, dict]]] = {}  # cell -> arm -> "<cpu>/seed<n>" -> final
+    for key, run in runs.items():
+        if "final" in run and "continues" not in run:
+            base, machine, seed, arm = key.rsplit("/", 3)
+            finals.setdefault(base, {}).setdefault(arm, {})[f"{machine}/{seed}"] = run["final"]
+    rows = []
+    for base, arms in finals.items():
+        for arm, seeds in arms.items():
+            if len(seeds) < 2:
+                continue
+            names = sorted(seeds, key=lambda s: int(s.rsplit("seed", 1)[1]))
+            rows.append(
+                [
+                    base,
+                    "PAM" if arm == "pam" else "action-only",
+                    ", ".join(s.rsplit("/", 1)[1].replace("seed", "") for s in names),
+                    ", ".join(f"{seeds[s]['avg_max_reward']:.3f}" for s in names),
+                    f"{np.mean([seeds[s]['avg_max_reward'] for s in names]):.3f}",
+                    f"{np.mean([seeds[s]['pc_success'] for s in names]):.1f}",
+                ]
+            )
+        both = sorted(set(arms.get("pam", {})) & set(arms.get("action_only", {})))
+        if len(both) < 2:
+            continue
+        pam, ao = arms["pam"], arms["action_only"]
+        pooled = [
+            stratified_paired_difference([(scale * np.asarray(pam[s][k], float), scale * np.asarray(ao[s][k], float))
+                                          for s in both])
+            for k, scale in (("max_rewards", 1.0), ("successes", 100.0))
+        ]  # fmt: skip
+        rows.append(
+            [
+                base,
+                "PAM − action-only (paired, pooled)",
+                ", ".join(s.rsplit("/", 1)[1].replace("seed", "") for s in both),
+                f"{pooled[0]['mean']:+.3f} [{pooled[0]['ci95'][0]:+.3f}, {pooled[0]['ci95'][1]:+.3f}]",
+                "",
+                f"{pooled[1]['mean']:+.1f} [{pooled[1]['ci95'][0]:+.1f}, {pooled[1]['ci95'][1]:+.1f}]",
+            ]
+        )
+    return rows
+
+
 def plot(runs: dict, path: Path) -> None:
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
     styles, markers = ["-", "--", ":", "-."], ["o", "s", "^", "x"]  # one (style, marker) per recipe: 16 apart
-    bases = sorted({key.rsplit("/", 3)[0] for key in runs})
+    bases = sorted({run_label(key) for key in runs})
+    cpus = {run["cpu"] for run in runs.values()}  # minutes are one machine's: name it where they mix
     for key, run in runs.items():
-        base = key.rsplit("/", 3)[0]
+        base = run_label(key)
         points = curve(run)
         if not points or "continues" in run:  # a continued run's minutes start at its base run's end
             continue
         label = f"{'PAM' if run['arm'] == 'pam' else 'action-only'}, {base}"
+        if len(cpus) > 1:
+            label += f" ({run['cpu']})"
         ax.plot(
             [c["train_wall_s"] / 60 for _, c in points],
             [c["avg_max_reward"] for _, c in points],
@@ -487,6 +547,18 @@ def report(path: Path) -> None:
             "McNemar p",
         ]
         print("\n".join(markdown_table(header, "llrrr", continued)))
+    seeds = seed_rows(runs)
+    if seeds:
+        print()
+        header = [
+            "run, on the 200",
+            "arm",
+            "seeds",
+            "coverage, each seed",
+            "coverage, mean of seeds",
+            "success % (mean of seeds; paired: points [95%])",
+        ]
+        print("\n".join(markdown_table(header, "lllrrr", seeds)))
     for key, run in runs.items():
         cells = ", ".join(
             f"{s}: {c['avg_max_reward']:.3f} @ {c['train_wall_s'] / 60:.0f} min" for s, c in curve(run)

@@ -428,3 +428,26 @@ def test_a_shipped_image_checkpoint_is_its_benchmark_run_small_and_ema_only(fold
         policy.config.image_features
         and policy.config.vision_backbone_width == driver.recipe()["policy"]["vision_backbone_width"]
     )
+
+
+def test_a_second_training_seed_is_named_in_the_report_and_pooled_with_the_first(tmp_path):
+    from harness.results import write_json
+
+    cell = "main/20000steps_b64"
+    runs = {f"{cell}/avx2_fp32/seed0/pam": _run("pam", [0.5], [60], [0.7]),
+            f"{cell}/avx2_fp32/seed0/action_only": _run("action_only", [0.5], [60], [0.6]),
+            f"{cell}/avx2_fp32/seed1/pam": {**_run("pam", [0.4], [90], [0.5]), "cpu": "Other CPU"},
+            f"{cell}/avx2_fp32/seed1/action_only": _run("action_only", [0.4], [90], [0.6])}  # fmt: skip
+    assert [row[0] for row in driver.run_rows(runs)] == [cell, cell, f"{cell}, seed 1", f"{cell}, seed 1"]
+    assert [row[0] for row in driver.paired_rows(runs)] == [cell, f"{cell}, seed 1"]  # each seed its own twin
+    pam, action_only, pooled = driver.seed_rows(runs)
+    assert pam[1:5] == ["PAM", "0, 1", "0.700, 0.500", "0.600"]
+    assert action_only[1:5] == ["action-only", "0, 1", "0.600, 0.600", "0.600"]
+    assert pooled[2] == "0, 1" and pooled[3].startswith("+0.000")  # (+0.1 - 0.1) / 2: each seed weighs the same
+    assert driver.seed_rows({k: v for k, v in runs.items() if "seed1" not in k}) == []  # one seed: no row
+    del runs[f"{cell}/avx2_fp32/seed1/action_only"]["final"]  # action-only's seed 1 not evaluated yet
+    assert [row[1] for row in driver.seed_rows(runs)] == ["PAM"]  # PAM's seeds, nothing paired
+    results = tmp_path / "pusht_image.json"
+    write_json(results, {"runs": runs})
+    driver.report(results)
+    assert results.with_suffix(".png").exists()
