@@ -443,7 +443,8 @@ def test_a_second_training_seed_is_named_in_the_report_and_pooled_with_the_first
     pam, action_only, pooled = driver.seed_rows(runs)
     assert pam[1:5] == ["PAM", "0, 1", "0.700, 0.500", "0.600"]
     assert action_only[1:5] == ["action-only", "0, 1", "0.600, 0.600", "0.600"]
-    assert pooled[2] == "0, 1" and pooled[3].startswith("+0.000")  # (+0.1 - 0.1) / 2: each seed weighs the same
+    # PAM - AO is +0.1 on seed 0 and -0.1 on seed 1: the pooled mean weighs each seed the same
+    assert pooled[2] == "0, 1" and pooled[3].startswith("+0.000")
     assert driver.seed_rows({k: v for k, v in runs.items() if "seed1" not in k}) == []  # one seed: no row
     del runs[f"{cell}/avx2_fp32/seed1/action_only"]["final"]  # action-only's seed 1 not evaluated yet
     assert [row[1] for row in driver.seed_rows(runs)] == ["PAM"]  # PAM's seeds, nothing paired
