@@ -473,22 +473,29 @@ def seed_rows(runs: dict) -> list[list[str]]:
         if len(both) < 2:
             continue
         pam, ao = arms["pam"], arms["action_only"]
-        pooled = [
-            stratified_paired_difference([(scale * np.asarray(pam[s][k], float), scale * np.asarray(ao[s][k], float))
-                                          for s in both])
-            for k, scale in (("max_rewards", 1.0), ("successes", 100.0))
-        ]  # fmt: skip
+        coverage = stratified_paired_difference(
+            [(np.asarray(pam[s]["max_rewards"]), np.asarray(ao[s]["max_rewards"])) for s in both]
+        )
+        success = stratified_paired_difference(  # in points
+            [(100.0 * np.asarray(pam[s]["successes"]), 100.0 * np.asarray(ao[s]["successes"])) for s in both]
+        )
         rows.append(
             [
                 base,
                 "PAM − action-only (paired, pooled)",
                 ", ".join(s.rsplit("/", 1)[1].replace("seed", "") for s in both),
-                f"{pooled[0]['mean']:+.3f} [{pooled[0]['ci95'][0]:+.3f}, {pooled[0]['ci95'][1]:+.3f}]",
+                interval_cell(coverage, 3),
                 "",
-                f"{pooled[1]['mean']:+.1f} [{pooled[1]['ci95'][0]:+.1f}, {pooled[1]['ci95'][1]:+.1f}]",
+                interval_cell(success, 1),
             ]
         )
     return rows
+
+
+def interval_cell(difference: dict, digits: int) -> str:
+    """A signed mean with its 95% interval, as a table cell: +0.012 [-0.030, +0.055]."""
+    (low, high), spec = difference["ci95"], f"+.{digits}f"
+    return f"{difference['mean']:{spec}} [{low:{spec}}, {high:{spec}}]"
 
 
 def plot(runs: dict, path: Path) -> None:
