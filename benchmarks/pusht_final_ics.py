@@ -26,6 +26,7 @@ import numpy as np
 from harness import load_results, make_parser, markdown_table, parse_ints, say, set_result
 from harness.evals import cached_eval, eval_record
 from harness.pusht import eval_command
+from harness.report import signed
 from harness.runs import BIN, REPO
 from harness.stats import mcnemar_exact, paired_difference, stratified_paired_difference, wilson
 
@@ -135,11 +136,6 @@ def report(args) -> None:
         f"{args.episodes} initial conditions, env seeds {args.first_seed}..{args.first_seed + args.episodes - 1}:"
     )
     print("\n".join(markdown_table(header, "llrrll", rows)))
-
-
-def signed(d: dict, scale: float, digits: int) -> str:
-    mean, (low, high) = scale * d["mean"], (scale * v for v in d["ci95"])
-    return f"{mean:+.{digits}f} [{low:+.{digits}f}, {high:+.{digits}f}]"
 
 
 def main() -> None:

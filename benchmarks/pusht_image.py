@@ -57,7 +57,7 @@ from harness.machine import auto_precision, cpu_tag
 from harness.pause import paused
 from harness.pusht import ZARR, paired_cells
 from harness.pusht import eval_command as pusht_eval_command
-from harness.report import ARM_COLORS, fmt, markdown_table, pyplot, save_figure
+from harness.report import ARM_COLORS, fmt, markdown_table, pyplot, save_figure, signed
 from harness.results import load_results, read_json, set_result, update_results, write_json
 from harness.runs import (
     BIN,
@@ -448,22 +448,24 @@ def seed_rows(runs: dict) -> list[list[str]]:
     mean (every seed weighs the same); and PAM - action-only pooled over the seeds both arms have (the mean of
     the seeds' paired differences, its interval bootstrapped within each seed: evaluation noise, not the
     spread between seeds)."""
-    finals: dict[str, dict[str, dict[str, dict]]] = {}  # cell -> arm -> "<cpu>/seed<n>" -> final
+    finals: dict[str, dict[str, dict[tuple[int, str], dict]]] = {}  # cell -> arm -> (seed, cpu) -> final
     for key, run in runs.items():
         if "final" in run and "continues" not in run:
             base, machine, seed, arm = key.rsplit("/", 3)
-            finals.setdefault(base, {}).setdefault(arm, {})[f"{machine}/{seed}"] = run["final"]
+            finals.setdefault(base, {}).setdefault(arm, {})[(int(seed.removeprefix("seed")), machine)] = run[
+                "final"
+            ]
     rows = []
     for base, arms in finals.items():
         for arm, seeds in arms.items():
             if len(seeds) < 2:
                 continue
-            names = sorted(seeds, key=lambda s: int(s.rsplit("seed", 1)[1]))
+            names = sorted(seeds)
             rows.append(
                 [
                     base,
                     "PAM" if arm == "pam" else "action-only",
-                    ", ".join(s.rsplit("/", 1)[1].replace("seed", "") for s in names),
+                    ", ".join(str(seed) for seed, _ in names),
                     ", ".join(f"{seeds[s]['avg_max_reward']:.3f}" for s in names),
                     f"{np.mean([seeds[s]['avg_max_reward'] for s in names]):.3f}",
                     f"{np.mean([seeds[s]['pc_success'] for s in names]):.1f}",
@@ -483,19 +485,13 @@ def seed_rows(runs: dict) -> list[list[str]]:
             [
                 base,
                 "PAM − action-only (paired, pooled)",
-                ", ".join(s.rsplit("/", 1)[1].replace("seed", "") for s in both),
-                interval_cell(coverage, 3),
+                ", ".join(str(seed) for seed, _ in both),
+                signed(coverage),
                 "",
-                interval_cell(success, 1),
+                signed(success, digits=1),
             ]
         )
     return rows
-
-
-def interval_cell(difference: dict, digits: int) -> str:
-    """A signed mean with its 95% interval, as a table cell: +0.012 [-0.030, +0.055]."""
-    (low, high), spec = difference["ci95"], f"+.{digits}f"
-    return f"{difference['mean']:{spec}} [{low:{spec}}, {high:{spec}}]"
 
 
 def plot(runs: dict, path: Path) -> None:

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .report import signed
 from .stats import mcnemar_exact, paired_difference
 
 REPO = Path(__file__).resolve().parents[2]
@@ -54,8 +55,8 @@ def paired_cells(pam: dict, ao: dict) -> list[str]:
     )
     test = mcnemar_exact(np.array(pam["successes"]), np.array(ao["successes"]))
     return [
-        f"{cov['mean']:+.3f} [{cov['ci95'][0]:+.3f}, {cov['ci95'][1]:+.3f}]",
-        f"{win['mean']:+.1f} [{win['ci95'][0]:+.1f}, {win['ci95'][1]:+.1f}]",
+        signed(cov),
+        signed(win, digits=1),
         f"{test['p']:.2f} ({test['first_only']} vs {test['second_only']})",
     ]
 

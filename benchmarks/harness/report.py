@@ -26,6 +26,13 @@ def fmt(value, spec=".3f") -> str:
     return "-" if value is None else format(value, spec)
 
 
+def signed(difference: dict, scale: float = 1.0, digits: int = 3) -> str:
+    """A table cell of a paired difference (stats.paired_difference and kin): its mean and 95% interval,
+    signed, times `scale` (100: points), e.g. +0.012 [-0.030, +0.055]."""
+    mean, (low, high) = scale * difference["mean"], (scale * v for v in difference["ci95"])
+    return f"{mean:+.{digits}f} [{low:+.{digits}f}, {high:+.{digits}f}]"
+
+
 def stage_counts(max_rewards: list[float], stages: int = 5) -> list[int]:
     """Episodes whose highest reward was 0, 1, ..., stages - 1 (gym_aloha's reward stages: 0..4)."""
     counts = [0] * stages
