@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 from harness import ARM_COLORS, make_parser, markdown_table, stage_counts, wilson, write_json
 from harness.aloha import GYM_TASKS, PAPER, STAGES
+from harness.report import signed
 from harness.stats import mcnemar_exact, paired_difference, stratified_paired_difference
 
 ARMS = ("pam", "action_only")
@@ -191,7 +192,7 @@ def print_tables(runs: list[dict], rows: list[dict], pooled: dict, verdict: dict
     ]
 
     def cell(d: dict, m: dict) -> str:
-        return f"{100 * d['mean']:+.1f} [{100 * d['ci95'][0]:+.1f}, {100 * d['ci95'][1]:+.1f}], McNemar p = {m['p']:.2f} ({m['first_only']} vs {m['second_only']})"
+        return f"{signed(d, 100, 1)}, McNemar p = {m['p']:.2f} ({m['first_only']} vs {m['second_only']})"
 
     print(
         "\n".join(
@@ -203,7 +204,7 @@ def print_tables(runs: list[dict], rows: list[dict], pooled: dict, verdict: dict
                         SETS[which],
                         *(cell(s["success"], s["mcnemar"]) for s in v["per_seed"]),
                         cell(v["pooled_success"], v["pooled_mcnemar"]),
-                        f"{v['pooled_max_reward']['mean']:+.2f} [{v['pooled_max_reward']['ci95'][0]:+.2f}, {v['pooled_max_reward']['ci95'][1]:+.2f}]",
+                        signed(v["pooled_max_reward"], digits=2),
                     ]
                     for which, v in verdict.items()
                 ],

@@ -28,7 +28,7 @@ from harness.cli import make_parser, parse_unique
 from harness.evals import cached_eval, eval_record
 from harness.machine import cpu_tag
 from harness.pusht import eval_command
-from harness.report import markdown_table
+from harness.report import markdown_table, signed
 from harness.results import load_results, set_result
 from harness.runs import BIN
 from harness.stats import paired_difference
@@ -93,7 +93,7 @@ def rows(results: dict) -> list[list[str]]:
             base, diff = cells.get(f"{BASELINE}@{seeds}"), "-"
             if base is not None and setting != BASELINE:
                 d = paired_difference(np.array(cell["max_rewards"]), np.array(base["max_rewards"]))
-                diff = f"{d['mean']:+.3f} [{d['ci95'][0]:+.3f}, {d['ci95'][1]:+.3f}]"
+                diff = signed(d)
             seconds = f"{cell['eval_s']:.0f}" if cell.get("eval_s") else "-"
             table.append([name, setting, seeds, f"{cell['avg_max_reward']:.3f}", f"{cell['pc_success']:.0f}%", diff,
                           seconds])  # fmt: skip

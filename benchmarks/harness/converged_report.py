@@ -20,7 +20,7 @@ from .curves import (
     print_sketch_errors,
     print_stage_times,
 )
-from .report import fmt, markdown_table, pyplot, save_epoch_plot
+from .report import fmt, markdown_table, pyplot, save_epoch_plot, signed
 from .results import read_json, set_result
 from .stats import paired_difference
 
@@ -102,7 +102,7 @@ def print_ablations(rows: dict, seed: int = 0) -> None:
                 f"{row['success_last5']:.1f}%",
                 "-"
                 if delta is None
-                else f"{delta['mean']:+.3f} [{delta['ci95'][0]:+.3f}, {delta['ci95'][1]:+.3f}]"
+                else signed(delta)
                 + (
                     f" (vs {VARIANT_NAMES[row['reference']]})" if row.get("reference", "pam") != "pam" else ""
                 ),

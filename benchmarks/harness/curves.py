@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .report import fmt, markdown_table, pyplot, save_figure
+from .report import fmt, markdown_table, pyplot, save_figure, signed
 from .stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, bootstrap_ci, paired_difference
 
 CURVE, FINAL = "ddim16", "ddpm100"
@@ -173,12 +173,7 @@ def print_paired(rows: dict, title: str) -> None:
         f"success rate: mean of last {LAST_K}",
     ]
     cells = [
-        [seed]
-        + [
-            f"{row[k]['mean']:+.3f} [{row[k]['ci95'][0]:+.3f}, {row[k]['ci95'][1]:+.3f}]"
-            for k in ("last5", "last", "success_last5")
-        ]
-        for seed, row in rows.items()
+        [seed] + [signed(row[k]) for k in ("last5", "last", "success_last5")] for seed, row in rows.items()
     ]
     print("\n".join(markdown_table(header, "lrrr", cells)))
     print(
